@@ -1,0 +1,205 @@
+"""Fruit crops on disk (DESIGN format) and the pad-and-mask collate for ragged batches.
+
+A crop dataset is a directory searched recursively for ``.npz`` crops, and ``.ply`` / ``.pcd`` clouds read
+through Open3D (ground truth for those from a ``labels.csv`` with ``file,volume_cm3`` beside them).
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["Crop", "CropError", "save_crop", "load_crop", "find_crops", "CropDataset", "collate_crops"]
+
+log = logging.getLogger(__name__)
+
+CROP_SUFFIXES = (".npz", ".ply", ".pcd")
+_STRING_KEYS = ("fruit", "object_id", "frame_id")
+_ARRAY_KEYS = ("colors", "center", "semiaxes", "rotation", "inlier")
+
+
+class CropError(ValueError):
+    """A crop file that cannot be read or breaks the format; the message names the file."""
+
+
+@dataclass
+class Crop:
+    """One fruit observation. ``points (N, 3)`` metres, camera frame; optional ground truth in metres / m³."""
+
+    points: np.ndarray
+    colors: np.ndarray | None = None
+    volume: float | None = None
+    center: np.ndarray | None = None
+    semiaxes: np.ndarray | None = None
+    rotation: np.ndarray | None = None
+    inlier: np.ndarray | None = None
+    fruit: str | None = None
+    object_id: str | None = None
+    frame_id: str | None = None
+    path: str | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def has_ellipsoid(self) -> bool:
+        return self.center is not None and self.semiaxes is not None and self.rotation is not None
+
+
+def save_crop(path: str | Path, crop: Crop) -> Path:
+    """Write ``crop`` as ``.npz`` (parents created)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays: dict[str, np.ndarray] = {"points": np.asarray(crop.points, dtype=np.float32)}
+    if crop.colors is not None:
+        arrays["colors"] = np.asarray(crop.colors, dtype=np.uint8)
+    if crop.volume is not None:
+        arrays["volume"] = np.asarray(crop.volume, dtype=np.float64)
+    for key in ("center", "semiaxes", "rotation"):
+        if getattr(crop, key) is not None:
+            arrays[key] = np.asarray(getattr(crop, key), dtype=np.float64)
+    if crop.inlier is not None:
+        arrays["inlier"] = np.asarray(crop.inlier, dtype=bool)
+    for key in _STRING_KEYS:
+        if getattr(crop, key) is not None:
+            arrays[key] = np.asarray(str(getattr(crop, key)))
+    for key, value in crop.extra.items():
+        arrays[key] = np.asarray(value)
+    np.savez_compressed(path, **arrays)
+    return path
+
+
+def load_crop(path: str | Path, labels: dict[str, float] | None = None) -> Crop:
+    """Read one crop file; raises `CropError` naming the file when it is unreadable or malformed.
+
+    Args:
+        path: ``.npz``, ``.ply`` or ``.pcd``.
+        labels: ``{file name: volume_cm3}`` for point-cloud files (see `find_crops`).
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in CROP_SUFFIXES:
+        raise CropError(f"{path}: unsupported crop format {suffix!r}; valid formats: {list(CROP_SUFFIXES)}")
+    try:
+        crop = _load_npz(path) if suffix == ".npz" else _load_point_cloud(path, labels or {})
+    except CropError:
+        raise
+    except Exception as error:  # noqa: BLE001 - any reader failure becomes one clear error naming the file
+        raise CropError(f"{path}: cannot read crop ({type(error).__name__}: {error})") from error
+    points = crop.points
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise CropError(f"{path}: 'points' must have shape (N, 3), got {points.shape}")
+    crop.path = str(path)
+    return crop
+
+
+def _load_npz(path: Path) -> Crop:
+    with np.load(path, allow_pickle=False) as data:
+        if "points" not in data:
+            raise CropError(f"{path}: missing required key 'points' (keys: {sorted(data.files)})")
+        crop = Crop(points=np.asarray(data["points"], dtype=np.float64))
+        if "volume" in data:
+            crop.volume = float(data["volume"])
+        for key in _ARRAY_KEYS:
+            if key in data:
+                setattr(crop, key, np.asarray(data[key]))
+        for key in _STRING_KEYS:
+            if key in data:
+                setattr(crop, key, str(data[key]))
+        known = {"points", "volume", *_ARRAY_KEYS, *_STRING_KEYS}
+        crop.extra = {key: np.asarray(data[key]) for key in data.files if key not in known}
+    return crop
+
+
+def _load_point_cloud(path: Path, labels: dict[str, float]) -> Crop:
+    import open3d as o3d  # lazy: only point-cloud crops need it
+
+    cloud = o3d.io.read_point_cloud(str(path))
+    points = np.asarray(cloud.points, dtype=np.float64)
+    if len(points) == 0:
+        raise CropError(f"{path}: Open3D read no points (missing, empty or corrupt file)")
+    colors = (np.asarray(cloud.colors) * 255).round().astype(np.uint8) if cloud.has_colors() else None
+    volume_cm3 = labels.get(path.name)
+    return Crop(points=points, colors=colors, volume=None if volume_cm3 is None else volume_cm3 * 1e-6)
+
+
+def _read_labels(directory: Path) -> dict[str, float]:
+    labels_path = directory / "labels.csv"
+    if not labels_path.exists():
+        return {}
+    with labels_path.open(newline="") as handle:
+        reader = csv.DictReader(handle)
+        missing = {"file", "volume_cm3"} - set(reader.fieldnames or [])
+        if missing:
+            raise CropError(f"{labels_path}: missing columns {sorted(missing)}; expected 'file,volume_cm3'")
+        return {row["file"]: float(row["volume_cm3"]) for row in reader}
+
+
+def find_crops(root: str | Path) -> list[Path]:
+    """All crop files under ``root`` (recursive, sorted)."""
+    root = Path(root)
+    if not root.exists():
+        raise FileNotFoundError(f"crop directory {root} does not exist")
+    if root.is_file():
+        return [root]
+    return sorted(p for p in root.rglob("*") if p.suffix.lower() in CROP_SUFFIXES and p.is_file())
+
+
+class CropDataset(torch.utils.data.Dataset):
+    """Crops of a directory, read lazily; ``labels.csv`` files are picked up per folder."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self.files = find_crops(root)
+        self._labels: dict[Path, dict[str, float]] = {}
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getitem__(self, index: int) -> Crop:
+        path = self.files[index]
+        if path.suffix.lower() != ".npz" and path.parent not in self._labels:
+            self._labels[path.parent] = _read_labels(path.parent)
+        return load_crop(path, self._labels.get(path.parent))
+
+
+def collate_crops(crops: list[Crop], dtype: torch.dtype = torch.float32) -> dict[str, Tensor | list]:
+    """Pad ragged crops to ``points (B, N, 3)`` with ``mask (B, N)``.
+
+    Ground truth missing from a crop is NaN in ``volume (B,)``, ``center``, ``semiaxes`` and ``rotation``.
+    """
+    batch = len(crops)
+    longest = max((len(c.points) for c in crops), default=0)
+    points = torch.zeros(batch, longest, 3, dtype=dtype)
+    mask = torch.zeros(batch, longest, dtype=torch.bool)
+    inlier = torch.zeros(batch, longest, dtype=torch.bool)
+    volume = torch.full((batch,), float("nan"), dtype=torch.float64)
+    center = torch.full((batch, 3), float("nan"), dtype=torch.float64)
+    semiaxes = torch.full((batch, 3), float("nan"), dtype=torch.float64)
+    rotation = torch.full((batch, 3, 3), float("nan"), dtype=torch.float64)
+    for i, crop in enumerate(crops):
+        n = len(crop.points)
+        points[i, :n] = torch.as_tensor(crop.points, dtype=dtype)
+        mask[i, :n] = True
+        if crop.inlier is not None:
+            inlier[i, :n] = torch.as_tensor(crop.inlier)
+        if crop.volume is not None:
+            volume[i] = crop.volume
+        if crop.has_ellipsoid:
+            center[i] = torch.as_tensor(crop.center, dtype=torch.float64)
+            semiaxes[i] = torch.as_tensor(crop.semiaxes, dtype=torch.float64)
+            rotation[i] = torch.as_tensor(crop.rotation, dtype=torch.float64)
+    return {
+        "points": points,
+        "mask": mask,
+        "inlier": inlier,
+        "volume": volume,
+        "center": center,
+        "semiaxes": semiaxes,
+        "rotation": rotation,
+        "paths": [c.path for c in crops],
+    }

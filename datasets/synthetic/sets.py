@@ -1,0 +1,153 @@
+"""Synthetic crop sets, including the thesis's four: clean/noisy × full/segment.
+
+Crop ``i`` of a set depends only on ``(seed, i)``, so sets are deterministic and a longer set extends a shorter one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from datasets.crops import Crop, save_crop
+from datasets.synthetic.fruit import FRUIT_PRESETS, sample_fruit, sample_surface
+from datasets.synthetic.raycast import Camera, RaycastConfig, render_crop
+
+__all__ = ["SyntheticSpec", "THESIS_SETS", "generate_crop", "write_synthetic_set", "thesis_sets"]
+
+GENERATORS = ("surface", "raycast")
+
+
+@dataclass(frozen=True)
+class SyntheticSpec:
+    """One synthetic set.
+
+    Attributes:
+        name: folder name.
+        generator: ``"surface"`` (whole ellipsoid, uniform by area) or ``"raycast"`` (camera-facing part).
+        fruits: fruit kinds drawn uniformly per crop.
+        num_points: points per ``surface`` crop; cap for ``raycast`` crops.
+        noise: σ as a fraction of the mean semi-axis (isotropic for surface, along the ray for raycast).
+        depth_noise: RealSense-like σ_z = depth_noise · z² (raycast only).
+        outlier_fraction: share of uniform outliers in the final crop.
+        background, leaf, neighbour, dropout: ray-cast clutter (see `RaycastConfig`).
+    """
+
+    name: str
+    generator: str = "surface"
+    fruits: tuple[str, ...] = ("tomato", "tangerine")
+    num_points: int = 500
+    noise: float = 0.0
+    depth_noise: float = 0.0
+    outlier_fraction: float = 0.0
+    background: bool = False
+    leaf: bool = False
+    neighbour: bool = False
+    dropout: float = 0.0
+    distance: tuple[float, float] = (0.5, 1.5)
+
+    def __post_init__(self):
+        if self.generator not in GENERATORS:
+            raise ValueError(f"generator must be one of {list(GENERATORS)}, got {self.generator!r}")
+        unknown = sorted(set(self.fruits) - set(FRUIT_PRESETS))
+        if unknown or not self.fruits:
+            raise ValueError(f"unknown fruits {unknown or list(self.fruits)}; valid fruit: {sorted(FRUIT_PRESETS)}")
+        if not 0 <= self.outlier_fraction < 1:
+            raise ValueError(f"outlier_fraction must be in [0, 1), got {self.outlier_fraction}")
+
+    def digest(self) -> str:
+        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:10]
+
+
+THESIS_SETS = {
+    "clean_full": SyntheticSpec("clean_full", "surface"),
+    "clean_segment": SyntheticSpec("clean_segment", "raycast"),
+    "noisy_full": SyntheticSpec("noisy_full", "surface", noise=0.01),
+    "noisy_segment": SyntheticSpec("noisy_segment", "raycast", noise=0.01, outlier_fraction=0.2),
+}
+
+
+def thesis_sets(noise: float | None = None) -> dict[str, SyntheticSpec]:
+    """The four thesis sets; ``noise`` overrides the noisy sets' σ (fraction of the mean semi-axis)."""
+    if noise is None:
+        return dict(THESIS_SETS)
+    return {k: replace(v, noise=noise) if k.startswith("noisy") else v for k, v in THESIS_SETS.items()}
+
+
+def _crop_generator(seed: int, index: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed * 1_000_003 + index)
+
+
+def generate_crop(spec: SyntheticSpec, seed: int, index: int, camera: Camera = Camera()) -> Crop:
+    """Crop ``index`` of the set ``spec`` under ``seed`` (with ground truth and per-point inlier labels)."""
+    generator = _crop_generator(seed, index)
+    fruit = spec.fruits[int(torch.randint(len(spec.fruits), (), generator=generator))]
+    if spec.generator == "raycast":
+        config = RaycastConfig(
+            fruit=fruit,
+            distance=spec.distance,
+            depth_noise=spec.depth_noise,
+            relative_noise=spec.noise,
+            dropout=spec.dropout,
+            outlier_fraction=spec.outlier_fraction,
+            background=spec.background,
+            leaf=spec.leaf,
+            neighbour=spec.neighbour,
+            segment_only=not (spec.background or spec.leaf or spec.neighbour),
+            max_points=spec.num_points,
+        )
+        crop = render_crop(config, camera, generator)
+        return Crop(
+            points=crop["points"].numpy(),
+            volume=float(crop["volume"]),
+            center=crop["center"].numpy(),
+            semiaxes=crop["semiaxes"].numpy(),
+            rotation=crop["rotation"].numpy(),
+            inlier=crop["inlier"].numpy(),
+            fruit=fruit,
+            object_id=f"{spec.name}-{index:06d}",
+        )
+    ellipsoid = sample_fruit(fruit, 1, generator)
+    depth = spec.distance[0] + (spec.distance[1] - spec.distance[0]) * float(torch.rand((), generator=generator))
+    ellipsoid.center[:, 2] = depth
+    num_outliers = round(spec.outlier_fraction * spec.num_points)
+    points = sample_surface(ellipsoid, spec.num_points - num_outliers, generator)[0]
+    sigma = spec.noise * float(ellipsoid.semiaxes.mean())
+    points = points + sigma * torch.randn(points.shape, generator=generator, dtype=torch.float64)
+    inlier = torch.ones(len(points), dtype=torch.bool)
+    if num_outliers:
+        box = 3 * float(ellipsoid.semiaxes.max())
+        outliers = ellipsoid.center + box * (2 * torch.rand(num_outliers, 3, generator=generator, dtype=torch.float64) - 1)
+        points = torch.cat([points, outliers])
+        inlier = torch.cat([inlier, torch.zeros(num_outliers, dtype=torch.bool)])
+    return Crop(
+        points=points.numpy(),
+        volume=float(ellipsoid.volume[0]),
+        center=ellipsoid.center[0].numpy(),
+        semiaxes=ellipsoid.semiaxes[0].numpy(),
+        rotation=ellipsoid.rotation[0].numpy(),
+        inlier=inlier.numpy(),
+        fruit=fruit,
+        object_id=f"{spec.name}-{index:06d}",
+    )
+
+
+def write_synthetic_set(root: str | Path, spec: SyntheticSpec, count: int, seed: int = 0, progress: bool = True) -> Path:
+    """Write ``count`` crops of ``spec`` to ``root/spec.name`` (skipped when an identical set exists)."""
+    folder = Path(root) / spec.name
+    stamp = folder / "spec.json"
+    meta = {"spec": asdict(spec), "count": count, "seed": seed}
+    if stamp.exists() and json.loads(stamp.read_text()) == meta:
+        return folder
+    folder.mkdir(parents=True, exist_ok=True)
+    for old in folder.glob("*.npz"):
+        old.unlink()
+    for index in tqdm(range(count), desc=f"writing {spec.name}", disable=not progress, leave=False):
+        save_crop(folder / f"{index:06d}.npz", generate_crop(spec, seed, index))
+    stamp.write_text(json.dumps(meta, indent=2))
+    return folder
+

@@ -1,0 +1,10 @@
+"""Models: ellipsoid fitters (RANSAC, least squares) and, later, learned regressors and classifiers.
+
+Importing the package registers every model; build one with ``build_model(name, **kwargs)``.
+"""
+
+from models.ellipsoid import EllipsoidFit
+from models.registry import build_model, list_models, model_kind, register_model
+from models import lsq, ransac  # noqa: E402,F401  (registration side effects)
+
+__all__ = ["EllipsoidFit", "build_model", "list_models", "model_kind", "register_model"]

@@ -1,0 +1,140 @@
+"""What every ellipsoid fitter returns, and the input handling they share."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+from torch import Tensor
+
+from models.ops import ellipsoid_to_quadric, is_ellipsoid, quadric_to_ellipsoid, quadric_volume
+
+__all__ = ["EllipsoidFit", "PreparedPoints", "prepare_points", "fit_from_normalized"]
+
+
+@dataclass
+class EllipsoidFit:
+    """Batched fit result; rows with ``found=False`` hold NaN in every float field.
+
+    Attributes:
+        center: ``(B, d)`` metres. semiaxes: ``(B, d)`` metres, descending. rotation: ``(B, d, d)``, columns are
+        axis directions. volume: ``(B,)`` m³ (m² for ellipses). coefficients: ``(B, P)`` quadric in the input
+        frame, unit norm. inliers: ``(B, N)`` bool. num_inliers: ``(B,)``. num_hypotheses: ``(B,)`` hypotheses
+        drawn. num_valid_hypotheses: ``(B,)`` hypotheses that passed the solve, invariant and axis filters.
+        num_dropped_points: ``(B,)`` NaN/inf points ignored. found: ``(B,)`` bool.
+    """
+
+    center: Tensor
+    semiaxes: Tensor
+    rotation: Tensor
+    volume: Tensor
+    coefficients: Tensor
+    inliers: Tensor
+    num_inliers: Tensor
+    num_hypotheses: Tensor
+    num_valid_hypotheses: Tensor
+    num_dropped_points: Tensor
+    found: Tensor
+
+    def __getitem__(self, index) -> EllipsoidFit:
+        return EllipsoidFit(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
+    def to(self, *args, **kwargs) -> EllipsoidFit:
+        return EllipsoidFit(**{f.name: getattr(self, f.name).to(*args, **kwargs) for f in fields(self)})
+
+
+@dataclass
+class PreparedPoints:
+    """Validated, centred and scaled input shared by the fitters.
+
+    ``normalized = (points - centroid) / scale`` with scale the RMS radius of the valid points.
+    """
+
+    normalized: Tensor  # (B, N, d), zeros where invalid
+    mask: Tensor  # (B, N) valid and finite
+    centroid: Tensor  # (B, d)
+    scale: Tensor  # (B,)
+    num_valid: Tensor  # (B,)
+    num_dropped: Tensor  # (B,) NaN/inf points removed
+    enough: Tensor  # (B,) at least min_points valid points
+
+
+def prepare_points(points: Tensor, mask: Tensor | None, dim: int, min_points: int) -> PreparedPoints:
+    """Check shapes and dtypes, drop non-finite points and normalise each cloud.
+
+    Args:
+        points: ``(B, N, dim)`` floating point, metres.
+        mask: ``(B, N)`` bool or None (all valid).
+        dim: expected last dimension.
+        min_points: clouds with fewer valid points are flagged in ``enough``.
+    """
+    if not isinstance(points, Tensor):
+        raise ValueError(f"points must be a torch.Tensor of shape (B, N, {dim}), got {type(points).__name__}")
+    if points.dim() != 3 or points.shape[-1] != dim:
+        raise ValueError(f"points must have shape (B, N, {dim}), got {tuple(points.shape)}")
+    if not points.is_floating_point():
+        raise ValueError(f"points must be a floating-point tensor, got dtype {points.dtype}")
+    if mask is None:
+        mask = torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
+    elif not isinstance(mask, Tensor) or mask.shape != points.shape[:2] or mask.dtype != torch.bool:
+        got = (tuple(mask.shape), mask.dtype) if isinstance(mask, Tensor) else type(mask).__name__
+        raise ValueError(f"mask must be a bool tensor of shape {tuple(points.shape[:2])}, got {got}")
+    finite = torch.isfinite(points).all(-1)
+    num_dropped = (mask & ~finite).sum(1)
+    mask = mask & finite
+    points = torch.where(mask.unsqueeze(-1), points, torch.zeros_like(points))
+    num_valid = mask.sum(1)
+    weights = mask.to(points.dtype).unsqueeze(-1)
+    centroid = (points * weights).sum(1) / num_valid.clamp_min(1).unsqueeze(-1)
+    centred = (points - centroid.unsqueeze(1)) * weights
+    scale = (centred.square().sum((1, 2)) / num_valid.clamp_min(1)).sqrt()
+    scale = torch.where(scale > 0, scale, torch.ones_like(scale))
+    return PreparedPoints(
+        normalized=centred / scale.view(-1, 1, 1),
+        mask=mask,
+        centroid=centroid,
+        scale=scale,
+        num_valid=num_valid,
+        num_dropped=num_dropped,
+        enough=num_valid >= min_points,
+    )
+
+
+def fit_from_normalized(
+    coefficients: Tensor,
+    prepared: PreparedPoints,
+    inliers: Tensor,
+    found: Tensor,
+    num_hypotheses: Tensor,
+    num_valid_hypotheses: Tensor,
+) -> EllipsoidFit:
+    """Turn coefficients in the normalised frame into an `EllipsoidFit` in the input frame."""
+    found = found & is_ellipsoid(coefficients)
+    center, semiaxes, rotation = quadric_to_ellipsoid(coefficients)
+    scale = prepared.scale
+    center = prepared.centroid + center * scale.unsqueeze(-1)
+    semiaxes = semiaxes * scale.unsqueeze(-1)
+    dim = center.shape[-1]
+    volume = quadric_volume(coefficients) * scale**dim
+    metric = ellipsoid_to_quadric(center, semiaxes, rotation)
+    metric = metric / metric.norm(dim=-1, keepdim=True)
+    nan = float("nan")
+
+    def masked(value: Tensor) -> Tensor:
+        keep = found.view(-1, *[1] * (value.dim() - 1))
+        return torch.where(keep, value, torch.full_like(value, nan))
+
+    inliers = inliers & found.unsqueeze(-1)
+    return EllipsoidFit(
+        center=masked(center),
+        semiaxes=masked(semiaxes),
+        rotation=masked(rotation),
+        volume=masked(volume),
+        coefficients=masked(metric),
+        inliers=inliers,
+        num_inliers=inliers.sum(-1),
+        num_hypotheses=num_hypotheses,
+        num_valid_hypotheses=num_valid_hypotheses,
+        num_dropped_points=prepared.num_dropped,
+        found=found,
+    )

@@ -1,0 +1,508 @@
+"""Batched RANSAC for ellipsoids (9-point samples) and ellipses (5-point samples).
+
+The classical method of the reference thesis, vectorised: every cloud of a padded batch draws H minimal samples,
+solves all of them as one batched linear solve, keeps the real ellipsoids (invariant test) that pass the
+semi-axis filters, and scores all surviving hypotheses against all points as one matrix product per chunk.
+Local optimisation (LO-RANSAC) refits the best few hypotheses on their inliers.
+
+Hard mode only here; the differentiable mode extends the same building blocks.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from models.ellipsoid import EllipsoidFit, PreparedPoints, fit_from_normalized, prepare_points
+from models.ops import (
+    coefficients_to_matrix,
+    ellipsoid_iou,
+    gradient_norm_quadric,
+    is_ellipsoid,
+    monomials,
+    num_coefficients,
+    sample_subsets,
+)
+from models.registry import register_model
+
+__all__ = ["RansacEllipsoid", "RansacEllipse", "ransac_naive", "search_threshold", "RESIDUALS"]
+
+RESIDUALS = ("algebraic", "sampson")
+
+
+def _check_positive(name: str, value, allow_none: bool = False) -> None:
+    if value is None and allow_none:
+        return
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0 or not math.isfinite(value):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+
+
+def solve_minimal(rows: Tensor) -> tuple[Tensor, Tensor]:
+    """Quadrics through minimal samples, with the constant coefficient fixed to -1.
+
+    The clouds are centred on their centroid, so a fitted ellipsoid never passes through the origin and
+    the constant term is never 0: fixing it turns the null-space problem into a K×K solve.
+
+    Args:
+        rows: ``(..., K, P)`` monomials of the sample points, K = P - 1.
+
+    Returns:
+        ``coefficients (..., P)`` and ``ok (...,)``, False for singular samples (dropped by the caller).
+    """
+    matrix = rows[..., :-1]  # (..., K, K)
+    rhs = torch.ones(rows.shape[:-1] + (1,), dtype=rows.dtype, device=rows.device)
+    solution, info = torch.linalg.solve_ex(matrix, rhs)
+    solution = solution.squeeze(-1)
+    ok = (info == 0) & torch.isfinite(solution).all(-1)
+    solution = torch.where(ok.unsqueeze(-1), solution, torch.zeros_like(solution))
+    return torch.cat([solution, -torch.ones_like(solution[..., :1])], dim=-1), ok
+
+
+def axis_filter(
+    coefficients: Tensor,
+    spread: Tensor,
+    scale: Tensor,
+    max_axis_ratio: float,
+    max_axis_factor: float,
+    min_semiaxis: float | None,
+    max_semiaxis: float | None,
+) -> Tensor:
+    """Real ellipsoids whose semi-axes pass the thesis's filters.
+
+    Args:
+        coefficients: ``(B, H, P)`` in the normalised frame.
+        spread: ``(B,)`` largest bounding-box side of the normalised cloud.
+        scale: ``(B,)`` metres per normalised unit, for the optional metric size bounds.
+
+    Returns:
+        ``(B, H)`` bool.
+    """
+    dim = 2 if coefficients.shape[-1] == 6 else 3
+    valid = is_ellipsoid(coefficients)
+    oriented = torch.where(coefficients[..., :dim].sum(-1, keepdim=True) < 0, -coefficients, coefficients)
+    shape, half_linear, constant = _split(oriented, dim)
+    shape = torch.where(valid[..., None, None], shape, torch.eye(dim, dtype=shape.dtype, device=shape.device))
+    center = -torch.linalg.solve_ex(shape, half_linear.unsqueeze(-1))[0].squeeze(-1)
+    radius_sq = -(constant + (half_linear * center).sum(-1))  # (B, H)
+    eigenvalues = torch.linalg.eigvalsh(shape)  # (B, H, d) ascending
+    largest = (radius_sq / eigenvalues[..., 0]).clamp_min(0).sqrt()
+    smallest = (radius_sq / eigenvalues[..., -1]).clamp_min(0).sqrt()
+    valid = valid & (largest <= max_axis_ratio * smallest) & (largest <= max_axis_factor * spread.unsqueeze(-1))
+    if min_semiaxis is not None:
+        valid = valid & (smallest * scale.unsqueeze(-1) >= min_semiaxis)
+    if max_semiaxis is not None:
+        valid = valid & (largest * scale.unsqueeze(-1) <= max_semiaxis)
+    return valid & torch.isfinite(largest)
+
+
+def _split(coefficients: Tensor, dim: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Coefficients → A ``(..., d, d)``, b/2 ``(..., d)``, constant ``(...,)``."""
+    matrix = coefficients_to_matrix(coefficients)
+    return matrix[..., :dim, :dim], matrix[..., :dim, dim], matrix[..., dim, dim]
+
+
+def squared_residuals(design: Tensor, coefficients: Tensor, residual: str) -> Tensor:
+    """Squared residuals of all points to all hypotheses from one matrix product.
+
+    Args:
+        design: ``(B, N, P)`` monomials of the (normalised) points.
+        coefficients: ``(B, H, P)``.
+        residual: ``"sampson"`` (``f²/‖∇f‖²``) or ``"algebraic"`` (``f²`` for unit-norm coefficients).
+
+    Returns:
+        ``(B, H, N)``.
+    """
+    num_hypotheses = coefficients.shape[1]
+    if residual == "sampson":
+        stacked = torch.cat([coefficients, gradient_norm_quadric(coefficients)], dim=1)  # (B, 2H, P)
+        values = stacked @ design.transpose(1, 2)  # (B, 2H, N)
+        value, grad_sq = values[:, :num_hypotheses], values[:, num_hypotheses:]
+        return value.square() / grad_sq.clamp_min(torch.finfo(values.dtype).tiny)
+    unit = coefficients / coefficients.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(coefficients.dtype).tiny)
+    return (unit @ design.transpose(1, 2)).square()  # (B, H, N)
+
+
+def score_hypotheses(
+    design: Tensor, mask: Tensor, coefficients: Tensor, threshold_sq: Tensor, residual: str
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Inlier count and the score that breaks its ties by residual sum.
+
+    Returns:
+        ``key (B, H)`` float64 = count − Σ_inliers r² / (N·τ²): ordering by key is ordering by count, then by
+        the smaller residual sum; ``count (B, H)``; ``inliers (B, H, N)`` bool.
+    """
+    residual_sq = squared_residuals(design, coefficients.to(design.dtype), residual)  # (B, H, N)
+    inliers = (residual_sq < threshold_sq.view(-1, 1, 1)) & mask.unsqueeze(1)
+    count = inliers.sum(-1)
+    residual_sum = torch.where(inliers, residual_sq, torch.zeros_like(residual_sq)).sum(-1).double()
+    denominator = mask.sum(-1, keepdim=True).double() * threshold_sq.double().unsqueeze(-1)
+    return count.double() - residual_sum / denominator, count, inliers
+
+
+def weighted_refit(design: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:
+    """Weighted least squares with the constant fixed to -1: ``min Σ wᵢ (Dᵢθ - 1)²``.
+
+    Args:
+        design: ``(B, N, P)``.
+        weights: ``(B, L, N)`` non-negative.
+
+    Returns:
+        ``coefficients (B, L, P)`` and ``ok (B, L)``.
+    """
+    reduced = design[..., :-1].to(torch.float64)  # (B, N, K)
+    weighted = weights.to(torch.float64).unsqueeze(-1) * reduced.unsqueeze(1)  # (B, L, N, K)
+    normal = weighted.transpose(-1, -2) @ reduced.unsqueeze(1)  # (B, L, K, K)
+    rhs = weighted.sum(-2, keepdim=True).transpose(-1, -2)  # (B, L, K, 1)
+    solution, info = torch.linalg.solve_ex(normal, rhs)
+    solution = solution.squeeze(-1)
+    ok = (info == 0) & torch.isfinite(solution).all(-1)
+    solution = torch.where(ok.unsqueeze(-1), solution, torch.zeros_like(solution))
+    return torch.cat([solution, -torch.ones_like(solution[..., :1])], dim=-1), ok
+
+
+def _sampson_weights(design: Tensor, coefficients: Tensor, inliers: Tensor) -> Tensor:
+    """``inlier / ‖∇f(x)‖²``: weights that make the algebraic refit approximate a geometric fit."""
+    grad_sq = gradient_norm_quadric(coefficients.to(design.dtype)) @ design.transpose(1, 2)  # (B, L, N)
+    scale = grad_sq.clamp_min(0).mean(-1, keepdim=True).clamp_min(1e-12)
+    return inliers.to(design.dtype) / grad_sq.clamp_min(1e-3 * scale)
+
+
+def _spread(prepared: PreparedPoints) -> Tensor:
+    """Largest side of each normalised cloud's bounding box, ``(B,)``."""
+    mask = prepared.mask.unsqueeze(-1)
+    high = torch.where(mask, prepared.normalized, torch.full_like(prepared.normalized, -torch.inf)).amax(1)
+    low = torch.where(mask, prepared.normalized, torch.full_like(prepared.normalized, torch.inf)).amin(1)
+    spread = (high - low).amax(-1)
+    return torch.where(torch.isfinite(spread), spread, torch.zeros_like(spread))
+
+
+class RansacEllipsoid(nn.Module):
+    """Batched RANSAC ellipsoid fitter (LO-RANSAC with adaptive stopping, memory-bounded chunks).
+
+    Args:
+        num_hypotheses: maximum number of minimal samples per cloud (the thesis's "iterations").
+        threshold: inlier threshold in metres (Sampson distance) or, for ``residual="algebraic"``, on the
+            algebraic distance of unit-norm coefficients in the normalised frame, scaled back to metres.
+        residual: ``"sampson"`` (default) or ``"algebraic"``.
+        max_axis_ratio: largest / smallest semi-axis allowed (thesis: 2).
+        max_axis_factor: largest semi-axis ≤ factor × the cloud's largest bounding-box side (thesis: 5).
+        min_semiaxis, max_semiaxis: optional metric bounds on the semi-axes, metres.
+        confidence: adaptive stopping probability P in ``m = ln(1-P)/ln(1-w^K)``; None draws all hypotheses.
+        local_optimization: refit the best ``lo_candidates`` hypotheses on their inliers ``lo_iterations`` times.
+        refit: a final Sampson-weighted least-squares refit on the winner's inliers, kept if it scores no worse.
+        chunk_elements: hypotheses × points evaluated at once, bounding memory (≈ 12 bytes each).
+        dim: 3 for ellipsoids, 2 for ellipses.
+    """
+
+    def __init__(
+        self,
+        num_hypotheses: int = 1000,
+        threshold: float = 0.002,
+        residual: str = "sampson",
+        max_axis_ratio: float = 2.0,
+        max_axis_factor: float = 5.0,
+        min_semiaxis: float | None = None,
+        max_semiaxis: float | None = None,
+        confidence: float | None = 0.999,
+        local_optimization: bool = True,
+        lo_candidates: int = 4,
+        lo_iterations: int = 3,
+        refit: bool = True,
+        chunk_elements: int = 1 << 23,
+        dim: int = 3,
+    ):
+        super().__init__()
+        if not isinstance(num_hypotheses, int) or num_hypotheses < 1:
+            raise ValueError(f"num_hypotheses must be a positive integer, got {num_hypotheses!r}")
+        _check_positive("threshold", threshold)
+        if residual not in RESIDUALS:
+            raise ValueError(f"residual must be one of {list(RESIDUALS)}, got {residual!r}")
+        _check_positive("max_axis_ratio", max_axis_ratio)
+        _check_positive("max_axis_factor", max_axis_factor)
+        _check_positive("min_semiaxis", min_semiaxis, allow_none=True)
+        _check_positive("max_semiaxis", max_semiaxis, allow_none=True)
+        if confidence is not None and not 0 < confidence < 1:
+            raise ValueError(f"confidence must be in (0, 1) or None, got {confidence!r}")
+        if not isinstance(lo_candidates, int) or lo_candidates < 1:
+            raise ValueError(f"lo_candidates must be a positive integer, got {lo_candidates!r}")
+        if not isinstance(chunk_elements, int) or chunk_elements < 1:
+            raise ValueError(f"chunk_elements must be a positive integer, got {chunk_elements!r}")
+        self.dim = dim
+        self.sample_size = num_coefficients(dim) - 1
+        self.num_hypotheses = num_hypotheses
+        self.threshold = float(threshold)
+        self.residual = residual
+        self.max_axis_ratio = float(max_axis_ratio)
+        self.max_axis_factor = float(max_axis_factor)
+        self.min_semiaxis = min_semiaxis
+        self.max_semiaxis = max_semiaxis
+        self.confidence = confidence
+        self.local_optimization = local_optimization
+        self.lo_candidates = lo_candidates
+        self.lo_iterations = lo_iterations
+        self.refit = refit
+        self.chunk_elements = chunk_elements
+
+    def extra_repr(self) -> str:
+        return (
+            f"dim={self.dim}, num_hypotheses={self.num_hypotheses}, threshold={self.threshold}, "
+            f"residual={self.residual!r}, confidence={self.confidence}, lo={self.local_optimization}"
+        )
+
+    def _filter(self, coefficients: Tensor, spread: Tensor, prepared: PreparedPoints) -> Tensor:
+        return axis_filter(
+            coefficients,
+            spread,
+            prepared.scale,
+            self.max_axis_ratio,
+            self.max_axis_factor,
+            self.min_semiaxis,
+            self.max_semiaxis,
+        )
+
+    @torch.no_grad()
+    def forward(self, points: Tensor, mask: Tensor | None = None, generator: torch.Generator | None = None):
+        """Fit one ellipsoid per cloud.
+
+        Args:
+            points: ``(B, N, d)`` metres; NaN/inf points are dropped and counted.
+            mask: ``(B, N)`` bool, True for real points (padding is False).
+            generator: seeded torch.Generator on the points' device; same seed, same fit.
+
+        Returns:
+            `EllipsoidFit`; clouds with fewer than K valid points or no valid hypothesis have ``found=False``.
+        """
+        prepared = prepare_points(points, mask, self.dim, self.sample_size)
+        design = monomials(prepared.normalized) * prepared.mask.unsqueeze(-1)  # (B, N, P)
+        batch, num_points, num_coeffs = design.shape
+        solve_dtype = torch.float64
+        threshold_sq = (self.threshold / prepared.scale).square().to(design.dtype)  # (B,)
+        spread = _spread(prepared)
+        subsets = sample_subsets(prepared.mask, self.num_hypotheses, self.sample_size, generator)  # (B, H, K)
+
+        best_key = design.new_full((batch, self.lo_candidates), -torch.inf, dtype=torch.float64)
+        best_coeffs = design.new_zeros((batch, self.lo_candidates, num_coeffs), dtype=solve_dtype)
+        num_valid = torch.zeros(batch, dtype=torch.long, device=design.device)
+        chunk = max(1, self.chunk_elements // max(1, batch * num_points))
+        drawn = 0
+        design64 = design.to(solve_dtype)
+        while drawn < self.num_hypotheses:
+            index = subsets[:, drawn : drawn + chunk]  # (B, Hc, K)
+            drawn += index.shape[1]
+            rows = design64.gather(1, index.reshape(batch, -1, 1).expand(-1, -1, num_coeffs))
+            coeffs, ok = solve_minimal(rows.view(batch, index.shape[1], self.sample_size, num_coeffs))
+            valid = ok & self._filter(coeffs, spread, prepared) & prepared.enough.unsqueeze(-1)  # (B, Hc)
+            num_valid += valid.sum(1)
+            width = int(valid.sum(1).max())
+            if width:
+                # Score only the surviving hypotheses: gather the valid ones of every cloud to the front.
+                order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :width]
+                coeffs = coeffs.gather(1, order.unsqueeze(-1).expand(-1, -1, num_coeffs))
+                key, _, _ = score_hypotheses(design, prepared.mask, coeffs, threshold_sq, self.residual)
+                key = torch.where(valid.gather(1, order), key, torch.full_like(key, -torch.inf))
+                best_key, best_coeffs = _merge_top(best_key, best_coeffs, key, coeffs, self.lo_candidates)
+            if self.confidence is not None and drawn < self.num_hypotheses:
+                if drawn >= self._required(best_key[:, 0], prepared.num_valid):
+                    break
+
+        key, coeffs = best_key, best_coeffs
+        if self.local_optimization:
+            key, coeffs = self._optimize(design, prepared, spread, threshold_sq, key, coeffs, self.lo_iterations)
+        top = key.argmax(1)
+        key = key.gather(1, top.view(-1, 1))
+        coeffs = coeffs.gather(1, top.view(-1, 1, 1).expand(-1, 1, num_coeffs))  # (B, 1, P)
+        if self.refit:
+            key, coeffs = self._optimize(design, prepared, spread, threshold_sq, key, coeffs, 1)
+        found = torch.isfinite(key[:, 0]) & prepared.enough
+        _, count, inliers = score_hypotheses(design, prepared.mask, coeffs, threshold_sq, self.residual)
+        found = found & (count[:, 0] >= self.sample_size)
+        num_drawn = torch.full((batch,), drawn, dtype=torch.long, device=design.device)
+        return fit_from_normalized(coeffs[:, 0], prepared, inliers[:, 0], found, num_drawn, num_valid)
+
+    def _required(self, best_key: Tensor, num_points: Tensor) -> float:
+        """Hypotheses needed for ``confidence`` given the best inlier ratio so far (max over the batch)."""
+        ratio = (best_key.ceil().clamp_min(0) / num_points.clamp_min(1)).clamp(0, 1)
+        clean = ratio.double() ** self.sample_size
+        required = math.log(1 - self.confidence) / torch.log1p(-clean.clamp(max=1 - 1e-12))
+        required = torch.where(clean > 0, required, torch.full_like(required, math.inf))
+        return float(required.max())
+
+    def _optimize(self, design, prepared, spread, threshold_sq, key, coeffs, iterations):
+        """LO step: Sampson-weighted refits on each candidate's inliers, kept where the score improves."""
+        for _ in range(iterations):
+            _, _, inliers = score_hypotheses(design, prepared.mask, coeffs, threshold_sq, self.residual)
+            weights = _sampson_weights(design, coeffs, inliers)
+            refit, ok = weighted_refit(design, weights)
+            ok = ok & self._filter(refit, spread, prepared) & torch.isfinite(key)
+            new_key, _, _ = score_hypotheses(design, prepared.mask, refit, threshold_sq, self.residual)
+            better = ok & (new_key >= key)
+            key = torch.where(better, new_key, key)
+            coeffs = torch.where(better.unsqueeze(-1), refit, coeffs)
+        return key, coeffs
+
+
+def _merge_top(best_key, best_coeffs, key, coeffs, keep):
+    """Keep the ``keep`` highest-scoring hypotheses of the running set and a new chunk."""
+    all_key = torch.cat([best_key, key], dim=1)
+    all_coeffs = torch.cat([best_coeffs, coeffs.to(best_coeffs.dtype)], dim=1)
+    top_key, top_index = all_key.topk(min(keep, all_key.shape[1]), dim=1)
+    return top_key, all_coeffs.gather(1, top_index.unsqueeze(-1).expand(-1, -1, all_coeffs.shape[-1]))
+
+
+class RansacEllipse(RansacEllipsoid):
+    """The same fitter for 2D ellipses: 5-point samples, conic invariants, 2D filters."""
+
+    def __init__(self, **kwargs):
+        kwargs.setdefault("dim", 2)
+        super().__init__(**kwargs)
+
+
+register_model("ransac", kind="fitter")(RansacEllipsoid)
+register_model("ransac_ellipse", kind="fitter")(RansacEllipse)
+
+
+def ransac_naive(
+    points: np.ndarray,
+    subsets: np.ndarray,
+    threshold: float = 0.002,
+    residual: str = "sampson",
+    max_axis_ratio: float = 2.0,
+    max_axis_factor: float = 5.0,
+) -> dict:
+    """The thesis's RANSAC written literally: one Python iteration per hypothesis, numpy only.
+
+    The reference for tests and the speed benchmark. It uses the same normalisation and the same minimal
+    samples (``subsets``, e.g. from `sample_subsets`) as `RansacEllipsoid` without local optimisation.
+
+    Args:
+        points: ``(N, d)`` valid points, metres.
+        subsets: ``(H, K)`` indices of the minimal samples.
+
+    Returns:
+        dict with ``coefficients`` (normalised frame), ``inliers (N,)``, ``num_inliers``, ``num_valid``,
+        ``center``, ``semiaxes`` (metres, descending) and ``found``.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    dim = points.shape[1]
+    centroid = points.mean(0)
+    scale = np.sqrt(((points - centroid) ** 2).sum(1).mean())
+    normalized = (points - centroid) / scale
+    spread = (normalized.max(0) - normalized.min(0)).max()
+    design = monomials(torch.from_numpy(normalized)).numpy()
+    tau_sq = (threshold / scale) ** 2
+    best = {"key": -np.inf, "coefficients": None, "inliers": np.zeros(len(points), bool), "num_valid": 0}
+    for subset in subsets:
+        rows = design[subset]
+        try:
+            theta = np.linalg.solve(rows[:, :-1], np.ones(len(subset)))
+        except np.linalg.LinAlgError:
+            continue
+        coefficients = np.append(theta, -1.0)
+        if not np.all(np.isfinite(coefficients)) or not _naive_is_ellipsoid(coefficients, dim):
+            continue
+        semiaxes = _naive_semiaxes(coefficients, dim)
+        if semiaxes is None or semiaxes[0] > max_axis_ratio * semiaxes[-1] or semiaxes[0] > max_axis_factor * spread:
+            continue
+        best["num_valid"] += 1
+        value = design @ coefficients
+        if residual == "sampson":
+            matrix = coefficients_matrix_np(coefficients, dim)
+            gradient = 2 * (np.c_[normalized, np.ones(len(points))] @ matrix[:dim].T)
+            residual_sq = value**2 / np.maximum((gradient**2).sum(1), np.finfo(float).tiny)
+        else:
+            residual_sq = (value / np.linalg.norm(coefficients)) ** 2
+        inliers = residual_sq < tau_sq
+        key = inliers.sum() - residual_sq[inliers].sum() / (len(points) * tau_sq)
+        if key > best["key"]:
+            best.update(key=key, coefficients=coefficients, inliers=inliers)
+    found = best["coefficients"] is not None
+    result = {"found": found, "inliers": best["inliers"], "num_inliers": int(best["inliers"].sum())}
+    result["num_valid"] = best["num_valid"]
+    result["coefficients"] = best["coefficients"]
+    if found:
+        matrix = coefficients_matrix_np(best["coefficients"], dim)
+        center = -np.linalg.solve(matrix[:dim, :dim], matrix[:dim, dim])
+        result["center"] = centroid + scale * center
+        result["semiaxes"] = scale * _naive_semiaxes(best["coefficients"], dim)
+    return result
+
+
+def coefficients_matrix_np(coefficients: np.ndarray, dim: int) -> np.ndarray:
+    """`models.ops.coefficients_to_matrix` on a numpy vector, for the naive reference."""
+    return coefficients_to_matrix(torch.from_numpy(np.asarray(coefficients, dtype=np.float64))).numpy()
+
+
+def _naive_is_ellipsoid(coefficients: np.ndarray, dim: int) -> bool:
+    unit = coefficients / np.linalg.norm(coefficients)
+    matrix = coefficients_matrix_np(unit, dim)
+    shape = matrix[:dim, :dim]
+    i1, i3, i4 = np.trace(shape), np.linalg.det(shape), np.linalg.det(matrix)
+    if dim == 2:
+        return i3 > 1e-10 and i1 * i4 < -1e-10
+    i2 = sum(np.linalg.det(shape[np.ix_([a, b], [a, b])]) for a, b in ((0, 1), (0, 2), (1, 2)))
+    return i2 > 1e-10 and i1 * i3 > 1e-10 and i4 < -1e-10
+
+
+def _naive_semiaxes(coefficients: np.ndarray, dim: int):
+    matrix = coefficients_matrix_np(coefficients, dim)
+    if np.trace(matrix[:dim, :dim]) < 0:
+        matrix = -matrix
+    shape = matrix[:dim, :dim]
+    center = -np.linalg.solve(shape, matrix[:dim, dim])
+    radius_sq = -(matrix[dim, dim] + matrix[:dim, dim] @ center)
+    eigenvalues = np.linalg.eigvalsh(shape)
+    if radius_sq <= 0 or eigenvalues[0] <= 0:
+        return None
+    return np.sqrt(radius_sq / eigenvalues)  # descending, eigenvalues ascending
+
+
+def search_threshold(
+    fitter: RansacEllipsoid,
+    batches: Iterable[tuple[Tensor, Tensor, dict]],
+    thresholds: Iterable[float],
+    metric: str = "iou",
+    seed: int = 0,
+) -> tuple[float, dict[float, float]]:
+    """The threshold that maximises mean IoU (``metric="iou"``) or minimises mean relative volume error
+    (``metric="rve"``) over a dataset.
+
+    Args:
+        fitter: the fitter whose ``threshold`` is varied (restored afterwards).
+        batches: ``(points, mask, truth)`` with truth holding ``center``, ``semiaxes``, ``rotation``, ``volume``.
+        thresholds: candidates, metres.
+
+    Returns:
+        ``(best_threshold, {threshold: score})``; failed fits count as IoU 0 / relative error 1.
+    """
+    if metric not in ("iou", "rve"):
+        raise ValueError(f"metric must be one of ['iou', 'rve'], got {metric!r}")
+    batches = list(batches)
+    thresholds = [float(t) for t in thresholds]
+    for t in thresholds:
+        _check_positive("threshold", t)
+    original = fitter.threshold
+    scores = {}
+    try:
+        for threshold in thresholds:
+            fitter.threshold = threshold
+            values = []
+            for points, mask, truth in batches:
+                fit = fitter(points, mask, generator=torch.Generator(points.device).manual_seed(seed))
+                if metric == "iou":
+                    iou, _ = ellipsoid_iou(
+                        fit.center, fit.semiaxes, fit.rotation, truth["center"], truth["semiaxes"], truth["rotation"],
+                        generator=torch.Generator(points.device).manual_seed(seed),
+                    )
+                    values.append(torch.nan_to_num(iou, nan=0.0))
+                else:
+                    rve = ((fit.volume - truth["volume"]).abs() / truth["volume"]).clamp(max=1.0)
+                    values.append(torch.nan_to_num(rve, nan=1.0))
+            scores[threshold] = float(torch.cat(values).mean())
+    finally:
+        fitter.threshold = original
+    pick = max if metric == "iou" else min
+    return pick(scores, key=scores.get), scores

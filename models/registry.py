@@ -1,0 +1,42 @@
+"""A small model registry: ``@register_model(name)``, ``build_model(name, **kwargs)``, ``list_models()``."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+__all__ = ["register_model", "build_model", "list_models", "model_kind"]
+
+_REGISTRY: dict[str, tuple[Callable, str]] = {}
+
+
+def register_model(name: str, kind: str = "model") -> Callable:
+    """Decorator registering a class or factory under ``name``; ``kind`` groups them (fitter, regressor, ...)."""
+
+    def wrap(factory: Callable) -> Callable:
+        if name in _REGISTRY and _REGISTRY[name][0] is not factory:
+            raise ValueError(f"model {name!r} is already registered")
+        _REGISTRY[name] = (factory, kind)
+        return factory
+
+    return wrap
+
+
+def list_models(kind: str | None = None) -> list[str]:
+    """Registered names, sorted, optionally only those of one ``kind``."""
+    return sorted(name for name, (_, k) in _REGISTRY.items() if kind is None or k == kind)
+
+
+def model_kind(name: str) -> str:
+    _check(name)
+    return _REGISTRY[name][1]
+
+
+def build_model(name: str, **kwargs):
+    """Instantiate the model registered as ``name``; unknown names raise ValueError listing the choices."""
+    _check(name)
+    return _REGISTRY[name][0](**kwargs)
+
+
+def _check(name: str) -> None:
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown model {name!r}; valid models: {list_models()}")
