@@ -1,0 +1,202 @@
+"""Evaluate volume methods on crops: per-crop rows, per-method summaries, JSON/CSV/Markdown.
+
+Failed fits (``found=False``) count as IoU 0 and as a predicted volume of 0 (relative error 1), so a method
+cannot look better by giving up on hard crops; ``found_rate`` is reported beside.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from datasets.crops import Crop, CropDataset, CropError, collate_crops
+from models import build_model, list_models
+from models.ops import ellipsoid_iou
+
+__all__ = ["build_methods", "evaluate_crops", "load_crops", "summarize", "markdown_table", "write_outputs"]
+
+log = logging.getLogger(__name__)
+
+SUMMARY_KEYS = ("mean_iou", "mrve", "median_rve", "total_rve", "found_rate", "sec_per_cloud")
+
+
+def build_methods(names: str | Sequence[str], iterations: int | None = None, threshold: float | None = None) -> dict:
+    """``"ransac,llsq,direct"`` → ``{name: fitter}``; unknown names raise ValueError listing the choices.
+
+    ``iterations`` and ``threshold`` apply to the RANSAC fitter.
+    """
+    if isinstance(names, str):
+        names = [n.strip() for n in names.split(",") if n.strip()]
+    if not names:
+        raise ValueError(f"no methods given; valid methods: {list_models('fitter')}")
+    methods = {}
+    for name in names:
+        if name not in list_models("fitter"):
+            raise ValueError(f"unknown method {name!r}; valid methods: {list_models('fitter')}")
+        kwargs = {}
+        if name.startswith("ransac"):
+            if iterations is not None:
+                kwargs["num_hypotheses"] = iterations
+            if threshold is not None:
+                kwargs["threshold"] = threshold
+        methods[name] = build_model(name, **kwargs)
+    return methods
+
+
+def load_crops(root: str | Path) -> tuple[list[Crop], list[str]]:
+    """Read every crop under ``root``; unreadable files are named in a warning, counted and skipped."""
+    dataset = CropDataset(root)
+    crops, skipped = [], []
+    for index in range(len(dataset)):
+        try:
+            crops.append(dataset[index])
+        except CropError as error:
+            log.warning("skipping unreadable crop: %s", error)
+            skipped.append(str(error))
+    if skipped:
+        log.warning("%d of %d crop files could not be read and were skipped", len(skipped), len(dataset))
+    return crops, skipped
+
+
+def evaluate_crops(
+    crops: Sequence[Crop],
+    methods: dict[str, Callable],
+    batch_size: int = 32,
+    seed: int = 0,
+    progress: bool = True,
+) -> list[dict]:
+    """Run every method on every crop; one row per crop and method.
+
+    Row keys: file, method, fruit, num_points, found, volume_cm3, true_volume_cm3, rve, iou, num_inliers,
+    inlier_precision, inlier_recall, seconds (the batch's time shared per crop).
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be ≥ 1, got {batch_size}")
+    rows = []
+    bar = tqdm(total=len(crops) * len(methods), desc="evaluating", unit="fit", disable=not progress)
+    for start in range(0, len(crops), batch_size):
+        chunk = list(crops[start : start + batch_size])
+        batch = collate_crops(chunk)
+        has_labels = [c.inlier is not None and len(c.inlier) == len(c.points) for c in chunk]
+        for name, method in methods.items():
+            generator = torch.Generator().manual_seed(seed + start)
+            began = time.perf_counter()
+            fit = method(batch["points"], batch["mask"], generator=generator)
+            seconds = (time.perf_counter() - began) / len(chunk)
+            iou = _iou(fit, batch, seed + start)
+            for i, crop in enumerate(chunk):
+                rows.append(_row(crop, name, fit, i, iou[i], batch, has_labels[i], seconds))
+            bar.update(len(chunk))
+    bar.close()
+    return rows
+
+
+def _iou(fit, batch, seed: int) -> torch.Tensor:
+    truth = torch.isfinite(batch["center"]).all(-1)
+    if not bool(truth.any()):
+        return torch.full((len(truth),), float("nan"), dtype=torch.float64)
+    iou, _ = ellipsoid_iou(
+        fit.center.double(), fit.semiaxes.double(), fit.rotation.double(),
+        batch["center"], batch["semiaxes"], batch["rotation"],
+        generator=torch.Generator().manual_seed(seed),
+    )
+    iou = torch.where(fit.found, iou, torch.zeros_like(iou))
+    return torch.where(truth, iou, torch.full_like(iou, float("nan")))
+
+
+def _row(crop: Crop, name: str, fit, i: int, iou, batch, has_labels: bool, seconds: float) -> dict:
+    found = bool(fit.found[i])
+    volume = float(fit.volume[i]) if found else float("nan")
+    true = crop.volume
+    rve = (abs(volume - true) / true if found else 1.0) if true else float("nan")
+    row = {
+        "file": crop.path,
+        "method": name,
+        "fruit": crop.fruit,
+        "num_points": len(crop.points),
+        "found": found,
+        "volume_cm3": volume * 1e6,
+        "true_volume_cm3": true * 1e6 if true else float("nan"),
+        "rve": rve,
+        "iou": float(iou),
+        "num_inliers": int(fit.num_inliers[i]),
+        "inlier_precision": float("nan"),
+        "inlier_recall": float("nan"),
+        "seconds": seconds,
+    }
+    if has_labels and found:
+        n = len(crop.points)
+        predicted = fit.inliers[i, :n].numpy()
+        truth = np.asarray(crop.inlier, dtype=bool)
+        hits = float((predicted & truth).sum())
+        row["inlier_precision"] = hits / max(1, predicted.sum())
+        row["inlier_recall"] = hits / max(1, truth.sum())
+    return row
+
+
+def _mean(values) -> float | None:
+    values = [v for v in values if v is not None and not math.isnan(v)]
+    return float(np.mean(values)) if values else None
+
+
+def summarize(rows: list[dict]) -> dict[str, dict]:
+    """Per-method metrics: mean_iou, mrve, median_rve, total_rve, found_rate, sec_per_cloud (+ inlier P/R)."""
+    summary = {}
+    for method in dict.fromkeys(r["method"] for r in rows):
+        mine = [r for r in rows if r["method"] == method]
+        rve = [r["rve"] for r in mine if not math.isnan(r["rve"])]
+        labelled = [r for r in mine if not math.isnan(r["true_volume_cm3"])]
+        true_total = sum(r["true_volume_cm3"] for r in labelled)
+        predicted_total = sum(r["volume_cm3"] if r["found"] else 0.0 for r in labelled)
+        summary[method] = {
+            "count": len(mine),
+            "mean_iou": _mean(r["iou"] for r in mine),
+            "mrve": float(np.mean(rve)) if rve else None,
+            "median_rve": float(np.median(rve)) if rve else None,
+            "total_rve": abs(predicted_total - true_total) / true_total if true_total > 0 else None,
+            "found_rate": float(np.mean([r["found"] for r in mine])),
+            "sec_per_cloud": float(np.sum([r["seconds"] for r in mine]) / len(mine)),
+            "inlier_precision": _mean(r["inlier_precision"] for r in mine),
+            "inlier_recall": _mean(r["inlier_recall"] for r in mine),
+        }
+    return summary
+
+
+def _format(value, key: str) -> str:
+    if value is None:
+        return "–"
+    if key == "sec_per_cloud":
+        return f"{value * 1e3:.2f} ms"
+    return f"{value:.4f}"
+
+
+def markdown_table(summary: dict[str, dict], keys: Sequence[str] = SUMMARY_KEYS, title: str | None = None) -> str:
+    """A Markdown table, one row per method."""
+    lines = [f"**{title}**", ""] if title else []
+    lines.append("| method | " + " | ".join(keys) + " |")
+    lines.append("|---|" + "---|" * len(keys))
+    for method, metrics in summary.items():
+        lines.append(f"| {method} | " + " | ".join(_format(metrics.get(k), k) for k in keys) + " |")
+    return "\n".join(lines)
+
+
+def write_outputs(rows, summary, json_path=None, csv_path=None, extra: dict | None = None) -> None:
+    """Write the summary JSON (plus ``extra``) and the per-crop CSV where paths are given."""
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps({**(extra or {}), "methods": summary}, indent=2))
+    if csv_path and rows:
+        Path(csv_path).parent.mkdir(parents=True, exist_ok=True)
+        with open(csv_path, "w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)

@@ -1,0 +1,196 @@
+"""The thesis's fitter studies on our synthetic sets: iterations × noise, method comparison, inlier quality.
+
+Thresholds are chosen per set by `search_threshold` on a separate calibration set (another seed), never on the
+crops that are reported.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import torch
+
+from datasets.crops import collate_crops
+from datasets.synthetic.sets import SyntheticSpec, generate_crop, thesis_sets, write_synthetic_set
+from models import build_model
+from models.ransac import search_threshold
+from trainers.config import save_config, to_dict
+from trainers.evaluation import build_methods, evaluate_crops, load_crops, markdown_table, summarize
+
+__all__ = ["FitStudyConfig", "run_fit_study"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RansacSettings:
+    """Keyword arguments of `RansacEllipsoid` used throughout the study (threshold chosen per set)."""
+
+    num_hypotheses: int = 1000
+    threshold: float = 0.001
+    residual: str = "sampson"
+    max_axis_ratio: float = 2.0
+    max_axis_factor: float = 5.0
+    confidence: float | None = None
+    local_optimization: bool = True
+    refit: bool = True
+
+
+@dataclass
+class StudyData:
+    root: str = "data/synthetic"
+    count: int = 100
+    calibration_count: int = 30
+    num_points: int = 500
+    seed: int = 0
+    calibration_seed: int = 1
+
+
+@dataclass
+class ThresholdSearch:
+    enabled: bool = True
+    candidates: tuple[float, ...] = (0.0002, 0.0005, 0.001, 0.002, 0.004)
+    metric: str = "iou"
+
+
+@dataclass
+class FitStudyConfig:
+    """``configs/fit/*.yaml``: what `python evaluate.py --config` runs."""
+
+    name: str = "thesis_tables"
+    output_dir: str = "runs/fit"
+    seed: int = 0
+    noise: float = 0.01
+    iterations: tuple[int, ...] = (10, 100, 1000, 10000)
+    noise_levels: tuple[float, ...] = (0.0, 0.005, 0.01, 0.02)
+    methods: tuple[str, ...] = ("ransac", "llsq", "direct", "sphere")
+    batch_size: int = 50
+    data: StudyData = field(default_factory=StudyData)
+    ransac: RansacSettings = field(default_factory=RansacSettings)
+    threshold_search: ThresholdSearch = field(default_factory=ThresholdSearch)
+
+
+def _batches(spec: SyntheticSpec, count: int, seed: int, batch_size: int):
+    crops = [generate_crop(spec, seed, i) for i in range(count)]
+    for start in range(0, count, batch_size):
+        batch = collate_crops(crops[start : start + batch_size])
+        truth = {k: batch[k] for k in ("center", "semiaxes", "rotation", "volume")}
+        yield batch["points"], batch["mask"], truth
+
+
+def _threshold(config: FitStudyConfig, spec: SyntheticSpec) -> tuple[float, dict]:
+    if not config.threshold_search.enabled:
+        return config.ransac.threshold, {}
+    fitter = build_model("ransac", **to_dict(config.ransac))
+    batches = _batches(spec, config.data.calibration_count, config.data.calibration_seed, config.batch_size)
+    return search_threshold(fitter, batches, config.threshold_search.candidates, config.threshold_search.metric)
+
+
+def run_fit_study(config: FitStudyConfig, progress: bool = True) -> dict:
+    """Run every study of ``config``; writes study.json, study.md and PNG plots to ``output_dir/name``."""
+    out = Path(config.output_dir) / config.name
+    save_config(config, out)
+    ransac_kwargs = to_dict(config.ransac)
+    results: dict = {"thresholds": {}, "comparison": {}, "iterations": {}}
+    sections = [f"# Fitter study `{config.name}`", ""]
+
+    # 1. Method comparison on the four thesis sets.
+    for name, spec in thesis_sets(config.noise).items():
+        spec = replace(spec, num_points=config.data.num_points)
+        threshold, scores = _threshold(config, spec)
+        results["thresholds"][name] = {"chosen": threshold, "scores": scores}
+        folder = write_synthetic_set(config.data.root, spec, config.data.count, config.data.seed, progress)
+        crops, _ = load_crops(folder)
+        methods = build_methods(config.methods)
+        methods["ransac"] = build_model("ransac", **{**ransac_kwargs, "threshold": threshold})
+        rows = evaluate_crops(crops, methods, config.batch_size, config.seed, progress)
+        summary = summarize(rows)
+        results["comparison"][name] = {"summary": summary, "ratios": _ratios(rows)}
+        sections += [markdown_table(summary, title=f"{name} (RANSAC threshold {threshold * 1e3:.2f} mm)"), ""]
+
+    keys = ("inlier_precision", "inlier_recall")
+    inlier = {name: {"ransac": results["comparison"][name]["summary"]["ransac"]} for name in results["comparison"]}
+    sections += ["**RANSAC inliers against the generator's labels**", ""]
+    sections += [markdown_table({n: v["ransac"] for n, v in inlier.items()}, keys).replace("| method", "| set"), ""]
+
+    # 2. Iterations × noise for full and segment views (no outliers).
+    for view, generator in (("full", "surface"), ("segment", "raycast")):
+        for noise in config.noise_levels:
+            spec = SyntheticSpec(f"{view}_noise{noise:g}", generator, num_points=config.data.num_points, noise=noise)
+            threshold, _ = _threshold(config, spec)
+            folder = write_synthetic_set(config.data.root, spec, config.data.count, config.data.seed, progress)
+            crops, _ = load_crops(folder)
+            methods = {
+                f"{h}": build_model("ransac", **{**ransac_kwargs, "threshold": threshold, "num_hypotheses": h})
+                for h in config.iterations
+            }
+            summary = summarize(evaluate_crops(crops, methods, config.batch_size, config.seed, progress))
+            results["iterations"][f"{view}/{noise:g}"] = {"threshold": threshold, "summary": summary}
+    sections += _iteration_tables(results["iterations"], config)
+
+    (out / "study.json").write_text(json.dumps(results, indent=2))
+    (out / "study.md").write_text("\n".join(sections) + "\n")
+    _plots(results, config, out)
+    print("\n".join(sections))
+    print(f"\nwrote {out}/study.md, study.json and plots")
+    return results
+
+
+def _ratios(rows: list[dict]) -> dict[str, list[float]]:
+    ratios: dict[str, list[float]] = {}
+    for row in rows:
+        if row["found"]:
+            ratios.setdefault(row["method"], []).append(row["volume_cm3"] / row["true_volume_cm3"])
+    return ratios
+
+
+def _iteration_tables(iterations: dict, config: FitStudyConfig) -> list[str]:
+    lines = []
+    for metric in ("mean_iou", "mrve"):
+        lines += [f"**{metric} by RANSAC iterations × noise (σ as a fraction of the mean semi-axis)**", ""]
+        lines.append("| view / noise | " + " | ".join(str(h) for h in config.iterations) + " |")
+        lines.append("|---|" + "---|" * len(config.iterations))
+        for key, entry in iterations.items():
+            values = [entry["summary"][str(h)][metric] for h in config.iterations]
+            lines.append(f"| {key} | " + " | ".join(f"{v:.4f}" for v in values) + " |")
+        lines.append("")
+    return lines
+
+
+def _plots(results: dict, config: FitStudyConfig, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for metric, label in (("mean_iou", "mean IoU"), ("mrve", "mean relative volume error")):
+        figure, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+        for axis, view in zip(axes, ("full", "segment")):
+            for key, entry in results["iterations"].items():
+                if key.startswith(view + "/"):
+                    values = [entry["summary"][str(h)][metric] for h in config.iterations]
+                    axis.plot(config.iterations, values, marker="o", label=f"σ = {key.split('/')[1]}")
+            axis.set_xscale("log")
+            axis.set_xlabel("RANSAC iterations (hypotheses)")
+            axis.set_title(f"{view} view")
+            axis.grid(True, alpha=0.3)
+        axes[0].set_ylabel(label)
+        axes[0].legend()
+        figure.tight_layout()
+        figure.savefig(out / f"{metric}_vs_iterations.png", dpi=120)
+        plt.close(figure)
+
+    figure, axes = plt.subplots(1, len(results["comparison"]), figsize=(4 * len(results["comparison"]), 3.5))
+    for axis, (name, entry) in zip(axes, results["comparison"].items()):
+        for method, ratios in entry["ratios"].items():
+            axis.hist(torch.tensor(ratios).clamp(0, 3).numpy(), bins=40, range=(0, 3), alpha=0.5, label=method)
+        axis.axvline(1.0, color="k", lw=1)
+        axis.set_title(name)
+        axis.set_xlabel("predicted / true volume")
+    axes[0].legend()
+    figure.tight_layout()
+    figure.savefig(out / "volume_ratio_hist.png", dpi=120)
+    plt.close(figure)
