@@ -190,6 +190,12 @@ def render_crop(
     if config.segment_only:
         keep &= label == FRUIT
     rays, nearest, label = rays[keep], nearest[keep], label[keep]
+    if config.max_points is not None:
+        # Subsample the surface hits first so the outliers added below make up exactly their fraction.
+        budget = config.max_points - round(config.outlier_fraction * config.max_points)
+        if len(rays) > budget:
+            pick = torch.randperm(len(rays), generator=generator)[:budget]
+            rays, nearest, label = rays[pick], nearest[pick], label[pick]
     sigma = config.depth_noise * nearest**2 + config.relative_noise * float(fruit.semiaxes.mean())
     nearest = nearest + sigma * torch.randn(nearest.shape, generator=generator, dtype=torch.float64)
     points = rays * nearest.unsqueeze(-1)
@@ -201,10 +207,6 @@ def render_crop(
         oz = depth + largest * (6 * torch.rand(count, generator=generator, dtype=torch.float64) - 3)
         points = torch.cat([points, camera.rays(ou, ov) * oz.unsqueeze(-1)])
         label = torch.cat([label, torch.full((count,), OUTLIER)])
-
-    if config.max_points is not None and len(points) > config.max_points:
-        pick = torch.randperm(len(points), generator=generator)[: config.max_points]
-        points, label = points[pick], label[pick]
     return {
         "points": points,
         "label": label,

@@ -20,6 +20,8 @@ from datasets.synthetic.raycast import Camera, RaycastConfig, render_crop
 __all__ = ["SyntheticSpec", "THESIS_SETS", "generate_crop", "write_synthetic_set", "thesis_sets"]
 
 GENERATORS = ("surface", "raycast")
+# Bump when the generators change what a (spec, seed, index) produces, so cached sets are rewritten.
+GENERATOR_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -140,7 +142,7 @@ def write_synthetic_set(root: str | Path, spec: SyntheticSpec, count: int, seed:
     """Write ``count`` crops of ``spec`` to ``root/spec.name`` (skipped when an identical set exists)."""
     folder = Path(root) / spec.name
     stamp = folder / "spec.json"
-    meta = {"spec": asdict(spec), "count": count, "seed": seed}
+    meta = {"spec": asdict(spec), "count": count, "seed": seed, "version": GENERATOR_VERSION}
     if stamp.exists() and json.loads(stamp.read_text()) == meta:
         return folder
     folder.mkdir(parents=True, exist_ok=True)

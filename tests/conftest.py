@@ -1,0 +1,45 @@
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def random_rotation(batch: int, dim: int, generator: torch.Generator, dtype=torch.float64) -> torch.Tensor:
+    q, r = torch.linalg.qr(torch.randn(batch, dim, dim, generator=generator, dtype=dtype))
+    q = q * torch.sign(torch.diagonal(r, dim1=-2, dim2=-1)).unsqueeze(-2)
+    q[..., -1] *= torch.sign(torch.linalg.det(q)).unsqueeze(-1)
+    return q
+
+
+def random_ellipsoids(batch: int, dim: int = 3, generator=None, dtype=torch.float64):
+    """Centres near 1 m in front of the camera, semi-axes 20–40 mm (ratio < 2), random rotations."""
+    generator = generator or torch.Generator().manual_seed(0)
+    center = torch.randn(batch, dim, generator=generator, dtype=dtype) * 0.05
+    center[:, -1] += 1.0
+    semiaxes = 0.02 + 0.02 * torch.rand(batch, dim, generator=generator, dtype=dtype)
+    semiaxes = semiaxes.sort(dim=-1, descending=True).values
+    return center, semiaxes, random_rotation(batch, dim, generator, dtype)
+
+
+def surface_points(center, semiaxes, rotation, num_points: int, generator, cap: float | None = None):
+    """Points on the ellipsoids' surfaces; ``cap`` keeps only directions with u_z < cap (a partial view)."""
+    batch, dim = center.shape
+    u = torch.randn(batch, num_points * 4, dim, generator=generator, dtype=center.dtype)
+    u = u / u.norm(dim=-1, keepdim=True)
+    if cap is not None:
+        order = torch.argsort((u[..., -1] >= cap).to(torch.int8), dim=1, stable=True)
+        u = u.gather(1, order.unsqueeze(-1).expand_as(u))
+    u = u[:, :num_points]
+    return center.unsqueeze(1) + (u * semiaxes.unsqueeze(1)) @ rotation.transpose(1, 2)
+
+
+@pytest.fixture
+def generator():
+    return torch.Generator().manual_seed(1234)
+
+
+def sphere_volume(radius: float) -> float:
+    return 4 / 3 * math.pi * radius**3

@@ -1,0 +1,37 @@
+import torch
+
+from models.ops import sample_in_ellipsoid, sample_subsets, sample_subsets_naive
+from tests.conftest import random_ellipsoids
+
+
+def test_subsets_are_distinct_valid_and_seeded():
+    mask = torch.zeros(3, 40, dtype=torch.bool)
+    mask[0, :40] = True
+    mask[1, ::3] = True  # 14 valid points
+    mask[2, 5:14] = True  # exactly 9
+    a = sample_subsets(mask, 500, 9, torch.Generator().manual_seed(0))
+    b = sample_subsets(mask, 500, 9, torch.Generator().manual_seed(0))
+    assert a.shape == (3, 500, 9) and torch.equal(a, b)
+    assert mask.gather(1, a.view(3, -1)).all()
+    sorted_indices = a.sort(-1).values
+    assert (sorted_indices[..., 1:] != sorted_indices[..., :-1]).all()
+
+
+def test_subsets_uniform_like_naive():
+    # Inclusion frequency of every valid point ≈ K / m, as for the randperm reference.
+    mask = torch.ones(1, 20, dtype=torch.bool)
+    fast = sample_subsets(mask, 20000, 9, torch.Generator().manual_seed(1))
+    naive = sample_subsets_naive(mask, 2000, 9, torch.Generator().manual_seed(1))
+    for subsets in (fast, naive):
+        frequency = torch.bincount(subsets.flatten(), minlength=20).double() / subsets.shape[1]
+        assert (frequency - 9 / 20).abs().max() < 0.05
+
+
+def test_samples_inside_ellipsoid(generator):
+    center, semiaxes, rotation = random_ellipsoids(4, 3, generator)
+    samples = sample_in_ellipsoid(center, semiaxes, rotation, 1000, generator)
+    local = ((samples - center[:, None]) @ rotation) / semiaxes[:, None]
+    radius = local.norm(dim=-1)
+    assert (radius <= 1 + 1e-9).all()
+    # Uniform in volume: the fraction inside half the radius is 1/8.
+    assert abs(float((radius < 0.5).double().mean()) - 0.125) < 0.02

@@ -1,0 +1,174 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from models import build_model
+from models.ops import ellipsoid_iou, sample_subsets
+from models.ransac import RansacEllipse, RansacEllipsoid, ransac_naive, search_threshold
+from tests.conftest import random_ellipsoids, surface_points
+
+
+def _relative(a, b):
+    return ((a - b).abs() / b.abs()).max()
+
+
+def test_known_answer_noiseless_full_and_partial(generator):
+    center, semiaxes, rotation = random_ellipsoids(4, 3, generator)
+    for cap in (None, 0.2):  # whole surface, then a partial view
+        points = surface_points(center, semiaxes, rotation, 300, generator, cap=cap)
+        fit = RansacEllipsoid(num_hypotheses=200, threshold=1e-5)(points, generator=generator)
+        assert fit.found.all()
+        assert _relative(fit.semiaxes, semiaxes) < 1e-6
+        assert (fit.center - center).abs().max() < 1e-6 * semiaxes.max()
+        assert _relative(fit.volume, 4 / 3 * math.pi * semiaxes.prod(-1)) < 1e-6
+        assert (fit.num_inliers == 300).all()
+
+
+def test_ellipse_known_answer(generator):
+    center, semiaxes, rotation = random_ellipsoids(3, 2, generator)
+    points = surface_points(center, semiaxes, rotation, 100, generator)
+    fit = RansacEllipse(num_hypotheses=100, threshold=1e-5)(points, generator=generator)
+    assert fit.found.all() and _relative(fit.semiaxes, semiaxes) < 1e-6
+    assert _relative(fit.volume, math.pi * semiaxes.prod(-1)) < 1e-6
+
+
+@pytest.mark.parametrize("residual", ["sampson", "algebraic"])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_naive_and_fast_agree(residual, dim):
+    generator = torch.Generator().manual_seed(5)
+    center, semiaxes, rotation = random_ellipsoids(3, dim, generator)
+    points = surface_points(center, semiaxes, rotation, 120, generator)
+    points = points + 2e-4 * torch.randn(points.shape, generator=generator, dtype=torch.float64)
+    outliers = center[:, None] + 0.05 * (torch.rand(3, 30, dim, generator=generator, dtype=torch.float64) - 0.5)
+    points = torch.cat([points, outliers], dim=1)
+    threshold = 5e-4
+    fitter = RansacEllipsoid(num_hypotheses=300, threshold=threshold, residual=residual, confidence=None,
+                             local_optimization=False, refit=False, dim=dim, chunk_elements=3 * 150 * 64)
+    fit = fitter(points, generator=torch.Generator().manual_seed(9))
+    subsets = sample_subsets(torch.ones(points.shape[:2], dtype=torch.bool), 300, fitter.sample_size,
+                             torch.Generator().manual_seed(9))
+    for b in range(3):
+        naive = ransac_naive(points[b].numpy(), subsets[b].numpy(), threshold, residual)
+        assert naive["found"] and bool(fit.found[b])
+        assert naive["num_valid"] == int(fit.num_valid_hypotheses[b])
+        assert np.array_equal(naive["inliers"], fit.inliers[b].numpy())
+        np.testing.assert_allclose(naive["semiaxes"], fit.semiaxes[b].numpy(), rtol=1e-8)
+        np.testing.assert_allclose(naive["center"], fit.center[b].numpy(), atol=1e-10)
+
+
+def test_same_seed_same_result_and_chunking_invariance(generator):
+    center, semiaxes, rotation = random_ellipsoids(2, 3, generator)
+    points = surface_points(center, semiaxes, rotation, 200, generator).float()
+    points = points + 3e-4 * torch.randn(points.shape, generator=generator)
+    results = []
+    for chunk in (1 << 22, 2 * 200 * 37):  # one chunk, then many uneven ones
+        fitter = RansacEllipsoid(num_hypotheses=500, threshold=1e-3, confidence=None, chunk_elements=chunk)
+        results.append(fitter(points, generator=torch.Generator().manual_seed(3)))
+    again = RansacEllipsoid(num_hypotheses=500, threshold=1e-3, confidence=None)(
+        points, generator=torch.Generator().manual_seed(3))
+    for other in (results[1], again):
+        torch.testing.assert_close(results[0].semiaxes, other.semiaxes, rtol=0, atol=0)
+        assert torch.equal(results[0].inliers, other.inliers)
+
+
+def test_outliers_ransac_beats_least_squares(generator):
+    center, semiaxes, rotation = random_ellipsoids(8, 3, generator)
+    points = surface_points(center, semiaxes, rotation, 400, generator, cap=0.3)
+    points = points + 2e-4 * torch.randn(points.shape, generator=generator, dtype=torch.float64)
+    outliers = center[:, None] + 0.12 * (torch.rand(8, 100, 3, generator=generator, dtype=torch.float64) - 0.5)
+    points = torch.cat([points, outliers], dim=1)
+    truth = 4 / 3 * math.pi * semiaxes.prod(-1)
+    errors = {}
+    for name in ("ransac", "llsq", "direct"):
+        kwargs = {"threshold": 6e-4} if name == "ransac" else {}
+        fit = build_model(name, **kwargs)(points, generator=generator)
+        errors[name] = float(torch.nan_to_num((fit.volume - truth).abs() / truth, nan=1.0).mean())
+    assert errors["ransac"] < 0.05
+    assert errors["ransac"] < min(errors["llsq"], errors["direct"]) / 3
+
+
+def test_adaptive_stopping_draws_fewer(generator):
+    center, semiaxes, rotation = random_ellipsoids(2, 3, generator)
+    points = surface_points(center, semiaxes, rotation, 200, generator)
+    fitter = RansacEllipsoid(num_hypotheses=5000, threshold=1e-5, confidence=0.99, chunk_elements=2 * 200 * 100)
+    fit = fitter(points, generator=generator)
+    assert fit.found.all() and int(fit.num_hypotheses[0]) < 5000
+
+
+def test_bad_clouds_give_found_false(generator):
+    center, semiaxes, rotation = random_ellipsoids(1, 3, generator)
+    good = surface_points(center, semiaxes, rotation, 50, generator)[0]
+    planar = good.clone()
+    planar[:, 2] = 1.0  # coplanar
+    collinear = torch.zeros(50, 3, dtype=torch.float64)
+    collinear[:, 0] = torch.linspace(0, 1, 50, dtype=torch.float64)
+    duplicates = good[:1].expand(50, 3).clone()
+    few = good.clone()
+    points = torch.stack([good, planar, collinear, duplicates, few, good])
+    mask = torch.ones(6, 50, dtype=torch.bool)
+    mask[4, 8:] = False  # only 8 valid points
+    mask[5] = False  # empty
+    fit = RansacEllipsoid(num_hypotheses=200, threshold=1e-5)(points, mask, generator=generator)
+    assert fit.found.tolist() == [True, False, False, False, False, False]
+    assert torch.isnan(fit.volume[1:]).all() and torch.isnan(fit.center[1:]).all()
+    assert (fit.num_inliers[1:] == 0).all()
+
+
+def test_nan_points_are_dropped_and_counted(generator):
+    center, semiaxes, rotation = random_ellipsoids(1, 3, generator)
+    points = surface_points(center, semiaxes, rotation, 100, generator)
+    points[0, :7] = float("nan")
+    points[0, 7, 1] = float("inf")
+    fit = RansacEllipsoid(num_hypotheses=200, threshold=1e-5)(points, generator=generator)
+    assert fit.found.all() and int(fit.num_dropped_points[0]) == 8
+    assert int(fit.num_inliers[0]) == 92 and not fit.inliers[0, :8].any()
+    assert _relative(fit.semiaxes, semiaxes) < 1e-6
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"threshold": 0.0}, "threshold must be a positive"),
+        ({"threshold": -1e-3}, "threshold must be a positive"),
+        ({"num_hypotheses": 0}, "num_hypotheses must be a positive integer"),
+        ({"residual": "euclid"}, "residual must be one of"),
+        ({"confidence": 1.5}, "confidence must be in"),
+        ({"max_axis_ratio": 0}, "max_axis_ratio must be"),
+        ({"dim": 4}, "dim must be 2 or 3"),
+    ],
+)
+def test_bad_arguments(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        RansacEllipsoid(**kwargs)
+
+
+def test_bad_inputs():
+    fitter = RansacEllipsoid()
+    with pytest.raises(ValueError, match=r"points must have shape \(B, N, 3\), got \(10, 3\)"):
+        fitter(torch.zeros(10, 3))
+    with pytest.raises(ValueError, match="floating-point"):
+        fitter(torch.zeros(1, 10, 3, dtype=torch.long))
+    with pytest.raises(ValueError, match="mask must be a bool tensor"):
+        fitter(torch.zeros(1, 10, 3), torch.ones(1, 10))
+    with pytest.raises(ValueError, match="points must be a torch.Tensor"):
+        fitter(np.zeros((1, 10, 3)))
+
+
+def test_threshold_search_prefers_noise_sized_threshold(generator):
+    center, semiaxes, rotation = random_ellipsoids(6, 3, generator)
+    points = surface_points(center, semiaxes, rotation, 300, generator, cap=0.2)
+    points = points + 3e-4 * torch.randn(points.shape, generator=generator, dtype=torch.float64)
+    outliers = center[:, None] + 0.1 * (torch.rand(6, 75, 3, generator=generator, dtype=torch.float64) - 0.5)
+    points = torch.cat([points, outliers], dim=1)
+    truth = {"center": center, "semiaxes": semiaxes, "rotation": rotation,
+             "volume": 4 / 3 * math.pi * semiaxes.prod(-1)}
+    fitter = RansacEllipsoid(num_hypotheses=500)
+    best, scores = search_threshold(fitter, [(points, None, truth)], [1e-5, 8e-4, 0.02], metric="iou")
+    assert best == 8e-4 and scores[8e-4] > scores[1e-5] and scores[8e-4] > scores[0.02]
+    assert fitter.threshold == 0.002  # restored
+    best_rve, _ = search_threshold(fitter, [(points, None, truth)], [1e-5, 8e-4, 0.02], metric="rve")
+    assert best_rve == 8e-4
+    with pytest.raises(ValueError, match="metric must be one of"):
+        search_threshold(fitter, [], [1e-3], metric="f1")
