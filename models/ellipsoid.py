@@ -39,8 +39,10 @@ class EllipsoidFit:
     def __getitem__(self, index) -> EllipsoidFit:
         return EllipsoidFit(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
 
-    def to(self, *args, **kwargs) -> EllipsoidFit:
-        return EllipsoidFit(**{f.name: getattr(self, f.name).to(*args, **kwargs) for f in fields(self)})
+    def to(self, dtype: torch.dtype) -> EllipsoidFit:
+        """The same fit with its floating-point fields cast to ``dtype``."""
+        cast = lambda t: t.to(dtype) if t.is_floating_point() else t
+        return EllipsoidFit(**{f.name: cast(getattr(self, f.name)) for f in fields(self)})
 
 
 @dataclass

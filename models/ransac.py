@@ -20,12 +20,15 @@ from torch import Tensor, nn
 from models.ellipsoid import EllipsoidFit, PreparedPoints, fit_from_normalized, prepare_points
 from models.ops import (
     coefficients_to_matrix,
+    dim_from_coefficients,
     ellipsoid_iou,
     gradient_norm_quadric,
     is_ellipsoid,
     monomials,
     num_coefficients,
     sample_subsets,
+    shape_eigenvalue_range,
+    shape_invariants,
 )
 from models.registry import register_model
 
@@ -71,7 +74,7 @@ def axis_filter(
     min_semiaxis: float | None,
     max_semiaxis: float | None,
 ) -> Tensor:
-    """Real ellipsoids whose semi-axes pass the thesis's filters.
+    """Real ellipsoids whose semi-axes pass the thesis's filters (closed forms: no LU or eigensolver).
 
     Args:
         coefficients: ``(B, H, P)`` in the normalised frame.
@@ -81,28 +84,20 @@ def axis_filter(
     Returns:
         ``(B, H)`` bool.
     """
-    dim = 2 if coefficients.shape[-1] == 6 else 3
+    dim = dim_from_coefficients(coefficients)
     valid = is_ellipsoid(coefficients)
     oriented = torch.where(coefficients[..., :dim].sum(-1, keepdim=True) < 0, -coefficients, coefficients)
-    shape, half_linear, constant = _split(oriented, dim)
-    shape = torch.where(valid[..., None, None], shape, torch.eye(dim, dtype=shape.dtype, device=shape.device))
-    center = -torch.linalg.solve_ex(shape, half_linear.unsqueeze(-1))[0].squeeze(-1)
-    radius_sq = -(constant + (half_linear * center).sum(-1))  # (B, H)
-    eigenvalues = torch.linalg.eigvalsh(shape)  # (B, H, d) ascending
-    largest = (radius_sq / eigenvalues[..., 0]).clamp_min(0).sqrt()
-    smallest = (radius_sq / eigenvalues[..., -1]).clamp_min(0).sqrt()
+    _, _, det_shape, det_form, _ = shape_invariants(oriented)
+    radius_sq = -det_form / torch.where(valid, det_shape, torch.ones_like(det_shape))  # -f(centre)
+    low, high = shape_eigenvalue_range(oriented)
+    largest = (radius_sq / low).clamp_min(0).sqrt()
+    smallest = (radius_sq / high).clamp_min(0).sqrt()
     valid = valid & (largest <= max_axis_ratio * smallest) & (largest <= max_axis_factor * spread.unsqueeze(-1))
     if min_semiaxis is not None:
         valid = valid & (smallest * scale.unsqueeze(-1) >= min_semiaxis)
     if max_semiaxis is not None:
         valid = valid & (largest * scale.unsqueeze(-1) <= max_semiaxis)
     return valid & torch.isfinite(largest)
-
-
-def _split(coefficients: Tensor, dim: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Coefficients → A ``(..., d, d)``, b/2 ``(..., d)``, constant ``(...,)``."""
-    matrix = coefficients_to_matrix(coefficients)
-    return matrix[..., :dim, :dim], matrix[..., :dim, dim], matrix[..., dim, dim]
 
 
 def squared_residuals(design: Tensor, coefficients: Tensor, residual: str) -> Tensor:
@@ -127,20 +122,66 @@ def squared_residuals(design: Tensor, coefficients: Tensor, residual: str) -> Te
 
 
 def score_hypotheses(
-    design: Tensor, mask: Tensor, coefficients: Tensor, threshold_sq: Tensor, residual: str
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Inlier count and the score that breaks its ties by residual sum.
+    design: Tensor, coefficients: Tensor, threshold_sq: Tensor, residual: str, buffer: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """Inlier count of every hypothesis and the score that breaks its ties by residual sum.
+
+    One batched matrix product gives ``f`` and ``τ²‖∇f‖²`` for all hypotheses and points; the rest are in-place
+    passes over that product (allocation, not arithmetic, dominates on CPU): ``s = min(r²/τ², 1)``, then
+    ``Σs`` and ``Σ⌊s⌋`` (the outliers). Padded points must sit far away (see `_far_design`), so no mask is needed.
+
+    Args:
+        design: ``(B, N, P)`` monomials of the normalised points, padding replaced by far points.
+        coefficients: ``(B, H, P)``.
+        threshold_sq: ``(B,)`` squared threshold in normalised units.
+        buffer: optional flat scratch tensor with at least ``B·2H·N`` elements, reused across calls.
 
     Returns:
-        ``key (B, H)`` float64 = count − Σ_inliers r² / (N·τ²): ordering by key is ordering by count, then by
-        the smaller residual sum; ``count (B, H)``; ``inliers (B, H, N)`` bool.
+        ``key (B, H)`` float64 = count − Σ_inliers (r²/τ²) / N, so ordering by key is ordering by count, then
+        by the smaller residual sum; ``count (B, H)``.
     """
-    residual_sq = squared_residuals(design, coefficients.to(design.dtype), residual)  # (B, H, N)
-    inliers = (residual_sq < threshold_sq.view(-1, 1, 1)) & mask.unsqueeze(1)
-    count = inliers.sum(-1)
-    residual_sum = torch.where(inliers, residual_sq, torch.zeros_like(residual_sq)).sum(-1).double()
-    denominator = mask.sum(-1, keepdim=True).double() * threshold_sq.double().unsqueeze(-1)
-    return count.double() - residual_sum / denominator, count, inliers
+    batch, num_points, _ = design.shape
+    num_hypotheses = coefficients.shape[1]
+    coefficients = coefficients.to(design.dtype)
+    tiny = torch.finfo(design.dtype).tiny
+    if residual == "sampson":
+        gradient = gradient_norm_quadric(coefficients) * threshold_sq.view(-1, 1, 1).to(design.dtype)
+        stacked = torch.cat([coefficients, gradient], dim=1)  # (B, 2H, P)
+    else:
+        norm = coefficients.norm(dim=-1, keepdim=True).clamp_min(tiny)
+        stacked = coefficients / (norm * threshold_sq.sqrt().view(-1, 1, 1).to(design.dtype))  # (B, H, P)
+    shape = (batch, stacked.shape[1], num_points)
+    if buffer is None or buffer.numel() < math.prod(shape):
+        values = torch.empty(shape, dtype=design.dtype, device=design.device)
+    else:
+        values = buffer[: math.prod(shape)].view(shape)
+    torch.bmm(stacked, design.transpose(1, 2), out=values)  # (B, 2H, N)
+    scaled = values[:, :num_hypotheses]
+    scaled.mul_(scaled)
+    if residual == "sampson":
+        scaled.div_(values[:, num_hypotheses:])
+    scaled.clamp_max_(1.0)  # s = min(r²/τ², 1)
+    total = scaled.sum(-1).double()
+    outliers = scaled.floor_().sum(-1).double()
+    count = num_points - outliers
+    key = count - (total - outliers) / num_points
+    return key, count.long()
+
+
+def inlier_mask(design: Tensor, coefficients: Tensor, threshold_sq: Tensor, residual: str) -> Tensor:
+    """``(B, H, N)`` bool: residual below the threshold (padding, placed far away, never is)."""
+    residual_sq = squared_residuals(design, coefficients.to(design.dtype), residual)
+    return residual_sq < threshold_sq.view(-1, 1, 1).to(design.dtype)
+
+
+def _far_design(prepared: PreparedPoints) -> Tensor:
+    """Monomials of the normalised points with padding and dropped points moved 1000 units away.
+
+    For any hypothesis that passes the axis filters (ratio ≤ max_axis_ratio, size ≤ a few units) such a point has
+    a Sampson and algebraic residual in the hundreds, so it is never an inlier and scoring needs no mask.
+    """
+    far = torch.full_like(prepared.normalized, 1e3)
+    return monomials(torch.where(prepared.mask.unsqueeze(-1), prepared.normalized, far))
 
 
 def weighted_refit(design: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:
@@ -167,8 +208,9 @@ def weighted_refit(design: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:
 def _sampson_weights(design: Tensor, coefficients: Tensor, inliers: Tensor) -> Tensor:
     """``inlier / ‖∇f(x)‖²``: weights that make the algebraic refit approximate a geometric fit."""
     grad_sq = gradient_norm_quadric(coefficients.to(design.dtype)) @ design.transpose(1, 2)  # (B, L, N)
-    scale = grad_sq.clamp_min(0).mean(-1, keepdim=True).clamp_min(1e-12)
-    return inliers.to(design.dtype) / grad_sq.clamp_min(1e-3 * scale)
+    weight = inliers.to(design.dtype)
+    typical = (grad_sq * weight).sum(-1, keepdim=True) / weight.sum(-1, keepdim=True).clamp_min(1)
+    return weight / torch.maximum(grad_sq, 1e-3 * typical.clamp_min(1e-12))
 
 
 def _spread(prepared: PreparedPoints) -> Tensor:
@@ -277,23 +319,23 @@ class RansacEllipsoid(nn.Module):
             `EllipsoidFit`; clouds with fewer than K valid points or no valid hypothesis have ``found=False``.
         """
         prepared = prepare_points(points, mask, self.dim, self.sample_size)
-        design = monomials(prepared.normalized) * prepared.mask.unsqueeze(-1)  # (B, N, P)
+        design = _far_design(prepared)  # (B, N, P)
         batch, num_points, num_coeffs = design.shape
-        solve_dtype = torch.float64
         threshold_sq = (self.threshold / prepared.scale).square().to(design.dtype)  # (B,)
         spread = _spread(prepared)
         subsets = sample_subsets(prepared.mask, self.num_hypotheses, self.sample_size, generator)  # (B, H, K)
 
         best_key = design.new_full((batch, self.lo_candidates), -torch.inf, dtype=torch.float64)
-        best_coeffs = design.new_zeros((batch, self.lo_candidates, num_coeffs), dtype=solve_dtype)
+        best_coeffs = design.new_zeros((batch, self.lo_candidates, num_coeffs))
         num_valid = torch.zeros(batch, dtype=torch.long, device=design.device)
-        chunk = max(1, self.chunk_elements // max(1, batch * num_points))
+        chunk = max(1, min(self.num_hypotheses, self.chunk_elements // max(1, batch * num_points)))
+        # One scratch buffer for every chunk's (B, 2·Hc, N) product: fresh allocations cost more than the math.
+        buffer = design.new_empty(batch * 2 * chunk * num_points)
         drawn = 0
-        design64 = design.to(solve_dtype)
         while drawn < self.num_hypotheses:
             index = subsets[:, drawn : drawn + chunk]  # (B, Hc, K)
             drawn += index.shape[1]
-            rows = design64.gather(1, index.reshape(batch, -1, 1).expand(-1, -1, num_coeffs))
+            rows = design.gather(1, index.reshape(batch, -1, 1).expand(-1, -1, num_coeffs))
             coeffs, ok = solve_minimal(rows.view(batch, index.shape[1], self.sample_size, num_coeffs))
             valid = ok & self._filter(coeffs, spread, prepared) & prepared.enough.unsqueeze(-1)  # (B, Hc)
             num_valid += valid.sum(1)
@@ -302,14 +344,15 @@ class RansacEllipsoid(nn.Module):
                 # Score only the surviving hypotheses: gather the valid ones of every cloud to the front.
                 order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :width]
                 coeffs = coeffs.gather(1, order.unsqueeze(-1).expand(-1, -1, num_coeffs))
-                key, _, _ = score_hypotheses(design, prepared.mask, coeffs, threshold_sq, self.residual)
+                key, _ = score_hypotheses(design, coeffs, threshold_sq, self.residual, buffer)
                 key = torch.where(valid.gather(1, order), key, torch.full_like(key, -torch.inf))
                 best_key, best_coeffs = _merge_top(best_key, best_coeffs, key, coeffs, self.lo_candidates)
             if self.confidence is not None and drawn < self.num_hypotheses:
                 if drawn >= self._required(best_key[:, 0], prepared.num_valid):
                     break
+        del buffer
 
-        key, coeffs = best_key, best_coeffs
+        key, coeffs = best_key, best_coeffs.double()
         if self.local_optimization:
             key, coeffs = self._optimize(design, prepared, spread, threshold_sq, key, coeffs, self.lo_iterations)
         top = key.argmax(1)
@@ -317,11 +360,10 @@ class RansacEllipsoid(nn.Module):
         coeffs = coeffs.gather(1, top.view(-1, 1, 1).expand(-1, 1, num_coeffs))  # (B, 1, P)
         if self.refit:
             key, coeffs = self._optimize(design, prepared, spread, threshold_sq, key, coeffs, 1)
-        found = torch.isfinite(key[:, 0]) & prepared.enough
-        _, count, inliers = score_hypotheses(design, prepared.mask, coeffs, threshold_sq, self.residual)
-        found = found & (count[:, 0] >= self.sample_size)
+        inliers = inlier_mask(design, coeffs, threshold_sq, self.residual)[:, 0] & prepared.mask
+        found = torch.isfinite(key[:, 0]) & prepared.enough & (inliers.sum(-1) >= self.sample_size)
         num_drawn = torch.full((batch,), drawn, dtype=torch.long, device=design.device)
-        return fit_from_normalized(coeffs[:, 0], prepared, inliers[:, 0], found, num_drawn, num_valid)
+        return fit_from_normalized(coeffs[:, 0].to(design.dtype), prepared, inliers, found, num_drawn, num_valid)
 
     def _required(self, best_key: Tensor, num_points: Tensor) -> float:
         """Hypotheses needed for ``confidence`` given the best inlier ratio so far (max over the batch)."""
@@ -334,11 +376,10 @@ class RansacEllipsoid(nn.Module):
     def _optimize(self, design, prepared, spread, threshold_sq, key, coeffs, iterations):
         """LO step: Sampson-weighted refits on each candidate's inliers, kept where the score improves."""
         for _ in range(iterations):
-            _, _, inliers = score_hypotheses(design, prepared.mask, coeffs, threshold_sq, self.residual)
-            weights = _sampson_weights(design, coeffs, inliers)
-            refit, ok = weighted_refit(design, weights)
+            inliers = inlier_mask(design, coeffs, threshold_sq, self.residual)
+            refit, ok = weighted_refit(design, _sampson_weights(design, coeffs, inliers))
             ok = ok & self._filter(refit, spread, prepared) & torch.isfinite(key)
-            new_key, _, _ = score_hypotheses(design, prepared.mask, refit, threshold_sq, self.residual)
+            new_key, _ = score_hypotheses(design, refit, threshold_sq, self.residual)
             better = ok & (new_key >= key)
             key = torch.where(better, new_key, key)
             coeffs = torch.where(better.unsqueeze(-1), refit, coeffs)
@@ -493,8 +534,10 @@ def search_threshold(
             for points, mask, truth in batches:
                 fit = fitter(points, mask, generator=torch.Generator(points.device).manual_seed(seed))
                 if metric == "iou":
+                    fit = fit.to(torch.float64)
                     iou, _ = ellipsoid_iou(
-                        fit.center, fit.semiaxes, fit.rotation, truth["center"], truth["semiaxes"], truth["rotation"],
+                        fit.center, fit.semiaxes, fit.rotation,
+                        truth["center"].double(), truth["semiaxes"].double(), truth["rotation"].double(),
                         generator=torch.Generator(points.device).manual_seed(seed),
                     )
                     values.append(torch.nan_to_num(iou, nan=0.0))

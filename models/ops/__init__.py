@@ -16,6 +16,8 @@ from models.ops.quadric import (
     quadric_to_ellipsoid,
     quadric_volume,
     sampson_distance,
+    shape_eigenvalue_range,
+    shape_invariants,
     unit_ball_volume,
 )
 from models.ops.sampling import sample_in_ellipsoid, sample_in_unit_ball, sample_subsets, sample_subsets_naive
@@ -43,5 +45,7 @@ __all__ = [
     "sample_subsets",
     "sample_subsets_naive",
     "sampson_distance",
+    "shape_eigenvalue_range",
+    "shape_invariants",
     "unit_ball_volume",
 ]

@@ -27,6 +27,8 @@ __all__ = [
     "ellipsoid_to_quadric",
     "quadric_to_ellipsoid",
     "quadric_invariants",
+    "shape_invariants",
+    "shape_eigenvalue_range",
     "is_ellipsoid",
     "quadric_volume",
     "gradient_norm_quadric",
@@ -85,18 +87,72 @@ def monomials(points: Tensor) -> Tensor:
 def coefficients_to_matrix(coefficients: Tensor) -> Tensor:
     """``(..., P)`` coefficients → ``(..., d+1, d+1)`` symmetric form M."""
     dim = dim_from_coefficients(coefficients)
-    size = dim + 1
-    matrix = coefficients.new_zeros(coefficients.shape[:-1] + (size, size))
-    for i in range(dim):
-        matrix[..., i, i] = coefficients[..., i]
-    offset = dim
-    for k, (i, j) in enumerate(_pairs(dim)):
-        matrix[..., i, j] = matrix[..., j, i] = coefficients[..., offset + k] / 2
-    offset += len(_pairs(dim))
-    for i in range(dim):
-        matrix[..., i, dim] = matrix[..., dim, i] = coefficients[..., offset + i] / 2
-    matrix[..., dim, dim] = coefficients[..., -1]
-    return matrix
+    half = coefficients / 2
+    if dim == 3:
+        a, b, c, d, e, f, g, h, i, j = coefficients.unbind(-1)
+        _, _, _, d2, e2, f2, g2, h2, i2, _ = half.unbind(-1)
+        rows = [[a, d2, e2, g2], [d2, b, f2, h2], [e2, f2, c, i2], [g2, h2, i2, j]]
+    else:
+        a, b, c, d, e, f = coefficients.unbind(-1)
+        _, _, c2, d2, e2, _ = half.unbind(-1)
+        rows = [[a, c2, d2], [c2, b, e2], [d2, e2, f]]
+    return torch.stack([torch.stack(row, dim=-1) for row in rows], dim=-2)
+
+
+def _det_sym3(a11, a22, a33, a12, a13, a23):
+    return a11 * (a22 * a33 - a23 * a23) - a12 * (a12 * a33 - a13 * a23) + a13 * (a12 * a23 - a13 * a22)
+
+
+def shape_invariants(coefficients: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Closed-form invariants and centre of a quadric, without LU or eigen-decompositions.
+
+    Returns:
+        ``I1 = tr A``, ``I2`` (sum of principal 2×2 minors; ``det A`` in 2D), ``I3 = det A``, ``I4 = det M``
+        and ``adj(A)·(b/2)`` ``(..., d)``, so that the centre is ``-adj(A)(b/2) / I3``.
+    """
+    dim = dim_from_coefficients(coefficients)
+    if dim == 3:
+        a11, a22, a33, d, e, f, g, h, i, j = coefficients.unbind(-1)
+        a12, a13, a23, p1, p2, p3 = d / 2, e / 2, f / 2, g / 2, h / 2, i / 2
+        adj11, adj22, adj33 = a22 * a33 - a23 * a23, a11 * a33 - a13 * a13, a11 * a22 - a12 * a12
+        adj12, adj13, adj23 = a13 * a23 - a12 * a33, a12 * a23 - a13 * a22, a12 * a13 - a11 * a23
+        adj_p = torch.stack(
+            [adj11 * p1 + adj12 * p2 + adj13 * p3, adj12 * p1 + adj22 * p2 + adj23 * p3,
+             adj13 * p1 + adj23 * p2 + adj33 * p3], dim=-1,
+        )
+        i1 = a11 + a22 + a33
+        i2 = adj11 + adj22 + adj33
+        i3 = _det_sym3(a11, a22, a33, a12, a13, a23)
+        i4 = j * i3 - (adj_p * torch.stack([p1, p2, p3], dim=-1)).sum(-1)
+        return i1, i2, i3, i4, adj_p
+    a11, a22, c, d, e, f = coefficients.unbind(-1)
+    a12, p1, p2 = c / 2, d / 2, e / 2
+    adj_p = torch.stack([a22 * p1 - a12 * p2, -a12 * p1 + a11 * p2], dim=-1)
+    i3 = a11 * a22 - a12 * a12
+    i4 = f * i3 - (adj_p * torch.stack([p1, p2], dim=-1)).sum(-1)
+    return a11 + a22, i3, i3, i4, adj_p
+
+
+def shape_eigenvalue_range(coefficients: Tensor) -> tuple[Tensor, Tensor]:
+    """Smallest and largest eigenvalue of A, in closed form (trigonometric method for symmetric 3×3)."""
+    dim = dim_from_coefficients(coefficients)
+    if dim == 2:
+        a11, a22, c = coefficients[..., 0], coefficients[..., 1], coefficients[..., 2] / 2
+        mean = (a11 + a22) / 2
+        radius = (((a11 - a22) / 2) ** 2 + c * c).sqrt()
+        return mean - radius, mean + radius
+    a11, a22, a33 = coefficients[..., 0], coefficients[..., 1], coefficients[..., 2]
+    a12, a13, a23 = coefficients[..., 3] / 2, coefficients[..., 4] / 2, coefficients[..., 5] / 2
+    q = (a11 + a22 + a33) / 3
+    off = a12 * a12 + a13 * a13 + a23 * a23
+    spread_sq = ((a11 - q) ** 2 + (a22 - q) ** 2 + (a33 - q) ** 2 + 2 * off) / 6
+    tiny = torch.finfo(coefficients.dtype).tiny
+    p = spread_sq.clamp_min(tiny).sqrt()
+    r = _det_sym3(a11 - q, a22 - q, a33 - q, a12, a13, a23) / (2 * p**3)
+    phi = torch.acos(r.clamp(-1, 1)) / 3
+    largest = q + 2 * p * torch.cos(phi)
+    smallest = q + 2 * p * torch.cos(phi + 2 * math.pi / 3)
+    return smallest, largest
 
 
 def matrix_to_coefficients(matrix: Tensor) -> Tensor:
@@ -169,13 +225,8 @@ def quadric_invariants(coefficients: Tensor) -> tuple[Tensor, Tensor, Tensor, Te
         ``I1 = tr A``, ``I2`` = sum of the principal 2×2 minors of A, ``I3 = det A``, ``I4 = det M``, each
         ``(...,)``. In 2D ``I2 = det A = I3``.
     """
-    dim = dim_from_coefficients(coefficients)
-    matrix = coefficients_to_matrix(coefficients)
-    shape = matrix[..., :dim, :dim]
-    trace = shape.diagonal(dim1=-2, dim2=-1).sum(-1)
-    trace_sq = (shape * shape.transpose(-1, -2)).sum((-1, -2))
-    second = (trace**2 - trace_sq) / 2
-    return trace, second, torch.linalg.det(shape), torch.linalg.det(matrix)
+    i1, i2, i3, i4, _ = shape_invariants(coefficients)
+    return i1, i2, i3, i4
 
 
 def is_ellipsoid(coefficients: Tensor, eps: float = 1e-10) -> Tensor:
@@ -207,9 +258,8 @@ def quadric_volume(coefficients: Tensor) -> Tensor:
         ``(...,)`` volume in the cube (square) of the coordinates' unit.
     """
     dim = dim_from_coefficients(coefficients)
-    matrix = coefficients_to_matrix(_oriented(coefficients))
-    det_shape = torch.linalg.det(matrix[..., :dim, :dim])
-    neg_det_form = -torch.linalg.det(matrix)
+    _, _, det_shape, det_form, _ = shape_invariants(_oriented(coefficients))
+    neg_det_form = -det_form
     valid = (det_shape > 0) & (neg_det_form > 0)
     safe_shape = torch.where(valid, det_shape, torch.ones_like(det_shape))
     safe_form = torch.where(valid, neg_det_form, torch.ones_like(neg_det_form))
