@@ -26,6 +26,7 @@ study: $(STAMP)
 	$(PY) evaluate.py --config configs/fit/thesis_tables.yaml
 
 test: $(STAMP)
+	$(PY) -m ruff check .
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 bench: $(STAMP)

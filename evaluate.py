@@ -1,8 +1,8 @@
 """Evaluate volume methods on crops, or run a fitter study from a config.
 
-    python evaluate.py --data DIR --methods ransac,llsq,direct [--iterations 1000] [--threshold 0.001]
-                       [--json out.json] [--csv per_crop.csv]
-    python evaluate.py --config configs/fit/thesis_tables.yaml [--set data.count=50]
+python evaluate.py --data DIR --methods ransac,llsq,direct [--iterations 1000] [--threshold 0.001]
+                   [--json out.json] [--csv per_crop.csv]
+python evaluate.py --config configs/fit/thesis_tables.yaml [--set data.count=50]
 """
 
 from __future__ import annotations

@@ -75,7 +75,8 @@ def bench_3d(repeats: int, naive_clouds: int) -> list[dict]:
             print(
                 f"3D H={hypotheses:>5} N=300 B={batch_size:>2}: fitter {row['fitter_ms_per_cloud']:8.2f} ms/cloud | "
                 f"naive {row['naive_ms_per_cloud']:8.1f} ms/cloud ({row['speedup_vs_naive']:6.1f}× slower) | "
-                f"scoring product {row['floor_ms_per_cloud']:6.2f} ms/cloud (fitter = {row['fitter_over_floor']:.1f}× floor)",
+                f"scoring product {row['floor_ms_per_cloud']:6.2f} ms/cloud "
+                f"(fitter = {row['fitter_over_floor']:.1f}× floor)",
                 flush=True,
             )
     return rows
@@ -91,8 +92,9 @@ def _ellipse_points(count: int, num_points: int, generator: torch.Generator):
     local = torch.stack([t.cos(), t.sin()], -1) * semiaxes[:, None]
     points = center[:, None] + local @ rotation.transpose(1, 2)
     points = points + 2e-4 * torch.randn(points.shape, generator=generator, dtype=torch.float64)
-    outliers = center[:, None] + 0.1 * (torch.rand(count, num_points - inliers, 2, generator=generator,
-                                                   dtype=torch.float64) - 0.5)
+    outliers = center[:, None] + 0.1 * (
+        torch.rand(count, num_points - inliers, 2, generator=generator, dtype=torch.float64) - 0.5
+    )
     return torch.cat([points, outliers], 1), center, semiaxes, rotation
 
 
@@ -108,8 +110,9 @@ def bench_2d(iterations: int = 1000, count: int = 14) -> dict:
     began = time.perf_counter()
     params = []
     for b in range(count):
-        model, _ = ransac(points[b].numpy(), EllipseModel, min_samples=5, residual_threshold=THRESHOLD,
-                          max_trials=iterations, rng=b)
+        model, _ = ransac(
+            points[b].numpy(), EllipseModel, min_samples=5, residual_threshold=THRESHOLD, max_trials=iterations, rng=b
+        )
         params.append(model)
     theirs = (time.perf_counter() - began) / count
     sk_center = torch.tensor(np.array([m.center for m in params]))

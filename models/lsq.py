@@ -18,7 +18,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from models.ellipsoid import EllipsoidFit, fit_from_normalized, prepare_points
+from models.ellipsoid import fit_from_normalized, prepare_points
 from models.ops import ellipsoid_to_quadric
 from models.registry import register_model
 
@@ -60,8 +60,17 @@ class AlgebraicEllipsoidFit(_LeastSquaresFit):
     def _coefficients(self, x: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:
         px, py, pz = x.unbind(-1)
         design = torch.stack(
-            [px * px + py * py - 2 * pz * pz, px * px + pz * pz - 2 * py * py, 2 * px * py, 2 * px * pz,
-             2 * py * pz, 2 * px, 2 * py, 2 * pz, torch.ones_like(px)],
+            [
+                px * px + py * py - 2 * pz * pz,
+                px * px + pz * pz - 2 * py * py,
+                2 * px * py,
+                2 * px * pz,
+                2 * py * pz,
+                2 * px,
+                2 * py,
+                2 * pz,
+                torch.ones_like(px),
+            ],
             dim=-1,
         )  # (B, N, 9)
         target = px * px + py * py + pz * pz

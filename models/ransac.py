@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from models.ellipsoid import EllipsoidFit, PreparedPoints, fit_from_normalized, prepare_points
+from models.ellipsoid import PreparedPoints, fit_from_normalized, prepare_points
 from models.ops import (
     coefficients_to_matrix,
     dim_from_coefficients,
@@ -536,8 +536,12 @@ def search_threshold(
                 if metric == "iou":
                     fit = fit.to(torch.float64)
                     iou, _ = ellipsoid_iou(
-                        fit.center, fit.semiaxes, fit.rotation,
-                        truth["center"].double(), truth["semiaxes"].double(), truth["rotation"].double(),
+                        fit.center,
+                        fit.semiaxes,
+                        fit.rotation,
+                        truth["center"].double(),
+                        truth["semiaxes"].double(),
+                        truth["rotation"].double(),
                         generator=torch.Generator(points.device).manual_seed(seed),
                     )
                     values.append(torch.nan_to_num(iou, nan=0.0))

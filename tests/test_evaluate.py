@@ -25,15 +25,29 @@ def crop_dir(tmp_path):
 
 def test_evaluate_cli_writes_json_and_csv(crop_dir, tmp_path, caplog):
     out_json, out_csv = tmp_path / "out.json", tmp_path / "rows.csv"
-    code = evaluate.main(["--data", str(crop_dir), "--methods", "ransac,llsq,direct", "--iterations", "300",
-                          "--threshold", "0.0005", "--json", str(out_json), "--csv", str(out_csv), "--no-progress"])
+    code = evaluate.main(
+        [
+            "--data",
+            str(crop_dir),
+            "--methods",
+            "ransac,llsq,direct",
+            "--iterations",
+            "300",
+            "--threshold",
+            "0.0005",
+            "--json",
+            str(out_json),
+            "--csv",
+            str(out_csv),
+            "--no-progress",
+        ]
+    )
     assert code == 0
     result = json.loads(out_json.read_text())
     assert result["num_crops"] == 7 and len(result["skipped_files"]) == 1
     assert "corrupt.npz" in result["skipped_files"][0] and "corrupt.npz" in caplog.text
     for method in ("ransac", "llsq", "direct"):
         metrics = result["methods"][method]
-        assert set(evaluate.SUMMARY_KEYS if hasattr(evaluate, "SUMMARY_KEYS") else []) <= set(metrics)
         for key in ("mean_iou", "mrve", "median_rve", "total_rve", "found_rate", "sec_per_cloud"):
             assert metrics[key] is not None and math.isfinite(metrics[key])
         assert metrics["found_rate"] <= 6 / 7  # the 5-point crop cannot be fitted
@@ -50,14 +64,30 @@ def test_evaluate_rejects_unknown_method(crop_dir):
 
 
 def test_study_config_runs_end_to_end(tmp_path):
-    overrides = [f"output_dir={tmp_path}", f"data.root={tmp_path / 'data'}", "data.count=4", "data.calibration_count=3",
-                 "data.num_points=200", "iterations=[10, 50]", "noise_levels=[0.01]", "methods=[ransac, llsq]",
-                 "threshold_search.candidates=[0.0005, 0.002]"]
-    args = ["--config", str(ROOT / "configs/fit/quick.yaml"), "--no-progress"] + sum((["--set", o] for o in overrides), [])
+    overrides = [
+        f"output_dir={tmp_path}",
+        f"data.root={tmp_path / 'data'}",
+        "data.count=4",
+        "data.calibration_count=3",
+        "data.num_points=200",
+        "iterations=[10, 50]",
+        "noise_levels=[0.01]",
+        "methods=[ransac, llsq]",
+        "threshold_search.candidates=[0.0005, 0.002]",
+    ]
+    args = ["--config", str(ROOT / "configs/fit/quick.yaml"), "--no-progress"] + sum(
+        (["--set", o] for o in overrides), []
+    )
     assert evaluate.main(args) == 0
     out = tmp_path / "quick"
-    for name in ("config.yaml", "study.json", "study.md", "mean_iou_vs_iterations.png", "mrve_vs_iterations.png",
-                 "volume_ratio_hist.png"):
+    for name in (
+        "config.yaml",
+        "study.json",
+        "study.md",
+        "mean_iou_vs_iterations.png",
+        "mrve_vs_iterations.png",
+        "volume_ratio_hist.png",
+    ):
         assert (out / name).exists(), name
     study = json.loads((out / "study.json").read_text())
     assert set(study["comparison"]) == {"clean_full", "clean_segment", "noisy_full", "noisy_segment"}
@@ -65,6 +95,17 @@ def test_study_config_runs_end_to_end(tmp_path):
 
 
 def test_unknown_config_key_is_a_clear_error(tmp_path):
-    result = subprocess.run([sys.executable, str(ROOT / "evaluate.py"), "--config", str(ROOT / "configs/fit/quick.yaml"),
-                             "--set", "data.cuont=3"], capture_output=True, text=True, cwd=tmp_path)
+    result = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "evaluate.py"),
+            "--config",
+            str(ROOT / "configs/fit/quick.yaml"),
+            "--set",
+            "data.cuont=3",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
     assert result.returncode != 0 and "unknown key(s) ['cuont']" in result.stderr and "valid keys" in result.stderr

@@ -105,8 +105,12 @@ def _iou(fit, batch, seed: int) -> torch.Tensor:
     if not bool(truth.any()):
         return torch.full((len(truth),), float("nan"), dtype=torch.float64)
     iou, _ = ellipsoid_iou(
-        fit.center.double(), fit.semiaxes.double(), fit.rotation.double(),
-        batch["center"], batch["semiaxes"], batch["rotation"],
+        fit.center.double(),
+        fit.semiaxes.double(),
+        fit.rotation.double(),
+        batch["center"],
+        batch["semiaxes"],
+        batch["rotation"],
         generator=torch.Generator().manual_seed(seed),
     )
     iou = torch.where(fit.found, iou, torch.zeros_like(iou))

@@ -168,9 +168,12 @@ def render_crop(
         radius = largest * _uniform(0.6, 1.2, generator)
         angle = _uniform(0, 2 * math.pi, generator)
         lateral = largest * _uniform(0.8, 1.8, generator)
-        leaf_center = center + torch.tensor(
-            [math.cos(angle) * lateral, math.sin(angle) * lateral, -largest - _uniform(0.01, 0.06, generator)]
-        ).double()
+        leaf_center = (
+            center
+            + torch.tensor(
+                [math.cos(angle) * lateral, math.sin(angle) * lateral, -largest - _uniform(0.01, 0.06, generator)]
+            ).double()
+        )
         normal = _tilted_normal(40, generator)
         t = _intersect_plane(rays, leaf_center, normal)
         inside = ((rays * t.unsqueeze(-1).clamp(max=1e3) - leaf_center).norm(dim=-1) <= radius) & torch.isfinite(t)
@@ -225,4 +228,3 @@ def render_crops(
 ) -> list[dict]:
     """`render_crop` ``count`` times with one generator."""
     return [render_crop(config, camera, generator) for _ in range(count)]
-

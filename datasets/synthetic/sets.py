@@ -123,7 +123,9 @@ def generate_crop(spec: SyntheticSpec, seed: int, index: int, camera: Camera = C
     inlier = torch.ones(len(points), dtype=torch.bool)
     if num_outliers:
         box = 3 * float(ellipsoid.semiaxes.max())
-        outliers = ellipsoid.center + box * (2 * torch.rand(num_outliers, 3, generator=generator, dtype=torch.float64) - 1)
+        outliers = ellipsoid.center + box * (
+            2 * torch.rand(num_outliers, 3, generator=generator, dtype=torch.float64) - 1
+        )
         points = torch.cat([points, outliers])
         inlier = torch.cat([inlier, torch.zeros(num_outliers, dtype=torch.bool)])
     return Crop(
@@ -138,7 +140,9 @@ def generate_crop(spec: SyntheticSpec, seed: int, index: int, camera: Camera = C
     )
 
 
-def write_synthetic_set(root: str | Path, spec: SyntheticSpec, count: int, seed: int = 0, progress: bool = True) -> Path:
+def write_synthetic_set(
+    root: str | Path, spec: SyntheticSpec, count: int, seed: int = 0, progress: bool = True
+) -> Path:
     """Write ``count`` crops of ``spec`` to ``root/spec.name`` (skipped when an identical set exists)."""
     folder = Path(root) / spec.name
     stamp = folder / "spec.json"
@@ -152,4 +156,3 @@ def write_synthetic_set(root: str | Path, spec: SyntheticSpec, count: int, seed:
         save_crop(folder / f"{index:06d}.npz", generate_crop(spec, seed, index))
     stamp.write_text(json.dumps(meta, indent=2))
     return folder
-

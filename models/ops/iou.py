@@ -14,7 +14,7 @@ DEFAULT_IOU_SAMPLES = 40_000
 
 
 def inside_ellipsoid(points: Tensor, center: Tensor, semiaxes: Tensor, rotation: Tensor) -> Tensor:
-    """``(B, S, d)`` points → ``(B, S)`` bool, True inside the ellipsoid ``(center, semiaxes, rotation)`` of each batch."""
+    """``(B, S, d)`` points → ``(B, S)`` bool, True inside each batch's ellipsoid ``(center, semiaxes, rotation)``."""
     local = (points - center.unsqueeze(1)) @ rotation  # (B, S, d) coordinates along the axes
     return ((local / semiaxes.unsqueeze(1)) ** 2).sum(-1) <= 1
 

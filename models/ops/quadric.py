@@ -117,8 +117,12 @@ def shape_invariants(coefficients: Tensor) -> tuple[Tensor, Tensor, Tensor, Tens
         adj11, adj22, adj33 = a22 * a33 - a23 * a23, a11 * a33 - a13 * a13, a11 * a22 - a12 * a12
         adj12, adj13, adj23 = a13 * a23 - a12 * a33, a12 * a23 - a13 * a22, a12 * a13 - a11 * a23
         adj_p = torch.stack(
-            [adj11 * p1 + adj12 * p2 + adj13 * p3, adj12 * p1 + adj22 * p2 + adj23 * p3,
-             adj13 * p1 + adj23 * p2 + adj33 * p3], dim=-1,
+            [
+                adj11 * p1 + adj12 * p2 + adj13 * p3,
+                adj12 * p1 + adj22 * p2 + adj23 * p3,
+                adj13 * p1 + adj23 * p2 + adj33 * p3,
+            ],
+            dim=-1,
         )
         i1 = a11 + a22 + a33
         i2 = adj11 + adj22 + adj33

@@ -8,7 +8,9 @@ from torch import Tensor
 __all__ = ["sample_subsets", "sample_subsets_naive", "sample_in_unit_ball", "sample_in_ellipsoid"]
 
 
-def sample_subsets(mask: Tensor, num_subsets: int, subset_size: int, generator: torch.Generator | None = None) -> Tensor:
+def sample_subsets(
+    mask: Tensor, num_subsets: int, subset_size: int, generator: torch.Generator | None = None
+) -> Tensor:
     """Draw ``num_subsets`` subsets of ``subset_size`` distinct valid points per cloud.
 
     Uses Robert Floyd's algorithm on the compacted valid indices, so memory is O(B·H·K) whatever N is.

@@ -6,9 +6,18 @@ from datasets import Crop, CropDataset, CropError, collate_crops, find_crops, lo
 
 
 def test_npz_round_trip(tmp_path):
-    crop = Crop(points=np.random.default_rng(0).normal(size=(30, 3)), colors=np.zeros((30, 3), np.uint8),
-                volume=1.2e-4, center=np.ones(3), semiaxes=np.array([0.03, 0.02, 0.01]), rotation=np.eye(3),
-                inlier=np.ones(30, bool), fruit="tomato", object_id="T07", frame_id="000123")
+    crop = Crop(
+        points=np.random.default_rng(0).normal(size=(30, 3)),
+        colors=np.zeros((30, 3), np.uint8),
+        volume=1.2e-4,
+        center=np.ones(3),
+        semiaxes=np.array([0.03, 0.02, 0.01]),
+        rotation=np.eye(3),
+        inlier=np.ones(30, bool),
+        fruit="tomato",
+        object_id="T07",
+        frame_id="000123",
+    )
     path = save_crop(tmp_path / "a" / "crop.npz", crop)
     loaded = load_crop(path)
     np.testing.assert_allclose(loaded.points, crop.points, rtol=1e-6)

@@ -60,8 +60,16 @@ def test_raycast_sees_only_the_camera_facing_side():
 
 
 def test_raycast_noise_outliers_and_clutter():
-    config = RaycastConfig(depth_noise=0.0025, outlier_fraction=0.2, background=True, leaf=True, neighbour=True,
-                           segment_only=False, dropout=0.1, max_points=None)
+    config = RaycastConfig(
+        depth_noise=0.0025,
+        outlier_fraction=0.2,
+        background=True,
+        leaf=True,
+        neighbour=True,
+        segment_only=False,
+        dropout=0.1,
+        max_points=None,
+    )
     crop = render_crop(config, Camera(), torch.Generator().manual_seed(3))
     label = crop["label"]
     assert abs(float((label == 4).double().mean()) - 0.2) < 0.02

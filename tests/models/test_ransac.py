@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from models import build_model
-from models.ops import ellipsoid_iou, sample_subsets
+from models.ops import sample_subsets
 from models.ransac import RansacEllipse, RansacEllipsoid, ransac_naive, search_threshold
 from tests.conftest import random_ellipsoids, surface_points
 
@@ -44,11 +44,20 @@ def test_naive_and_fast_agree(residual, dim):
     outliers = center[:, None] + 0.05 * (torch.rand(3, 30, dim, generator=generator, dtype=torch.float64) - 0.5)
     points = torch.cat([points, outliers], dim=1)
     threshold = 5e-4
-    fitter = RansacEllipsoid(num_hypotheses=300, threshold=threshold, residual=residual, confidence=None,
-                             local_optimization=False, refit=False, dim=dim, chunk_elements=3 * 150 * 64)
+    fitter = RansacEllipsoid(
+        num_hypotheses=300,
+        threshold=threshold,
+        residual=residual,
+        confidence=None,
+        local_optimization=False,
+        refit=False,
+        dim=dim,
+        chunk_elements=3 * 150 * 64,
+    )
     fit = fitter(points, generator=torch.Generator().manual_seed(9))
-    subsets = sample_subsets(torch.ones(points.shape[:2], dtype=torch.bool), 300, fitter.sample_size,
-                             torch.Generator().manual_seed(9))
+    subsets = sample_subsets(
+        torch.ones(points.shape[:2], dtype=torch.bool), 300, fitter.sample_size, torch.Generator().manual_seed(9)
+    )
     for b in range(3):
         naive = ransac_naive(points[b].numpy(), subsets[b].numpy(), threshold, residual)
         assert naive["found"] and bool(fit.found[b])
@@ -67,7 +76,8 @@ def test_same_seed_same_result_and_chunking_invariance(generator):
         fitter = RansacEllipsoid(num_hypotheses=500, threshold=1e-3, confidence=None, chunk_elements=chunk)
         results.append(fitter(points, generator=torch.Generator().manual_seed(3)))
     again = RansacEllipsoid(num_hypotheses=500, threshold=1e-3, confidence=None)(
-        points, generator=torch.Generator().manual_seed(3))
+        points, generator=torch.Generator().manual_seed(3)
+    )
     for other in (results[1], again):
         torch.testing.assert_close(results[0].semiaxes, other.semiaxes, rtol=0, atol=0)
         assert torch.equal(results[0].inliers, other.inliers)
@@ -162,8 +172,12 @@ def test_threshold_search_prefers_noise_sized_threshold(generator):
     points = points + 3e-4 * torch.randn(points.shape, generator=generator, dtype=torch.float64)
     outliers = center[:, None] + 0.1 * (torch.rand(6, 75, 3, generator=generator, dtype=torch.float64) - 0.5)
     points = torch.cat([points, outliers], dim=1)
-    truth = {"center": center, "semiaxes": semiaxes, "rotation": rotation,
-             "volume": 4 / 3 * math.pi * semiaxes.prod(-1)}
+    truth = {
+        "center": center,
+        "semiaxes": semiaxes,
+        "rotation": rotation,
+        "volume": 4 / 3 * math.pi * semiaxes.prod(-1),
+    }
     fitter = RansacEllipsoid(num_hypotheses=500)
     best, scores = search_threshold(fitter, [(points, None, truth)], [1e-5, 8e-4, 0.02], metric="iou")
     assert best == 8e-4 and scores[8e-4] > scores[1e-5] and scores[8e-4] > scores[0.02]

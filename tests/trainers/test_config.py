@@ -40,8 +40,10 @@ def test_from_dict_validates_and_converts():
 
 
 def test_overrides_are_typed():
-    data = apply_overrides({"steps": 1, "inner": {"rate": 0.1}}, ["inner.rate=0.5", "steps=7", "inner.sizes=[3]",
-                                                                   "enabled=false", "inner.name=abc"])
+    data = apply_overrides(
+        {"steps": 1, "inner": {"rate": 0.1}},
+        ["inner.rate=0.5", "steps=7", "inner.sizes=[3]", "enabled=false", "inner.name=abc"],
+    )
     config = from_dict(Outer, data)
     assert config.inner.rate == 0.5 and config.steps == 7 and config.inner.sizes == (3,)
     assert config.enabled is False and config.inner.name == "abc"

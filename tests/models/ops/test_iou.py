@@ -24,8 +24,15 @@ def test_concentric_spheres(dim, generator):
     center = torch.zeros(3, dim, dtype=torch.float64)
     r1 = torch.tensor([0.5, 0.8, 0.3], dtype=torch.float64)
     r2 = torch.ones(3, dtype=torch.float64)
-    iou, stderr = ellipsoid_iou(center, r1[:, None].expand(-1, dim), _eye(3, dim), center,
-                                r2[:, None].expand(-1, dim), _eye(3, dim), generator=generator)
+    iou, stderr = ellipsoid_iou(
+        center,
+        r1[:, None].expand(-1, dim),
+        _eye(3, dim),
+        center,
+        r2[:, None].expand(-1, dim),
+        _eye(3, dim),
+        generator=generator,
+    )
     expected = (r1 / r2) ** dim
     assert ((iou - expected).abs() <= 4 * stderr + 1e-9).all()
     assert ((iou - expected).abs() < 0.01).all()
@@ -39,8 +46,15 @@ def test_iou_matches_fine_grid(dim):
     center2 = center1 + 0.3 * (center2 - center1)  # make them overlap partially
     iou, stderr = ellipsoid_iou(center1, semiaxes1, rotation1, center2, semiaxes2, rotation2, generator=generator)
     for i in range(5):
-        grid = ellipsoid_iou_grid(center1[i], semiaxes1[i], rotation1[i], center2[i], semiaxes2[i], rotation2[i],
-                                  resolution=600 if dim == 2 else 150)
+        grid = ellipsoid_iou_grid(
+            center1[i],
+            semiaxes1[i],
+            rotation1[i],
+            center2[i],
+            semiaxes2[i],
+            rotation2[i],
+            resolution=600 if dim == 2 else 150,
+        )
         assert abs(float(iou[i]) - float(grid)) <= 0.01
     assert (stderr < 0.005).all()
 

@@ -33,8 +33,9 @@ def test_ellipsoid_quadric_round_trip(dim, dtype, generator):
     torch.testing.assert_close(c, center, atol=tol, rtol=tol)
     torch.testing.assert_close(a, semiaxes, atol=tol, rtol=tol)
     # Axis directions match up to sign; det = +1.
-    torch.testing.assert_close((r.transpose(1, 2) @ rotation).abs(), torch.eye(dim, dtype=dtype).expand(16, -1, -1),
-                               atol=10 * tol, rtol=0)
+    torch.testing.assert_close(
+        (r.transpose(1, 2) @ rotation).abs(), torch.eye(dim, dtype=dtype).expand(16, -1, -1), atol=10 * tol, rtol=0
+    )
     torch.testing.assert_close(torch.linalg.det(r), torch.ones(16, dtype=dtype), atol=tol, rtol=0)
 
 
@@ -101,7 +102,8 @@ def test_volume_gradcheck():
 def test_sampson_distance_of_sphere_is_radial_to_first_order(generator):
     radius = 0.03
     coefficients = ellipsoid_to_quadric(
-        torch.zeros(1, 3, dtype=torch.float64), torch.full((1, 3), radius, dtype=torch.float64),
+        torch.zeros(1, 3, dtype=torch.float64),
+        torch.full((1, 3), radius, dtype=torch.float64),
         torch.eye(3, dtype=torch.float64)[None],
     )[:, None]  # (1, 1, 10)
     direction = torch.randn(1, 50, 3, generator=generator, dtype=torch.float64)
