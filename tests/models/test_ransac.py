@@ -186,3 +186,12 @@ def test_threshold_search_prefers_noise_sized_threshold(generator):
     assert best_rve == 8e-4
     with pytest.raises(ValueError, match="metric must be one of"):
         search_threshold(fitter, [], [1e-3], metric="f1")
+
+
+def test_ellipse_with_fewer_than_five_points_is_not_found(generator):
+    center, semiaxes, rotation = random_ellipsoids(2, 2, generator)
+    points = surface_points(center, semiaxes, rotation, 20, generator)
+    mask = torch.ones(2, 20, dtype=torch.bool)
+    mask[1, 4:] = False  # four valid points
+    fit = RansacEllipse(num_hypotheses=50, threshold=1e-5)(points, mask, generator=generator)
+    assert fit.found.tolist() == [True, False] and torch.isnan(fit.volume[1])
