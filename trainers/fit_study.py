@@ -112,9 +112,9 @@ def run_fit_study(config: FitStudyConfig, progress: bool = True) -> dict:
         sections += [markdown_table(summary, title=f"{name} (RANSAC threshold {threshold * 1e3:.2f} mm)"), ""]
 
     keys = ("inlier_precision", "inlier_recall")
-    inlier = {name: {"ransac": results["comparison"][name]["summary"]["ransac"]} for name in results["comparison"]}
+    inlier = {name: entry["summary"]["ransac"] for name, entry in results["comparison"].items()}
     sections += ["**RANSAC inliers against the generator's labels**", ""]
-    sections += [markdown_table({n: v["ransac"] for n, v in inlier.items()}, keys).replace("| method", "| set"), ""]
+    sections += [markdown_table(inlier, keys).replace("| method", "| set"), ""]
 
     # 2. Iterations × noise for full and segment views (no outliers).
     for view, generator in (("full", "surface"), ("segment", "raycast")):

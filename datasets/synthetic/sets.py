@@ -5,7 +5,6 @@ Crop ``i`` of a set depends only on ``(seed, i)``, so sets are deterministic and
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -60,9 +59,6 @@ class SyntheticSpec:
             raise ValueError(f"unknown fruits {unknown or list(self.fruits)}; valid fruit: {sorted(FRUIT_PRESETS)}")
         if not 0 <= self.outlier_fraction < 1:
             raise ValueError(f"outlier_fraction must be in [0, 1), got {self.outlier_fraction}")
-
-    def digest(self) -> str:
-        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:10]
 
 
 THESIS_SETS = {

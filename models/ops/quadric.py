@@ -211,7 +211,7 @@ def quadric_to_ellipsoid(coefficients: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     matrix = coefficients_to_matrix(_oriented(coefficients))
     shape = matrix[..., :dim, :dim]
     half_linear = matrix[..., :dim, dim]
-    # A tiny ridge keeps the solve finite for degenerate inputs; results for those are NaN-masked anyway.
+    # solve_ex does not raise on singular A (degenerate quadrics); those rows come out NaN/inf.
     center = -torch.linalg.solve_ex(shape, half_linear.unsqueeze(-1))[0].squeeze(-1)
     value_at_center = matrix[..., dim, dim] + (half_linear * center).sum(-1)  # f(c) < 0 for real ellipsoids
     eigenvalues, eigenvectors = torch.linalg.eigh(shape)  # ascending → semi-axes descending

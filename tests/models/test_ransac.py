@@ -10,6 +10,16 @@ from models.ransac import RansacEllipse, RansacEllipsoid, ransac_naive, search_t
 from tests.conftest import random_ellipsoids, surface_points
 
 
+def _partial_view_with_outliers(batch, num_points, noise, num_outliers, box, cap, generator):
+    """Noisy partial views of random ellipsoids plus uniform outliers in a ``box``-metre cube around each."""
+    center, semiaxes, rotation = random_ellipsoids(batch, 3, generator)
+    points = surface_points(center, semiaxes, rotation, num_points, generator, cap=cap)
+    points = points + noise * torch.randn(points.shape, generator=generator, dtype=torch.float64)
+    shape = (batch, num_outliers, 3)
+    outliers = center[:, None] + box * (torch.rand(shape, generator=generator, dtype=torch.float64) - 0.5)
+    return center, semiaxes, rotation, torch.cat([points, outliers], dim=1)
+
+
 def _relative(a, b):
     return ((a - b).abs() / b.abs()).max()
 
@@ -84,11 +94,7 @@ def test_same_seed_same_result_and_chunking_invariance(generator):
 
 
 def test_outliers_ransac_beats_least_squares(generator):
-    center, semiaxes, rotation = random_ellipsoids(8, 3, generator)
-    points = surface_points(center, semiaxes, rotation, 400, generator, cap=0.3)
-    points = points + 2e-4 * torch.randn(points.shape, generator=generator, dtype=torch.float64)
-    outliers = center[:, None] + 0.12 * (torch.rand(8, 100, 3, generator=generator, dtype=torch.float64) - 0.5)
-    points = torch.cat([points, outliers], dim=1)
+    center, semiaxes, rotation, points = _partial_view_with_outliers(8, 400, 2e-4, 100, 0.12, 0.3, generator)
     truth = 4 / 3 * math.pi * semiaxes.prod(-1)
     errors = {}
     for name in ("ransac", "llsq", "direct"):
@@ -167,11 +173,7 @@ def test_bad_inputs():
 
 
 def test_threshold_search_prefers_noise_sized_threshold(generator):
-    center, semiaxes, rotation = random_ellipsoids(6, 3, generator)
-    points = surface_points(center, semiaxes, rotation, 300, generator, cap=0.2)
-    points = points + 3e-4 * torch.randn(points.shape, generator=generator, dtype=torch.float64)
-    outliers = center[:, None] + 0.1 * (torch.rand(6, 75, 3, generator=generator, dtype=torch.float64) - 0.5)
-    points = torch.cat([points, outliers], dim=1)
+    center, semiaxes, rotation, points = _partial_view_with_outliers(6, 300, 3e-4, 75, 0.1, 0.2, generator)
     truth = {
         "center": center,
         "semiaxes": semiaxes,
