@@ -3,10 +3,11 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-CONFIG ?= configs/fit/quick.yaml
+CONFIG ?= configs/volume/pointnet2.yaml
+RUN ?= runs/volume/pointnet2/latest
 PYTEST_ARGS ?=
 
-.PHONY: all train test bench tensorboard study system-deps clean
+.PHONY: all train compare test bench tensorboard study system-deps clean
 
 all: test
 
@@ -19,8 +20,15 @@ $(STAMP): pyproject.toml | system-deps
 	$(PY) -m pip install --quiet -e '.[dev]'
 	@touch $(STAMP)
 
+# Train the volume regressor, then compare it with RANSAC on the same noisy_segment test crops.
 train: $(STAMP)
-	$(PY) evaluate.py --config $(CONFIG)
+	$(PY) train.py --config $(CONFIG)
+	@if [ "$(CONFIG)" = "configs/volume/pointnet2.yaml" ]; then $(MAKE) --no-print-directory compare; fi
+
+# RANSAC at the inlier threshold the fitter study calibrated for noisy_segment (0.5 mm).
+compare: $(STAMP)
+	$(PY) evaluate.py --synthetic noisy_segment --count 500 --no-progress \
+		--methods ransac,pointnet2=$(RUN)/checkpoints/best.ckpt --threshold 0.0005 --json $(RUN)/compare_noisy_segment.json
 
 study: $(STAMP)
 	$(PY) evaluate.py --config configs/fit/thesis_tables.yaml
@@ -31,6 +39,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/ransac_speed.py
+	$(PY) benchmarks/pointnet2_speed.py
 
 tensorboard: $(STAMP)
 	$(VENV)/bin/tensorboard --logdir runs --bind_all

@@ -2,15 +2,20 @@
 
 python evaluate.py --data DIR --methods ransac,llsq,direct [--iterations 1000] [--threshold 0.001]
                    [--json out.json] [--csv per_crop.csv]
+python evaluate.py --synthetic noisy_segment [--count 500] --methods ransac,pointnet2=RUN/checkpoints/best.ckpt
 python evaluate.py --config configs/fit/thesis_tables.yaml [--set data.count=50]
+python evaluate.py --classifier RUN/checkpoints/best.ckpt --images DIR_OR_LABELS_CSV [--json out.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
+from pathlib import Path
 
+from datasets.synthetic import NAMED_SETS, generate_crop, named_set
 from trainers.config import load_config
 from trainers.evaluation import build_methods, evaluate_crops, load_crops, markdown_table, summarize, write_outputs
 from trainers.fit_study import FitStudyConfig, run_fit_study
@@ -21,8 +26,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--data", help="crop directory (.npz / .ply / .pcd, searched recursively)")
     source.add_argument("--config", help="a study config, e.g. configs/fit/thesis_tables.yaml")
+    source.add_argument("--classifier", metavar="CKPT", help="a mildew classifier checkpoint (with --images)")
+    parser.add_argument("--images", help="image folder or labels.csv for --classifier")
+    source.add_argument("--synthetic", metavar="SET", help=f"a named synthetic set: {', '.join(sorted(NAMED_SETS))}")
+    parser.add_argument("--count", type=int, default=500, help="crops of the --synthetic set (default 500)")
+    parser.add_argument("--data-seed", type=int, default=0, help="seed of the --synthetic set (training's test seed)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
-    parser.add_argument("--methods", default="ransac,llsq,direct", help="comma-separated fitters")
+    parser.add_argument(
+        "--methods", default="ransac,llsq,direct", help="comma-separated fitters and LABEL=CHECKPOINT regressors"
+    )
     parser.add_argument("--iterations", type=int, help="RANSAC hypotheses per cloud (default 1000)")
     parser.add_argument("--threshold", type=float, help="RANSAC inlier threshold in metres (default 0.002)")
     parser.add_argument("--batch-size", type=int, default=32)
@@ -36,19 +48,60 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     args = parse_args(argv)
+    if args.classifier:
+        return _classify(args)
     if args.config:
         run_fit_study(load_config(args.config, FitStudyConfig, args.set), progress=not args.no_progress)
         return 0
-    methods = build_methods(args.methods, args.iterations, args.threshold)
-    crops, skipped = load_crops(args.data)
+    try:
+        methods = build_methods(args.methods, args.iterations, args.threshold)
+        spec = named_set(args.synthetic) if args.synthetic else None
+    except (FileNotFoundError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    if spec is not None:
+        crops = [generate_crop(spec, args.data_seed, i) for i in range(args.count)]
+        skipped, source = [], f"synthetic {args.synthetic} (seed {args.data_seed})"
+    else:
+        crops, skipped = load_crops(args.data)
+        source = args.data
     if not crops:
         print(f"no readable crops under {args.data} ({len(skipped)} unreadable)", file=sys.stderr)
         return 1
     rows = evaluate_crops(crops, methods, args.batch_size, args.seed, progress=not args.no_progress)
     summary = summarize(rows)
-    print(markdown_table(summary, title=f"{len(crops)} crops from {args.data} ({len(skipped)} unreadable, skipped)"))
-    extra = {"data": args.data, "num_crops": len(crops), "skipped_files": skipped}
+    print(markdown_table(summary, title=f"{len(crops)} crops from {source} ({len(skipped)} unreadable, skipped)"))
+    extra = {"data": source, "num_crops": len(crops), "skipped_files": skipped}
     write_outputs(rows, summary, args.json, args.csv, extra)
+    return 0
+
+
+def _classify(args) -> int:
+    from trainers.mildew import classify_images
+
+    if not args.images:
+        print("error: --classifier needs --images DIR_OR_CSV", file=sys.stderr)
+        return 2
+    try:
+        result = classify_images(args.classifier, args.images, args.batch_size, progress=not args.no_progress)
+    except (FileNotFoundError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    metrics = result["metrics"]
+    keys = ("accuracy", "precision", "recall", "f1", "false_negative_rate", "roc_auc")
+    print(f"**{metrics['count']} images from {args.images}**\n")
+    print("| " + " | ".join(keys) + " | tn | fp | fn | tp |")
+    print("|" + "---|" * (len(keys) + 4))
+    print(
+        "| "
+        + " | ".join(f"{metrics[k]:.4f}" for k in keys)
+        + " | "
+        + " | ".join(str(metrics[k]) for k in ("tn", "fp", "fn", "tp"))
+        + " |"
+    )
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2))
     return 0
 
 

@@ -58,9 +58,11 @@ def test_evaluate_cli_writes_json_and_csv(crop_dir, tmp_path, caplog):
     assert all(r["found"] == "False" and float(r["rve"]) == 1.0 for r in tiny)
 
 
-def test_evaluate_rejects_unknown_method(crop_dir):
-    with pytest.raises(ValueError, match="valid methods"):
-        evaluate.main(["--data", str(crop_dir), "--methods", "ransac,magic", "--no-progress"])
+def test_evaluate_rejects_unknown_method(crop_dir, capsys):
+    assert evaluate.main(["--data", str(crop_dir), "--methods", "ransac,magic", "--no-progress"]) == 2
+    assert "unknown method 'magic'; valid methods" in capsys.readouterr().err
+    assert evaluate.main(["--synthetic", "no_such_set", "--methods", "ransac", "--no-progress"]) == 2
+    assert "valid sets" in capsys.readouterr().err
 
 
 def test_study_config_runs_end_to_end(tmp_path):

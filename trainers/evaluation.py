@@ -19,10 +19,18 @@ import torch
 from tqdm import tqdm
 
 from datasets.crops import Crop, CropDataset, CropError, collate_crops
-from models import build_model, list_models
+from models import EllipsoidFit, build_model, list_models
 from models.ops import ellipsoid_iou
 
-__all__ = ["build_methods", "evaluate_crops", "load_crops", "summarize", "markdown_table", "write_outputs"]
+__all__ = [
+    "RegressorMethod",
+    "build_methods",
+    "evaluate_crops",
+    "load_crops",
+    "summarize",
+    "markdown_table",
+    "write_outputs",
+]
 
 log = logging.getLogger(__name__)
 
@@ -37,11 +45,19 @@ def build_methods(names: str | Sequence[str], iterations: int | None = None, thr
     if isinstance(names, str):
         names = [n.strip() for n in names.split(",") if n.strip()]
     if not names:
-        raise ValueError(f"no methods given; valid methods: {list_models('fitter')}")
+        raise ValueError(f"no methods given; valid methods: {list_models('fitter')} or LABEL=CHECKPOINT")
     methods = {}
     for name in names:
+        if "=" in name:
+            label, path = (part.strip() for part in name.split("=", 1))
+            from trainers.volume import load_volume_model  # lazy: trainers.volume imports this module
+
+            methods[label] = RegressorMethod(load_volume_model(path))
+            continue
         if name not in list_models("fitter"):
-            raise ValueError(f"unknown method {name!r}; valid methods: {list_models('fitter')}")
+            raise ValueError(
+                f"unknown method {name!r}; valid methods: {list_models('fitter')} or LABEL=CHECKPOINT.ckpt"
+            )
         kwargs = {}
         if name.startswith("ransac"):
             if iterations is not None:
@@ -50,6 +66,54 @@ def build_methods(names: str | Sequence[str], iterations: int | None = None, thr
                 kwargs["threshold"] = threshold
         methods[name] = build_model(name, **kwargs)
     return methods
+
+
+class RegressorMethod:
+    """A trained volume regressor behind the fitters' call signature (returns an `EllipsoidFit`).
+
+    Crops with more valid points than the network was trained at are subsampled to ``model.num_points``
+    (seeded by the generator), as the ONNX runtime does. The fit carries only volumes: no ellipsoid (so no
+    IoU) and no inliers.
+    """
+
+    def __init__(self, model: torch.nn.Module):
+        self.model = model.eval()
+        self.num_points = int(getattr(model, "num_points", 0)) or None
+
+    @torch.no_grad()
+    def __call__(self, points: torch.Tensor, mask: torch.Tensor, generator: torch.Generator | None = None):
+        points, mask = _subsample(points, mask, self.num_points, generator)
+        volume = self.model(points.float(), mask)["volume"].double()
+        batch, count = mask.shape
+        nan = lambda *shape: torch.full(shape, float("nan"), dtype=torch.float64)
+        return EllipsoidFit(
+            center=nan(batch, 3),
+            semiaxes=nan(batch, 3),
+            rotation=nan(batch, 3, 3),
+            volume=volume,
+            coefficients=nan(batch, 10),
+            inliers=torch.zeros(batch, count, dtype=torch.bool),
+            num_inliers=torch.zeros(batch, dtype=torch.long),
+            num_hypotheses=torch.zeros(batch, dtype=torch.long),
+            num_valid_hypotheses=torch.zeros(batch, dtype=torch.long),
+            num_dropped_points=torch.zeros(batch, dtype=torch.long),
+            found=torch.isfinite(volume),
+        )
+
+
+def _subsample(points, mask, limit: int | None, generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """At most ``limit`` valid points per cloud (random subset), re-padded."""
+    if limit is None or int(mask.sum(1).max()) <= limit:
+        return points, mask
+    width = min(points.shape[1], limit)
+    out = torch.zeros(len(points), width, 3, dtype=points.dtype)
+    keep = torch.zeros(len(points), width, dtype=torch.bool)
+    for i in range(len(points)):
+        valid = points[i, mask[i]]
+        if len(valid) > limit:
+            valid = valid[torch.randperm(len(valid), generator=generator)[:limit]]
+        out[i, : len(valid)], keep[i, : len(valid)] = valid, True
+    return out, keep
 
 
 def load_crops(root: str | Path) -> tuple[list[Crop], list[str]]:
@@ -114,6 +178,8 @@ def _iou(fit, batch, seed: int) -> torch.Tensor:
         generator=torch.Generator().manual_seed(seed),
     )
     iou = torch.where(fit.found, iou, torch.zeros_like(iou))
+    # Regressors give a volume but no ellipsoid: no IoU.
+    iou = torch.where(torch.isfinite(fit.center).all(-1) | ~fit.found, iou, torch.full_like(iou, float("nan")))
     return torch.where(truth, iou, torch.full_like(iou, float("nan")))
 
 
@@ -137,7 +203,7 @@ def _row(crop: Crop, name: str, fit, i: int, iou, batch, has_labels: bool, secon
         "inlier_recall": float("nan"),
         "seconds": seconds,
     }
-    if has_labels and found:
+    if has_labels and found and bool(fit.inliers[i].any()):
         n = len(crop.points)
         predicted = fit.inliers[i, :n].numpy()
         truth = np.asarray(crop.inlier, dtype=bool)

@@ -16,7 +16,16 @@ from datasets.crops import Crop, save_crop
 from datasets.synthetic.fruit import FRUIT_PRESETS, sample_fruit, sample_surface
 from datasets.synthetic.raycast import Camera, RaycastConfig, render_crop
 
-__all__ = ["SyntheticSpec", "THESIS_SETS", "generate_crop", "write_synthetic_set", "thesis_sets"]
+__all__ = [
+    "SyntheticSpec",
+    "THESIS_SETS",
+    "REALSENSE_SETS",
+    "NAMED_SETS",
+    "named_set",
+    "generate_crop",
+    "write_synthetic_set",
+    "thesis_sets",
+]
 
 GENERATORS = ("surface", "raycast")
 # Bump when the generators change what a (spec, seed, index) produces, so cached sets are rewritten.
@@ -67,6 +76,33 @@ THESIS_SETS = {
     "noisy_full": SyntheticSpec("noisy_full", "surface", noise=0.01),
     "noisy_segment": SyntheticSpec("noisy_segment", "raycast", noise=0.01, outlier_fraction=0.2),
 }
+
+
+# Sets with the sensor's own noise model (σ_z = 0.0025 · z², about 2.5 mm at 1 m, as a D435 at 848×480),
+# pixel dropout and outliers: closer to real RealSense crops than the thesis's relative-noise sets.
+REALSENSE_SETS = {
+    "realsense_segment": SyntheticSpec(
+        "realsense_segment", "raycast", depth_noise=0.0025, dropout=0.1, outlier_fraction=0.1
+    ),
+    "realsense_clutter": SyntheticSpec(
+        "realsense_clutter",
+        "raycast",
+        depth_noise=0.0025,
+        dropout=0.1,
+        outlier_fraction=0.1,
+        background=True,
+        leaf=True,
+        neighbour=True,
+    ),
+}
+NAMED_SETS = {**THESIS_SETS, **REALSENSE_SETS}
+
+
+def named_set(name: str) -> SyntheticSpec:
+    """A set of `NAMED_SETS` by name; unknown names raise ValueError listing them."""
+    if name not in NAMED_SETS:
+        raise ValueError(f"unknown synthetic set {name!r}; valid sets: {sorted(NAMED_SETS)}")
+    return NAMED_SETS[name]
 
 
 def thesis_sets(noise: float | None = None) -> dict[str, SyntheticSpec]:

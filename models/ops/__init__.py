@@ -1,5 +1,15 @@
-"""Pure, batched torch functions: quadric algebra, distances, sampling and ellipsoid IoU."""
+"""Pure, batched torch functions: quadric algebra, distances, sampling, point grouping and ellipsoid IoU."""
 
+from models.ops.grouping import (
+    ball_query,
+    ball_query_naive,
+    farthest_point_sample,
+    farthest_point_sample_naive,
+    gather_points,
+    knn_query,
+    knn_query_naive,
+    square_distance,
+)
 from models.ops.iou import DEFAULT_IOU_SAMPLES, ellipsoid_iou, ellipsoid_iou_grid, inside_ellipsoid
 from models.ops.quadric import (
     algebraic_distance,
@@ -25,14 +35,21 @@ from models.ops.sampling import sample_in_ellipsoid, sample_in_unit_ball, sample
 __all__ = [
     "DEFAULT_IOU_SAMPLES",
     "algebraic_distance",
+    "ball_query",
+    "ball_query_naive",
     "coefficients_to_matrix",
     "dim_from_coefficients",
     "ellipsoid_iou",
     "ellipsoid_iou_grid",
     "ellipsoid_to_quadric",
+    "farthest_point_sample",
+    "farthest_point_sample_naive",
+    "gather_points",
     "gradient_norm_quadric",
     "inside_ellipsoid",
     "is_ellipsoid",
+    "knn_query",
+    "knn_query_naive",
     "matrix_to_coefficients",
     "monomials",
     "num_coefficients",
@@ -47,5 +64,6 @@ __all__ = [
     "sampson_distance",
     "shape_eigenvalue_range",
     "shape_invariants",
+    "square_distance",
     "unit_ball_volume",
 ]

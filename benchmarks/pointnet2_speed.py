@@ -1,0 +1,89 @@
+"""PointNet++ regressor speed in torch eager: batch-1 latency at N = 130 / 270 / 830, batch-64 throughput, and
+the training step (forward + backward + AdamW) at the training config's batch size.
+
+    .venv/bin/python benchmarks/pointnet2_speed.py [--preset paper] [--threads 2] [--repeats 50]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+
+import torch
+
+from models.pointnet2 import PointNet2Volume
+
+
+def _cloud(batch: int, count: int, generator: torch.Generator) -> torch.Tensor:
+    direction = torch.randn(batch, count, 3, generator=generator)
+    direction = direction / direction.norm(dim=-1, keepdim=True)
+    direction[..., 2] = -direction[..., 2].abs()
+    return 0.03 * direction + torch.tensor([0.0, 0.0, 1.0])
+
+
+def _time(fn, repeats: int, warmup: int = 5) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        began = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - began)
+    return times
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", default="paper")
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--repeats", type=int, default=50)
+    parser.add_argument("--train-batch", type=int, default=16)
+    parser.add_argument("--train-points", type=int, default=512)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    generator = torch.Generator().manual_seed(0)
+    model = PointNet2Volume(args.preset).eval()
+    params = sum(p.numel() for p in model.parameters())
+    print(
+        f"PointNet++ preset {args.preset} ({params:,} parameters), torch {torch.__version__}, {args.threads} threads, "
+        f"{platform.processor() or platform.machine()}"
+    )
+    print("| case | median | p95 | per cloud |")
+    print("|---|---|---|---|")
+    with torch.inference_mode():
+        for count in (130, 270, 830):
+            x = _cloud(1, count, generator)
+            times = _time(lambda: model(x), args.repeats)
+            median = statistics.median(times)
+            p95 = sorted(times)[int(0.95 * (len(times) - 1))]
+            print(f"| batch 1, N = {count} | {median * 1e3:.2f} ms | {p95 * 1e3:.2f} ms | {median * 1e3:.2f} ms |")
+        x = _cloud(64, 270, generator)
+        times = _time(lambda: model(x), max(5, args.repeats // 5), warmup=2)
+        median = statistics.median(times)
+        print(
+            f"| batch 64, N = 270 | {median * 1e3:.1f} ms | {sorted(times)[-1] * 1e3:.1f} ms (max) | "
+            f"{median / 64 * 1e3:.2f} ms ({64 / median:.0f} clouds/s) |"
+        )
+    model.train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    x = _cloud(args.train_batch, args.train_points, generator)
+    target = torch.full((args.train_batch,), 4.6)
+
+    def step():
+        optimizer.zero_grad()
+        loss = (model(x)["log_volume"] - target).abs().mean()
+        loss.backward()
+        optimizer.step()
+
+    times = _time(step, max(5, args.repeats // 5), warmup=2)
+    median = statistics.median(times)
+    print(
+        f"| train step, batch {args.train_batch}, N = {args.train_points} | {median * 1e3:.0f} ms | "
+        f"{sorted(times)[-1] * 1e3:.0f} ms (max) | {median / args.train_batch * 1e3:.1f} ms |"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,26 @@
+# PointNet++ volume regressor (preset "paper", 392 876 parameters) on domain-randomised synthetic crops.
+# `make train` runs this; it fits in ≤ 15 minutes on 2 CPU cores. Test sets: the thesis's noisy_segment and a
+# RealSense-noise set with clutter (see datasets/synthetic/sets.py).
+name: pointnet2
+task: volume
+seed: 0
+model:
+  name: pointnet2_volume
+  preset: paper
+data:
+  num_points: 512
+  batch_size: 16
+  synthetic:
+    train_count: 16000
+    val_count: 500
+    test_count: 500
+optim:
+  name: adamw
+  lr: 0.002
+  weight_decay: 0.0001
+  warmup_steps: 100
+trainer:
+  accelerator: auto
+  devices: 1
+  max_epochs: 4
+  gradient_clip_val: 1.0

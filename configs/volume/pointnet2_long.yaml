@@ -1,0 +1,25 @@
+# The longer schedule: the same network and data recipe as pointnet2.yaml with 2× the crops and 4× the steps
+# (16 000 optimiser steps; about an hour on 2 CPU cores, a few minutes on one GPU).
+name: pointnet2_long
+task: volume
+seed: 0
+model:
+  name: pointnet2_volume
+  preset: paper
+data:
+  num_points: 512
+  batch_size: 16
+  synthetic:
+    train_count: 32000
+    val_count: 1000
+    test_count: 500
+optim:
+  name: adamw
+  lr: 0.002
+  weight_decay: 0.0001
+  warmup_steps: 300
+trainer:
+  accelerator: auto
+  devices: 1
+  max_epochs: 8
+  gradient_clip_val: 1.0

@@ -1,0 +1,101 @@
+"""Domain-randomised ray-cast crops for training regressors.
+
+Every crop draws its own fruit, distance, noise, dropout, outliers, clutter and point budget from the ranges in
+`DomainRandomisation`, so a network never sees one fixed sensor model. Like the named sets, crop ``i`` depends
+only on ``(seed, i)``: disjoint seeds give disjoint, reproducible train / val / test splits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from datasets.crops import Crop
+from datasets.synthetic.fruit import FRUIT_PRESETS
+from datasets.synthetic.raycast import Camera, RaycastConfig, render_crop
+
+__all__ = ["DomainRandomisation", "randomised_crop"]
+
+
+@dataclass(frozen=True)
+class DomainRandomisation:
+    """Ranges (low, high) drawn uniformly per crop, and probabilities of each kind of clutter.
+
+    Attributes:
+        fruits: fruit kinds, drawn uniformly.
+        distance: fruit-centre depth, metres.
+        depth_noise: RealSense-like σ_z = k · z² coefficient k (1/m); D435-class sensors sit near 0.001–0.003.
+        relative_noise: extra σ as a fraction of the mean semi-axis.
+        dropout: fraction of pixels without depth.
+        outlier_fraction: share of uniform outliers in the crop's frustum.
+        max_points: the crop's point budget (the sensor resolution and detector box vary).
+        background, leaf, neighbour: probability that the box also holds a background plane, an occluding leaf,
+            a neighbouring fruit (a perfect segmentation otherwise).
+    """
+
+    fruits: tuple[str, ...] = ("tomato", "tangerine")
+    distance: tuple[float, float] = (0.5, 1.5)
+    depth_noise: tuple[float, float] = (0.0, 0.003)
+    relative_noise: tuple[float, float] = (0.0, 0.02)
+    dropout: tuple[float, float] = (0.0, 0.3)
+    outlier_fraction: tuple[float, float] = (0.0, 0.3)
+    max_points: tuple[int, int] = (100, 800)
+    background: float = 0.3
+    leaf: float = 0.3
+    neighbour: float = 0.2
+
+    def __post_init__(self):
+        unknown = sorted(set(self.fruits) - set(FRUIT_PRESETS))
+        if unknown or not self.fruits:
+            raise ValueError(f"unknown fruits {unknown or list(self.fruits)}; valid fruit: {sorted(FRUIT_PRESETS)}")
+        for name in ("distance", "depth_noise", "relative_noise", "dropout", "outlier_fraction", "max_points"):
+            low, high = getattr(self, name)
+            if not 0 <= low <= high:
+                raise ValueError(f"{name} must be a range 0 ≤ low ≤ high, got {(low, high)}")
+        if self.outlier_fraction[1] >= 1 or self.dropout[1] >= 1:
+            raise ValueError("outlier_fraction and dropout must stay below 1")
+        if self.distance[0] <= 0.2:
+            raise ValueError(f"distance must start beyond 0.2 m (the fruit must fit in front), got {self.distance}")
+        if self.max_points[0] < 9:
+            raise ValueError(f"max_points must allow at least 9 points, got {self.max_points}")
+
+
+def _uniform(bounds, generator: torch.Generator) -> float:
+    low, high = bounds
+    return low + (high - low) * float(torch.rand((), generator=generator, dtype=torch.float64))
+
+
+def randomised_crop(
+    randomisation: DomainRandomisation, seed: int, index: int, camera: Camera = Camera(), name: str = "random"
+) -> Crop:
+    """Crop ``index`` of the randomised set under ``seed``, with its ground truth and inlier labels."""
+    generator = torch.Generator().manual_seed(seed * 1_000_003 + index)
+    r = randomisation
+    fruit = r.fruits[int(torch.randint(len(r.fruits), (), generator=generator))]
+    clutter = [float(torch.rand((), generator=generator)) < p for p in (r.background, r.leaf, r.neighbour)]
+    low, high = r.max_points
+    config = RaycastConfig(
+        fruit=fruit,
+        distance=r.distance,
+        depth_noise=_uniform(r.depth_noise, generator),
+        relative_noise=_uniform(r.relative_noise, generator),
+        dropout=_uniform(r.dropout, generator),
+        outlier_fraction=_uniform(r.outlier_fraction, generator),
+        background=clutter[0],
+        leaf=clutter[1],
+        neighbour=clutter[2],
+        segment_only=not any(clutter),
+        max_points=int(torch.randint(low, high + 1, (), generator=generator)),
+    )
+    crop = render_crop(config, camera, generator)
+    return Crop(
+        points=crop["points"].numpy(),
+        volume=float(crop["volume"]),
+        center=crop["center"].numpy(),
+        semiaxes=crop["semiaxes"].numpy(),
+        rotation=crop["rotation"].numpy(),
+        inlier=crop["inlier"].numpy(),
+        fruit=fruit,
+        object_id=f"{name}-{index:06d}",
+    )

@@ -1,0 +1,164 @@
+"""Farthest point sampling, ball query and kNN grouping in plain torch, exportable to ONNX.
+
+Written for ``torch.onnx.export(dynamo=True)`` with a dynamic batch and a dynamic point count: no ``randint``, no
+boolean-index writes, no data-dependent shapes; selection is ``argmax`` / ``topk`` and reads are ``gather``.
+Each function takes an optional ``mask (B, N)`` of valid points (padding is never selected) and has a
+``*_naive`` loop reference used by the tests.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "square_distance",
+    "gather_points",
+    "farthest_point_sample",
+    "farthest_point_sample_naive",
+    "ball_query",
+    "ball_query_naive",
+    "knn_query",
+    "knn_query_naive",
+]
+
+
+def square_distance(queries: Tensor, points: Tensor) -> Tensor:
+    """Squared distances ``(B, S, N)`` between ``queries (B, S, 3)`` and ``points (B, N, 3)``.
+
+    Computed from differences rather than ``|a|² + |b|² − 2ab`` so that equal points give exactly 0.
+    """
+    return (queries.unsqueeze(2) - points.unsqueeze(1)).square().sum(-1)
+
+
+def gather_points(values: Tensor, index: Tensor) -> Tensor:
+    """``values (B, N, C)`` read at ``index (B, ...)`` → ``(B, ..., C)``."""
+    batch, channels = values.shape[0], values.shape[-1]
+    flat = index.reshape(batch, -1, 1).expand(-1, -1, channels)
+    return values.gather(1, flat).reshape(*index.shape, channels)
+
+
+def _valid(points: Tensor, mask: Tensor | None) -> Tensor:
+    if mask is None:
+        return torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
+    if mask.shape != points.shape[:2]:
+        raise ValueError(f"mask must have shape {tuple(points.shape[:2])}, got {tuple(mask.shape)}")
+    return mask
+
+
+def farthest_point_sample(points: Tensor, num_samples: int, mask: Tensor | None = None) -> Tensor:
+    """Indices ``(B, num_samples)`` of a farthest-point sampling of each cloud.
+
+    Deterministic and independent of the point order up to ties: the first sample is the valid point farthest
+    from the valid points' centroid, each next one the point farthest from those already chosen. When a cloud
+    has fewer valid points than ``num_samples``, every valid point is taken once and the remaining slots
+    repeat the first valid point (so callers always get a full, valid index tensor). Padding is never chosen;
+    a cloud must hold at least one valid point.
+
+    Args:
+        points: ``(B, N, 3)``.
+        num_samples: S ≥ 1.
+        mask: ``(B, N)`` bool, valid points.
+    """
+    if num_samples < 1:
+        raise ValueError(f"num_samples must be ≥ 1, got {num_samples}")
+    valid = _valid(points, mask)
+    weight = valid.to(points.dtype).unsqueeze(-1)
+    centroid = (points * weight).sum(1, keepdim=True) / weight.sum(1, keepdim=True).clamp_min(1)
+    padding = torch.full(points.shape[:2], -1.0, dtype=points.dtype, device=points.device)
+    # Invalid points sit at −1, below any real distance, and stay there under the running minimum.
+    nearest = torch.where(valid, (points - centroid).square().sum(-1), padding)
+    index = nearest.argmax(-1, keepdim=True)  # (B, 1)
+    chosen = [index]
+    nearest = torch.where(valid, torch.full_like(nearest, float("inf")), padding)
+    for _ in range(num_samples - 1):
+        last = points.gather(1, index.unsqueeze(-1).expand(-1, -1, points.shape[-1]))  # (B, 1, 3)
+        nearest = torch.minimum(nearest, (points - last).square().sum(-1))
+        index = nearest.argmax(-1, keepdim=True)
+        chosen.append(index)
+    return torch.cat(chosen, dim=1)
+
+
+def farthest_point_sample_naive(points: Tensor, num_samples: int, mask: Tensor | None = None) -> Tensor:
+    """Loop reference for `farthest_point_sample` (same start, same tie-breaking, same repetition)."""
+    valid = _valid(points, mask)
+    out = torch.zeros(points.shape[0], num_samples, dtype=torch.long)
+    for b in range(points.shape[0]):
+        ids = [i for i in range(points.shape[1]) if bool(valid[b, i])]
+        cloud = points[b].double()
+        centroid = sum(cloud[i] for i in ids) / len(ids)
+        first = max(ids, key=lambda i: (float((cloud[i] - centroid).square().sum()), -i))
+        picked = [first]
+        nearest = {i: float("inf") for i in ids}
+        while len(picked) < num_samples:
+            for i in ids:
+                nearest[i] = min(nearest[i], float((cloud[i] - cloud[picked[-1]]).square().sum()))
+            best = max(ids, key=lambda i: (nearest[i], -i))
+            picked.append(best if nearest[best] > 0 else ids[0])
+        out[b] = torch.tensor(picked)
+    return out
+
+
+def _nearest_k(queries: Tensor, points: Tensor, k: int, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+    """The ``k`` nearest valid points of each query, sorted, as ``(squared distance, index)``.
+
+    Slots beyond the number of valid points have distance inf (their index is meaningless).
+    """
+    if k < 1:
+        raise ValueError(f"k must be ≥ 1, got {k}")
+    valid = _valid(points, mask)
+    d2 = square_distance(queries, points)
+    d2 = torch.where(valid.unsqueeze(1), d2, torch.full_like(d2, float("inf")))
+    # k inf columns guarantee topk has k candidates whatever N is (N may be below k; shapes stay static).
+    pad = torch.full((*d2.shape[:2], k), float("inf"), dtype=d2.dtype, device=d2.device)
+    return torch.cat([d2, pad], dim=-1).topk(k, dim=-1, largest=False, sorted=True)
+
+
+def ball_query(points: Tensor, queries: Tensor, radius: float, k: int, mask: Tensor | None = None) -> Tensor:
+    """Indices ``(B, S, k)`` of up to ``k`` valid points within ``radius`` of each query, nearest first.
+
+    Slots left over (fewer than ``k`` points in the ball) repeat the query's nearest valid point, so max-pooling
+    over the group sees every in-ball point and nothing else. Queries should be valid points themselves (as
+    after `farthest_point_sample`); a query with no valid point within ``radius`` still gets its nearest one.
+
+    Args:
+        points: ``(B, N, 3)``; queries: ``(B, S, 3)``; radius in the points' units; mask: ``(B, N)``.
+    """
+    if radius <= 0:
+        raise ValueError(f"radius must be > 0, got {radius}")
+    d2, index = _nearest_k(queries, points, k, mask)
+    return torch.where(d2 <= radius * radius, index, index[..., :1])
+
+
+def knn_query(points: Tensor, queries: Tensor, k: int, mask: Tensor | None = None) -> Tensor:
+    """Indices ``(B, S, k)`` of the ``k`` nearest valid points of each query, nearest first.
+
+    When fewer than ``k`` points are valid, the extra slots repeat the nearest one.
+    """
+    d2, index = _nearest_k(queries, points, k, mask)
+    return torch.where(torch.isfinite(d2), index, index[..., :1])
+
+
+def _query_naive(points, queries, k, mask, radius):
+    valid = _valid(points, mask)
+    batch, count = queries.shape[:2]
+    out = torch.zeros(batch, count, k, dtype=torch.long)
+    for b in range(batch):
+        ids = [i for i in range(points.shape[1]) if bool(valid[b, i])]
+        for s in range(count):
+            dist = {i: float((points[b, i].double() - queries[b, s].double()).square().sum()) for i in ids}
+            order = sorted(ids, key=lambda i: (dist[i], i))
+            inside = [i for i in order if radius is None or dist[i] <= radius * radius][:k]
+            inside = inside or order[:1]
+            out[b, s] = torch.tensor(inside + [inside[0]] * (k - len(inside)))
+    return out
+
+
+def ball_query_naive(points: Tensor, queries: Tensor, radius: float, k: int, mask: Tensor | None = None) -> Tensor:
+    """Loop reference for `ball_query`."""
+    return _query_naive(points, queries, k, mask, radius)
+
+
+def knn_query_naive(points: Tensor, queries: Tensor, k: int, mask: Tensor | None = None) -> Tensor:
+    """Loop reference for `knn_query`."""
+    return _query_naive(points, queries, k, mask, None)

@@ -1,0 +1,197 @@
+"""A PointNet++ volume regressor in plain torch: set abstraction with FPS + ball query, global max-pool, FC head.
+
+Follows the single-scale-grouping classification network of Qi et al. (2017), sized like the reference thesis's
+regressor (preset ``paper``, 393 025 parameters). Sampling and grouping come from `models.ops.grouping`, so the
+network runs on CPU or CUDA without extensions and exports to ONNX with a dynamic batch and point count.
+
+Inputs stay in metres: each cloud is centred on its centroid and divided by a fixed ``unit`` (not by its own
+size, which would remove the volume). The head predicts log-volume (and optionally log semi-axes) around a
+prior; the depth of the centroid is fed to the head because the sensor's noise grows with distance.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from models.ops.grouping import ball_query, farthest_point_sample, gather_points
+from models.registry import register_model
+
+__all__ = ["PointNet2Volume", "SetAbstraction", "StageSpec", "PRESETS", "pointnet2_volume"]
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """One set-abstraction stage: ``num_samples`` centroids, ``k`` neighbours within ``radius`` metres."""
+
+    num_samples: int
+    radius: float
+    k: int
+    widths: tuple[int, ...]
+
+
+PRESETS: dict[str, dict] = {
+    # 392 876 parameters with the semi-axis head (the reference thesis: 393 025).
+    "paper": {
+        "stages": (StageSpec(128, 0.012, 32, (32, 32, 64)), StageSpec(32, 0.03, 32, (64, 64, 128))),
+        "global_widths": (128, 256, 512),
+        "head_widths": (264, 200),
+    },
+    # About 1.5 M parameters: the original PointNet++ SSG widths with fewer centroids.
+    "large": {
+        "stages": (StageSpec(256, 0.01, 32, (64, 64, 128)), StageSpec(64, 0.025, 48, (128, 128, 256))),
+        "global_widths": (256, 512, 1024),
+        "head_widths": (512, 256),
+    },
+}
+
+
+def _mlp(widths: Sequence[int], in_channels: int, dims: int) -> nn.Sequential:
+    conv, norm = (nn.Conv1d, nn.BatchNorm1d) if dims == 1 else (nn.Conv2d, nn.BatchNorm2d)
+    layers: list[nn.Module] = []
+    for width in widths:
+        layers += [conv(in_channels, width, 1, bias=False), norm(width), nn.ReLU(inplace=True)]
+        in_channels = width
+    return nn.Sequential(*layers)
+
+
+class SetAbstraction(nn.Module):
+    """FPS centroids, ball-query groups, a shared MLP on (offset / radius, features), max over each group."""
+
+    def __init__(self, spec: StageSpec, in_channels: int, unit: float):
+        super().__init__()
+        self.spec = spec
+        self.radius = spec.radius / unit  # in the network's normalised coordinates
+        self.mlp = _mlp(spec.widths, in_channels + 3, dims=2)
+        self.out_channels = spec.widths[-1]
+
+    def forward(self, xyz: Tensor, features: Tensor | None, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+        """``xyz (B, N, 3)``, ``features (B, N, C)`` or None, ``mask (B, N)`` → ``(B, S, 3)``, ``(B, S, C')``."""
+        centroids = gather_points(xyz, farthest_point_sample(xyz, self.spec.num_samples, mask))
+        group = ball_query(xyz, centroids, self.radius, self.spec.k, mask)  # (B, S, K)
+        grouped = (gather_points(xyz, group) - centroids.unsqueeze(2)) / self.radius
+        if features is not None:
+            grouped = torch.cat([grouped, gather_points(features, group)], dim=-1)
+        out = self.mlp(grouped.permute(0, 3, 1, 2)).amax(dim=-1)  # (B, C', S)
+        return centroids, out.transpose(1, 2)
+
+
+@register_model("pointnet2_volume", kind="regressor")
+class PointNet2Volume(nn.Module):
+    """PointNet++ regressor: a fruit crop in metres → its volume in m³.
+
+    Args:
+        preset: ``"paper"`` or ``"large"``; ``stages``, ``global_widths`` and ``head_widths`` override it.
+        stages: set-abstraction stages as `StageSpec` or ``(num_samples, radius_m, k, widths)``.
+        global_widths: MLP before the global max-pool.
+        head_widths: hidden widths of the fully connected head.
+        dropout: dropout before each hidden FC layer's output.
+        use_colors: take ``colors (B, N, 3)`` in [0, 1] as point features.
+        depth_feature: feed the centroid's depth (z, metres) to the head.
+        semiaxes_head: also predict the three semi-axes (an auxiliary training target).
+        unit: metres per normalised unit (a fixed scale, so size is kept).
+        volume_prior_cm3: the head's output is log-volume relative to this.
+        num_points: the point count the network is trained at; runtimes subsample larger crops to it.
+    """
+
+    def __init__(
+        self,
+        preset: str = "paper",
+        stages: Sequence[StageSpec | Sequence] | None = None,
+        global_widths: Sequence[int] | None = None,
+        head_widths: Sequence[int] | None = None,
+        dropout: float = 0.3,
+        use_colors: bool = False,
+        depth_feature: bool = True,
+        semiaxes_head: bool = True,
+        unit: float = 0.05,
+        volume_prior_cm3: float = 100.0,
+        num_points: int = 512,
+    ):
+        super().__init__()
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; valid presets: {sorted(PRESETS)}")
+        if unit <= 0 or volume_prior_cm3 <= 0:
+            raise ValueError("unit and volume_prior_cm3 must be > 0")
+        base = PRESETS[preset]
+        stages = [
+            s if isinstance(s, StageSpec) else StageSpec(int(s[0]), float(s[1]), int(s[2]), tuple(s[3]))
+            for s in (stages or base["stages"])
+        ]
+        self.preset = preset
+        self.unit = unit
+        self.use_colors = use_colors
+        self.depth_feature = depth_feature
+        self.semiaxes_head = semiaxes_head
+        self.num_points = num_points
+        self.log_volume_prior = math.log(volume_prior_cm3)
+        # The semi-axes of a sphere of the prior volume, in cm.
+        self.log_axis_prior = math.log((3 * volume_prior_cm3 / (4 * math.pi)) ** (1 / 3))
+
+        channels = 3 if use_colors else 0
+        self.stages = nn.ModuleList()
+        for spec in stages:
+            stage = SetAbstraction(spec, channels, unit)
+            self.stages.append(stage)
+            channels = stage.out_channels
+        global_widths = tuple(global_widths or base["global_widths"])
+        self.global_mlp = _mlp(global_widths, channels + 3, dims=1)
+        layers: list[nn.Module] = []
+        width = global_widths[-1] + int(depth_feature)
+        for hidden in head_widths or base["head_widths"]:
+            layers += [nn.Linear(width, hidden, bias=False), nn.BatchNorm1d(hidden), nn.ReLU(inplace=True)]
+            layers.append(nn.Dropout(dropout))
+            width = hidden
+        layers.append(nn.Linear(width, 4 if semiaxes_head else 1))
+        self.head = nn.Sequential(*layers)
+        nn.init.zeros_(self.head[-1].weight)
+        nn.init.zeros_(self.head[-1].bias)
+
+    def forward(self, points: Tensor, mask: Tensor | None = None, colors: Tensor | None = None) -> dict[str, Tensor]:
+        """Predict volumes.
+
+        Args:
+            points: ``(B, N, 3)`` metres, camera frame, N ≥ 1 (any N: stages repeat samples when N is small).
+            mask: ``(B, N)`` bool, valid points (padding may hold anything, NaN included).
+            colors: ``(B, N, 3)`` in [0, 1], needed when built with ``use_colors``.
+
+        Returns:
+            ``volume (B,)`` m³, ``log_volume (B,)`` (natural log of cm³) and, with the semi-axis head,
+            ``semiaxes (B, 3)`` metres and ``log_semiaxes (B, 3)`` (log cm).
+        """
+        if points.dim() != 3 or points.shape[-1] != 3:
+            raise ValueError(f"points must have shape (B, N, 3), got {tuple(points.shape)}")
+        if mask is not None:
+            points = torch.where(mask.unsqueeze(-1), points, torch.zeros_like(points))
+            weight = mask.to(points.dtype).unsqueeze(-1)
+            centroid = (points * weight).sum(1, keepdim=True) / weight.sum(1, keepdim=True).clamp_min(1)
+        else:
+            centroid = points.mean(1, keepdim=True)
+        xyz = (points - centroid) / self.unit
+        features = None
+        if self.use_colors:
+            if colors is None:
+                raise ValueError("this model was built with use_colors=True; pass colors (B, N, 3) in [0, 1]")
+            features = colors.to(points.dtype)
+        for index, stage in enumerate(self.stages):
+            xyz, features = stage(xyz, features, mask if index == 0 else None)
+        pooled = self.global_mlp(torch.cat([xyz, features], dim=-1).transpose(1, 2)).amax(dim=-1)
+        if self.depth_feature:
+            pooled = torch.cat([pooled, centroid[:, 0, 2:] - 1.0], dim=-1)
+        out = self.head(pooled)
+        log_volume = out[:, 0] + self.log_volume_prior
+        result = {"log_volume": log_volume, "volume": torch.exp(log_volume) * 1e-6}
+        if self.semiaxes_head:
+            log_semiaxes = out[:, 1:] + self.log_axis_prior
+            result["log_semiaxes"] = log_semiaxes
+            result["semiaxes"] = torch.exp(log_semiaxes) * 1e-2
+        return result
+
+
+def pointnet2_volume(**kwargs) -> PointNet2Volume:
+    """Alias of `PointNet2Volume` for symmetry with the registry name."""
+    return PointNet2Volume(**kwargs)

@@ -1,0 +1,96 @@
+import pytest
+import torch
+
+from models.ops import (
+    ball_query,
+    ball_query_naive,
+    farthest_point_sample,
+    farthest_point_sample_naive,
+    gather_points,
+    knn_query,
+    knn_query_naive,
+)
+
+
+def _clouds(batch=3, count=40, seed=0):
+    generator = torch.Generator().manual_seed(seed)
+    points = torch.randn(batch, count, 3, generator=generator, dtype=torch.float64)
+    mask = torch.rand(batch, count, generator=generator) > 0.3
+    mask[:, 0] = True
+    return points, mask
+
+
+@pytest.mark.parametrize("num_samples", [1, 8, 30])
+def test_fps_matches_naive(num_samples):
+    points, mask = _clouds()
+    assert torch.equal(farthest_point_sample(points, num_samples), farthest_point_sample_naive(points, num_samples))
+    masked = farthest_point_sample(points, num_samples, mask)
+    assert torch.equal(masked, farthest_point_sample_naive(points, num_samples, mask))
+    assert bool(mask.gather(1, masked).all()), "padding must never be sampled"
+
+
+def test_fps_samples_are_distinct_and_spread():
+    points, _ = _clouds(batch=1, count=200)
+    index = farthest_point_sample(points, 20)[0]
+    assert len(set(index.tolist())) == 20
+    # Farthest-point samples cover the cloud better than the first 20 points do.
+    chosen = points[0, index]
+    spread = torch.cdist(chosen, chosen).masked_fill(torch.eye(20, dtype=torch.bool), float("inf")).min()
+    first = points[0, :20]
+    baseline = torch.cdist(first, first).masked_fill(torch.eye(20, dtype=torch.bool), float("inf")).min()
+    assert spread > baseline
+
+
+def test_fps_repeats_when_too_few_points():
+    points, mask = _clouds(batch=2, count=12)
+    index = farthest_point_sample(points, 32, mask)
+    for b in range(2):
+        valid = set(torch.nonzero(mask[b]).flatten().tolist())
+        assert set(index[b].tolist()) == valid  # every valid point once, then repeats of valid points only
+        assert len(set(index[b, : len(valid)].tolist())) == len(valid)
+
+
+def test_fps_is_order_invariant():
+    points, _ = _clouds(batch=1, count=50)
+    permutation = torch.randperm(50, generator=torch.Generator().manual_seed(3))
+    a = points[0, farthest_point_sample(points, 10)[0]]
+    b = points[0, permutation][farthest_point_sample(points[:, permutation], 10)[0]]
+    assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("k", [1, 5, 64])  # 64 exceeds the point count
+def test_ball_query_and_knn_match_naive(k):
+    points, mask = _clouds()
+    queries = gather_points(points, farthest_point_sample(points, 6, mask))
+    for m in (None, mask):
+        assert torch.equal(ball_query(points, queries, 0.8, k, m), ball_query_naive(points, queries, 0.8, k, m))
+        assert torch.equal(knn_query(points, queries, k, m), knn_query_naive(points, queries, k, m))
+
+
+def test_ball_query_stays_inside_radius_and_mask():
+    points, mask = _clouds(batch=2, count=100)
+    queries = gather_points(points, farthest_point_sample(points, 10, mask))
+    index = ball_query(points, queries, 0.5, 16, mask)
+    grouped = gather_points(points, index)
+    assert bool((grouped - queries.unsqueeze(2)).norm(dim=-1).le(0.5 + 1e-12).all())
+    assert bool(torch.gather(mask, 1, index.flatten(1)).all())
+
+
+def test_gather_points_shape_and_values():
+    values = torch.arange(24.0).view(2, 4, 3)
+    index = torch.tensor([[[3, 0]], [[1, 1]]])
+    out = gather_points(values, index)
+    assert out.shape == (2, 1, 2, 3)
+    assert torch.equal(out[0, 0, 0], values[0, 3]) and torch.equal(out[1, 0, 1], values[1, 1])
+
+
+def test_bad_arguments():
+    points, mask = _clouds()
+    with pytest.raises(ValueError, match="num_samples"):
+        farthest_point_sample(points, 0)
+    with pytest.raises(ValueError, match="radius"):
+        ball_query(points, points[:, :2], 0.0, 4)
+    with pytest.raises(ValueError, match="k must"):
+        knn_query(points, points[:, :2], 0)
+    with pytest.raises(ValueError, match="mask must have shape"):
+        farthest_point_sample(points, 4, mask[:, :5])

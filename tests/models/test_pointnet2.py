@@ -1,0 +1,92 @@
+import pytest
+import torch
+
+from models import build_model, list_models
+from models.pointnet2 import PointNet2Volume
+
+
+def _randomise_head(model: PointNet2Volume, seed: int = 0) -> PointNet2Volume:
+    # The last layer starts at zero (every cloud predicts the prior); give it weights so outputs depend on input.
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        last = model.head[-1]
+        last.weight.copy_(3.0 * torch.randn(last.weight.shape, generator=generator))
+    return model.eval()
+
+
+def _fruit(count: int, radius: float = 0.03, depth: float = 1.0, seed: int = 0) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    direction = torch.randn(1, count, 3, generator=generator)
+    direction = direction / direction.norm(dim=-1, keepdim=True)
+    direction[..., 2] = -direction[..., 2].abs()  # the camera-facing half
+    return radius * direction + torch.tensor([0.0, 0.0, depth])
+
+
+def test_registered_and_paper_parameter_count():
+    assert "pointnet2_volume" in list_models("regressor")
+    model = build_model("pointnet2_volume", preset="paper")
+    # Pinned: the reference thesis's regressor has 393 025 parameters; ours is within 0.04 %.
+    assert sum(p.numel() for p in model.parameters()) == 392_876
+    large = build_model("pointnet2_volume", preset="large")
+    assert sum(p.numel() for p in large.parameters()) > 3 * 392_876
+
+
+@pytest.mark.parametrize("count", [9, 130, 830])
+def test_output_shapes_no_nan(count):
+    model = _randomise_head(PointNet2Volume())
+    with torch.no_grad():
+        out = model(torch.cat([_fruit(count), _fruit(count, seed=1)]))
+    assert out["volume"].shape == (2,) and out["semiaxes"].shape == (2, 3)
+    assert bool(torch.isfinite(out["volume"]).all()) and bool((out["volume"] > 0).all())
+
+
+def test_untrained_model_predicts_the_prior():
+    model = PointNet2Volume(volume_prior_cm3=80.0).eval()
+    with torch.no_grad():
+        volume = model(_fruit(100))["volume"]
+    assert torch.allclose(volume, torch.tensor([80e-6]))
+
+
+def test_padding_and_mask_match_unpadded():
+    model = _randomise_head(PointNet2Volume())
+    cloud = _fruit(70)
+    padded = torch.cat([cloud, torch.full((1, 30, 3), float("nan"))], dim=1)
+    mask = torch.cat([torch.ones(1, 70, dtype=torch.bool), torch.zeros(1, 30, dtype=torch.bool)], dim=1)
+    with torch.no_grad():
+        a = model(cloud)["volume"]
+        b = model(padded, mask)["volume"]
+    assert torch.allclose(a, b, rtol=1e-5)
+
+
+def test_keeps_metric_scale_and_is_translation_invariant_in_xy():
+    model = _randomise_head(PointNet2Volume())
+    cloud = _fruit(200)
+    with torch.no_grad():
+        base = model(cloud)["log_volume"]
+        bigger = model(torch.tensor([0.0, 0.0, 1.0]) + 1.5 * (cloud - torch.tensor([0.0, 0.0, 1.0])))["log_volume"]
+        shifted = model(cloud + torch.tensor([0.2, -0.1, 0.0]))["log_volume"]
+    assert float((base - bigger).abs()) > 1e-3, "size must reach the prediction"
+    assert float((base - shifted).abs()) < 1e-5
+
+
+def test_colors_and_bad_input():
+    model = _randomise_head(PointNet2Volume(use_colors=True))
+    cloud = _fruit(50)
+    with torch.no_grad():
+        out = model(cloud, colors=torch.rand(1, 50, 3))
+    assert torch.isfinite(out["volume"]).all()
+    with pytest.raises(ValueError, match="use_colors"):
+        model(cloud)
+    with pytest.raises(ValueError, match=r"\(B, N, 3\)"):
+        model(cloud[0])
+    with pytest.raises(ValueError, match="unknown preset"):
+        PointNet2Volume(preset="huge")
+
+
+def test_gradients_reach_every_parameter():
+    model = PointNet2Volume()
+    model.train()
+    torch.nn.init.normal_(model.head[-1].weight, std=0.1)
+    out = model(torch.cat([_fruit(64), _fruit(64, seed=1)]))
+    (out["log_volume"].sum() + out["log_semiaxes"].sum()).backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())

@@ -1,0 +1,166 @@
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import lightning as L
+import pytest
+import torch
+import yaml
+
+import evaluate
+import train
+from trainers.checkpoints import read_checkpoint
+from trainers.runner import load_run_config
+from trainers.runner import train as run_training
+from trainers.volume import load_volume_model
+
+ROOT = Path(__file__).resolve().parents[2]
+VOLUME_CONFIGS = sorted((ROOT / "configs" / "volume").glob("*.yaml"))
+# Small enough for CI: tiny synthetic splits, short clouds, a narrow network.
+TINY = [
+    "data.synthetic.train_count=48",
+    "data.synthetic.val_count=16",
+    "data.synthetic.test_count=16",
+    "data.num_points=64",
+    "data.batch_size=16",
+    "trainer.enable_progress_bar=false",
+    "trainer.num_sanity_val_steps=0",
+    "trainer.accelerator=cpu",
+    "trainer.devices=1",
+    "optim.warmup_steps=2",
+]
+
+
+def _tiny(tmp_path, *extra):
+    return [f"output_dir={tmp_path}", *TINY, *extra]
+
+
+@pytest.mark.parametrize("config", VOLUME_CONFIGS, ids=lambda p: p.name)
+def test_fast_dev_run_every_volume_config(config, tmp_path):
+    metrics = run_training(config, _tiny(tmp_path, "trainer.fast_dev_run=true"))
+    assert metrics["global_step"] == 1
+    assert any(key.endswith("/mrve") for key in metrics["test"])
+    assert all(v == v for v in metrics["test"].values()), "no NaN metrics"
+
+
+def _two_epochs(tmp_path):
+    return _tiny(tmp_path, "trainer.max_epochs=2", "trainer.log_every_n_steps=1")
+
+
+class _Kill(RuntimeError):
+    pass
+
+
+class _KillAtSecondEpoch(L.Callback):
+    """Stands in for a killed job: dies once the first epoch's checkpoints are on disk."""
+
+    def on_train_epoch_start(self, trainer, module):
+        if trainer.current_epoch == 1:
+            raise _Kill("simulated kill")
+
+
+def test_run_folder_checkpoints_and_resume(tmp_path):
+    config = ROOT / "configs" / "volume" / "pointnet2.yaml"
+    whole = run_training(config, _two_epochs(tmp_path / "whole"))
+    run = Path(whole["run_dir"])
+    for name in ("config.yaml", "metrics.json", "checkpoints/best.ckpt", "checkpoints/last.ckpt"):
+        assert (run / name).is_file(), name
+    assert list(run.glob("events.out.tfevents.*"))
+    saved = json.loads((run / "metrics.json").read_text())
+    assert saved["global_step"] == whole["global_step"] == 6  # 48 crops / 16 per batch × 2 epochs
+    assert {"val/mrve", "val/total_rve", "val/mae_cm3"} <= set(saved["val"])
+    with pytest.raises(_Kill):
+        run_training(config, _two_epochs(tmp_path / "killed"), callbacks=[_KillAtSecondEpoch()])
+    killed = next((tmp_path / "killed").glob("volume/*/*"))
+    assert not (killed / "metrics.json").exists()
+    resumed = run_training(None, [], resume=killed)
+    assert resumed["run_dir"] == str(killed)
+    assert resumed["global_step"] == whole["global_step"] and resumed["epochs"] == whole["epochs"]
+    # The schedule continued: the final learning rate equals the uninterrupted run's.
+    lr = lambda path: read_checkpoint(path)["lr_schedulers"][0]["_last_lr"]
+    assert lr(killed / "checkpoints" / "last.ckpt") == pytest.approx(lr(run / "checkpoints" / "last.ckpt"))
+
+
+def test_checkpoint_loads_and_rejects_other_models(tmp_path):
+    config = ROOT / "configs" / "volume" / "pointnet2.yaml"
+    metrics = run_training(config, _tiny(tmp_path, "trainer.max_epochs=1"))
+    best = metrics["best_checkpoint"]
+    model = load_volume_model(best)
+    with torch.no_grad():
+        assert model(torch.rand(2, 30, 3) * 0.05 + torch.tensor([0, 0, 1.0]))["volume"].shape == (2,)
+    with pytest.raises(ValueError, match="different model.*preset"):
+        run_training(
+            config, _tiny(tmp_path, "trainer.fast_dev_run=true", "model.preset=large", f"model.checkpoint_path={best}")
+        )
+    out = tmp_path / "compare.json"
+    args = ["--synthetic", "noisy_segment", "--count", "6", "--methods", f"ransac,pointnet2={best}"]
+    assert evaluate.main([*args, "--json", str(out), "--no-progress"]) == 0
+    methods = json.loads(out.read_text())["methods"]
+    assert set(methods) == {"ransac", "pointnet2"} and methods["pointnet2"]["count"] == 6
+    assert methods["pointnet2"]["mean_iou"] is None and methods["pointnet2"]["mrve"] is not None
+    junk = tmp_path / "junk.ckpt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable PyTorch checkpoint"):
+        load_volume_model(junk)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_volume_model(tmp_path / "missing.ckpt")
+
+
+def test_bad_configs_and_resume(tmp_path, capsys):
+    config = ROOT / "configs" / "volume" / "pointnet2.yaml"
+    with pytest.raises(ValueError, match="unknown key.*'epochs'.*valid keys"):
+        load_run_config(config, ["trainer.epochs=3"])
+    with pytest.raises(ValueError, match="unknown task"):
+        load_run_config(config, ["task=segmentation"])
+    with pytest.raises(ValueError, match="unknown regressor.*pointnet2_volume"):
+        run_training(config, _tiny(tmp_path, "model.name=ransac", "trainer.fast_dev_run=true"))
+    with pytest.raises(ValueError, match="model.args"):
+        run_training(config, _tiny(tmp_path, "model.args={wings: 2}", "trainer.fast_dev_run=true"))
+    empty = tmp_path / "empty_run"
+    empty.mkdir()
+    (empty / "config.yaml").write_text(config.read_text())
+    assert train.main(["--resume", str(empty)]) == 2
+    assert "no checkpoints/last.ckpt" in capsys.readouterr().err
+    assert train.main(["--resume", str(tmp_path / "nowhere")]) == 2
+    assert "not a run folder" in capsys.readouterr().err
+
+
+def test_real_crops_without_volume_name_the_file(tmp_path):
+    from datasets.crops import Crop, save_crop
+
+    crops = tmp_path / "crops"
+    for i in range(4):
+        save_crop(crops / f"c{i}.npz", Crop(points=torch.rand(40, 3).numpy(), volume=1e-4))
+    save_crop(crops / "unlabelled.npz", Crop(points=torch.rand(40, 3).numpy()))
+    config = ROOT / "configs" / "volume" / "pointnet2.yaml"
+    with pytest.raises(ValueError, match="unlabelled.npz.*volume"):
+        run_training(config, _tiny(tmp_path, f"data.crops.train=[{crops}]", "trainer.fast_dev_run=true"))
+
+
+def test_two_process_ddp_on_cpu(tmp_path):
+    config = ROOT / "configs" / "volume" / "pointnet2.yaml"
+    overrides = _tiny(tmp_path) + [
+        "trainer.devices=2",
+        "trainer.strategy=ddp",
+        "data.synthetic.train_count=96",  # 48 per rank: 3 batches of 16
+        "trainer.max_steps=3",
+        "trainer.max_epochs=1",
+        "trainer.limit_val_batches=1",
+    ]
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    run_dir = tmp_path / "ddp_run"
+    result = subprocess.run(
+        [sys.executable, "train.py", "--config", str(config), "--run-dir", str(run_dir), "--set", *overrides],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["global_step"] == 3
+    assert yaml.safe_load((run_dir / "config.yaml").read_text())["trainer"]["strategy"] == "ddp"
+    assert "GLOBAL_RANK: 1, MEMBER: 2/2" in result.stderr + result.stdout

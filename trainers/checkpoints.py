@@ -1,0 +1,55 @@
+"""Reading our Lightning checkpoints back: clear errors for missing, corrupt or foreign files."""
+
+from __future__ import annotations
+
+from importlib import metadata
+from pathlib import Path
+
+import torch
+
+__all__ = ["package_version", "read_checkpoint", "checkpoint_task", "model_state_dict", "check_same_model"]
+
+
+def package_version() -> str:
+    try:
+        return metadata.version("greenhouse-vision")
+    except metadata.PackageNotFoundError:
+        return "0+unknown"
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """Load a checkpoint on CPU; missing, unreadable or non-greenhouse-vision files raise a clear error."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 - any loader failure means the file is not a usable checkpoint
+        raise ValueError(f"{path} is not a readable PyTorch checkpoint ({type(error).__name__}: {error})") from error
+    if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
+        raise ValueError(f"{path} is not a Lightning checkpoint (no 'state_dict')")
+    hparams = checkpoint.get("hyper_parameters") or {}
+    if "model" not in hparams or "task" not in hparams:
+        raise ValueError(f"{path} was not written by greenhouse-vision's train.py (no task/model hyper-parameters)")
+    return checkpoint
+
+
+def checkpoint_task(checkpoint: dict) -> str:
+    return checkpoint["hyper_parameters"]["task"]
+
+
+def model_state_dict(checkpoint: dict) -> dict[str, torch.Tensor]:
+    """The network's weights (the task module's ``model.`` prefix removed)."""
+    prefix = "model."
+    return {k[len(prefix) :]: v for k, v in checkpoint["state_dict"].items() if k.startswith(prefix)}
+
+
+def check_same_model(saved: dict, wanted: dict, path: str | Path) -> None:
+    """Raise ValueError when a checkpoint's model config differs from ``wanted`` in name, preset or arguments."""
+    differences = [
+        f"{key}: checkpoint {saved.get(key)!r}, config {wanted.get(key)!r}"
+        for key in ("name", "preset", "args")
+        if saved.get(key) != wanted.get(key)
+    ]
+    if differences:
+        raise ValueError(f"checkpoint {path} holds a different model ({'; '.join(differences)})")

@@ -1,0 +1,120 @@
+"""Config sections every training task shares (trainer, optimiser, checkpointing) and the optimiser factory."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+
+__all__ = ["TrainerConfig", "OptimConfig", "CheckpointConfig", "RunConfig", "build_optimizer", "warmup_cosine"]
+
+
+@dataclass
+class TrainerConfig:
+    """Arguments of `lightning.Trainer`; multi-GPU / multi-node runs change only these (no code change).
+
+    ``devices`` takes what Lightning takes (an int, a list of ids, ``"auto"``); ``strategy`` e.g. ``ddp``;
+    ``precision`` e.g. ``32-true``, ``16-mixed``, ``bf16-mixed``.
+    """
+
+    accelerator: str = "auto"
+    devices: Any = "auto"
+    strategy: str = "auto"
+    num_nodes: int = 1
+    precision: str = "32-true"
+    max_epochs: int = 10
+    max_steps: int = -1
+    limit_train_batches: Any = 1.0
+    limit_val_batches: Any = 1.0
+    limit_test_batches: Any = 1.0
+    val_check_interval: Any = 1.0
+    check_val_every_n_epoch: int = 1
+    num_sanity_val_steps: int = 2
+    log_every_n_steps: int = 20
+    gradient_clip_val: float | None = None
+    accumulate_grad_batches: int = 1
+    deterministic: Any = False
+    fast_dev_run: Any = False
+    enable_progress_bar: bool = True
+
+    def kwargs(self) -> dict:
+        """Keyword arguments for `lightning.Trainer` (whole-epoch limits left out: Lightning's default)."""
+        defaults = ("limit_train_batches", "limit_val_batches", "limit_test_batches", "val_check_interval")
+        return {k: v for k, v in asdict(self).items() if not (k in defaults and v == 1.0)}
+
+
+@dataclass
+class OptimConfig:
+    """Optimiser and learning-rate schedule (stepped every optimiser step, so resuming continues it).
+
+    Attributes:
+        name: ``adamw`` or ``sgd`` (with ``momentum`` and Nesterov off).
+        schedule: ``cosine`` (linear warm-up, then cosine down to ``min_lr_ratio · lr``) or ``constant``.
+        warmup_steps: linear warm-up length in optimiser steps.
+    """
+
+    name: str = "adamw"
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    momentum: float = 0.9
+    schedule: str = "cosine"
+    warmup_steps: int = 100
+    min_lr_ratio: float = 0.01
+
+
+@dataclass
+class CheckpointConfig:
+    """Best checkpoint by ``monitor`` (``best.ckpt``) and the latest one (``last.ckpt``)."""
+
+    monitor: str = "val/mrve"
+    mode: str = "min"
+    save_last: bool = True
+
+
+@dataclass
+class RunConfig:
+    """Top level shared by every task; tasks subclass it and add ``model``, ``data`` and ``loss``."""
+
+    name: str = "run"
+    task: str = "volume"
+    seed: int = 0
+    output_dir: str = "runs"
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+
+
+OPTIMIZERS = ("adamw", "sgd")
+SCHEDULES = ("cosine", "constant")
+
+
+def warmup_cosine(step: int, total_steps: int, warmup_steps: int, min_ratio: float) -> float:
+    """The learning-rate factor at ``step``: linear warm-up, then a cosine from 1 to ``min_ratio``."""
+    if warmup_steps > 0 and step < warmup_steps:
+        return (step + 1) / warmup_steps
+    span = max(1, total_steps - warmup_steps)
+    progress = min(1.0, (step - warmup_steps) / span)
+    return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def build_optimizer(parameters, config: OptimConfig, total_steps: int) -> dict:
+    """The ``configure_optimizers`` dict for ``config`` over ``total_steps`` optimiser steps."""
+    if config.name not in OPTIMIZERS:
+        raise ValueError(f"unknown optimizer {config.name!r}; valid optimizers: {list(OPTIMIZERS)}")
+    if config.schedule not in SCHEDULES:
+        raise ValueError(f"unknown schedule {config.schedule!r}; valid schedules: {list(SCHEDULES)}")
+    if config.name == "adamw":
+        optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
+    else:
+        optimizer = torch.optim.SGD(
+            parameters, lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay
+        )
+    if config.schedule == "constant":
+        factor = lambda step: 1.0
+    else:
+        warmup = min(config.warmup_steps, max(0, total_steps // 5))
+        factor = lambda step: warmup_cosine(step, total_steps, warmup, config.min_lr_ratio)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+    return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

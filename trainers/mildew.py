@@ -1,0 +1,367 @@
+"""Powdery-mildew classification: config schema, DataModule (split → balance → augment) and LightningModule."""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from lightning.pytorch.loggers import TensorBoardLogger
+from torch import nn
+from torchmetrics.classification import (
+    BinaryAccuracy,
+    BinaryAUROC,
+    BinaryConfusionMatrix,
+    BinaryF1Score,
+    BinaryPrecision,
+    BinaryRecall,
+)
+
+from datasets.augment import AugmentConfig, standard_suite, strong_suite
+from datasets.leaves import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    VARIANTS,
+    LeafImages,
+    balance,
+    check_image_size,
+    class_counts,
+    index_images,
+    split_records,
+)
+from datasets.synthetic.leaves import SyntheticLeafSpec, write_synthetic_leaves
+from models import build_model, list_models
+from models.classifiers import load_weights
+from trainers.checkpoints import checkpoint_task, read_checkpoint
+from trainers.common import CheckpointConfig, OptimConfig, RunConfig, build_optimizer
+from trainers.config import to_dict
+
+__all__ = ["MildewConfig", "MildewDataModule", "MildewTask", "load_classifier", "CONFIG", "build"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class MildewModelConfig:
+    """``build_model(name, num_classes=2, **args)``; ``checkpoint_path`` loads a user's weights (never downloaded)."""
+
+    name: str = "mobilenetv3_small"
+    args: dict[str, Any] = field(default_factory=dict)
+    checkpoint_path: str | None = None
+
+
+@dataclass
+class SyntheticLeaves:
+    """The embedded procedural set used when ``data.source`` is empty (written once under ``root``)."""
+
+    root: str = "data/synthetic_leaves"
+    count: int = 800
+    image_size: int = 256
+    seed: int = 0
+
+
+@dataclass
+class MildewDataConfig:
+    """Where images come from and how the training split is balanced and augmented.
+
+    ``source``: an image folder or ``labels.csv``; empty uses the synthetic leaves. ``classes`` maps folder
+    names / labels to ``negative`` and ``positive``. ``consensus``: an optional extra labelled set (e.g. the
+    experts' consensus images) tested separately.
+    """
+
+    source: str | None = None
+    synthetic: SyntheticLeaves = field(default_factory=SyntheticLeaves)
+    classes: dict[str, list[str]] = field(
+        default_factory=lambda: {"negative": ["healthy"], "positive": ["powdery_mildew"]}
+    )
+    class_names: tuple[str, str] = ("healthy", "powdery_mildew")
+    image_size: int = 1056
+    variant: str = "augment"
+    split: tuple[float, float, float] = (0.75, 0.15, 0.10)
+    split_seed: int = 0
+    strong_copies: int = 6
+    strong_negative_fraction: float = 6 / 7
+    batch_size: int = 16
+    num_workers: int = 2
+    verify: bool = True
+    consensus: str | None = None
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+
+@dataclass
+class MildewConfig(RunConfig):
+    task: str = "mildew"
+    model: MildewModelConfig = field(default_factory=MildewModelConfig)
+    data: MildewDataConfig = field(default_factory=MildewDataConfig)
+    optim: OptimConfig = field(default_factory=lambda: OptimConfig(name="sgd", lr=0.001, weight_decay=5e-4))
+    checkpoint: CheckpointConfig = field(default_factory=lambda: CheckpointConfig("val/accuracy", "max"))
+
+    def __post_init__(self):
+        check_image_size(self.data.image_size)
+        if self.data.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {self.data.variant!r}; valid variants: {list(VARIANTS)}")
+
+
+def build_classifier(model: dict) -> nn.Module:
+    if model["name"] not in list_models("classifier"):
+        raise ValueError(f"unknown classifier {model['name']!r}; valid classifiers: {list_models('classifier')}")
+    try:
+        network = build_model(model["name"], num_classes=2, **model["args"])
+    except TypeError as error:
+        raise ValueError(f"model.args: {error}") from error
+    if model.get("checkpoint_path"):
+        load_weights(network, model["checkpoint_path"])
+    return network
+
+
+def load_classifier(path: str | Path) -> tuple[nn.Module, dict]:
+    """A trained classifier and its hyper-parameters (image size, class names, normalisation) from a checkpoint."""
+    checkpoint = read_checkpoint(path)
+    if checkpoint_task(checkpoint) != "mildew":
+        raise ValueError(f"{path} holds a {checkpoint_task(checkpoint)!r} model, not a mildew classifier")
+    hparams = checkpoint["hyper_parameters"]
+    network = build_classifier({**hparams["model"], "checkpoint_path": None})
+    prefix = "model."
+    network.load_state_dict({k[len(prefix) :]: v for k, v in checkpoint["state_dict"].items() if k.startswith(prefix)})
+    return network.eval(), hparams
+
+
+class MildewDataModule(L.LightningDataModule):
+    """Index → group-aware stratified split → balance the training split → albumentations → tensors."""
+
+    def __init__(self, config: MildewDataConfig, seed: int = 0):
+        super().__init__()
+        self.config = config
+        self.seed = seed
+        self.train_set = self.val_set = self.test_set = self.consensus_set = None
+        self.counts: dict[str, dict[str, int]] = {}
+
+    def _source(self) -> Path:
+        c = self.config
+        if c.source:
+            return Path(c.source)
+        s = c.synthetic
+        spec = SyntheticLeafSpec(count=s.count, image_size=s.image_size, seed=s.seed)
+        return write_synthetic_leaves(s.root, spec)
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_set is not None:
+            return
+        c = self.config
+        records = index_images(self._source(), c.classes, verify=c.verify)
+        train, val, test = split_records(records, c.split, seed=c.split_seed)
+        samples = balance(train, c.variant, self.seed, c.strong_copies, c.strong_negative_fraction)
+        self.counts = class_counts({"train": train, f"train ({c.variant})": samples, "val": val, "test": test})
+        standard, strong = standard_suite(c.augment), strong_suite(c.augment)
+        self.train_set = LeafImages(samples, c.image_size, standard, strong)
+        self.val_set = LeafImages(val, c.image_size)
+        self.test_set = LeafImages(test, c.image_size)
+        if c.consensus:
+            consensus = index_images(c.consensus, c.classes, verify=c.verify)
+            self.consensus_set = LeafImages(consensus, c.image_size)
+            self.counts["consensus"] = class_counts({"consensus": consensus})["consensus"]
+        self._report()
+
+    def _report(self) -> None:
+        lines = ["| split | negative | positive | strong-augmented |", "|---|---|---|---|"]
+        lines += [f"| {k} | {v['negative']} | {v['positive']} | {v['strong']} |" for k, v in self.counts.items()]
+        table = "\n".join(lines)
+        trainer = self.trainer
+        if trainer is None or trainer.is_global_zero:
+            print(f"class counts ({self.config.variant}):\n{table}")
+        if trainer is not None and trainer.is_global_zero:
+            folder = Path(trainer.default_root_dir)
+            folder.mkdir(parents=True, exist_ok=True)
+            (folder / "class_counts.json").write_text(json.dumps(self.counts, indent=2))
+            if isinstance(trainer.logger, TensorBoardLogger):
+                trainer.logger.experiment.add_text("data/class_counts", table)
+
+    def _loader(self, dataset, shuffle: bool):
+        c = self.config
+        return torch.utils.data.DataLoader(
+            dataset,
+            batch_size=c.batch_size,
+            shuffle=shuffle,
+            num_workers=c.num_workers,
+            persistent_workers=c.num_workers > 0,
+            drop_last=shuffle and len(dataset) > c.batch_size,
+        )
+
+    def train_dataloader(self):
+        return self._loader(self.train_set, True)
+
+    def val_dataloader(self):
+        return self._loader(self.val_set, False)
+
+    def test_dataloader(self):
+        loaders = [self._loader(self.test_set, False)]
+        if self.consensus_set is not None:
+            loaders.append(self._loader(self.consensus_set, False))
+        return loaders
+
+
+def _binary_metrics() -> nn.ModuleDict:
+    return nn.ModuleDict(
+        {
+            "accuracy": BinaryAccuracy(),
+            "precision": BinaryPrecision(),
+            "recall": BinaryRecall(),
+            "f1": BinaryF1Score(),
+            "roc_auc": BinaryAUROC(),
+            "confusion": BinaryConfusionMatrix(),
+        }
+    )
+
+
+class MildewTask(L.LightningModule):
+    """Cross-entropy training of a two-class classifier; accuracy, precision, recall, F1, FNR, ROC-AUC."""
+
+    def __init__(
+        self,
+        model: dict,
+        optim: dict,
+        image_size: int,
+        class_names: tuple[str, str],
+        test_sets: list[str],
+        task: str = "mildew",
+        mean: tuple = IMAGENET_MEAN,
+        std: tuple = IMAGENET_STD,
+        config: dict | None = None,
+    ):
+        super().__init__()
+        self.save_hyperparameters()
+        self.model = build_classifier(model)
+        self.loss = nn.CrossEntropyLoss()
+        self.val_metrics = _binary_metrics()
+        self.test_metrics = nn.ModuleList(_binary_metrics() for _ in test_sets)
+        self._wrong: list[tuple[torch.Tensor, int, float]] = []
+
+    @classmethod
+    def from_config(cls, config: MildewConfig) -> MildewTask:
+        test_sets = ["test"] + (["consensus"] if config.data.consensus else [])
+        return cls(
+            model=asdict(config.model),
+            optim=asdict(config.optim),
+            image_size=config.data.image_size,
+            class_names=tuple(config.data.class_names),
+            test_sets=test_sets,
+            config=to_dict(config),
+        )
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.model(images)
+
+    def training_step(self, batch, batch_idx: int) -> torch.Tensor:
+        images, labels = batch
+        logits = self(images)
+        loss = self.loss(logits, labels)
+        accuracy = (logits.argmax(1) == labels).float().mean()
+        self.log("train/loss", loss, prog_bar=True, batch_size=len(labels))
+        self.log("train/accuracy", accuracy, batch_size=len(labels))
+        return loss
+
+    def _update(self, metrics: nn.ModuleDict, logits: torch.Tensor, labels: torch.Tensor) -> None:
+        probability = logits.softmax(1)[:, 1]
+        for metric in metrics.values():
+            metric.update(probability, labels)
+
+    def _compute(self, metrics: nn.ModuleDict) -> dict[str, float]:
+        values = {k: m.compute() for k, m in metrics.items()}
+        confusion = values.pop("confusion")
+        out = {k: float(v) for k, v in values.items()}
+        out["false_negative_rate"] = 1.0 - out["recall"]
+        for metric in metrics.values():
+            metric.reset()
+        return out | {"_confusion": confusion}
+
+    def validation_step(self, batch, batch_idx: int) -> None:
+        images, labels = batch
+        logits = self(images)
+        self.log("val/loss", self.loss(logits, labels), batch_size=len(labels), sync_dist=True)
+        self._update(self.val_metrics, logits, labels)
+        wrong = (logits.argmax(1) != labels).nonzero().flatten()
+        for i in wrong[: max(0, 16 - len(self._wrong))].tolist():
+            self._wrong.append((images[i].detach().cpu(), int(labels[i]), float(logits.softmax(1)[i, 1])))
+
+    def on_validation_epoch_end(self) -> None:
+        values = self._compute(self.val_metrics)
+        confusion = values.pop("_confusion")
+        for key, value in values.items():
+            self.log(f"val/{key}", value, prog_bar=key == "accuracy")
+        self._figures("val", confusion)
+        self._wrong = []
+
+    def test_step(self, batch, batch_idx: int, dataloader_idx: int = 0) -> None:
+        images, labels = batch
+        self._update(self.test_metrics[dataloader_idx], self(images), labels)
+
+    def on_test_epoch_end(self) -> None:
+        for name, metrics in zip(self.hparams.test_sets, self.test_metrics):
+            if not metrics["accuracy"].update_called:
+                continue
+            values = self._compute(metrics)
+            confusion = values.pop("_confusion")
+            for key, value in values.items():
+                self.log(f"test/{name}/{key}", value, add_dataloader_idx=False)
+            tn, fp, fn, tp = (int(v) for v in confusion.flatten())
+            for key, value in (("tn", tn), ("fp", fp), ("fn", fn), ("tp", tp)):
+                self.log(f"test/{name}/{key}", float(value), add_dataloader_idx=False)
+            self._figures(f"test/{name}", confusion)
+
+    def _figures(self, tag: str, confusion: torch.Tensor) -> None:
+        if not isinstance(self.logger, TensorBoardLogger) or not self.trainer.is_global_zero:
+            return
+        from trainers.metrics import confusion_figure, image_grid_figure
+
+        writer = self.logger.experiment
+        writer.add_figure(
+            f"{tag}/confusion_matrix", confusion_figure(confusion, self.hparams.class_names), self.global_step
+        )
+        if tag == "val" and self._wrong:
+            mean = torch.tensor(self.hparams.mean).view(3, 1, 1)
+            std = torch.tensor(self.hparams.std).view(3, 1, 1)
+            images = [(image * std + mean).clamp(0, 1) for image, _, _ in self._wrong]
+            titles = [f"true {self.hparams.class_names[y]}\nP(mildew) {p:.2f}" for _, y, p in self._wrong]
+            writer.add_figure("val/misclassified", image_grid_figure(images, titles), self.global_step)
+
+    def configure_optimizers(self):
+        total = self.trainer.estimated_stepping_batches
+        total = int(total) if total != float("inf") else 10_000
+        return build_optimizer(self.parameters(), OptimConfig(**self.hparams.optim), total)
+
+
+CONFIG = MildewConfig
+
+
+def build(config: MildewConfig) -> tuple[MildewTask, MildewDataModule]:
+    return MildewTask.from_config(config), MildewDataModule(config.data, seed=config.seed)
+
+
+def classify_images(checkpoint: str | Path, source: str | Path, batch_size: int = 16, progress: bool = True) -> dict:
+    """Run a trained classifier on an image folder or ``labels.csv``; metrics and per-image probabilities."""
+    from tqdm import tqdm
+
+    model, hparams = load_classifier(checkpoint)
+    data = hparams["config"]["data"]
+    records = index_images(source, data["classes"], verify=True)
+    dataset = LeafImages(records, hparams["image_size"], mean=hparams["mean"], std=hparams["std"])
+    metrics = _binary_metrics()
+    probabilities = []
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size)
+    with torch.inference_mode():
+        for images, labels in tqdm(loader, desc="classifying", unit="batch", disable=not progress):
+            probability = model(images).softmax(1)[:, 1]
+            for metric in metrics.values():
+                metric.update(probability, labels)
+            probabilities += probability.tolist()
+    values = {k: m.compute() for k, m in metrics.items()}
+    tn, fp, fn, tp = (int(v) for v in values.pop("confusion").flatten())
+    summary = {k: float(v) for k, v in values.items()}
+    summary |= {"false_negative_rate": 1 - summary["recall"], "tn": tn, "fp": fp, "fn": fn, "tp": tp}
+    summary["count"] = len(records)
+    images = [{"path": r.path, "label": r.label, "p_mildew": p} for r, p in zip(records, probabilities)]
+    return {"checkpoint": str(checkpoint), "source": str(source), "metrics": summary, "images": images}

@@ -1,0 +1,177 @@
+"""What ``train.py`` does: config → run folder, Lightning Trainer, fit (or resume), test, ``metrics.json``.
+
+A run folder ``<output_dir>/<task>/<name>/<timestamp>/`` holds ``config.yaml`` (resolved), ``checkpoints/``
+(``best.ckpt`` by the monitored metric, ``last.ckpt``), the TensorBoard event files and ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import lightning as L
+import yaml
+from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.loggers import TensorBoardLogger
+
+from trainers.config import ConfigError, apply_overrides, config_digest, from_dict, save_config, to_dict
+
+__all__ = ["TASKS", "load_run_config", "train", "RUN_DIR_ENV"]
+
+# task name → module defining ``CONFIG`` (its schema) and ``build(config) -> (LightningModule, DataModule)``
+TASKS = {"volume": "trainers.volume", "mildew": "trainers.mildew"}
+# DDP child processes re-run train.py; they find their parent's run folder here.
+RUN_DIR_ENV = "GREENHOUSE_RUN_DIR"
+
+
+def _task_module(task: str):
+    if task not in TASKS:
+        raise ConfigError(f"unknown task {task!r}; valid tasks: {sorted(TASKS)}")
+    return importlib.import_module(TASKS[task])
+
+
+def load_run_config(path: str | Path, overrides: Sequence[str] = ()):
+    """Read a training config, apply ``--set`` overrides and validate it against its task's schema."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file {path} does not exist")
+    data = apply_overrides(yaml.safe_load(path.read_text()) or {}, list(overrides))
+    module = _task_module(data.get("task", "volume"))
+    return from_dict(module.CONFIG, data, where=path.name)
+
+
+def _new_run_dir(config) -> Path:
+    base = Path(config.output_dir) / config.task / config.name
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    candidate, suffix = base / stamp, 1
+    while candidate.exists():
+        candidate, suffix = base / f"{stamp}-{suffix}", suffix + 1
+    return candidate
+
+
+def _metrics(trainer: L.Trainer, prefix: str) -> dict[str, float]:
+    return {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith(prefix)}
+
+
+def train(
+    config_path: str | Path | None = None,
+    overrides: Sequence[str] = (),
+    resume: str | Path | None = None,
+    run_dir: str | Path | None = None,
+    callbacks: Sequence[L.Callback] = (),
+) -> dict:
+    """Train, test and write ``metrics.json``; returns the metrics.
+
+    Args:
+        config_path: a YAML config (ignored when resuming, which reads the run folder's own config).
+        overrides: ``dotted.key=value`` strings, applied on top (also when resuming, e.g. to add epochs).
+        resume: a run folder; training continues from its ``checkpoints/last.ckpt``, schedule included.
+        run_dir: write the run here instead of a new timestamped folder (set it for torchrun / SLURM, where
+            every rank must agree on one folder).
+        callbacks: extra Lightning callbacks.
+    """
+    checkpoint = None
+    if resume is not None:
+        run_dir = Path(resume)
+        checkpoint = run_dir / "checkpoints" / "last.ckpt"
+        if not (run_dir / "config.yaml").is_file():
+            raise FileNotFoundError(f"--resume {run_dir}: no config.yaml there (not a run folder)")
+        if not checkpoint.is_file():
+            raise FileNotFoundError(f"--resume {run_dir}: no checkpoints/last.ckpt to resume from")
+        config_path = run_dir / "config.yaml"
+    if config_path is None:
+        raise ValueError("give a config file (or a run folder to resume)")
+    config = load_run_config(config_path, overrides)
+    module = _task_module(config.task)
+
+    inherited = os.environ.get(RUN_DIR_ENV)
+    run_dir = Path(run_dir or inherited or _new_run_dir(config))
+    os.environ[RUN_DIR_ENV] = str(run_dir)
+    try:
+        return _train(config, module, run_dir, checkpoint, callbacks)
+    finally:
+        if inherited is None:
+            os.environ.pop(RUN_DIR_ENV, None)
+
+
+def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) -> dict:
+    L.seed_everything(config.seed, workers=True)
+    task, datamodule = module.build(config)
+    logger = TensorBoardLogger(save_dir=str(run_dir), name="", version="", default_hp_metric=False)
+    best = ModelCheckpoint(
+        dirpath=run_dir / "checkpoints",
+        filename="best",
+        monitor=config.checkpoint.monitor,
+        mode=config.checkpoint.mode,
+        save_top_k=1,
+        save_last=config.checkpoint.save_last,
+        enable_version_counter=False,
+        auto_insert_metric_name=False,
+    )
+    trainer = L.Trainer(
+        **config.trainer.kwargs(),
+        default_root_dir=str(run_dir),
+        logger=logger,
+        callbacks=[best, LearningRateMonitor(logging_interval="step"), *callbacks],
+    )
+    if trainer.is_global_zero:
+        save_config(config, run_dir)
+        print(f"run folder: {run_dir}")
+    began = time.perf_counter()
+    trainer.fit(task, datamodule=datamodule, ckpt_path=checkpoint)
+    train_seconds = time.perf_counter() - began
+    validation = _metrics(trainer, "val/")
+    tested_with = best.best_model_path if best.best_model_path else None
+    trainer.test(task, datamodule=datamodule, ckpt_path=tested_with, verbose=False)
+    metrics = {
+        "run_dir": str(run_dir),
+        "task": config.task,
+        "config_digest": config_digest(config),
+        "best_checkpoint": tested_with,
+        "best_score": None if best.best_model_score is None else float(best.best_model_score),
+        "monitor": config.checkpoint.monitor,
+        "last_checkpoint": str(run_dir / "checkpoints" / "last.ckpt") if config.checkpoint.save_last else None,
+        "epochs": trainer.current_epoch,
+        "global_step": trainer.global_step,
+        "train_seconds": train_seconds,
+        "val": validation,
+        "test": _metrics(trainer, "test/"),
+        "config": to_dict(config),
+    }
+    if trainer.is_global_zero:
+        (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        _link_latest(run_dir)
+        print(_test_table(metrics["test"]))
+        print(f"metrics: {run_dir / 'metrics.json'}")
+    return metrics
+
+
+def _link_latest(run_dir: Path) -> None:
+    """Point ``<run_dir>/../latest`` at this run (best effort: some filesystems have no symlinks)."""
+    latest = run_dir.parent / "latest"
+    try:
+        if latest.is_symlink() or latest.exists():
+            latest.unlink()
+        latest.symlink_to(run_dir.name, target_is_directory=True)
+    except OSError:
+        pass
+
+
+def _test_table(test: dict[str, float]) -> str:
+    """``test/<set>/<metric>`` values as a Markdown table, one row per test set."""
+    rows: dict[str, dict[str, float]] = {}
+    for key, value in test.items():
+        _, name, metric = key.split("/", 2) if key.count("/") >= 2 else ("test", "test", key.split("/")[-1])
+        rows.setdefault(name, {})[metric] = value
+    if not rows:
+        return "no test metrics"
+    columns = list(dict.fromkeys(k for r in rows.values() for k in r))
+    lines = ["| test set | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
+    lines += [
+        f"| {n} | " + " | ".join(f"{r.get(c, float('nan')):.4f}" for c in columns) + " |" for n, r in rows.items()
+    ]
+    return "\n".join(lines)

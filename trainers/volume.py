@@ -1,0 +1,314 @@
+"""Volume regression: config schema, DataModule (synthetic + real crops) and a thin LightningModule."""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from lightning.pytorch.loggers import TensorBoardLogger
+from torch import nn
+from tqdm import tqdm
+
+from datasets.crops import Crop
+from datasets.synthetic import DomainRandomisation, generate_crop, named_set, randomised_crop
+from datasets.volume import Augment, PointCloudSet, check_crops, split_crops
+from models import build_model, list_models
+from trainers.checkpoints import check_same_model, checkpoint_task, model_state_dict, read_checkpoint
+from trainers.common import OptimConfig, RunConfig, build_optimizer
+from trainers.config import to_dict
+from trainers.evaluation import load_crops
+from trainers.metrics import VolumeMetrics, volume_figure
+
+__all__ = [
+    "VolumeConfig",
+    "VolumeDataModule",
+    "VolumeTask",
+    "build_volume_model",
+    "load_volume_model",
+]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class VolumeModelConfig:
+    """``build_model(name, preset=preset, num_points=data.num_points, **args)``; ``checkpoint_path`` initialises
+    the weights from an earlier run (fine-tuning), which must hold the same model."""
+
+    name: str = "pointnet2_volume"
+    preset: str = "paper"
+    args: dict[str, Any] = field(default_factory=dict)
+    checkpoint_path: str | None = None
+
+
+@dataclass
+class SyntheticSplits:
+    """Seeded synthetic splits: domain-randomised train/val, named sets for test (see `datasets.synthetic`).
+
+    Train uses ``seed``, val ``seed + 1``; the test sets use ``test_seed`` (0 matches the crops that
+    ``evaluate.py --synthetic NAME`` and the fitter study generate), so the three never share a crop.
+    """
+
+    enabled: bool = True
+    train_count: int = 8000
+    val_count: int = 500
+    test_count: int = 500
+    seed: int = 100
+    randomisation: DomainRandomisation = field(default_factory=DomainRandomisation)
+    test_sets: tuple[str, ...] = ("noisy_segment", "realsense_clutter")
+    test_seed: int = 0
+
+
+@dataclass
+class CropSplits:
+    """Real crop directories (npz with ``volume``). ``root`` is split by object id in ``split`` proportions;
+    ``train`` / ``val`` / ``test`` add directories to one split each."""
+
+    root: str | None = None
+    split: tuple[float, float, float] = (0.8, 0.1, 0.1)
+    train: tuple[str, ...] = ()
+    val: tuple[str, ...] = ()
+    test: tuple[str, ...] = ()
+
+
+@dataclass
+class VolumeDataConfig:
+    num_points: int = 512
+    batch_size: int = 32
+    num_workers: int = 0
+    colors: bool = False
+    strict: bool = False
+    augment: Augment = field(default_factory=Augment)
+    synthetic: SyntheticSplits = field(default_factory=SyntheticSplits)
+    crops: CropSplits = field(default_factory=CropSplits)
+
+
+@dataclass
+class VolumeLossConfig:
+    """L1 on log-volume (≈ relative error) plus ``semiaxes_weight`` × L1 on log semi-axes where known."""
+
+    semiaxes_weight: float = 0.1
+
+
+@dataclass
+class VolumeConfig(RunConfig):
+    model: VolumeModelConfig = field(default_factory=VolumeModelConfig)
+    data: VolumeDataConfig = field(default_factory=VolumeDataConfig)
+    loss: VolumeLossConfig = field(default_factory=VolumeLossConfig)
+
+    def test_set_names(self) -> list[str]:
+        names = []
+        if self.data.synthetic.enabled and self.data.synthetic.test_count > 0:
+            names += list(self.data.synthetic.test_sets)
+        if self.data.crops.test or self.data.crops.root:
+            names.append("crops")
+        return names
+
+
+def build_volume_model(model: dict, num_points: int) -> nn.Module:
+    """The regressor of a ``model`` config section, with weights from ``checkpoint_path`` when given."""
+    if model["name"] not in list_models("regressor"):
+        raise ValueError(f"unknown regressor {model['name']!r}; valid regressors: {list_models('regressor')}")
+    try:
+        network = build_model(model["name"], preset=model["preset"], num_points=num_points, **model["args"])
+    except TypeError as error:
+        raise ValueError(f"model.args: {error}") from error
+    if model.get("checkpoint_path"):
+        checkpoint = read_checkpoint(model["checkpoint_path"])
+        check_same_model(checkpoint["hyper_parameters"]["model"], model, model["checkpoint_path"])
+        network.load_state_dict(model_state_dict(checkpoint))
+    return network
+
+
+def load_volume_model(path: str | Path) -> nn.Module:
+    """A trained regressor from a checkpoint, in eval mode; clear errors for other kinds of checkpoint."""
+    checkpoint = read_checkpoint(path)
+    if checkpoint_task(checkpoint) != "volume":
+        raise ValueError(f"{path} holds a {checkpoint_task(checkpoint)!r} model, not a volume regressor")
+    hparams = checkpoint["hyper_parameters"]
+    network = build_volume_model({**hparams["model"], "checkpoint_path": None}, hparams["num_points"])
+    try:
+        network.load_state_dict(model_state_dict(checkpoint))
+    except RuntimeError as error:
+        raise ValueError(f"{path}: weights do not match model {hparams['model']}: {error}") from error
+    return network.eval()
+
+
+class VolumeDataModule(L.LightningDataModule):
+    """Synthetic crops generated once per split in memory (seeded), plus real crop directories."""
+
+    def __init__(self, config: VolumeDataConfig):
+        super().__init__()
+        self.config = config
+        self.train_set = self.val_set = None
+        self.test_sets: dict[str, PointCloudSet] = {}
+
+    def _synthetic(self, count: int, desc: str, make) -> list[Crop]:
+        show = self.trainer is None or (self.trainer.is_global_zero and self.trainer.progress_bar_callback is not None)
+        crops = [make(i) for i in tqdm(range(count), desc=desc, unit="crop", leave=False, disable=not show)]
+        return check_crops(crops, strict=False)
+
+    def _real(self, directories) -> list[Crop]:
+        crops = []
+        for directory in directories:
+            loaded, skipped = load_crops(directory)
+            if skipped and self.config.strict:
+                raise ValueError(f"unreadable crop: {skipped[0]}")
+            crops += loaded
+        return check_crops(crops, strict=self.config.strict)
+
+    def _crop_splits(self) -> dict[str, list[Crop]]:
+        c = self.config.crops
+        parts = {"train": self._real(c.train), "val": self._real(c.val), "test": self._real(c.test)}
+        if c.root:
+            for name, part in zip(parts, split_crops(self._real([c.root]), c.split)):
+                parts[name] += part
+        return parts
+
+    def setup(self, stage: str | None = None) -> None:
+        c, s = self.config, self.config.synthetic
+        real = self._crop_splits() if (c.crops.root or c.crops.train or c.crops.val or c.crops.test) else {}
+        if stage in (None, "fit", "validate") and self.train_set is None:
+            train, val = list(real.get("train", [])), list(real.get("val", []))
+            if s.enabled:
+                r = s.randomisation
+                train += self._synthetic(s.train_count, "synthetic train", lambda i: randomised_crop(r, s.seed, i))
+                val += self._synthetic(s.val_count, "synthetic val", lambda i: randomised_crop(r, s.seed + 1, i))
+            if not train or not val:
+                raise ValueError("no training or validation crops: enable data.synthetic or give data.crops")
+            self.train_set = PointCloudSet(train, c.num_points, c.augment, colors=c.colors)
+            self.val_set = PointCloudSet(val, c.num_points, seed=1, colors=c.colors)
+            log.info("volume data: %d train and %d val crops", len(train), len(val))
+        if stage in (None, "test") and not self.test_sets:
+            if s.enabled and s.test_count > 0:
+                for name in s.test_sets:
+                    spec = named_set(name)
+                    make = lambda i, spec=spec: generate_crop(spec, s.test_seed, i)
+                    crops = self._synthetic(s.test_count, f"test {name}", make)
+                    self.test_sets[name] = PointCloudSet(crops, c.num_points, seed=2, colors=c.colors)
+            if real.get("test"):
+                self.test_sets["crops"] = PointCloudSet(real["test"], c.num_points, seed=2, colors=c.colors)
+
+    def _loader(self, dataset, shuffle: bool) -> torch.utils.data.DataLoader:
+        c = self.config
+        return torch.utils.data.DataLoader(
+            dataset,
+            batch_size=c.batch_size,
+            shuffle=shuffle,
+            num_workers=c.num_workers,
+            persistent_workers=c.num_workers > 0,
+            drop_last=shuffle and len(dataset) > c.batch_size,
+        )
+
+    def train_dataloader(self):
+        return self._loader(self.train_set, shuffle=True)
+
+    def val_dataloader(self):
+        return self._loader(self.val_set, shuffle=False)
+
+    def test_dataloader(self):
+        return [self._loader(dataset, shuffle=False) for dataset in self.test_sets.values()]
+
+
+class VolumeTask(L.LightningModule):
+    """Trains a regressor on log-volume; logs MRVE, total RVE, MAE (cm³) and prediction figures."""
+
+    def __init__(
+        self,
+        model: dict,
+        optim: dict,
+        loss: dict,
+        num_points: int,
+        test_sets: list[str],
+        task: str = "volume",
+        config: dict | None = None,
+    ):
+        super().__init__()
+        self.save_hyperparameters()
+        self.model = build_volume_model(model, num_points)
+        self.val_metrics = VolumeMetrics()
+        self.test_metrics = nn.ModuleList(VolumeMetrics() for _ in test_sets)
+
+    @classmethod
+    def from_config(cls, config: VolumeConfig) -> VolumeTask:
+        return cls(
+            model=asdict(config.model),
+            optim=asdict(config.optim),
+            loss=asdict(config.loss),
+            num_points=config.data.num_points,
+            test_sets=config.test_set_names(),
+            config=to_dict(config),
+        )
+
+    def forward(self, batch: dict) -> dict:
+        return self.model(batch["points"], batch["mask"], batch.get("colors"))
+
+    def _loss(self, out: dict, batch: dict) -> torch.Tensor:
+        loss = (out["log_volume"] - torch.log(batch["volume"] * 1e6)).abs().mean()
+        weight = self.hparams.loss["semiaxes_weight"]
+        if weight > 0 and "log_semiaxes" in out:
+            known = torch.isfinite(batch["semiaxes"]).all(-1)
+            if bool(known.any()):
+                target = torch.log(batch["semiaxes"][known] * 100)
+                loss = loss + weight * (out["log_semiaxes"][known] - target).abs().mean()
+        return loss
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        out = self(batch)
+        loss = self._loss(out, batch)
+        mrve = ((out["volume"] - batch["volume"]).abs() / batch["volume"]).mean()
+        size = len(batch["volume"])
+        self.log("train/loss", loss, prog_bar=True, batch_size=size)
+        self.log("train/mrve", mrve, batch_size=size)
+        return loss
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        out = self(batch)
+        self.log("val/loss", self._loss(out, batch), batch_size=len(batch["volume"]), sync_dist=True)
+        self.val_metrics.update(out["volume"], batch["volume"])
+
+    def on_validation_epoch_end(self) -> None:
+        metrics = self.val_metrics.compute()
+        for key in ("mrve", "median_rve", "total_rve", "mae_cm3", "bias"):
+            self.log(f"val/{key}", metrics[key], prog_bar=key == "mrve")
+        self._figure("val/predictions", self.val_metrics)
+        self.val_metrics.reset()
+
+    def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+        out = self(batch)
+        self.test_metrics[dataloader_idx].update(out["volume"], batch["volume"])
+
+    def on_test_epoch_end(self) -> None:
+        for name, metric in zip(self.hparams.test_sets, self.test_metrics):
+            if not metric.update_called:
+                continue
+            for key, value in metric.compute().items():
+                self.log(f"test/{name}/{key}", value, add_dataloader_idx=False)
+            self._figure(f"test/{name}", metric)
+            metric.reset()
+
+    def _figure(self, tag: str, metric: VolumeMetrics) -> None:
+        if not isinstance(self.logger, TensorBoardLogger) or not self.trainer.is_global_zero:
+            return
+        predicted, true = metric.values()
+        if len(true) and bool(torch.isfinite(predicted).all()):
+            figure = volume_figure(predicted, true, title=f"{tag} (epoch {self.current_epoch})")
+            self.logger.experiment.add_figure(tag, figure, global_step=self.global_step)
+
+    def configure_optimizers(self):
+        total = self.trainer.estimated_stepping_batches
+        total = int(total) if math.isfinite(total) else 10_000
+        return build_optimizer(self.parameters(), OptimConfig(**self.hparams.optim), total)
+
+
+CONFIG = VolumeConfig
+
+
+def build(config: VolumeConfig) -> tuple[VolumeTask, VolumeDataModule]:
+    """The task module and DataModule of a volume config (the runner's entry point)."""
+    return VolumeTask.from_config(config), VolumeDataModule(config.data)
