@@ -59,8 +59,9 @@ class SyntheticLeaves:
     """The embedded procedural set used when ``data.source`` is empty (written once under ``root``)."""
 
     root: str = "data/synthetic_leaves"
-    count: int = 800
+    count: int = 1200
     image_size: int = 256
+    positive_fraction: float = 1 / 6
     seed: int = 0
 
 
@@ -145,8 +146,10 @@ class MildewDataModule(L.LightningDataModule):
         if c.source:
             return Path(c.source)
         s = c.synthetic
-        spec = SyntheticLeafSpec(count=s.count, image_size=s.image_size, seed=s.seed)
-        return write_synthetic_leaves(s.root, spec)
+        spec = SyntheticLeafSpec(s.count, s.image_size, s.positive_fraction, seed=s.seed)
+        trainer = self.trainer
+        show = trainer is None or (trainer.is_global_zero and trainer.progress_bar_callback is not None)
+        return write_synthetic_leaves(s.root, spec, progress=show)
 
     def setup(self, stage: str | None = None) -> None:
         if self.train_set is not None:

@@ -1,5 +1,5 @@
-# A CPU-friendly mildew run on the embedded synthetic leaves: mobilenetv3_small at 128 px, about 10 minutes on
-# 2 CPU cores. The reference recipe (SGD + momentum) with a higher learning rate for the short schedule.
+# A CPU-friendly mildew run on the embedded synthetic leaves: mobilenetv3_small at 128 px, within 10 minutes on
+# 2 CPU cores. From scratch on a short schedule AdamW is steadier than the thesis's SGD (which fine-tuned).
 name: quick
 task: mildew
 seed: 0
@@ -11,16 +11,15 @@ data:
   batch_size: 32
   num_workers: 2
   synthetic:
-    count: 800
+    count: 1200
     image_size: 256
 optim:
-  name: sgd
-  lr: 0.05
-  momentum: 0.9
-  weight_decay: 0.00005
+  name: adamw
+  lr: 0.003
+  weight_decay: 0.0001
   warmup_steps: 50
 trainer:
-  max_epochs: 8
+  max_epochs: 10
 checkpoint:
   monitor: val/accuracy
   mode: max

@@ -31,9 +31,9 @@ LEAF_GENERATOR_VERSION = 1
 class SyntheticLeafSpec:
     """How many images, how big, and how hard."""
 
-    count: int = 800
+    count: int = 1200
     image_size: int = 256
-    positive_fraction: float = 0.5
+    positive_fraction: float = 1 / 6  # the reference thesis's frames: 1 133 of 6 817 with mildew
     views_per_leaf: int = 2
     min_patch_density: float = 0.35  # 0 makes some positives nearly invisible
     seed: int = 0
