@@ -7,7 +7,7 @@ CONFIG ?= configs/volume/pointnet2.yaml
 RUN ?= runs/volume/pointnet2/latest
 PYTEST_ARGS ?=
 
-.PHONY: all train compare test bench tensorboard study system-deps clean
+.PHONY: all train train-mildew compare test bench tensorboard study system-deps clean
 
 all: test
 
@@ -30,6 +30,10 @@ compare: $(STAMP)
 	$(PY) evaluate.py --synthetic noisy_segment --count 500 --no-progress \
 		--methods ransac,pointnet2=$(RUN)/checkpoints/best.ckpt --threshold 0.0005 --json $(RUN)/compare_noisy_segment.json
 
+# The CPU-friendly mildew classifier on the embedded synthetic leaves.
+train-mildew: $(STAMP)
+	$(PY) train.py --config configs/mildew/quick.yaml
+
 study: $(STAMP)
 	$(PY) evaluate.py --config configs/fit/thesis_tables.yaml
 
@@ -40,6 +44,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/ransac_speed.py
 	$(PY) benchmarks/pointnet2_speed.py
+	$(PY) benchmarks/classifier_speed.py
 
 tensorboard: $(STAMP)
 	$(VENV)/bin/tensorboard --logdir runs --bind_all

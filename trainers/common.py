@@ -8,7 +8,15 @@ from typing import Any
 
 import torch
 
-__all__ = ["TrainerConfig", "OptimConfig", "CheckpointConfig", "RunConfig", "build_optimizer", "warmup_cosine"]
+__all__ = [
+    "make_loader",
+    "TrainerConfig",
+    "OptimConfig",
+    "CheckpointConfig",
+    "RunConfig",
+    "build_optimizer",
+    "warmup_cosine",
+]
 
 
 @dataclass
@@ -118,3 +126,15 @@ def build_optimizer(parameters, config: OptimConfig, total_steps: int) -> dict:
         factor = lambda step: warmup_cosine(step, total_steps, warmup, config.min_lr_ratio)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
     return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+
+def make_loader(dataset, batch_size: int, num_workers: int, shuffle: bool) -> torch.utils.data.DataLoader:
+    """A DataLoader as every task uses it: shuffled training batches drop the ragged last one."""
+    return torch.utils.data.DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=shuffle,
+        num_workers=num_workers,
+        persistent_workers=num_workers > 0,
+        drop_last=shuffle and len(dataset) > batch_size,
+    )

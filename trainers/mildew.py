@@ -37,7 +37,7 @@ from datasets.synthetic.leaves import SyntheticLeafSpec, write_synthetic_leaves
 from models import build_model, list_models
 from models.classifiers import load_weights
 from trainers.checkpoints import checkpoint_task, read_checkpoint
-from trainers.common import CheckpointConfig, OptimConfig, RunConfig, build_optimizer
+from trainers.common import CheckpointConfig, OptimConfig, RunConfig, build_optimizer, make_loader
 from trainers.config import to_dict
 
 __all__ = ["MildewConfig", "MildewDataModule", "MildewTask", "load_classifier", "CONFIG", "build"]
@@ -183,16 +183,8 @@ class MildewDataModule(L.LightningDataModule):
             if isinstance(trainer.logger, TensorBoardLogger):
                 trainer.logger.experiment.add_text("data/class_counts", table)
 
-    def _loader(self, dataset, shuffle: bool):
-        c = self.config
-        return torch.utils.data.DataLoader(
-            dataset,
-            batch_size=c.batch_size,
-            shuffle=shuffle,
-            num_workers=c.num_workers,
-            persistent_workers=c.num_workers > 0,
-            drop_last=shuffle and len(dataset) > c.batch_size,
-        )
+    def _loader(self, dataset, shuffle: bool) -> torch.utils.data.DataLoader:
+        return make_loader(dataset, self.config.batch_size, self.config.num_workers, shuffle)
 
     def train_dataloader(self):
         return self._loader(self.train_set, True)

@@ -19,7 +19,7 @@ from datasets.synthetic import DomainRandomisation, generate_crop, named_set, ra
 from datasets.volume import Augment, PointCloudSet, check_crops, split_crops
 from models import build_model, list_models
 from trainers.checkpoints import check_same_model, checkpoint_task, model_state_dict, read_checkpoint
-from trainers.common import OptimConfig, RunConfig, build_optimizer
+from trainers.common import OptimConfig, RunConfig, build_optimizer, make_loader
 from trainers.config import to_dict
 from trainers.evaluation import load_crops
 from trainers.metrics import VolumeMetrics, volume_figure
@@ -195,15 +195,7 @@ class VolumeDataModule(L.LightningDataModule):
                 self.test_sets["crops"] = PointCloudSet(real["test"], c.num_points, seed=2, colors=c.colors)
 
     def _loader(self, dataset, shuffle: bool) -> torch.utils.data.DataLoader:
-        c = self.config
-        return torch.utils.data.DataLoader(
-            dataset,
-            batch_size=c.batch_size,
-            shuffle=shuffle,
-            num_workers=c.num_workers,
-            persistent_workers=c.num_workers > 0,
-            drop_last=shuffle and len(dataset) > c.batch_size,
-        )
+        return make_loader(dataset, self.config.batch_size, self.config.num_workers, shuffle)
 
     def train_dataloader(self):
         return self._loader(self.train_set, shuffle=True)

@@ -1,5 +1,5 @@
-# The longer schedule: the same network and data recipe as pointnet2.yaml with 2× the crops and 4× the steps
-# (16 000 optimiser steps; about an hour on 2 CPU cores, a few minutes on one GPU).
+# The longer schedule: the same network and data recipe as pointnet2.yaml with 1.5× the crops and 3× the steps
+# (12 000 optimiser steps; about 40 minutes on 2 CPU cores).
 name: pointnet2_long
 task: volume
 seed: 0
@@ -10,7 +10,7 @@ data:
   num_points: 512
   batch_size: 16
   synthetic:
-    train_count: 32000
+    train_count: 24000
     val_count: 1000
     test_count: 500
 optim:

@@ -14,6 +14,7 @@ import torch
 from datasets.crops import Crop
 from datasets.synthetic.fruit import FRUIT_PRESETS
 from datasets.synthetic.raycast import Camera, RaycastConfig, render_crop
+from datasets.synthetic.sets import rendered_to_crop
 
 __all__ = ["DomainRandomisation", "randomised_crop"]
 
@@ -88,14 +89,4 @@ def randomised_crop(
         segment_only=not any(clutter),
         max_points=int(torch.randint(low, high + 1, (), generator=generator)),
     )
-    crop = render_crop(config, camera, generator)
-    return Crop(
-        points=crop["points"].numpy(),
-        volume=float(crop["volume"]),
-        center=crop["center"].numpy(),
-        semiaxes=crop["semiaxes"].numpy(),
-        rotation=crop["rotation"].numpy(),
-        inlier=crop["inlier"].numpy(),
-        fruit=fruit,
-        object_id=f"{name}-{index:06d}",
-    )
+    return rendered_to_crop(render_crop(config, camera, generator), f"{name}-{index:06d}")

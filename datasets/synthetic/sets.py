@@ -116,6 +116,20 @@ def _crop_generator(seed: int, index: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed * 1_000_003 + index)
 
 
+def rendered_to_crop(rendered: dict, object_id: str) -> Crop:
+    """A `render_crop` result as a `Crop` with its ground truth and inlier labels."""
+    return Crop(
+        points=rendered["points"].numpy(),
+        volume=float(rendered["volume"]),
+        center=rendered["center"].numpy(),
+        semiaxes=rendered["semiaxes"].numpy(),
+        rotation=rendered["rotation"].numpy(),
+        inlier=rendered["inlier"].numpy(),
+        fruit=rendered["fruit"],
+        object_id=object_id,
+    )
+
+
 def generate_crop(spec: SyntheticSpec, seed: int, index: int, camera: Camera = Camera()) -> Crop:
     """Crop ``index`` of the set ``spec`` under ``seed`` (with ground truth and per-point inlier labels)."""
     generator = _crop_generator(seed, index)
@@ -134,17 +148,7 @@ def generate_crop(spec: SyntheticSpec, seed: int, index: int, camera: Camera = C
             segment_only=not (spec.background or spec.leaf or spec.neighbour),
             max_points=spec.num_points,
         )
-        crop = render_crop(config, camera, generator)
-        return Crop(
-            points=crop["points"].numpy(),
-            volume=float(crop["volume"]),
-            center=crop["center"].numpy(),
-            semiaxes=crop["semiaxes"].numpy(),
-            rotation=crop["rotation"].numpy(),
-            inlier=crop["inlier"].numpy(),
-            fruit=fruit,
-            object_id=f"{spec.name}-{index:06d}",
-        )
+        return rendered_to_crop(render_crop(config, camera, generator), f"{spec.name}-{index:06d}")
     ellipsoid = sample_fruit(fruit, 1, generator)
     depth = spec.distance[0] + (spec.distance[1] - spec.distance[0]) * float(torch.rand((), generator=generator))
     ellipsoid.center[:, 2] = depth

@@ -153,3 +153,18 @@ def test_synthetic_leaves_written_once(tmp_path):
     a, label_a, _ = render_leaf_image(spec, 3)
     b, label_b, _ = render_leaf_image(spec, 3)
     assert np.array_equal(a, b) and label_a == label_b
+
+
+def test_cherry_sample_indexes_and_splits_by_leaf():
+    from tests.conftest import SHARED_DATA
+
+    labels = SHARED_DATA / "cherry-leaves-sample" / "labels.csv"
+    if not labels.is_file():
+        pytest.skip("../shared/data/cherry-leaves-sample is not here")
+    records = index_images(labels, CLASSES)
+    assert Counter(r.label for r in records) == {0: 150, 1: 150}
+    parts = split_records(records, (0.75, 0.15, 0.10), seed=0)
+    groups = [{r.group for r in part} for part in parts]
+    assert not (groups[0] & groups[1] or groups[0] & groups[2] or groups[1] & groups[2])
+    image = LeafImages(parts[2], 256)[0][0]
+    assert image.shape == (3, 256, 256)
