@@ -99,6 +99,11 @@ def _classify(args) -> int:
         + " | ".join(str(metrics[k]) for k in ("tn", "fp", "fn", "tp"))
         + " |"
     )
+    print(
+        f"\nat the checkpoint's validation-chosen threshold P(mildew) ≥ {metrics['val_threshold']:.3f}: accuracy "
+        f"{metrics['accuracy_at_val_threshold']:.4f}, precision {metrics['precision_at_val_threshold']:.4f}, "
+        f"recall {metrics['recall_at_val_threshold']:.4f}"
+    )
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result, indent=2))

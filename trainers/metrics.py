@@ -10,7 +10,16 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torchmetrics import Metric  # noqa: E402
 
-__all__ = ["VolumeMetrics", "volume_errors", "volume_figure", "confusion_figure", "image_grid_figure"]
+__all__ = [
+    "Collector",
+    "best_threshold",
+    "binary_at",
+    "VolumeMetrics",
+    "volume_errors",
+    "volume_figure",
+    "confusion_figure",
+    "image_grid_figure",
+]
 
 
 def volume_errors(predicted, true) -> dict[str, float]:
@@ -26,8 +35,8 @@ def volume_errors(predicted, true) -> dict[str, float]:
     }
 
 
-class VolumeMetrics(Metric):
-    """Collects predicted and true volumes (m³) over an epoch; `compute` returns `volume_errors`."""
+class Collector(Metric):
+    """Collects ``(predicted, true)`` values over an epoch, gathered across DDP ranks."""
 
     full_state_update = False
 
@@ -44,9 +53,39 @@ class VolumeMetrics(Metric):
         cat = lambda state: torch.cat(state) if isinstance(state, list) else state
         return cat(self.predicted), cat(self.true)
 
+    def compute(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.values()
+
+
+class VolumeMetrics(Collector):
+    """Predicted and true volumes (m³); `compute` returns `volume_errors`."""
+
     def compute(self) -> dict[str, float]:
         predicted, true = self.values()
         return volume_errors(predicted, true)
+
+
+def best_threshold(probability: torch.Tensor, label: torch.Tensor) -> tuple[float, float]:
+    """The decision threshold on P(positive) with the highest accuracy (ties: nearest 0.5), and that accuracy."""
+    p, y = probability.double().flatten(), label.flatten().bool()
+    values = torch.unique(p)
+    candidates = torch.cat([torch.tensor([0.5], dtype=p.dtype), (values[1:] + values[:-1]) / 2, values[:1] - 1e-9])
+    accuracy = ((p.unsqueeze(0) >= candidates.unsqueeze(1)) == y.unsqueeze(0)).double().mean(1)
+    best = accuracy.max()
+    tied = candidates[accuracy == best]
+    choice = tied[(tied - 0.5).abs().argmin()]
+    return float(choice), float(best)
+
+
+def binary_at(probability: torch.Tensor, label: torch.Tensor, threshold: float) -> dict[str, float]:
+    """Accuracy, precision and recall when P(positive) ≥ ``threshold`` calls positive."""
+    called, y = probability.flatten() >= threshold, label.flatten().bool()
+    tp = float((called & y).sum())
+    return {
+        "accuracy": float((called == y).double().mean()),
+        "precision": tp / max(1.0, float(called.sum())),
+        "recall": tp / max(1.0, float(y.sum())),
+    }
 
 
 def volume_figure(predicted, true, title: str = ""):

@@ -39,6 +39,7 @@ from models.classifiers import load_weights
 from trainers.checkpoints import checkpoint_task, read_checkpoint
 from trainers.common import CheckpointConfig, OptimConfig, RunConfig, build_optimizer, make_loader
 from trainers.config import to_dict
+from trainers.metrics import Collector, best_threshold, binary_at
 
 __all__ = ["MildewConfig", "MildewDataModule", "MildewTask", "load_classifier", "CONFIG", "build"]
 
@@ -233,6 +234,11 @@ class MildewTask(L.LightningModule):
         self.loss = nn.CrossEntropyLoss()
         self.val_metrics = _binary_metrics()
         self.test_metrics = nn.ModuleList(_binary_metrics() for _ in test_sets)
+        # P(mildew) threshold with the best validation accuracy, saved with the checkpoint; a model trained on
+        # a balanced list meets unbalanced fields, so test metrics are reported at 0.5 and at this threshold.
+        self.register_buffer("decision_threshold", torch.tensor(0.5))
+        self.val_scores = Collector()
+        self.test_scores = nn.ModuleList(Collector() for _ in test_sets)
         self._wrong: list[tuple[torch.Tensor, int, float]] = []
 
     @classmethod
@@ -278,6 +284,7 @@ class MildewTask(L.LightningModule):
         logits = self(images)
         self.log("val/loss", self.loss(logits, labels), batch_size=len(labels), sync_dist=True)
         self._update(self.val_metrics, logits, labels)
+        self.val_scores.update(logits.softmax(1)[:, 1], labels)
         wrong = (logits.argmax(1) != labels).nonzero().flatten()
         for i in wrong[: max(0, 16 - len(self._wrong))].tolist():
             self._wrong.append((images[i].detach().cpu(), int(labels[i]), float(logits.softmax(1)[i, 1])))
@@ -287,12 +294,19 @@ class MildewTask(L.LightningModule):
         confusion = values.pop("_confusion")
         for key, value in values.items():
             self.log(f"val/{key}", value, prog_bar=key == "accuracy")
+        threshold, accuracy = best_threshold(*self.val_scores.compute())
+        self.val_scores.reset()
+        self.decision_threshold.fill_(threshold)
+        self.log("val/threshold", threshold)
+        self.log("val/accuracy_at_threshold", accuracy)
         self._figures("val", confusion)
         self._wrong = []
 
     def test_step(self, batch, batch_idx: int, dataloader_idx: int = 0) -> None:
         images, labels = batch
-        self._update(self.test_metrics[dataloader_idx], self(images), labels)
+        logits = self(images)
+        self._update(self.test_metrics[dataloader_idx], logits, labels)
+        self.test_scores[dataloader_idx].update(logits.softmax(1)[:, 1], labels)
 
     def on_test_epoch_end(self) -> None:
         for name, metrics in zip(self.hparams.test_sets, self.test_metrics):
@@ -302,6 +316,11 @@ class MildewTask(L.LightningModule):
             confusion = values.pop("_confusion")
             for key, value in values.items():
                 self.log(f"test/{name}/{key}", value, add_dataloader_idx=False)
+            threshold = float(self.decision_threshold)
+            at = binary_at(*self.test_scores[self.hparams.test_sets.index(name)].compute(), threshold)
+            for key, value in at.items():
+                self.log(f"test/{name}/{key}_at_val_threshold", value, add_dataloader_idx=False)
+            self.log(f"test/{name}/val_threshold", threshold, add_dataloader_idx=False)
             tn, fp, fn, tp = (int(v) for v in confusion.flatten())
             for key, value in (("tn", tn), ("fp", fp), ("fn", fn), ("tp", tp)):
                 self.log(f"test/{name}/{key}", float(value), add_dataloader_idx=False)
@@ -358,5 +377,16 @@ def classify_images(checkpoint: str | Path, source: str | Path, batch_size: int 
     summary = {k: float(v) for k, v in values.items()}
     summary |= {"false_negative_rate": 1 - summary["recall"], "tn": tn, "fp": fp, "fn": fn, "tp": tp}
     summary["count"] = len(records)
+    threshold = float(checkpoint_threshold(checkpoint))
+    scores = torch.tensor(probabilities)
+    truth = torch.tensor([r.label for r in records])
+    summary |= {f"{k}_at_val_threshold": v for k, v in binary_at(scores, truth, threshold).items()}
+    summary["val_threshold"] = threshold
     images = [{"path": r.path, "label": r.label, "p_mildew": p} for r, p in zip(records, probabilities)]
     return {"checkpoint": str(checkpoint), "source": str(source), "metrics": summary, "images": images}
+
+
+def checkpoint_threshold(path: str | Path) -> float:
+    """The validation-chosen decision threshold saved in a classifier checkpoint (0.5 for older ones)."""
+    value = read_checkpoint(path)["state_dict"].get("decision_threshold")
+    return 0.5 if value is None else float(value)

@@ -38,6 +38,7 @@ def test_fast_dev_run_every_mildew_config(config, tmp_path, leaves):
     metrics = run_training(config, _tiny(tmp_path, leaves, "trainer.fast_dev_run=true"))
     assert metrics["global_step"] == 1
     assert {"test/test/accuracy", "test/test/roc_auc", "test/test/false_negative_rate"} <= set(metrics["test"])
+    assert 0.0 <= metrics["test"]["test/test/accuracy_at_val_threshold"] <= 1.0
 
 
 @pytest.mark.parametrize("variant", ["undersample", "duplicate", "augment"])
