@@ -147,6 +147,7 @@ class VolumeDataModule(L.LightningDataModule):
         self.config = config
         self.train_set = self.val_set = None
         self.test_sets: dict[str, PointCloudSet] = {}
+        self._real_parts: dict[str, list[Crop]] | None = None
 
     def _synthetic(self, count: int, desc: str, make) -> list[Crop]:
         show = self.trainer is None or (self.trainer.is_global_zero and self.trainer.progress_bar_callback is not None)
@@ -163,12 +164,15 @@ class VolumeDataModule(L.LightningDataModule):
         return check_crops(crops, strict=self.config.strict)
 
     def _crop_splits(self) -> dict[str, list[Crop]]:
-        c = self.config.crops
-        parts = {"train": self._real(c.train), "val": self._real(c.val), "test": self._real(c.test)}
-        if c.root:
-            for name, part in zip(parts, split_crops(self._real([c.root]), c.split)):
-                parts[name] += part
-        return parts
+        """Real crops per split, read once (fit and test both ask)."""
+        if self._real_parts is None:
+            c = self.config.crops
+            parts = {"train": self._real(c.train), "val": self._real(c.val), "test": self._real(c.test)}
+            if c.root:
+                for name, part in zip(parts, split_crops(self._real([c.root]), c.split)):
+                    parts[name] += part
+            self._real_parts = parts
+        return self._real_parts
 
     def setup(self, stage: str | None = None) -> None:
         c, s = self.config, self.config.synthetic

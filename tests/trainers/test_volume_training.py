@@ -164,3 +164,21 @@ def test_two_process_ddp_on_cpu(tmp_path):
     assert metrics["global_step"] == 3
     assert yaml.safe_load((run_dir / "config.yaml").read_text())["trainer"]["strategy"] == "ddp"
     assert "GLOBAL_RANK: 1, MEMBER: 2/2" in result.stderr + result.stdout
+
+
+def test_real_crop_directory_is_split_by_object_and_tested(tmp_path):
+    from datasets.crops import save_crop
+    from datasets.synthetic import named_set
+    from datasets.synthetic.sets import generate_crop
+
+    crops = tmp_path / "crops"
+    spec = named_set("realsense_segment")
+    for i in range(60):
+        crop = generate_crop(spec, 5, i)
+        crop.object_id = f"fruit{i // 2}"  # two frames per fruit
+        save_crop(crops / f"c{i:03d}.npz", crop)
+    config = ROOT / "configs" / "volume" / "pointnet2.yaml"
+    overrides = _tiny(tmp_path, f"data.crops.root={crops}", "data.synthetic.enabled=false", "trainer.max_epochs=1")
+    metrics = run_training(config, overrides)
+    assert set(metrics["test"]) >= {"test/crops/mrve", "test/crops/total_rve"}
+    assert not any(key.startswith("test/noisy_segment") for key in metrics["test"])
