@@ -9,9 +9,9 @@ from __future__ import annotations
 import argparse
 import platform
 import statistics
-import time
 
 import torch
+from _timing import timings
 
 from models.pointnet2 import PointNet2Volume
 
@@ -21,17 +21,6 @@ def _cloud(batch: int, count: int, generator: torch.Generator) -> torch.Tensor:
     direction = direction / direction.norm(dim=-1, keepdim=True)
     direction[..., 2] = -direction[..., 2].abs()
     return 0.03 * direction + torch.tensor([0.0, 0.0, 1.0])
-
-
-def _time(fn, repeats: int, warmup: int = 5) -> list[float]:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        began = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - began)
-    return times
 
 
 def main(argv=None) -> None:
@@ -55,12 +44,12 @@ def main(argv=None) -> None:
     with torch.inference_mode():
         for count in (130, 270, 830):
             x = _cloud(1, count, generator)
-            times = _time(lambda: model(x), args.repeats)
+            times = timings(lambda: model(x), args.repeats)
             median = statistics.median(times)
             p95 = sorted(times)[int(0.95 * (len(times) - 1))]
             print(f"| batch 1, N = {count} | {median * 1e3:.2f} ms | {p95 * 1e3:.2f} ms | {median * 1e3:.2f} ms |")
         x = _cloud(64, 270, generator)
-        times = _time(lambda: model(x), max(5, args.repeats // 5), warmup=2)
+        times = timings(lambda: model(x), max(5, args.repeats // 5), warmup=2)
         median = statistics.median(times)
         print(
             f"| batch 64, N = 270 | {median * 1e3:.1f} ms | {sorted(times)[-1] * 1e3:.1f} ms (max) | "
@@ -77,7 +66,7 @@ def main(argv=None) -> None:
         loss.backward()
         optimizer.step()
 
-    times = _time(step, max(5, args.repeats // 5), warmup=2)
+    times = timings(step, max(5, args.repeats // 5), warmup=2)
     median = statistics.median(times)
     print(
         f"| train step, batch {args.train_batch}, N = {args.train_points} | {median * 1e3:.0f} ms | "
