@@ -21,7 +21,7 @@ from torch import Tensor, nn
 from models.ops.grouping import ball_query, farthest_point_sample, gather_points
 from models.registry import register_model
 
-__all__ = ["PointNet2Volume", "SetAbstraction", "StageSpec", "PRESETS", "pointnet2_volume"]
+__all__ = ["PointNet2Volume", "SetAbstraction", "StageSpec", "PRESETS"]
 
 
 @dataclass(frozen=True)
@@ -190,8 +190,3 @@ class PointNet2Volume(nn.Module):
             result["log_semiaxes"] = log_semiaxes
             result["semiaxes"] = torch.exp(log_semiaxes) * 1e-2
         return result
-
-
-def pointnet2_volume(**kwargs) -> PointNet2Volume:
-    """Alias of `PointNet2Volume` for symmetry with the registry name."""
-    return PointNet2Volume(**kwargs)

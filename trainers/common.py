@@ -107,8 +107,13 @@ def warmup_cosine(step: int, total_steps: int, warmup_steps: int, min_ratio: flo
     return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
-def build_optimizer(parameters, config: OptimConfig, total_steps: int) -> dict:
-    """The ``configure_optimizers`` dict for ``config`` over ``total_steps`` optimiser steps."""
+def build_optimizer(parameters, config: OptimConfig, total_steps: float) -> dict:
+    """The ``configure_optimizers`` dict for ``config`` over ``total_steps`` optimiser steps.
+
+    ``total_steps`` is typically ``trainer.estimated_stepping_batches``; when that is unbounded (inf), the
+    cosine spans 10 000 steps.
+    """
+    total_steps = int(total_steps) if math.isfinite(total_steps) else 10_000
     if config.name not in OPTIMIZERS:
         raise ValueError(f"unknown optimizer {config.name!r}; valid optimizers: {list(OPTIMIZERS)}")
     if config.schedule not in SCHEDULES:

@@ -36,7 +36,7 @@ from datasets.leaves import (
 from datasets.synthetic.leaves import SyntheticLeafSpec, write_synthetic_leaves
 from models import build_model, list_models
 from models.classifiers import load_weights
-from trainers.checkpoints import checkpoint_task, read_checkpoint
+from trainers.checkpoints import checkpoint_task, model_state_dict, read_checkpoint
 from trainers.common import CheckpointConfig, OptimConfig, RunConfig, build_optimizer, make_loader
 from trainers.config import to_dict
 from trainers.metrics import Collector, best_threshold, binary_at
@@ -121,14 +121,16 @@ def build_classifier(model: dict) -> nn.Module:
 
 
 def load_classifier(path: str | Path) -> tuple[nn.Module, dict]:
-    """A trained classifier and its hyper-parameters (image size, class names, normalisation) from a checkpoint."""
+    """A trained classifier and its hyper-parameters (image size, class names, normalisation, decision threshold)."""
     checkpoint = read_checkpoint(path)
     if checkpoint_task(checkpoint) != "mildew":
         raise ValueError(f"{path} holds a {checkpoint_task(checkpoint)!r} model, not a mildew classifier")
-    hparams = checkpoint["hyper_parameters"]
+    hparams = dict(checkpoint["hyper_parameters"])
     network = build_classifier({**hparams["model"], "checkpoint_path": None})
-    prefix = "model."
-    network.load_state_dict({k[len(prefix) :]: v for k, v in checkpoint["state_dict"].items() if k.startswith(prefix)})
+    network.load_state_dict(model_state_dict(checkpoint))
+    # The validation-chosen decision threshold (a buffer of the task module; 0.5 in older checkpoints).
+    threshold = checkpoint["state_dict"].get("decision_threshold")
+    hparams["decision_threshold"] = 0.5 if threshold is None else float(threshold)
     return network.eval(), hparams
 
 
@@ -343,9 +345,8 @@ class MildewTask(L.LightningModule):
             writer.add_figure("val/misclassified", image_grid_figure(images, titles), self.global_step)
 
     def configure_optimizers(self):
-        total = self.trainer.estimated_stepping_batches
-        total = int(total) if total != float("inf") else 10_000
-        return build_optimizer(self.parameters(), OptimConfig(**self.hparams.optim), total)
+        steps = self.trainer.estimated_stepping_batches
+        return build_optimizer(self.parameters(), OptimConfig(**self.hparams.optim), steps)
 
 
 CONFIG = MildewConfig
@@ -377,16 +378,10 @@ def classify_images(checkpoint: str | Path, source: str | Path, batch_size: int 
     summary = {k: float(v) for k, v in values.items()}
     summary |= {"false_negative_rate": 1 - summary["recall"], "tn": tn, "fp": fp, "fn": fn, "tp": tp}
     summary["count"] = len(records)
-    threshold = float(checkpoint_threshold(checkpoint))
+    threshold = hparams["decision_threshold"]
     scores = torch.tensor(probabilities)
     truth = torch.tensor([r.label for r in records])
     summary |= {f"{k}_at_val_threshold": v for k, v in binary_at(scores, truth, threshold).items()}
     summary["val_threshold"] = threshold
     images = [{"path": r.path, "label": r.label, "p_mildew": p} for r, p in zip(records, probabilities)]
     return {"checkpoint": str(checkpoint), "source": str(source), "metrics": summary, "images": images}
-
-
-def checkpoint_threshold(path: str | Path) -> float:
-    """The validation-chosen decision threshold saved in a classifier checkpoint (0.5 for older ones)."""
-    value = read_checkpoint(path)["state_dict"].get("decision_threshold")
-    return 0.5 if value is None else float(value)

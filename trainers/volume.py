@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -297,9 +296,8 @@ class VolumeTask(L.LightningModule):
             self.logger.experiment.add_figure(tag, figure, global_step=self.global_step)
 
     def configure_optimizers(self):
-        total = self.trainer.estimated_stepping_batches
-        total = int(total) if math.isfinite(total) else 10_000
-        return build_optimizer(self.parameters(), OptimConfig(**self.hparams.optim), total)
+        steps = self.trainer.estimated_stepping_batches
+        return build_optimizer(self.parameters(), OptimConfig(**self.hparams.optim), steps)
 
 
 CONFIG = VolumeConfig
