@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from export.preprocess import read_image, square_resize
+
 __all__ = [
     "IMAGE_SUFFIXES",
     "VARIANTS",
@@ -216,32 +218,6 @@ def check_image_size(image_size: int) -> int:
     if image_size <= 0 or image_size % 32:
         raise ValueError(f"image_size must be a positive multiple of 32, got {image_size}")
     return image_size
-
-
-def read_image(path: str | Path) -> np.ndarray:
-    """``(H, W, 3)`` uint8 RGB; a clear error for unreadable files."""
-    import cv2
-
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise ValueError(f"cannot read image {path}")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-
-
-def square_resize(image: np.ndarray, size: int) -> np.ndarray:
-    """Centre-crop to a square, then resize to ``size × size`` (area interpolation when shrinking)."""
-    import cv2
-
-    if image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"expected an (H, W, 3) RGB image, got shape {image.shape}")
-    height, width = image.shape[:2]
-    side = min(height, width)
-    top, left = (height - side) // 2, (width - side) // 2
-    square = image[top : top + side, left : left + side]
-    if side == size:
-        return np.ascontiguousarray(square)
-    interpolation = cv2.INTER_AREA if side > size else cv2.INTER_LINEAR
-    return cv2.resize(square, (size, size), interpolation=interpolation)
 
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)

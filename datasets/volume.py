@@ -13,12 +13,12 @@ import torch
 from torch import Tensor
 
 from datasets.crops import Crop
+from export.preprocess import MIN_POINTS
 
 __all__ = ["MIN_POINTS", "Augment", "crop_problem", "check_crops", "resample_indices", "PointCloudSet", "split_crops"]
 
 log = logging.getLogger(__name__)
 
-MIN_POINTS = 9  # a quadric needs nine points; fewer carry too little shape for any method
 
 
 @dataclass(frozen=True)

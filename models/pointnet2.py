@@ -183,10 +183,11 @@ class PointNet2Volume(nn.Module):
         if self.depth_feature:
             pooled = torch.cat([pooled, centroid[:, 0, 2:] - 1.0], dim=-1)
         out = self.head(pooled)
+        # exp of the small residual times the prior (not exp of the summed log): one float32 rounding of a
+        # log near 5 would already move a 300 cm³ volume by 1e-4 cm³
         log_volume = out[:, 0] + self.log_volume_prior
-        result = {"log_volume": log_volume, "volume": torch.exp(log_volume) * 1e-6}
+        result = {"log_volume": log_volume, "volume": torch.exp(out[:, 0]) * (math.exp(self.log_volume_prior) * 1e-6)}
         if self.semiaxes_head:
-            log_semiaxes = out[:, 1:] + self.log_axis_prior
-            result["log_semiaxes"] = log_semiaxes
-            result["semiaxes"] = torch.exp(log_semiaxes) * 1e-2
+            result["log_semiaxes"] = out[:, 1:] + self.log_axis_prior
+            result["semiaxes"] = torch.exp(out[:, 1:]) * (math.exp(self.log_axis_prior) * 1e-2)
         return result

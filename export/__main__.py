@@ -1,0 +1,80 @@
+"""``python -m export onnx ...`` (checkpoint → ONNX + parity) and ``python -m export bench ...`` (harness).
+
+``bench`` imports torch only with ``--ckpt`` (the torch-eager comparison), so it runs on the robot too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m export", description=__doc__.split("\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    onnx = commands.add_parser("onnx", help="export a checkpoint to ONNX and check it against torch")
+    source = onnx.add_mutually_exclusive_group(required=True)
+    source.add_argument("--ckpt", help="a checkpoint written by train.py (RUN/checkpoints/best.ckpt)")
+    source.add_argument("--config", help="a training config: export its architecture untrained, for timing")
+    onnx.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="overrides for --config")
+    onnx.add_argument("--out", required=True, help="the .onnx file to write")
+    onnx.add_argument("--opset", type=int, default=18)
+    onnx.add_argument("--exporter", default="auto", choices=["auto", "dynamo", "torchscript"])
+    onnx.add_argument("--no-parity", action="store_true", help="skip the onnxruntime-vs-torch check")
+
+    bench = commands.add_parser("bench", help="time ONNX models against a deployment profile")
+    bench.add_argument("models", nargs="+", help="ONNX files written by `python -m export onnx`")
+    bench.add_argument("--profile", default="configs/profiles/robot_laptop.yaml")
+    bench.add_argument("--ckpt", action="append", default=[], help="checkpoint per model for torch eager beside")
+    bench.add_argument("--threads", type=int, help="intra-op threads (capped by the profile)")
+    bench.add_argument("--provider", default="auto", choices=["auto", "cuda", "cpu"])
+    bench.add_argument("--warmup", type=int, default=10)
+    bench.add_argument("--runs", type=int, default=100)
+    bench.add_argument("--time-limit", type=float, help="seconds per batch size before stopping (≥ 10 runs)")
+    bench.add_argument("--json", help="write the full report as JSON")
+    bench.add_argument("--markdown", help="write the report as Markdown")
+
+    args = parser.parse_args(argv)
+    try:
+        return _onnx(args) if args.command == "onnx" else _bench(args)
+    except (FileNotFoundError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+
+
+def _onnx(args) -> int:
+    from export.onnx_export import ParityError, check_parity, export_onnx, format_report, from_checkpoint, from_config
+
+    exportable = from_checkpoint(args.ckpt) if args.ckpt else from_config(args.config, args.set)
+    result = export_onnx(exportable, args.out, opset=args.opset, exporter=args.exporter)
+    try:
+        cases = None if args.no_parity else check_parity(exportable, result.path)
+    except ParityError as error:
+        print(format_report(result, None, exportable.task))
+        print(f"parity FAILED: {error}", file=sys.stderr)
+        return 1
+    print(format_report(result, cases, exportable.task))
+    return 0
+
+
+def _bench(args) -> int:
+    from export.bench import bench, format_table, load_profile, write_reports
+
+    report = bench(
+        args.models,
+        load_profile(args.profile),
+        ckpts=args.ckpt,
+        threads=args.threads,
+        provider=args.provider,
+        warmup=args.warmup,
+        runs=args.runs,
+        time_limit=args.time_limit,
+    )
+    print(format_table(report))
+    write_reports(report, args.json, args.markdown)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,390 @@
+"""Benchmark harness: ONNX models (and optionally their torch checkpoints) against a deployment profile.
+
+Each measurement runs in a fresh process, so its peak resident memory is its own. Reported per model:
+latency percentiles at batch 1 and at the profile's batch (3 images, 14 crops), throughput, preprocessing
+time, peak RSS, the execution provider actually used (a CUDA request that falls back to CPU is reported as
+CPU), the host, the thread count applied, and a verdict per budget that says which host it was measured on.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import shutil
+import subprocess
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["Profile", "load_profile", "host_info", "bench", "format_markdown", "format_table", "write_reports"]
+
+_PROVIDER_CHOICES = ("auto", "cuda", "cpu")
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A deployment target: its hardware, thread cap and budgets (see configs/profiles/robot_laptop.yaml)."""
+
+    name: str
+    host: dict
+    threads: int
+    budgets: dict = field(default_factory=dict)
+
+
+def load_profile(path: str | Path) -> Profile:
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"profile {path} does not exist")
+    data = yaml.safe_load(path.read_text()) or {}
+    unknown = sorted(set(data) - {"name", "host", "threads", "budgets"})
+    if unknown:
+        raise ValueError(f"{path}: unknown profile keys {unknown}; valid keys: ['budgets', 'host', 'name', 'threads']")
+    threads = int(data.get("threads", os.cpu_count() or 1))
+    if threads < 1:
+        raise ValueError(f"{path}: threads must be ≥ 1, got {threads}")
+    budgets = data.get("budgets") or {}
+    bad = sorted(set(budgets) - {"mildew", "volume"})
+    if bad:
+        raise ValueError(f"{path}: unknown budgets {bad}; valid budgets: ['mildew', 'volume']")
+    return Profile(data.get("name", path.stem), data.get("host") or {}, threads, budgets)
+
+
+def host_info() -> dict:
+    """What this machine is: CPU model, cores usable by this process, memory, GPU, onnxruntime providers."""
+    import onnxruntime
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    gpu = "none"
+    if shutil.which("nvidia-smi"):
+        try:
+            query = ["nvidia-smi", "--query-gpu=name,memory.total", "--format=csv,noheader"]
+            gpu = subprocess.run(query, capture_output=True, text=True, timeout=10).stdout.strip() or "none"
+        except (OSError, subprocess.SubprocessError):
+            gpu = "unknown (nvidia-smi failed)"
+    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30 if hasattr(os, "sysconf") else None
+    return {
+        "cpu": cpu,
+        "logical_cpus": os.cpu_count(),
+        "usable_cpus": usable,
+        "memory_gib": round(memory, 1) if memory else None,
+        "gpu": gpu,
+        "onnxruntime": onnxruntime.__version__,
+        "onnxruntime_providers": onnxruntime.get_available_providers(),
+        "python": platform.python_version(),
+    }
+
+
+def _stats(times_s: list[float], items: int) -> dict:
+    ms = np.asarray(times_s) * 1e3
+    return {
+        "batch": items,
+        "runs": len(ms),
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p95_ms": float(np.percentile(ms, 95)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "mean_ms": float(ms.mean()),
+        "items_per_s": float(items * 1e3 / ms.mean()),
+    }
+
+
+def _time(call, warmup: int, runs: int, time_limit: float | None) -> list[float]:
+    for _ in range(warmup):
+        call()
+    times, start = [], time.perf_counter()
+    for _ in range(runs):
+        begin = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - begin)
+        if time_limit is not None and len(times) >= 10 and time.perf_counter() - start > time_limit:
+            break
+    return times
+
+
+def _crops(count: int, points: int, seed: int) -> list[np.ndarray]:
+    """Partial noisy ellipsoid surfaces about 1 m away, like RealSense fruit crops."""
+    rng = np.random.default_rng(seed)
+    crops = []
+    for _ in range(count):
+        direction = rng.normal(size=(points, 3))
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        direction[:, 2] = -np.abs(direction[:, 2])
+        center = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), rng.uniform(0.6, 1.4)])
+        crop = center + direction * rng.uniform(0.02, 0.05, 3) + rng.normal(0, 0.001, (points, 3))
+        crops.append(crop.astype(np.float32))
+    return crops
+
+
+def _measure_onnx(path: str, provider: str, threads: int, plan: dict) -> dict:
+    """In a child process: time one ONNX model through the runtime (preprocessing timed apart)."""
+    import warnings
+
+    from export.runtime import load
+
+    providers = {"auto": None, "cuda": ["cuda", "cpu"], "cpu": ["cpu"]}[provider]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model = load(path, providers=providers, threads=threads)
+    out = {
+        "provider": model.provider,
+        "warnings": [str(w.message) for w in caught],
+        "task": model.metadata["task"],
+        "trained": model.trained,
+    }
+    timings = {}
+    for batch in plan["batches"]:
+        if out["task"] == "mildew":
+            size = model.image_size
+            rng = np.random.default_rng(batch)
+            frames = [rng.integers(0, 256, (*plan["frame_hw"], 3), dtype=np.uint8) for _ in range(batch)]
+            feeds = {"image": model.prepare(frames)}
+            prepare = lambda frames=frames: model.prepare(frames)
+            out["input"] = f"{plan['frame_hw'][1]}×{plan['frame_hw'][0]} frame → {size}×{size}"
+        else:
+            crops = _crops(batch, plan["points"], seed=batch)
+            feeds = model.prepare(crops)
+            prepare = lambda crops=crops: model.prepare(crops)
+            out["input"] = f"{plan['points']} points per crop"
+        timings[str(batch)] = _stats(_time(lambda feeds=feeds: model.run(feeds), *plan["repeat"]), batch)
+        timings[str(batch)]["preprocess_ms"] = float(np.median(_time(prepare, 2, 20, None)) * 1e3)
+    out["timings"] = timings
+    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return out
+
+
+def _measure_torch(ckpt: str, threads: int, plan: dict) -> dict:
+    """In a child process: the checkpoint in torch eager on CPU, same inputs as the ONNX run."""
+    import torch
+
+    from export.preprocess import normalise_images, pad_crops, square_resize
+    from trainers.checkpoints import checkpoint_task, read_checkpoint
+
+    torch.set_num_threads(threads)
+    task = checkpoint_task(read_checkpoint(ckpt))
+    if task == "volume":
+        from trainers.volume import load_volume_model
+
+        model = load_volume_model(ckpt)
+        num_points = getattr(model, "num_points", None)
+    else:
+        from trainers.mildew import load_classifier
+
+        model, hparams = load_classifier(ckpt)
+    timings = {}
+    for batch in plan["batches"]:
+        if task == "volume":
+            points, mask = pad_crops(_crops(batch, plan["points"], seed=batch), num_points, np.random.default_rng(0))
+            inputs = (torch.from_numpy(points), torch.from_numpy(mask))
+        else:
+            rng = np.random.default_rng(batch)
+            size = hparams["image_size"]
+            images = [square_resize(rng.integers(0, 256, (*plan["frame_hw"], 3), dtype=np.uint8), size)]
+            inputs = (torch.from_numpy(normalise_images(images * batch, hparams["mean"], hparams["std"])),)
+        with torch.inference_mode():
+            timings[str(batch)] = _stats(_time(lambda inputs=inputs: model(*inputs), *plan["repeat"]), batch)
+    return {
+        "task": task,
+        "timings": timings,
+        "threads": torch.get_num_threads(),
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def _in_child(function, *args):
+    with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
+        return pool.submit(function, *args).result()
+
+
+def bench(
+    models: list[str | Path],
+    profile: Profile,
+    ckpts: list[str | Path] | None = None,
+    threads: int | None = None,
+    provider: str = "auto",
+    warmup: int = 10,
+    runs: int = 100,
+    time_limit: float | None = None,
+    frame_hw: tuple[int, int] = (720, 1280),
+    progress=print,
+) -> dict:
+    """Benchmark each ONNX file (and the matching checkpoint in torch eager) against ``profile``.
+
+    Args:
+        models: ONNX files written by ``python -m export onnx``.
+        profile: the deployment target (thread cap, batches, budgets).
+        ckpts: checkpoints for a torch-eager comparison, one per model in order (or none).
+        threads: intra-op threads, capped by the profile (default: the cap).
+        provider: ``auto`` (CUDA when present, else CPU), ``cuda`` (warns and reports CPU when absent), ``cpu``.
+        warmup, runs: untimed and timed calls per batch size.
+        time_limit: stop timing a batch size after this many seconds (at least 10 runs); for very large models.
+        frame_hw: the camera frame classifier inputs are cut from (height, width).
+    """
+    from export.runtime import load
+
+    if provider not in _PROVIDER_CHOICES:
+        raise ValueError(f"unknown provider {provider!r}; valid providers: {list(_PROVIDER_CHOICES)}")
+    if warmup < 0 or runs < 1:
+        raise ValueError(f"warmup must be ≥ 0 and runs ≥ 1, got {warmup} and {runs}")
+    ckpts = list(ckpts or [])
+    if ckpts and len(ckpts) != len(models):
+        raise ValueError(f"give one --ckpt per model ({len(models)} models, {len(ckpts)} checkpoints)")
+    applied = min(threads or profile.threads, profile.threads)
+    host = host_info()
+    report = {
+        "profile": profile.name,
+        "profile_host": profile.host,
+        "host": host,
+        "threads": applied,
+        "warmup": warmup,
+        "runs": runs,
+        "models": [],
+    }
+    for index, path in enumerate(models):
+        meta = load(path, providers=["cpu"]).metadata  # validates the file before a child is spawned
+        task = meta["task"]
+        budget = profile.budgets.get(task, {})
+        batch = int(budget.get("batch" if task == "mildew" else "crops_per_frame", 1))
+        plan = {
+            "batches": sorted({1, batch}),
+            "repeat": (warmup, runs, time_limit),
+            "points": int(budget.get("points_per_crop", 270)),
+            "frame_hw": frame_hw,
+        }
+        progress(f"benchmarking {path} ({task}) on {applied} threads ...")
+        measured = _in_child(_measure_onnx, str(path), provider, applied, plan)
+        entry = {"model": str(path), "name": Path(path).stem, **measured}
+        entry["model_config"] = meta.get("model", {})
+        if ckpts:
+            progress(f"  torch eager: {ckpts[index]} ...")
+            entry["torch"] = _in_child(_measure_torch, str(ckpts[index]), applied, plan)
+        entry["verdicts"] = _verdicts(entry, meta, budget, batch, host, profile)
+        report["models"].append(entry)
+    return report
+
+
+def _verdicts(entry: dict, meta: dict, budget: dict, batch: int, host: dict, profile: Profile) -> list[dict]:
+    if not budget:
+        return []
+    timing = entry["timings"][str(batch)]
+    # end to end: the model call plus its preprocessing (resize + normalise, or padding), per profile batch
+    seconds = (timing["mean_ms"] + timing["preprocess_ms"]) / 1e3
+    if entry["task"] == "mildew":
+        measured, unit = batch / seconds, "classified frames/s"
+        wanted_size = budget.get("image_size")
+        size = meta["preprocessing"]["image_size"]
+        if wanted_size and size != wanted_size:
+            return [
+                {
+                    "budget": f"≥ {budget['frames_per_second']} {unit} at {wanted_size} px",
+                    "measured": measured,
+                    "verdict": f"n/a (model runs at {size} px)",
+                }
+            ]
+    else:
+        measured, unit = 1 / seconds, f"depth frames/s ({batch} crops each)"
+    wanted = float(budget["frames_per_second"])
+    where = "this host" if _same_cpu(host, profile) else f"this host ({host['cpu']}), not the {profile.name}"
+    return [
+        {
+            "budget": f"≥ {wanted:g} {unit}",
+            "measured": measured,
+            "verdict": f"{'PASS' if measured >= wanted else 'FAIL'} on {where}, {entry['provider']}",
+        }
+    ]
+
+
+def _same_cpu(host: dict, profile: Profile) -> bool:
+    wanted = str(profile.host.get("cpu", "")).lower()
+    model = wanted.split("(")[0].replace("intel core", "").strip()
+    return bool(model) and model in host["cpu"].lower()
+
+
+def format_table(report: dict) -> str:
+    """Plain-text summary for the terminal."""
+    host = report["host"]
+    lines = [
+        f"host: {host['cpu']} ({host['usable_cpus']} usable CPUs), GPU {host['gpu']}, "
+        f"onnxruntime {host['onnxruntime']}; profile {report['profile']} ({report['profile_host'].get('cpu', '?')}), "
+        f"{report['threads']} threads",
+        f"{'model':<28} {'provider':<10} {'batch':>5} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'mean ms':>8} "
+        f"{'items/s':>8} {'prep ms':>8} {'RSS MiB':>8}",
+    ]
+    for entry in report["models"]:
+        provider = entry["provider"].replace("ExecutionProvider", "")
+        for timing in entry["timings"].values():
+            lines.append(_row(entry["name"], provider, timing, entry["peak_rss_mib"]))
+        if "torch" in entry:
+            for timing in entry["torch"]["timings"].values():
+                lines.append(_row("  torch eager", "CPU", timing, entry["torch"]["peak_rss_mib"]))
+        for verdict in entry["verdicts"]:
+            lines.append(f"  budget {verdict['budget']}: measured {verdict['measured']:.1f} → {verdict['verdict']}")
+        for warning in entry["warnings"]:
+            lines.append(f"  warning: {warning}")
+        if not entry["trained"]:
+            lines.append("  (untrained weights: timing only)")
+    return "\n".join(lines)
+
+
+def _row(name: str, provider: str, t: dict, rss: float) -> str:
+    prep = f"{t['preprocess_ms']:8.2f}" if "preprocess_ms" in t else f"{'-':>8}"
+    return (
+        f"{name:<28} {provider:<10} {t['batch']:>5} {t['p50_ms']:8.2f} {t['p95_ms']:8.2f} {t['p99_ms']:8.2f} "
+        f"{t['mean_ms']:8.2f} {t['items_per_s']:8.1f} {prep} {rss:8.0f}"
+    )
+
+
+def format_markdown(report: dict) -> str:
+    """The report as a Markdown section (tables + verdicts), for READMEs and notes."""
+    host = report["host"]
+    lines = [
+        f"### Benchmark: profile `{report['profile']}`",
+        "",
+        f"Measured on **{host['cpu']}** ({host['usable_cpus']} usable CPUs, {host['memory_gib']} GiB), GPU "
+        f"{host['gpu']}, onnxruntime {host['onnxruntime']}, {report['threads']} threads "
+        f"(profile host: {report['profile_host'].get('cpu', '?')}); {report['warmup']} warm-up and up to "
+        f"{report['runs']} timed runs per row.",
+        "",
+        "| model | runtime | batch | runs | p50 ms | p95 ms | p99 ms | mean ms | items/s | prep. ms | peak RSS MiB |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for entry in report["models"]:
+        provider = entry["provider"].replace("ExecutionProvider", "")
+        rows = [(f"onnxruntime {provider}", t, entry["peak_rss_mib"]) for t in entry["timings"].values()]
+        if "torch" in entry:
+            rows += [("torch eager CPU", t, entry["torch"]["peak_rss_mib"]) for t in entry["torch"]["timings"].values()]
+        name = entry["name"] + ("" if entry["trained"] else " (untrained)")
+        for runtime, t, rss in rows:
+            prep = f"{t['preprocess_ms']:.2f}" if "preprocess_ms" in t else "–"
+            lines.append(
+                f"| {name} | {runtime} | {t['batch']} | {t['runs']} | {t['p50_ms']:.2f} | {t['p95_ms']:.2f} | "
+                f"{t['p99_ms']:.2f} | {t['mean_ms']:.2f} | {t['items_per_s']:.1f} | {prep} | {rss:.0f} |"
+            )
+    verdicts = [(e["name"], v) for e in report["models"] for v in e["verdicts"]]
+    if verdicts:
+        lines += ["", "| model | budget | measured | verdict |", "|---|---|---:|---|"]
+        lines += [f"| {n} | {v['budget']} | {v['measured']:.1f} | {v['verdict']} |" for n, v in verdicts]
+    return "\n".join(lines) + "\n"
+
+
+def write_reports(report: dict, json_path: str | Path | None, markdown_path: str | Path | None) -> None:
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(report, indent=2))
+    if markdown_path:
+        Path(markdown_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(markdown_path).write_text(format_markdown(report))

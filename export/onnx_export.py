@@ -1,0 +1,411 @@
+"""Checkpoint → one ONNX file with our metadata, checked by ``onnx.checker`` and against torch on onnxruntime.
+
+The task comes from the checkpoint. The regressor is exported with a dynamic batch and point count
+(``points (B, N, 3)`` metres + ``mask (B, N)``, N from 9 to 4096) and returns ``volume (B,)`` in m³ (and
+``semiaxes (B, 3)`` in metres when it has that head); a classifier with a dynamic batch (``image (B, 3, S, S)``
+normalised RGB) returns ``probabilities (B, 2)``. torch's dynamo exporter is tried first, the TorchScript
+exporter is the fallback.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from export import metadata as meta
+from export.preprocess import MIN_POINTS, normalise_images
+
+__all__ = [
+    "MAX_POINTS",
+    "Exportable",
+    "ExportResult",
+    "ParityCase",
+    "ParityError",
+    "from_checkpoint",
+    "from_config",
+    "export_onnx",
+    "check_parity",
+    "format_report",
+]
+
+log = logging.getLogger(__name__)
+
+MAX_POINTS = 4096
+EXPORTERS = ("auto", "dynamo", "torchscript")
+
+
+class ParityError(AssertionError):
+    """onnxruntime and torch disagree beyond the tolerances."""
+
+
+class _VolumeGraph(nn.Module):
+    """The regressor's dict output as a tuple of named tensors (ONNX graphs return positional outputs)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, points, mask, colors=None):
+        out = self.model(points, mask, colors)
+        return (out["volume"], out["semiaxes"]) if "semiaxes" in out else (out["volume"],)
+
+
+class _ClassifierGraph(nn.Module):
+    """Logits → softmax probabilities, so the runtime needs no post-processing."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, image):
+        return self.model(image).softmax(dim=1)
+
+
+@dataclass
+class Exportable:
+    """A network wrapped for export, with its example inputs and the metadata the ONNX file will carry."""
+
+    module: nn.Module
+    task: str
+    input_names: list[str]
+    output_names: list[str]
+    example: tuple[torch.Tensor, ...]
+    metadata: dict = field(default_factory=dict)
+
+    def dynamic_shapes(self) -> tuple[dict, ...]:
+        batch = torch.export.Dim("B", min=1, max=1024)
+        if self.task == "mildew":
+            return ({0: batch},)
+        count = torch.export.Dim("N", min=MIN_POINTS, max=MAX_POINTS)
+        return tuple({0: batch, 1: count} for _ in self.input_names)
+
+    def dynamic_axes(self) -> dict[str, dict[int, str]]:
+        if self.task == "mildew":
+            return {"image": {0: "B"}, "probabilities": {0: "B"}}
+        axes = {name: {0: "B", 1: "N"} for name in self.input_names}
+        return axes | {name: {0: "B"} for name in self.output_names}
+
+
+@dataclass
+class ExportResult:
+    path: Path
+    exporter: str
+    seconds: float
+    nodes: int
+    size_bytes: int
+    fallback_reason: str | None = None
+
+
+@dataclass
+class ParityCase:
+    """One parity input: max |onnxruntime − torch| per output (volume in cm³, semi-axes in mm)."""
+
+    label: str
+    max_abs_diff: dict[str, float]
+    passed: bool
+    argmax_equal: bool | None = None
+
+
+def _volume_exportable(model: nn.Module, source: str, config: dict, trained: bool) -> Exportable:
+    use_colors = bool(getattr(model, "use_colors", False))
+    wrapped = _VolumeGraph(model).eval()
+    example_points, example_mask = _example_clouds([(2, 64)], seed=0)[0]
+    inputs = [
+        {"name": "points", "shape": ["B", "N", 3], "dtype": "float32"},
+        {"name": "mask", "shape": ["B", "N"], "dtype": "bool"},
+    ]
+    example = (example_points, example_mask)
+    if use_colors:
+        inputs.append({"name": "colors", "shape": ["B", "N", 3], "dtype": "float32"})
+        example = (*example, torch.rand(2, 64, 3))
+    with torch.no_grad():
+        has_semiaxes = len(wrapped(*example)) == 2
+    outputs = [{"name": "volume", "shape": ["B"], "dtype": "float32"}]
+    if has_semiaxes:
+        outputs.append({"name": "semiaxes", "shape": ["B", 3], "dtype": "float32"})
+    num_points = int(getattr(model, "num_points", 0) or 0) or None
+    return Exportable(
+        module=wrapped,
+        task="volume",
+        input_names=[i["name"] for i in inputs],
+        output_names=[o["name"] for o in outputs],
+        example=example,
+        metadata={
+            "task": "volume",
+            "inputs": inputs,
+            "outputs": outputs,
+            "preprocessing": {
+                "num_points": num_points,
+                "min_points": MIN_POINTS,
+                "max_points": MAX_POINTS,
+                "centring": "centroid of the valid points, inside the model (no scaling: size is kept)",
+                "subsample": "a random subset of num_points when a crop has more",
+                "padding": "zeros with mask false",
+                "colors": "RGB in [0, 1]" if use_colors else None,
+            },
+            "class_names": [],
+            "units": {"points": "m", "volume": "m^3", "semiaxes": "m"},
+            **_common_metadata(config, source, trained),
+        },
+    )
+
+
+def _mildew_exportable(model: nn.Module, hparams: dict, source: str, trained: bool) -> Exportable:
+    size = int(hparams["image_size"])
+    return Exportable(
+        module=_ClassifierGraph(model).eval(),
+        task="mildew",
+        input_names=["image"],
+        output_names=["probabilities"],
+        example=(torch.randn(2, 3, size, size),),
+        metadata={
+            "task": "mildew",
+            "inputs": [{"name": "image", "shape": ["B", 3, size, size], "dtype": "float32"}],
+            "outputs": [{"name": "probabilities", "shape": ["B", 2], "dtype": "float32"}],
+            "preprocessing": {
+                "image_size": size,
+                "resize": "centre-crop to a square, then resize (OpenCV INTER_AREA shrinking, INTER_LINEAR enlarging)",
+                "color": "RGB",
+                "scale": 1 / 255,
+                "mean": list(hparams["mean"]),
+                "std": list(hparams["std"]),
+                "layout": "NCHW",
+            },
+            "class_names": list(hparams["class_names"]),
+            "units": {"probabilities": "softmax over class_names"},
+            "decision_threshold": float(hparams.get("decision_threshold", 0.5)),
+            **_common_metadata(hparams.get("config") or {}, source, trained),
+        },
+    )
+
+
+def _common_metadata(config: dict, source: str, trained: bool) -> dict:
+    from trainers.checkpoints import package_version
+    from trainers.config import config_digest
+
+    return {
+        "model": config.get("model", {}),
+        "trained": trained,
+        "source": source,
+        "package_version": package_version(),
+        "config_digest": config_digest(config),
+    }
+
+
+def from_checkpoint(path: str | Path) -> Exportable:
+    """The network of one of our checkpoints, wrapped for export (task read from the checkpoint)."""
+    from trainers.checkpoints import checkpoint_task, read_checkpoint
+
+    task = checkpoint_task(read_checkpoint(path))
+    if task == "volume":
+        from trainers.volume import load_volume_model
+
+        checkpoint = read_checkpoint(path)
+        return _volume_exportable(load_volume_model(path), str(path), checkpoint["hyper_parameters"]["config"], True)
+    if task == "mildew":
+        from trainers.mildew import load_classifier
+
+        model, hparams = load_classifier(path)
+        return _mildew_exportable(model, hparams, str(path), True)
+    raise ValueError(f"{path}: cannot export task {task!r}; valid tasks: {list(meta.TASKS)}")
+
+
+def from_config(path: str | Path, overrides: list[str] | None = None) -> Exportable:
+    """The network a training config builds (random weights unless ``model.checkpoint_path``): for timing."""
+    from trainers.config import to_dict
+    from trainers.runner import load_run_config
+
+    config = load_run_config(path, overrides or [])
+    trained = bool(config.model.checkpoint_path)
+    if config.task == "volume":
+        from trainers.volume import build_volume_model
+
+        model = build_volume_model(asdict(config.model), config.data.num_points).eval()
+        return _volume_exportable(model, str(path), to_dict(config), trained)
+    from datasets.leaves import IMAGENET_MEAN, IMAGENET_STD
+    from trainers.mildew import build_classifier
+
+    hparams = {
+        "image_size": config.data.image_size,
+        "class_names": config.data.class_names,
+        "mean": IMAGENET_MEAN,
+        "std": IMAGENET_STD,
+        "config": to_dict(config),
+    }
+    return _mildew_exportable(build_classifier(asdict(config.model)).eval(), hparams, str(path), trained)
+
+
+def export_onnx(exportable: Exportable, out: str | Path, opset: int = 18, exporter: str = "auto") -> ExportResult:
+    """Write ``exportable`` to ``out`` (one file, metadata attached) and run ``onnx.checker`` (full check)."""
+    import onnx
+
+    if exporter not in EXPORTERS:
+        raise ValueError(f"unknown exporter {exporter!r}; valid exporters: {list(EXPORTERS)}")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    used, reason = exporter, None
+    if exporter in ("auto", "dynamo"):
+        try:
+            _export_dynamo(exportable, out, opset)
+            used = "dynamo"
+        except Exception as error:  # noqa: BLE001 - any dynamo failure falls back to the TorchScript exporter
+            if exporter == "dynamo":
+                raise
+            reason = f"{type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}"
+            warnings.warn(f"dynamo exporter failed ({reason}); falling back to the TorchScript exporter", stacklevel=2)
+            used = "torchscript"
+    if used == "torchscript":
+        _export_torchscript(exportable, out, opset)
+    proto = onnx.load(str(out))
+    del proto.metadata_props[:]
+    for key, value in meta.encode(exportable.metadata | {"exporter": used, "opset": opset}).items():
+        proto.metadata_props.add(key=key, value=value)
+    onnx.save(proto, str(out))
+    onnx.checker.check_model(str(out), full_check=True)
+    nodes = len(proto.graph.node) + sum(len(f.node) for f in proto.functions)
+    return ExportResult(out, used, time.perf_counter() - start, nodes, out.stat().st_size, reason)
+
+
+def _export_dynamo(exportable: Exportable, out: Path, opset: int) -> None:
+    # the dynamo exporter prints its progress and warns about renamed dynamic axes; keep the CLI's output readable
+    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            exportable.module,
+            exportable.example,
+            str(out),
+            dynamo=True,
+            input_names=exportable.input_names,
+            output_names=exportable.output_names,
+            dynamic_shapes=exportable.dynamic_shapes(),
+            opset_version=opset,
+            external_data=False,
+            verbose=False,
+        )
+
+
+def _export_torchscript(exportable: Exportable, out: Path, opset: int) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            exportable.module,
+            exportable.example,
+            str(out),
+            dynamo=False,
+            input_names=exportable.input_names,
+            output_names=exportable.output_names,
+            dynamic_axes=exportable.dynamic_axes(),
+            opset_version=opset,
+        )
+
+
+def _example_clouds(shapes: list[tuple[int, int]], seed: int, ragged: bool = False) -> list[tuple]:
+    """Noisy partial ellipsoid surfaces 0.5–1.5 m away, like fruit crops: ``(points, mask)`` per shape."""
+    generator = torch.Generator().manual_seed(seed)
+    clouds = []
+    for batch, count in shapes:
+        direction = torch.randn(batch, count, 3, generator=generator)
+        direction = direction / direction.norm(dim=-1, keepdim=True)
+        direction[..., 2] = -direction[..., 2].abs()  # the half facing the camera
+        semiaxes = 0.02 + 0.03 * torch.rand(batch, 1, 3, generator=generator)
+        center = torch.tensor([0.0, 0.0, 0.5]) + torch.rand(batch, 1, 3, generator=generator) * torch.tensor(
+            [0.2, 0.2, 1.0]
+        )
+        points = center + direction * semiaxes + 0.001 * torch.randn(batch, count, 3, generator=generator)
+        mask = torch.ones(batch, count, dtype=torch.bool)
+        if ragged:
+            for i in range(batch):
+                valid = max(MIN_POINTS, count - i * count // batch)
+                mask[i, valid:] = False
+                points[i, valid:] = 0.0
+        clouds.append((points, mask))
+    return clouds
+
+
+def check_parity(
+    exportable: Exportable, path: str | Path, rtol: float = 1e-3, atol: float = 1e-4, seed: int = 0
+) -> list[ParityCase]:
+    """Compare onnxruntime (CPU) with torch on several batch sizes (and point counts); raise on failure.
+
+    Volumes are compared in cm³, semi-axes in mm, probabilities as they are; classifiers must also agree on
+    the argmax.
+    """
+    import onnxruntime
+
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    cases = []
+    scales = {"volume": 1e6, "semiaxes": 1e3, "probabilities": 1.0}  # cm³, mm
+    for label, inputs in _parity_inputs(exportable, seed):
+        with torch.no_grad():
+            expected = exportable.module(*inputs)
+        expected = [t.numpy() for t in (expected if isinstance(expected, tuple) else (expected,))]
+        feeds = {name: t.numpy() for name, t in zip(exportable.input_names, inputs)}
+        got = session.run(exportable.output_names, feeds)
+        diffs, passed = {}, True
+        for name, want, have in zip(exportable.output_names, expected, got):
+            want, have = want * scales[name], have * scales[name]
+            diffs[name] = float(np.abs(want - have).max())
+            passed &= bool(np.allclose(have, want, rtol=rtol, atol=atol))
+        argmax = None
+        if exportable.task == "mildew":
+            argmax = bool((expected[0].argmax(1) == got[0].argmax(1)).all())
+            passed &= argmax
+        cases.append(ParityCase(label, diffs, passed, argmax))
+    failed = [c for c in cases if not c.passed]
+    if failed:
+        raise ParityError(
+            "onnxruntime differs from torch beyond rtol "
+            f"{rtol}, atol {atol}: " + "; ".join(f"{c.label}: max |diff| {c.max_abs_diff}" for c in failed)
+        )
+    return cases
+
+
+def _parity_inputs(exportable: Exportable, seed: int):
+    if exportable.task == "mildew":
+        size = exportable.example[0].shape[-1]
+        rng = np.random.default_rng(seed)
+        preprocessing = exportable.metadata["preprocessing"]
+        for batch in (1, 3):
+            images = rng.integers(0, 256, (batch, size, size, 3), dtype=np.uint8)
+            tensor = torch.from_numpy(normalise_images(list(images), preprocessing["mean"], preprocessing["std"]))
+            yield f"batch {batch}, {size}×{size}", (tensor,)
+        return
+    shapes = [(1, MIN_POINTS), (3, 130), (2, 830), (1, MAX_POINTS)]
+    clouds = [(f"batch {b}, N {n}", c) for (b, n), c in zip(shapes, _example_clouds(shapes, seed))]
+    clouds.append(("batch 4, N 300 ragged mask", _example_clouds([(4, 300)], seed + 1, ragged=True)[0]))
+    for label, (points, mask) in clouds:
+        inputs = (points, mask)
+        if "colors" in exportable.input_names:
+            inputs = (*inputs, torch.rand(*points.shape, generator=torch.Generator().manual_seed(seed)))
+        yield label, inputs
+
+
+def format_report(result: ExportResult, cases: list[ParityCase] | None, task: str) -> str:
+    """Human-readable summary of an export and its parity check."""
+    lines = [
+        f"exported {result.path} ({result.size_bytes / 2**20:.1f} MiB) with the {result.exporter} exporter "
+        f"in {result.seconds:.1f} s, {result.nodes} nodes"
+    ]
+    if result.fallback_reason:
+        lines.append(f"  (dynamo failed: {result.fallback_reason})")
+    if cases:
+        units = {"volume": "cm³", "semiaxes": "mm", "probabilities": ""}
+        lines.append("parity with torch on onnxruntime CPU (max |difference|):")
+        for case in cases:
+            diffs = ", ".join(f"{k} {v:.2e} {units[k]}".rstrip() for k, v in case.max_abs_diff.items())
+            extra = "" if case.argmax_equal is None else f", argmax {'identical' if case.argmax_equal else 'DIFFERS'}"
+            status = "ok" if case.passed else "FAIL"
+            lines.append(f"  {case.label:<28} {diffs}{extra}  {status}")
+        worst = {k: max(c.max_abs_diff[k] for c in cases) for k in cases[0].max_abs_diff}
+        lines.append("  worst: " + ", ".join(f"{k} {v:.2e} {units[k]}".rstrip() for k, v in worst.items()))
+    return "\n".join(lines)

@@ -1,0 +1,83 @@
+"""Preprocessing shared by training and the robot runtime: numpy + OpenCV only, no torch.
+
+Training (`datasets.leaves`) and the deployed runtime (`export.runtime`) both call these functions, so an image
+or a crop is prepared the same way on the workstation and on the robot.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["MIN_POINTS", "read_image", "square_resize", "normalise_images", "check_points", "pad_crops"]
+
+MIN_POINTS = 9  # a quadric needs nine points; fewer carry too little shape for any method
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """``(H, W, 3)`` uint8 RGB; a clear error for unreadable files."""
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"cannot read image {path}")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def square_resize(image: np.ndarray, size: int) -> np.ndarray:
+    """Centre-crop to a square, then resize to ``size × size`` (area interpolation when shrinking)."""
+    import cv2
+
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"expected an (H, W, 3) RGB image, got shape {image.shape}")
+    height, width = image.shape[:2]
+    side = min(height, width)
+    top, left = (height - side) // 2, (width - side) // 2
+    square = image[top : top + side, left : left + side]
+    if side == size:
+        return np.ascontiguousarray(square)
+    interpolation = cv2.INTER_AREA if side > size else cv2.INTER_LINEAR
+    return cv2.resize(square, (size, size), interpolation=interpolation)
+
+
+def normalise_images(images: Sequence[np.ndarray], mean: Sequence[float], std: Sequence[float]) -> np.ndarray:
+    """uint8 RGB ``(S, S, 3)`` images → float32 ``(B, 3, S, S)``: scaled to [0, 1], minus mean, over std."""
+    batch = np.stack(images).astype(np.float32) / 255.0  # (B, S, S, 3)
+    batch = (batch - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
+    return np.ascontiguousarray(batch.transpose(0, 3, 1, 2))
+
+
+def check_points(points, name: str = "points") -> np.ndarray:
+    """One crop as float32 ``(N, 3)`` metres; wrong shapes, too few points and NaN/inf raise ValueError."""
+    array = np.asarray(points, dtype=np.float32)
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3) in metres, got {array.shape}")
+    if len(array) < MIN_POINTS:
+        raise ValueError(f"{name} has {len(array)} points; at least {MIN_POINTS} are needed")
+    if not np.isfinite(array).all():
+        bad = int((~np.isfinite(array)).any(axis=1).sum())
+        raise ValueError(f"{name} has {bad} points with NaN or infinite coordinates; drop them first")
+    return array
+
+
+def pad_crops(
+    crops: Sequence[np.ndarray], num_points: int | None, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Checked ``(N_i, 3)`` crops → padded ``points (B, N, 3)`` and ``mask (B, N)``.
+
+    Crops with more than ``num_points`` points (the count the network was trained at) are reduced to a random
+    subset of that size, as `evaluate.py` does on the torch side; smaller crops are padded and masked.
+    """
+    kept = []
+    for crop in crops:
+        if num_points and len(crop) > num_points:
+            crop = crop[rng.permutation(len(crop))[:num_points]]
+        kept.append(crop)
+    width = max(len(c) for c in kept)
+    points = np.zeros((len(kept), width, 3), np.float32)
+    mask = np.zeros((len(kept), width), bool)
+    for i, crop in enumerate(kept):
+        points[i, : len(crop)], mask[i, : len(crop)] = crop, True
+    return points, mask

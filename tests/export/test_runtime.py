@@ -1,0 +1,177 @@
+import json
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import onnx
+import onnxruntime
+import pytest
+import torch
+
+from datasets.crops import Crop, save_crop
+from export.metadata import MetadataError
+from export.onnx_export import _example_clouds
+from export.runtime import MildewClassifier, VolumeEstimator, create_session, load
+from trainers.mildew import classify_images
+from trainers.volume import load_volume_model
+
+from .conftest import ROOT
+
+
+def _ragged_crops(seed=0):
+    clouds = _example_clouds([(1, 9), (1, 130), (1, 830)], seed)
+    return [points[0].numpy() for points, _ in clouds]
+
+
+def test_volume_runtime_matches_torch(volume_onnx, volume_checkpoint, tmp_path):
+    _, result = volume_onnx
+    crops = _ragged_crops()
+    estimator = VolumeEstimator(result.path, providers=["cpu"], threads=2)
+    assert estimator.provider == "CPUExecutionProvider" and estimator.num_points == 64
+    model = load_volume_model(volume_checkpoint)
+    # the 830-point crop is subsampled to num_points (64) by the runtime: feed torch the same subset
+    feeds = estimator.prepare(crops)
+    assert feeds["points"].shape == (3, 64, 3) and feeds["mask"].sum(1).tolist() == [9, 64, 64]
+    with torch.no_grad():
+        expected = model(torch.from_numpy(feeds["points"]), torch.from_numpy(feeds["mask"]))["volume"].numpy()
+    got = estimator.run(feeds)["volume"]
+    np.testing.assert_allclose(got * 1e6, expected * 1e6, rtol=1e-5, atol=1e-4)  # cm³
+    # every accepted input form gives the same volumes for crops no larger than num_points
+    small = crops[:1] + [crops[1][:50]]
+    volumes = estimator.predict(small)
+    assert volumes.dtype == np.float64 and volumes.shape == (2,) and (volumes > 0).all()
+    paths = []
+    for i, crop in enumerate(small):
+        paths.append(tmp_path / f"crop{i}.npz")
+        save_crop(paths[-1], Crop(points=crop.astype(np.float64)))
+    np.testing.assert_allclose(estimator.predict(paths), volumes, rtol=1e-5)
+    np.testing.assert_allclose(estimator.predict([{"points": c} for c in small]), volumes, rtol=1e-5)
+    np.testing.assert_allclose(estimator.predict(small[1]), volumes[1:], rtol=1e-5)
+    padded = np.zeros((2, 50, 3), np.float32)
+    mask = np.zeros((2, 50), bool)
+    for i, crop in enumerate(small):
+        padded[i, : len(crop)], mask[i, : len(crop)] = crop, True
+    np.testing.assert_allclose(estimator.predict(padded, mask), volumes, rtol=1e-5)
+    volume, semiaxes = estimator.predict(small, return_semiaxes=True)
+    assert semiaxes.shape == (2, 3)
+
+
+def test_classifier_runtime_matches_training_preprocessing(mildew_onnx, mildew_checkpoint, leaf_folder):
+    _, result = mildew_onnx
+    classifier = MildewClassifier(result.path, providers=["cpu"])
+    expected = classify_images(mildew_checkpoint, leaf_folder, progress=False)
+    paths = [item["path"] for item in expected["images"]][:6]
+    got = classifier.predict(paths)
+    np.testing.assert_allclose(got, [item["p_mildew"] for item in expected["images"]][:6], atol=1e-5)
+    probabilities = classifier.predict_proba(paths)
+    np.testing.assert_allclose(probabilities.sum(1), 1.0, atol=1e-6)
+    assert classifier.classify(paths).tolist() == (got >= classifier.threshold).tolist()
+    # a camera frame of any aspect is centre-cropped and resized like training images
+    frame = np.random.default_rng(0).integers(0, 256, (120, 200, 3), dtype=np.uint8)
+    assert classifier.prepare(frame).shape == (1, 3, 64, 64)
+    assert classifier.predict([frame, frame]).shape == (2,)
+
+
+def test_runtime_imports_and_predicts_without_torch(volume_onnx, mildew_onnx, leaf_folder):
+    crops = [c.tolist() for c in _ragged_crops()[:2]]
+    root = leaf_folder.parent if leaf_folder.is_file() else leaf_folder  # a labels.csv or a class folder
+    image = sorted(p for p in root.rglob("*") if p.suffix.lower() in {".png", ".jpg", ".jpeg"})[0]
+    script = f"""
+import json, sys
+sys.modules["torch"] = None  # any torch import now fails
+import numpy as np
+from export.runtime import MildewClassifier, VolumeEstimator
+crops = [np.array(c, np.float32) for c in json.loads(sys.argv[1])]
+volume = VolumeEstimator({str(volume_onnx[1].path)!r}).predict(crops)
+p = MildewClassifier({str(mildew_onnx[1].path)!r}).predict([{str(image)!r}])
+loaded = sys.modules.get("torch") is not None
+print(json.dumps({{"volume": volume.tolist(), "p": p.tolist(), "torch": loaded}}))
+"""
+    out = subprocess.run(
+        [sys.executable, "-c", script, json.dumps(crops)], capture_output=True, text=True, cwd=ROOT, check=True
+    )
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["torch"] is False
+    expected = VolumeEstimator(volume_onnx[1].path).predict([np.array(c, np.float32) for c in crops])
+    np.testing.assert_allclose(result["volume"], expected, rtol=1e-5)
+    assert 0.0 <= result["p"][0] <= 1.0
+
+
+def test_load_picks_the_class(volume_onnx, mildew_onnx):
+    assert isinstance(load(volume_onnx[1].path), VolumeEstimator)
+    assert isinstance(load(mildew_onnx[1].path), MildewClassifier)
+    with pytest.raises(ValueError, match="holds a 'volume' model; use VolumeEstimator"):
+        MildewClassifier(volume_onnx[1].path)
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        VolumeEstimator(tmp_path / "missing.onnx")
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"definitely not protobuf")
+    with pytest.raises(ValueError, match="not a loadable ONNX model"):
+        VolumeEstimator(junk)
+    # a valid ONNX graph without our metadata
+    node = onnx.helper.make_node("Identity", ["x"], ["y"])
+    graph = onnx.helper.make_graph(
+        [node],
+        "plain",
+        [onnx.helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1])],
+        [onnx.helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [1])],
+    )
+    plain = tmp_path / "plain.onnx"
+    onnx.save(onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", 18)]), str(plain))
+    with pytest.raises(MetadataError, match="no greenhouse-vision metadata"):
+        load(plain)
+    with pytest.raises(ValueError, match="valid providers"):
+        create_session(plain, ["tpu"])
+    with pytest.raises(ValueError, match="threads must be"):
+        create_session(plain, ["cpu"], threads=0)
+
+
+def test_bad_points(volume_onnx):
+    estimator = VolumeEstimator(volume_onnx[1].path, providers=["cpu"])
+    good = _ragged_crops()[1]
+    with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
+        estimator.predict([good[:, :2]])
+    with pytest.raises(ValueError, match=r"\(N, 3\) or \(B, N, 3\)"):
+        estimator.predict(np.zeros((2, 3, 20, 3)))
+    bad = good.copy()
+    bad[5, 1] = np.nan
+    with pytest.raises(ValueError, match="crop 1 has 1 points with NaN"):
+        estimator.predict([good, bad])
+    with pytest.raises(ValueError, match="at least 9"):
+        estimator.predict(good[:5])
+    with pytest.raises(ValueError, match=r"mask must have shape \(2, 130\)"):
+        estimator.predict(np.stack([good, good]), np.ones((2, 7), bool))
+    with pytest.raises(ValueError, match="no crops"):
+        estimator.predict([])
+
+
+def test_bad_images(mildew_onnx, tmp_path):
+    classifier = MildewClassifier(mildew_onnx[1].path, providers=["cpu"])
+    with pytest.raises(ValueError, match=r"must be \(H, W, 3\) RGB, got shape \(40, 40\)"):
+        classifier.predict([np.zeros((40, 40), np.uint8)])
+    with pytest.raises(ValueError, match=r"got shape \(40, 40, 4\)"):
+        classifier.predict(np.zeros((40, 40, 4), np.uint8))
+    with pytest.raises(ValueError, match="must be uint8"):
+        classifier.predict(np.zeros((40, 40, 3), np.float32))
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        classifier.predict(tmp_path / "missing.jpg")
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes(b"no jpeg here")
+    with pytest.raises(ValueError, match="cannot read image"):
+        classifier.predict(broken)
+    with pytest.raises(ValueError, match="no images"):
+        classifier.predict([])
+
+
+@pytest.mark.skipif("CUDAExecutionProvider" in onnxruntime.get_available_providers(), reason="CUDA is present")
+def test_cuda_asked_for_but_absent_warns_and_runs_on_cpu(volume_onnx):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        estimator = VolumeEstimator(volume_onnx[1].path, providers=["cuda", "cpu"])
+    assert any("CUDA was asked for" in str(w.message) for w in caught)
+    assert estimator.provider == "CPUExecutionProvider"
+    assert estimator.predict(_ragged_crops()[:1]).shape == (1,)
