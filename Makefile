@@ -7,7 +7,7 @@ CONFIG ?= configs/volume/pointnet2.yaml
 RUN ?= runs/volume/pointnet2/latest
 PYTEST_ARGS ?=
 
-.PHONY: all train train-mildew compare test bench tensorboard study system-deps clean
+.PHONY: all train train-mildew compare test bench bench-deploy tensorboard study system-deps clean
 
 all: test
 
@@ -45,6 +45,11 @@ bench: $(STAMP)
 	$(PY) benchmarks/ransac_speed.py
 	$(PY) benchmarks/pointnet2_speed.py
 	$(PY) benchmarks/classifier_speed.py
+	$(PY) benchmarks/deploy.py --threads 2
+
+# ONNX export + robot-laptop profile only (trains small checkpoints first when there are none)
+bench-deploy: $(STAMP)
+	$(PY) benchmarks/deploy.py --threads 2
 
 tensorboard: $(STAMP)
 	$(VENV)/bin/tensorboard --logdir runs --bind_all

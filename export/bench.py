@@ -22,7 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Profile", "load_profile", "host_info", "bench", "format_markdown", "format_table", "write_reports"]
+__all__ = [
+    "Profile",
+    "load_profile",
+    "host_info",
+    "bench",
+    "format_markdown",
+    "format_table",
+    "write_reports",
+    "time_calls",
+]
 
 _PROVIDER_CHOICES = ("auto", "cuda", "cpu")
 
@@ -103,9 +112,17 @@ def _stats(times_s: list[float], items: int) -> dict:
     }
 
 
-def _time(call, warmup: int, runs: int, time_limit: float | None) -> list[float]:
+def time_calls(call, warmup: int, runs: int, time_limit: float | None = None) -> list[float]:
+    """Seconds per call of ``call`` over ``runs`` calls after ``warmup`` untimed ones.
+
+    ``time_limit`` (seconds) bounds very slow models: the warm-up stops after a quarter of it (at least one
+    call) and the timed loop after all of it (at least 10 runs); the report shows the run count.
+    """
+    start = time.perf_counter()
     for _ in range(warmup):
         call()
+        if time_limit is not None and time.perf_counter() - start > time_limit / 4:
+            break
     times, start = [], time.perf_counter()
     for _ in range(runs):
         begin = time.perf_counter()
@@ -114,6 +131,18 @@ def _time(call, warmup: int, runs: int, time_limit: float | None) -> list[float]
         if time_limit is not None and len(times) >= 10 and time.perf_counter() - start > time_limit:
             break
     return times
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident memory. ``VmHWM`` is reset by ``exec`` (``ru_maxrss`` is inherited from the
+    parent across fork + exec, so a child spawned by a big process would report the parent's peak)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _crops(count: int, points: int, seed: int) -> list[np.ndarray]:
@@ -160,10 +189,10 @@ def _measure_onnx(path: str, provider: str, threads: int, plan: dict) -> dict:
             feeds = model.prepare(crops)
             prepare = lambda crops=crops: model.prepare(crops)
             out["input"] = f"{plan['points']} points per crop"
-        timings[str(batch)] = _stats(_time(lambda feeds=feeds: model.run(feeds), *plan["repeat"]), batch)
-        timings[str(batch)]["preprocess_ms"] = float(np.median(_time(prepare, 2, 20, None)) * 1e3)
+        timings[str(batch)] = _stats(time_calls(lambda feeds=feeds: model.run(feeds), *plan["repeat"]), batch)
+        timings[str(batch)]["preprocess_ms"] = float(np.median(time_calls(prepare, 2, 20, None)) * 1e3)
     out["timings"] = timings
-    out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["peak_rss_mib"] = peak_rss_mib()
     return out
 
 
@@ -196,12 +225,12 @@ def _measure_torch(ckpt: str, threads: int, plan: dict) -> dict:
             images = [square_resize(rng.integers(0, 256, (*plan["frame_hw"], 3), dtype=np.uint8), size)]
             inputs = (torch.from_numpy(normalise_images(images * batch, hparams["mean"], hparams["std"])),)
         with torch.inference_mode():
-            timings[str(batch)] = _stats(_time(lambda inputs=inputs: model(*inputs), *plan["repeat"]), batch)
+            timings[str(batch)] = _stats(time_calls(lambda inputs=inputs: model(*inputs), *plan["repeat"]), batch)
     return {
         "task": task,
         "timings": timings,
         "threads": torch.get_num_threads(),
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_rss_mib": peak_rss_mib(),
     }
 
 

@@ -241,7 +241,35 @@ def from_config(path: str | Path, overrides: list[str] | None = None) -> Exporta
         "std": IMAGENET_STD,
         "config": to_dict(config),
     }
-    return _mildew_exportable(build_classifier(asdict(config.model)).eval(), hparams, str(path), trained)
+    model = build_classifier(asdict(config.model))
+    if not trained:
+        _calibrate_batchnorm(model, config.data.image_size)
+    return _mildew_exportable(model.eval(), hparams, str(path), trained)
+
+
+@torch.no_grad()
+def _calibrate_batchnorm(model: nn.Module, image_size: int, batches: int = 3, seed: int = 0) -> None:
+    """Give a randomly initialised network batch-norm statistics from random images.
+
+    With untouched running statistics (mean 0, variance 1) a deep untrained network's activations grow layer
+    by layer (EfficientNetV2-L reaches logits of 1e11), which is neither what a trained model computes nor
+    something float32 parity can be checked on; a few training-mode passes make its numerics realistic.
+    """
+    norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    if not norms:
+        return
+    for norm in norms:
+        norm.reset_running_stats()
+        norm.momentum = None  # cumulative average over the calibration batches
+    from datasets.leaves import IMAGENET_MEAN, IMAGENET_STD
+
+    rng = np.random.default_rng(seed)
+    size = min(image_size, 256)
+    model.train()
+    for _ in range(batches):
+        images = list(rng.integers(0, 256, (4, size, size, 3), dtype=np.uint8))  # like the parity inputs
+        model(torch.from_numpy(normalise_images(images, IMAGENET_MEAN, IMAGENET_STD)))
+    model.eval()
 
 
 def export_onnx(exportable: Exportable, out: str | Path, opset: int = 18, exporter: str = "auto") -> ExportResult:
