@@ -19,8 +19,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+# only torch-free imports at the top: the harness's spawned children re-import this module, and their peak RSS
+# must be the model's, not torch's
 from export.bench import bench, format_table, load_profile, write_reports  # noqa: E402
-from export.onnx_export import check_parity, export_onnx, format_report, from_checkpoint, from_config  # noqa: E402
 
 DEFAULTS = {
     "pointnet2": ("configs/volume/pointnet2.yaml", "runs/volume/pointnet2/latest/checkpoints/best.ckpt"),
@@ -59,6 +60,8 @@ def _checkpoint(name: str) -> Path:
 
 
 def _export(exportable, out: Path, source: str) -> dict:
+    from export.onnx_export import check_parity, export_onnx, format_report
+
     result = export_onnx(exportable, out)
     cases = check_parity(exportable, result.path)
     print(format_report(result, cases, exportable.task), flush=True)
@@ -82,6 +85,8 @@ def main(argv=None) -> None:
     parser.add_argument("--profile", default="configs/profiles/robot_laptop.yaml")
     parser.add_argument("--time-limit", type=float, default=20.0, help="seconds per batch for untrained models")
     args = parser.parse_args(argv)
+    from export.onnx_export import from_checkpoint, from_config
+
     out = ROOT / args.out
     out.mkdir(parents=True, exist_ok=True)
     exports, trained, checkpoints = [], [], []
