@@ -1,7 +1,7 @@
 """Evaluate volume methods on crops, or run a fitter study from a config.
 
 python evaluate.py --data DIR --methods ransac,llsq,direct [--iterations 1000] [--threshold 0.001]
-                   [--json out.json] [--csv per_crop.csv]
+                   [--json out.json] [--csv per_crop.csv] [--yield-report OUT_DIR]
 python evaluate.py --synthetic noisy_segment [--count 500] --methods ransac,pointnet2=RUN/checkpoints/best.ckpt
 python evaluate.py --config configs/fit/thesis_tables.yaml [--set data.count=50]
 python evaluate.py --classifier RUN/checkpoints/best.ckpt --images DIR_OR_LABELS_CSV [--json out.json]
@@ -41,6 +41,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", help="write per-method metrics here")
     parser.add_argument("--csv", help="write one row per crop and method here")
+    parser.add_argument(
+        "--yield-report",
+        metavar="OUT_DIR",
+        help="per-object volumes over frames, per-frame totals, total relative error and a plot (needs object ids)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
     return parser.parse_args(argv)
 
@@ -73,6 +78,13 @@ def main(argv=None) -> int:
     print(markdown_table(summary, title=f"{len(crops)} crops from {source} ({len(skipped)} unreadable, skipped)"))
     extra = {"data": source, "num_crops": len(crops), "skipped_files": skipped}
     write_outputs(rows, summary, args.json, args.csv, extra)
+    if args.yield_report:
+        from trainers.yield_report import write_yield, yield_markdown, yield_report
+
+        report = yield_report(rows)
+        print(yield_markdown(report))
+        paths = write_yield(report, rows, args.yield_report)
+        print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0
 
 

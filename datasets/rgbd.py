@@ -325,7 +325,8 @@ class CropSettings:
 
     Attributes:
         separation: ``largest`` — the largest depth-continuous region (neighbouring pixels whose depths differ
-            by less than ``edge_m`` + ``edge_relative``·z² are connected); ``median`` — points within
+            by less than ``edge_m`` + ``edge_relative``·z² are connected), its pixels weighted towards the
+            box centre; ``median`` — points within
             ``gate_m`` of the median depth; ``none`` — every valid pixel.
         edge_m, edge_relative: the depth step that separates regions (metres, and a z²-growing part for the
             sensor's noise).
@@ -349,37 +350,41 @@ class CropSettings:
 
 
 def _largest_region(z: np.ndarray, valid: np.ndarray, settings: CropSettings) -> np.ndarray:
-    """The largest 4-connected region of ``valid`` pixels without a depth step (``(h, w)`` bool)."""
+    """The largest 4-connected region of ``valid`` pixels without a depth step (``(h, w)`` bool).
+
+    Across every step between two valid neighbours (depths differ by more than ``edge_m`` +
+    ``edge_relative``·z²) the farther pixel is removed, so an object and what lies behind it are never
+    4-adjacent; removed pixels next to the chosen region that lie within ``gate_m`` of its median depth (the
+    fruit's own steep rim) are put back.
+    """
     import cv2
 
-    limit = settings.edge_m + settings.edge_relative * np.nan_to_num(z, nan=0.0) ** 2
-    filled = np.where(valid, z, np.inf)
-    connected = valid.copy()
-    # a pixel is cut from its right / lower neighbour at a depth step; erase both sides of every step
-    right = np.abs(np.diff(filled, axis=1)) > limit[:, :-1]
-    down = np.abs(np.diff(filled, axis=0)) > limit[:-1, :]
-    edge = np.zeros_like(valid)
-    edge[:, :-1] |= right
-    edge[:, 1:] |= right
-    edge[:-1, :] |= down
-    edge[1:, :] |= down
-    # step pixels on the nearer side belong to the foreground object: keep them
-    nearer = np.zeros_like(valid)
-    nearer[:, :-1] |= right & (filled[:, :-1] < filled[:, 1:])
-    nearer[:, 1:] |= right & (filled[:, 1:] < filled[:, :-1])
-    nearer[:-1, :] |= down & (filled[:-1, :] < filled[1:, :])
-    nearer[1:, :] |= down & (filled[1:, :] < filled[:-1, :])
-    connected &= ~edge | nearer
+    limit = settings.edge_m + settings.edge_relative * np.where(valid, z, 0.0) ** 2
+    filled = np.where(valid, z, 0.0)
+    far = np.zeros_like(valid)
+    for axis in (0, 1):
+        first = [slice(None), slice(None)]
+        second = [slice(None), slice(None)]
+        first[axis], second[axis] = slice(None, -1), slice(1, None)
+        first, second = tuple(first), tuple(second)
+        step = valid[first] & valid[second] & (np.abs(filled[second] - filled[first]) > limit[first])
+        far[first] |= step & (filled[first] > filled[second])
+        far[second] |= step & (filled[second] > filled[first])
+    connected = valid & ~far
     count, labels = cv2.connectedComponents(connected.astype(np.uint8), connectivity=4)
     if count <= 1:
         return np.zeros_like(valid)
-    sizes = np.bincount(labels.ravel(), minlength=count)
+    # region size counted with a Gaussian weight around the window's centre (σ = a quarter of its size): a
+    # detector centres its box on the fruit, while the board and leaves crowd its edges, so a loose box still
+    # picks the fruit
+    height, width = valid.shape
+    rows = np.exp(-0.5 * ((np.arange(height) - (height - 1) / 2) / max(height / 4, 1)) ** 2)
+    cols = np.exp(-0.5 * ((np.arange(width) - (width - 1) / 2) / max(width / 4, 1)) ** 2)
+    sizes = np.bincount(labels.ravel(), weights=np.outer(rows, cols).ravel(), minlength=count)
     sizes[0] = 0
     region = labels == int(sizes.argmax())
-    # re-admit cut pixels adjacent to the region whose depth continues it (the fruit's steep rim)
-    return region | (
-        _dilate(region) & valid & ~connected & (np.abs(filled - np.nanmedian(z[region])) < settings.gate_m)
-    )
+    rim = _dilate(region) & far & (np.abs(filled - np.median(z[region])) < settings.gate_m)
+    return region | rim
 
 
 def _dilate(mask: np.ndarray) -> np.ndarray:

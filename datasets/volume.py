@@ -20,7 +20,6 @@ __all__ = ["MIN_POINTS", "Augment", "crop_problem", "check_crops", "resample_ind
 log = logging.getLogger(__name__)
 
 
-
 @dataclass(frozen=True)
 class Augment:
     """Training-time augmentation.

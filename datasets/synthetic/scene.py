@@ -37,6 +37,7 @@ class SceneSpec:
     dropout: float = 0.01
     depth_scale: float = 1000.0
     frames: int = 1
+    leaves: int = 4  # flat leaves hanging in front of some fruit, covering part of them
     seed: int = 0
 
 
@@ -60,6 +61,14 @@ def render_scene(out: str | Path, spec: SceneSpec = SceneSpec(), camera: Camera 
     offsets = _grid(spec.count, spec.spacing, rng)
     centers = torch.tensor([[x, y, spec.distance + rng.uniform(-0.03, 0.03)] for x, y in offsets], dtype=torch.float64)
     ids = [f"F{i:02d}" for i in range(spec.count)]
+    # leaves: discs 8 cm in front of a fruit, over its edge so they hide a part of it (label -2)
+    chosen = rng.choice(spec.count, size=min(spec.leaves, spec.count), replace=False)
+    leaves = []
+    for i in chosen:
+        angle, radius = rng.uniform(0, 2 * math.pi), rng.uniform(0.018, 0.024)
+        reach = fruit.semiaxes[i, 0].item() + rng.uniform(0.005, 0.012)  # overlaps the fruit's edge, not its middle
+        offset = [reach * math.cos(angle), reach * math.sin(angle), -0.08]
+        leaves.append((centers[i] + torch.tensor(offset, dtype=torch.float64), radius))
     volumes = (4 / 3) * math.pi * fruit.semiaxes.prod(-1)
     with (out / "truth.csv").open("w", newline="") as handle:
         writer = csv.writer(handle)
@@ -95,6 +104,13 @@ def render_scene(out: str | Path, spec: SceneSpec = SceneSpec(), camera: Camera 
             normal = local @ rotation[i].T
             normal = normal / normal.norm(dim=-1, keepdim=True)
             shade[hit] = (0.35 + 0.65 * (-(normal @ light)).clamp_min(0)).to(shade.dtype)
+        for center, radius in leaves:
+            center = center - shift
+            t = center[2] / rays[:, 2]  # a leaf facing the camera: the plane z = center z
+            hit_point = rays * t[:, None]
+            hit = ((hit_point[:, :2] - center[:2]).norm(dim=-1) < radius) & (t < depth)
+            depth = torch.where(hit, t, depth)
+            label = torch.where(hit, torch.full_like(label, -2), label)
         frame_id = f"{frame:06d}"
         color = _colour(label, shade, spec, rng, camera)
         z = depth.numpy() + rng.normal(0, 1, depth.shape) * spec.noise_k * depth.numpy() ** 2
@@ -103,7 +119,7 @@ def render_scene(out: str | Path, spec: SceneSpec = SceneSpec(), camera: Camera 
         _write(out / "color" / f"{frame_id}.png", color[..., ::-1])
         _write(out / "depth" / f"{frame_id}.png", units.reshape(camera.height, camera.width))
         labels = label.reshape(camera.height, camera.width).numpy()
-        _write(out / "labels" / f"{frame_id}.png", (labels + 1).astype(np.uint16))
+        _write(out / "labels" / f"{frame_id}.png", (labels + 2).astype(np.uint16))  # 0 leaf, 1 board, 2+ fruit
         for i, object_id in enumerate(ids):
             ys, xs = np.nonzero(labels == i)
             if len(ys) == 0:
@@ -134,6 +150,7 @@ def _colour(label, shade, spec: SceneSpec, rng, camera: Camera) -> np.ndarray:
     is_fruit = (label >= 0).numpy()
     rgb[:] = board
     rgb[is_fruit] = fruit[is_fruit]
+    rgb[(label == -2).numpy()] = (40, 150, 40)  # leaf green
     rgb += rng.normal(0, 4, rgb.shape)
     return np.clip(rgb, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)
 

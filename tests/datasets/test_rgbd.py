@@ -1,0 +1,279 @@
+import csv
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import evaluate
+from datasets.crops import load_crop
+from datasets.rgbd import (
+    Box,
+    ColourMask,
+    CropSettings,
+    Intrinsics,
+    RGBDFrame,
+    crop_boxes,
+    crop_colour,
+    main,
+    read_bag,
+    read_boxes,
+    read_frame_folder,
+    read_intrinsics,
+    read_truth,
+)
+from datasets.synthetic.scene import SceneSpec, render_scene
+from models import build_model
+from trainers.evaluation import load_crops
+
+SMALL = Intrinsics(40, 30, 50.0, 50.0, 19.5, 14.5)
+
+
+def _frame(depth_m: np.ndarray, color=None, frame_id="f0") -> RGBDFrame:
+    height, width = depth_m.shape
+    color = np.zeros((height, width, 3), np.uint8) if color is None else color
+    k = Intrinsics(width, height, 50.0, 50.0, (width - 1) / 2, (height - 1) / 2)
+    return RGBDFrame(color, np.round(depth_m * 1000).astype(np.uint16), k, 1000.0, frame_id)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return render_scene(tmp_path_factory.mktemp("scene"), SceneSpec(frames=3, seed=1))
+
+
+def test_intrinsics_round_trip_and_open3d_layout(tmp_path):
+    path = SMALL.to_json(tmp_path / "intrinsic.json", depth_scale=1000.0)
+    data = json.loads(path.read_text())
+    assert data["intrinsic_matrix"][6:8] == [19.5, 14.5]  # column-major: cx, cy in the third column
+    intrinsics, scale = read_intrinsics(path)
+    assert intrinsics == SMALL and scale == 1000.0
+    o3d_intrinsics = intrinsics.to_open3d()
+    assert o3d_intrinsics.get_focal_length() == (50.0, 50.0) and o3d_intrinsics.width == 40
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ("{not json", "not valid JSON"),
+        ('{"width": 4, "height": 3}', "missing \\['intrinsic_matrix'\\]"),
+        ('{"width": 4, "height": 3, "intrinsic_matrix": [1, 2, 3]}', "9 values"),
+        ('{"width": 4, "height": 3, "intrinsic_matrix": [0, 0, 0, 0, 1, 0, 1, 1, 1]}', "focal lengths"),
+    ],
+)
+def test_bad_intrinsics(tmp_path, content, message):
+    path = tmp_path / "intrinsic.json"
+    path.write_text(content)
+    with pytest.raises(ValueError, match=message):
+        read_intrinsics(path)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        read_intrinsics(tmp_path / "missing.json")
+
+
+def test_point_map_matches_open3d_point_cloud(scene):
+    frame = next(read_frame_folder(scene))
+    points = frame.point_map(truncation=1.05)
+    valid = np.isfinite(points[..., 2])
+    cloud = np.asarray(frame.point_cloud(truncation=1.05).points)
+    assert len(cloud) == valid.sum() > 0
+    np.testing.assert_allclose(np.sort(cloud[:, 2]), np.sort(points[valid][:, 2]), atol=1e-6)
+    np.testing.assert_allclose(cloud.mean(0), points[valid].astype(np.float64).mean(0), atol=1e-6)
+    assert (points[valid][:, 2] <= 1.05).all()
+
+
+def test_box_crop_keeps_the_fruit_and_drops_board_and_leaf():
+    depth = np.full((30, 40), 1.20)  # the board
+    depth[8:20, 10:22] = 0.80  # the fruit, 12 × 12 pixels
+    depth[8:12, 10:14] = 0.70  # a leaf in front of one corner
+    depth[15, 15] = 0.0  # a dropout inside the fruit
+    frame = _frame(depth)
+    (crop,), skipped = crop_boxes(frame, [Box("f0", 6, 5, 26, 24, "T1", "tomato")])
+    assert skipped == []
+    pixels = {tuple(p) for p in crop.extra["pixels"]}
+    fruit = {(r, c) for r in range(8, 20) for c in range(10, 22)} - {
+        (r, c) for r in range(8, 12) for c in range(10, 14)
+    }
+    assert pixels == fruit - {(15, 15)}
+    np.testing.assert_allclose(crop.points[:, 2], 0.80, atol=1e-6)
+    assert crop.object_id == "T1" and crop.fruit == "tomato" and crop.frame_id == "f0"
+    # without separation the board and leaf come along
+    (everything,), _ = crop_boxes(frame, [Box("f0", 6, 5, 26, 24, "T1")], CropSettings("none", min_points=9))
+    assert len(everything.points) == 20 * 19 - 1
+
+
+def test_boxes_outside_or_empty_are_reported():
+    depth = np.full((30, 40), 0.9)
+    depth[:, 30:] = 0.0  # no depth on the right
+    frame = _frame(depth)
+    boxes = [
+        Box("f0", -10, -10, 8, 8, "clipped"),  # partly outside: clipped to the image
+        Box("f0", 50, 0, 60, 10, "outside"),
+        Box("f0", 31, 0, 39, 29, "empty"),
+    ]
+    crops, skipped = crop_boxes(frame, boxes, CropSettings(min_points=9))
+    assert [c.object_id for c in crops] == ["clipped"] and len(crops[0].points) == 64
+    assert "outside the 40×30 image" in skipped[0] and "0 points, fewer than 9" in skipped[1]
+
+
+def test_colour_mask_components_are_objects():
+    color = np.full((30, 40, 3), (40, 120, 40), np.uint8)  # green leaves
+    color[2:10, 3:11] = (240, 140, 20)  # orange blob, top-left
+    color[15:27, 20:34] = (235, 130, 30)  # orange blob, bottom-right
+    depth = np.full((30, 40), 1.0)
+    crops, skipped = crop_colour(_frame(depth, color), ColourMask(min_area=20), CropSettings(min_points=9))
+    assert [c.object_id for c in crops] == ["c0", "c1"] and skipped == []
+    assert [len(c.points) for c in crops] == [64, 168]
+    assert crops[0].fruit == "tangerine" and (crops[0].colors == (240, 140, 20)).all()
+
+
+def test_rendered_scene_round_trip(scene):
+    """14 fruit at about 1 m: the crops hold their fruit's visible points only, RANSAC recovers the volumes."""
+    boxes, truth = read_boxes(scene / "boxes.csv"), read_truth(scene / "truth.csv")
+    assert len(truth) == 14
+    crops = []
+    for frame in read_frame_folder(scene):
+        labels = cv2.imread(str(scene / "labels" / f"{frame.frame_id}.png"), cv2.IMREAD_UNCHANGED).astype(int) - 2
+        frame_crops, skipped = crop_boxes(frame, boxes[frame.frame_id])
+        assert skipped == [] and len(frame_crops) == 14
+        for crop in frame_crops:
+            index = int(crop.object_id[1:])
+            rows, cols = crop.extra["pixels"].T
+            visible = ((labels == index) & (frame.depth > 0)).sum()
+            assert (labels[rows, cols] == index).sum() / visible >= 0.95
+            assert (labels[rows, cols] != index).mean() <= 0.05
+        crops += frame_crops
+    fitter = build_model("ransac", threshold=0.002)
+    from datasets import collate_crops
+
+    batch = collate_crops(crops)
+    fit = fitter(batch["points"], batch["mask"], generator=torch.Generator().manual_seed(0))
+    assert bool(fit.found.all())
+    estimates = {}
+    for crop, volume in zip(crops, fit.volume.tolist()):
+        estimates.setdefault(crop.object_id, []).append(volume)
+    errors = [abs(np.median(v) - truth[k]["volume"]) / truth[k]["volume"] for k, v in estimates.items()]
+    assert np.median(errors) <= 0.10
+
+
+def test_cli_and_yield_report(scene, tmp_path, capsys):
+    out = tmp_path / "crops"
+    args = ["--frames", str(scene), "--boxes", str(scene / "boxes.csv"), "--truth", str(scene / "truth.csv")]
+    assert main([*args, "--out", str(out), "--no-progress"]) == 0
+    assert "3 frames → 42 crops" in capsys.readouterr().out
+    crop = load_crop(out / "000001_F03.npz")
+    assert crop.frame_id == "000001" and crop.object_id == "F03" and crop.volume > 0 and crop.colors is not None
+    truth = read_truth(scene / "truth.csv")
+    assert crop.volume == pytest.approx(truth["F03"]["volume"])
+    np.testing.assert_allclose(crop.semiaxes, truth["F03"]["semiaxes"])
+    report_dir = tmp_path / "yield"
+    code = evaluate.main(
+        ["--data", str(out), "--methods", "ransac", "--no-progress", "--yield-report", str(report_dir)]
+    )
+    assert code == 0
+    report = json.loads((report_dir / "yield.json").read_text())["ransac"]
+    assert report["total"]["objects"] == 14 and len(report["frames"]) == 3
+    assert all(o["frames"] == 3 for o in report["objects"].values())
+    assert 0 <= report["total"]["total_rve"] < 0.1
+    assert (report_dir / "yield.png").stat().st_size > 0 and "total relative volume error" in capsys.readouterr().out
+    assert len(load_crops(out)[0]) == 42
+
+
+def test_boxes_and_truth_files(tmp_path):
+    rows = [{"frame": "000001.png", "x1": 1, "y1": 2, "x2": 10, "y2": 12, "object_id": "A", "class": "tomato"}]
+    (tmp_path / "boxes.json").write_text(json.dumps(rows))
+    with (tmp_path / "boxes.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    for name in ("boxes.json", "boxes.csv"):
+        (box,) = read_boxes(tmp_path / name)["000001"]
+        assert (box.x1, box.y2, box.object_id, box.fruit) == (1.0, 12.0, "A", "tomato")
+    (tmp_path / "bad.csv").write_text("frame,x1,y1\n0,1,2\n")
+    with pytest.raises(ValueError, match="missing \\['x2', 'y2', 'object_id'\\]"):
+        read_boxes(tmp_path / "bad.csv")
+    (tmp_path / "empty.csv").write_text("frame,x1,y1,x2,y2,object_id\n0,5,5,5,9,A\n")
+    with pytest.raises(ValueError, match="empty box"):
+        read_boxes(tmp_path / "empty.csv")
+    (tmp_path / "truth.csv").write_text("object_id,volume_cm3,axes_mm\nA,100,60 50 40\nB,80,\n")
+    truth = read_truth(tmp_path / "truth.csv")
+    assert truth["A"]["volume"] == pytest.approx(1e-4) and "semiaxes" not in truth["B"]
+    np.testing.assert_allclose(truth["A"]["semiaxes"], [0.03, 0.025, 0.02])
+
+
+def _folder(tmp_path, with_depth=True, size=(30, 40), depth_size=(30, 40)):
+    (tmp_path / "color").mkdir(parents=True)
+    (tmp_path / "depth").mkdir()
+    cv2.imwrite(str(tmp_path / "color" / "a.png"), np.zeros((*size, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "color" / "b.png"), np.zeros((*size, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "depth" / "a.png"), np.full(depth_size, 900, np.uint16))
+    if with_depth:
+        cv2.imwrite(str(tmp_path / "depth" / "b.png"), np.full(depth_size, 900, np.uint16))
+    SMALL.to_json(tmp_path / "intrinsic.json")
+    return tmp_path
+
+
+def test_bad_frame_folders(tmp_path):
+    with pytest.raises(FileNotFoundError, match="color and .*depth"):
+        list(read_frame_folder(tmp_path))
+    folder = _folder(tmp_path / "missing", with_depth=False)
+    with pytest.raises(ValueError, match="no depth scale"):
+        list(read_frame_folder(folder))
+    with pytest.raises(ValueError, match=r"1 colour frames have no depth frame .*\['b'\]"):
+        list(read_frame_folder(folder, depth_scale=1000))
+    folder = _folder(tmp_path / "sizes", depth_size=(15, 20))
+    with pytest.raises(ValueError, match="colour 40×30 and depth 20×15 differ"):
+        list(read_frame_folder(folder, depth_scale=1000))
+    folder = _folder(tmp_path / "ok")
+    frames = list(read_frame_folder(folder, depth_scale=1000))
+    assert [f.frame_id for f in frames] == ["a", "b"]
+    cv2.imwrite(str(folder / "depth" / "b.png"), np.zeros((30, 40, 3), np.uint8))
+    with pytest.raises(ValueError, match="single-channel 16-bit"):
+        list(read_frame_folder(folder, depth_scale=1000))
+    with pytest.raises(ValueError, match="intrinsics are for 40×30"):
+        RGBDFrame(np.zeros((10, 10, 3), np.uint8), np.zeros((10, 10), np.uint16), SMALL, 1000.0)
+
+
+def test_bad_bag_files(tmp_path, monkeypatch):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        list(read_bag(tmp_path / "missing.bag"))
+    junk = tmp_path / "junk.bag"
+    junk.write_bytes(b"not a bag")
+    with pytest.raises(ValueError, match="cannot open it as a RealSense bag"):
+        list(read_bag(junk))
+
+    import open3d as o3d
+
+    class NoDepth:  # a bag whose recording has colour only
+        metadata = type(
+            "M",
+            (),
+            {
+                "width": 4,
+                "height": 3,
+                "depth_scale": 1000.0,
+                "intrinsics": o3d.camera.PinholeCameraIntrinsic(4, 3, 5.0, 5.0, 1.5, 1.0),
+            },
+        )()
+
+        def open(self, path):
+            return True
+
+        def is_eof(self):
+            return False
+
+        def next_frame(self):
+            return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(np.zeros((3, 4, 3), np.uint8)), o3d.t.geometry.Image())
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(o3d.t.io, "RSBagReader", NoDepth)
+    with pytest.raises(ValueError, match="has no depth stream"):
+        list(read_bag(junk))
+
+
+def test_bad_settings():
+    with pytest.raises(ValueError, match="valid separations"):
+        CropSettings("dbscan")
+    with pytest.raises(ValueError, match="min_points must be"):
+        CropSettings(min_points=3)
