@@ -160,3 +160,22 @@ def _write(path: Path, image: np.ndarray) -> None:
 
     if not cv2.imwrite(str(path), np.ascontiguousarray(image)):
         raise OSError(f"cannot write {path}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m datasets.synthetic.scene", description=__doc__.split("\n")[0])
+    parser.add_argument("out", help="folder to write the capture to")
+    parser.add_argument("--frames", type=int, default=5)
+    parser.add_argument("--count", type=int, default=14)
+    parser.add_argument("--fruit", default="tangerine", choices=sorted(FRUIT_RGB))
+    parser.add_argument("--distance", type=float, default=1.0)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    spec = SceneSpec(count=args.count, fruit=args.fruit, distance=args.distance, frames=args.frames, seed=args.seed)
+    print(f"wrote {render_scene(args.out, spec)}")
+
+
+if __name__ == "__main__":
+    main()
