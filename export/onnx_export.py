@@ -305,35 +305,30 @@ def export_onnx(exportable: Exportable, out: str | Path, opset: int = 18, export
 
 
 def _export_dynamo(exportable: Exportable, out: Path, opset: int) -> None:
-    # the dynamo exporter prints its progress and warns about renamed dynamic axes; keep the CLI's output readable
+    _torch_export(exportable, out, opset, dynamo=True)
+
+
+def _export_torchscript(exportable: Exportable, out: Path, opset: int) -> None:
+    _torch_export(exportable, out, opset, dynamo=False)
+
+
+def _torch_export(exportable: Exportable, out: Path, opset: int, dynamo: bool) -> None:
+    if dynamo:
+        options = {"dynamic_shapes": exportable.dynamic_shapes(), "external_data": False, "verbose": False}
+    else:
+        options = {"dynamic_axes": exportable.dynamic_axes()}
+    # the exporters print their progress and warn about renamed dynamic axes; keep the CLI's output readable
     with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
         warnings.simplefilter("ignore")
         torch.onnx.export(
             exportable.module,
             exportable.example,
             str(out),
-            dynamo=True,
+            dynamo=dynamo,
             input_names=exportable.input_names,
             output_names=exportable.output_names,
-            dynamic_shapes=exportable.dynamic_shapes(),
             opset_version=opset,
-            external_data=False,
-            verbose=False,
-        )
-
-
-def _export_torchscript(exportable: Exportable, out: Path, opset: int) -> None:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            exportable.module,
-            exportable.example,
-            str(out),
-            dynamo=False,
-            input_names=exportable.input_names,
-            output_names=exportable.output_names,
-            dynamic_axes=exportable.dynamic_axes(),
-            opset_version=opset,
+            **options,
         )
 
 
