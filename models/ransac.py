@@ -5,19 +5,22 @@ solves all of them as one batched linear solve, keeps the real ellipsoids (invar
 semi-axis filters, and scores all surviving hypotheses against all points as one matrix product per chunk.
 Local optimisation (LO-RANSAC) refits the best few hypotheses on their inliers.
 
-Hard mode only here; the differentiable mode extends the same building blocks.
+`SoftRansacEllipsoid` (``soft_ransac``) is the differentiable mode built from the same blocks: soft inlier
+scores, softmax hypothesis weights, the expected volume and its spread, optional per-point weights and
+sampling logits, and a soft-weighted refit of the top hypotheses.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from models.ellipsoid import PreparedPoints, fit_from_normalized, prepare_points
+from models.ellipsoid import EllipsoidFit, PreparedPoints, fit_from_normalized, prepare_points
 from models.ops import (
     coefficients_to_matrix,
     dim_from_coefficients,
@@ -26,13 +29,24 @@ from models.ops import (
     is_ellipsoid,
     monomials,
     num_coefficients,
+    quadric_volume,
     sample_subsets,
     shape_eigenvalue_range,
     shape_invariants,
 )
 from models.registry import register_model
 
-__all__ = ["RansacEllipsoid", "RansacEllipse", "ransac_naive", "search_threshold", "RESIDUALS"]
+__all__ = [
+    "RansacEllipsoid",
+    "RansacEllipse",
+    "SoftRansacEllipsoid",
+    "SoftFit",
+    "soft_inlier_scores",
+    "ransac_naive",
+    "search_threshold",
+    "RESIDUALS",
+    "SAMPLINGS",
+]
 
 RESIDUALS = ("algebraic", "sampson")
 
@@ -100,13 +114,14 @@ def axis_filter(
     return valid & torch.isfinite(largest)
 
 
-def squared_residuals(design: Tensor, coefficients: Tensor, residual: str) -> Tensor:
+def squared_residuals(design: Tensor, coefficients: Tensor, residual: str, min_gradient_sq: float = 0.0) -> Tensor:
     """Squared residuals of all points to all hypotheses from one matrix product.
 
     Args:
         design: ``(B, N, P)`` monomials of the (normalised) points.
         coefficients: ``(B, H, P)``.
         residual: ``"sampson"`` (``f²/‖∇f‖²``) or ``"algebraic"`` (``f²`` for unit-norm coefficients).
+        min_gradient_sq: floor of ``‖∇f‖²`` (the differentiable mode needs one well above 0 for finite gradients).
 
     Returns:
         ``(B, H, N)``.
@@ -116,7 +131,7 @@ def squared_residuals(design: Tensor, coefficients: Tensor, residual: str) -> Te
         stacked = torch.cat([coefficients, gradient_norm_quadric(coefficients)], dim=1)  # (B, 2H, P)
         values = stacked @ design.transpose(1, 2)  # (B, 2H, N)
         value, grad_sq = values[:, :num_hypotheses], values[:, num_hypotheses:]
-        return value.square() / grad_sq.clamp_min(torch.finfo(values.dtype).tiny)
+        return value.square() / grad_sq.clamp_min(max(min_gradient_sq, torch.finfo(values.dtype).tiny))
     unit = coefficients / coefficients.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(coefficients.dtype).tiny)
     return (unit @ design.transpose(1, 2)).square()  # (B, H, N)
 
@@ -184,8 +199,11 @@ def _far_design(prepared: PreparedPoints) -> Tensor:
     return monomials(torch.where(prepared.mask.unsqueeze(-1), prepared.normalized, far))
 
 
-def weighted_refit(design: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:
+def weighted_refit(design: Tensor, weights: Tensor, ridge: float = 0.0) -> tuple[Tensor, Tensor]:
     """Weighted least squares with the constant fixed to -1: ``min Σ wᵢ (Dᵢθ - 1)²``.
+
+    ``ridge`` adds ``ridge · trace / K`` to the normal matrix's diagonal: the differentiable mode uses a tiny one
+    so that a degenerate cloud's solve, and so its backward, stays finite.
 
     Args:
         design: ``(B, N, P)``.
@@ -197,6 +215,12 @@ def weighted_refit(design: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:
     reduced = design[..., :-1].to(torch.float64)  # (B, N, K)
     weighted = weights.to(torch.float64).unsqueeze(-1) * reduced.unsqueeze(1)  # (B, L, N, K)
     normal = weighted.transpose(-1, -2) @ reduced.unsqueeze(1)  # (B, L, K, K)
+    if ridge:
+        size = normal.shape[-1]
+        trace = normal.diagonal(dim1=-2, dim2=-1).sum(-1).clamp_min(1e-12)
+        normal = normal + (ridge * trace / size).view(*trace.shape, 1, 1) * torch.eye(
+            size, dtype=normal.dtype, device=normal.device
+        )
     rhs = weighted.sum(-2, keepdim=True).transpose(-1, -2)  # (B, L, K, 1)
     solution, info = torch.linalg.solve_ex(normal, rhs)
     solution = solution.squeeze(-1)
@@ -402,7 +426,306 @@ class RansacEllipse(RansacEllipsoid):
         super().__init__(**kwargs)
 
 
+SAMPLINGS = ("uniform", "gumbel", "reinforce")
+
+
+def soft_inlier_scores(distance: Tensor, threshold: Tensor, beta: Tensor, weights: Tensor) -> Tensor:
+    """Soft inlier count ``Σᵢ wᵢ·σ(β(τ − dᵢ))`` per hypothesis.
+
+    Args:
+        distance: ``(B, H, N)`` point-to-quadric distances (Sampson), normalised units.
+        threshold: ``(B,)`` τ in the same units. beta: ``(B,)`` sharpness (5/τ by default).
+        weights: ``(B, N)`` per-point weights, 0 for padding.
+
+    Returns:
+        ``(B, H)``.
+    """
+    inlier = torch.sigmoid(beta.view(-1, 1, 1) * (threshold.view(-1, 1, 1) - distance))  # (B, H, N)
+    return (inlier * weights.unsqueeze(1)).sum(-1)
+
+
+_MIN_GRADIENT_SQ = 1e-9  # floor of ‖∇f‖² in the differentiable mode (normalised units): finite gradients
+
+
+class _FusedSoftScore(torch.autograd.Function):
+    """``Σᵢ wᵢ σ(a − b·|fᵢ|/‖∇fᵢ‖)`` per hypothesis, from the stacked coefficients ``[θ; θ_∇]`` and the design.
+
+    The same value as `soft_inlier_scores` on Sampson distances (a = βτ, b = β), computed hypothesis chunk by
+    chunk: the chunk's product with the design, its soft inliers and (in backward) its gradients all stay in
+    cache and no ``(B, H, N)`` tensor is ever stored — on CPU the passes over memory, not the arithmetic, are
+    what costs.
+    """
+
+    @staticmethod
+    def forward(ctx, stacked, design, a, b, weights, chunk):
+        num_hypotheses = stacked.shape[1] // 2
+        score = stacked.new_empty(stacked.shape[0], num_hypotheses)
+        column = weights.unsqueeze(-1)  # (B, N, 1)
+        for start in range(0, num_hypotheses, chunk):
+            stop = min(start + chunk, num_hypotheses)
+            s, _, _, _, _ = _soft_chunk(stacked, design, a, b, start, stop, num_hypotheses)
+            score[:, start:stop] = (s @ column).squeeze(-1)
+        ctx.save_for_backward(stacked, design, a, b, weights)
+        ctx.chunk = chunk
+        return score
+
+    @staticmethod
+    def backward(ctx, grad_score):
+        stacked, design, a, b, weights = ctx.saved_tensors
+        batch, num_hypotheses = stacked.shape[0], stacked.shape[1] // 2
+        grad_stacked, grad_design = torch.zeros_like(stacked), torch.zeros_like(design)
+        grad_a, grad_b, grad_w = torch.zeros_like(a), torch.zeros_like(b), torch.zeros_like(weights)
+        for start in range(0, num_hypotheses, ctx.chunk):
+            stop = min(start + ctx.chunk, num_hypotheses)
+            s, inverse, distance, f, g = _soft_chunk(stacked, design, a, b, start, stop, num_hypotheses, keep=True)
+            g_score = grad_score[:, start:stop].unsqueeze(1)  # (B, 1, h)
+            grad_w += (g_score @ s).squeeze(1)
+            s.sub_(s.square()).mul_(g_score.transpose(1, 2)).mul_(weights.unsqueeze(1))  # ∂L/∂(a − b·d)
+            grad_a += s.sum((1, 2))
+            grad_b -= torch.bmm(s.view(batch, 1, -1), distance.view(batch, -1, 1)).view(batch)
+            s.mul_(-b.view(-1, 1, 1))  # ∂L/∂d
+            grad_f = torch.copysign(inverse, f).mul_(s)  # ∂d/∂f = sign(f)/‖∇f‖
+            grad_g = distance.mul_(inverse).mul_(inverse).mul_(s).mul_(-0.5).masked_fill_(g < _MIN_GRADIENT_SQ, 0.0)
+            rows_f, rows_g = slice(start, stop), slice(num_hypotheses + start, num_hypotheses + stop)
+            grad_stacked[:, rows_f] = grad_f @ design
+            grad_stacked[:, rows_g] = grad_g @ design
+            grad_design += grad_f.transpose(1, 2) @ stacked[:, rows_f] + grad_g.transpose(1, 2) @ stacked[:, rows_g]
+        return grad_stacked, grad_design, grad_a, grad_b, grad_w, None
+
+
+def _soft_chunk(stacked, design, a, b, start, stop, num_hypotheses, keep: bool = False):
+    """σ(a − b·d) for hypotheses ``start:stop`` (with ``keep``, also 1/‖∇f‖, d, f and ‖∇f‖² for backward)."""
+    f = stacked[:, start:stop] @ design.transpose(1, 2)  # (B, h, N)
+    g = stacked[:, num_hypotheses + start : num_hypotheses + stop] @ design.transpose(1, 2)
+    inverse = g.clamp_min(_MIN_GRADIENT_SQ).rsqrt_()
+    distance = f.abs().mul_(inverse)
+    argument = distance.clone() if keep else distance
+    s = argument.mul_(-b.view(-1, 1, 1)).add_(a.view(-1, 1, 1)).sigmoid_()
+    return s, inverse, distance, f, g
+
+
+def fused_soft_scores(
+    design: Tensor, coefficients: Tensor, threshold: Tensor, beta: Tensor, weights: Tensor, chunk: int = 32
+) -> Tensor:
+    """`soft_inlier_scores` of Sampson distances straight from the design and coefficients, ``(B, H)``."""
+    stacked = torch.cat([coefficients, gradient_norm_quadric(coefficients)], dim=1)  # (B, 2H, P)
+    return _FusedSoftScore.apply(stacked, design, beta * threshold, beta, weights, chunk)
+
+
+@dataclass
+class SoftFit(EllipsoidFit):
+    """An `EllipsoidFit` whose ``volume`` is the differentiable expectation over hypotheses, plus:
+
+    Attributes:
+        volume_std: ``(B,)`` m³, spread of the hypotheses' volumes under their weights (a confidence).
+        hypothesis_weights: ``(B, H')`` softmax weights (drawn hypotheses, then refits).
+        hypothesis_volumes: ``(B, H')`` m³ (0 where invalid).
+        log_prob: ``(B,)`` log-probability of the drawn samples under the sampling logits (REINFORCE), or 0.
+    """
+
+    volume_std: Tensor = None
+    hypothesis_weights: Tensor = None
+    hypothesis_volumes: Tensor = None
+    log_prob: Tensor = None
+
+
+class SoftRansacEllipsoid(nn.Module):
+    """Differentiable batched RANSAC for ellipsoids (DSAC-style soft selection over quadric hypotheses).
+
+    Each cloud draws H nine-point samples (uniformly, or from per-point ``logits`` by Gumbel top-k), solves
+    them, keeps the real ellipsoids that pass the axis filters, scores each by the soft inlier count
+    ``Σ wᵢ σ(β(τ − dᵢ))`` on Sampson distances, weights them by ``softmax(α · score / Σw)`` and returns the
+    expected volume (from the coefficients, no eigenvectors) and its standard deviation. The ``refit_top``
+    best hypotheses are refitted by least squares weighted by their soft inliers and join the pool. Gradients
+    reach the points, the per-point weights and (Gumbel straight-through, or REINFORCE via ``log_prob``) the
+    sampling logits. As α and β grow it selects what the hard fitter selects from the same samples.
+
+    Args:
+        num_hypotheses: H per cloud.
+        threshold: τ in metres. beta: sigmoid sharpness in 1/metres (default 5/τ).
+        alpha: softmax temperature on the normalised soft score (> 0).
+        sampling: ``uniform``, ``gumbel`` (straight-through) or ``reinforce``.
+        refit_top: hypotheses refitted on their soft inliers (0: none).
+        max_axis_ratio, max_axis_factor, min_semiaxis, max_semiaxis: the hard fitter's filters.
+    """
+
+    def __init__(
+        self,
+        num_hypotheses: int = 256,
+        threshold: float = 0.002,
+        beta: float | None = None,
+        alpha: float = 20.0,
+        sampling: str = "uniform",
+        refit_top: int = 4,
+        max_axis_ratio: float = 2.0,
+        max_axis_factor: float = 5.0,
+        min_semiaxis: float | None = None,
+        max_semiaxis: float | None = None,
+    ):
+        super().__init__()
+        _check_positive("threshold", threshold)
+        _check_positive("alpha", alpha)
+        _check_positive("beta", beta, allow_none=True)
+        if sampling not in SAMPLINGS:
+            raise ValueError(f"unknown sampling {sampling!r}; valid samplings: {list(SAMPLINGS)}")
+        if num_hypotheses < 1 or refit_top < 0:
+            raise ValueError(f"num_hypotheses must be ≥ 1 and refit_top ≥ 0, got {num_hypotheses}, {refit_top}")
+        self.num_hypotheses, self.threshold, self.beta, self.alpha = num_hypotheses, threshold, beta, alpha
+        self.sampling, self.refit_top = sampling, refit_top
+        self.filters = (max_axis_ratio, max_axis_factor, min_semiaxis, max_semiaxis)
+        self.dim, self.sample_size = 3, num_coefficients(3) - 1
+
+    def forward(
+        self,
+        points: Tensor,
+        mask: Tensor | None = None,
+        generator: torch.Generator | None = None,
+        weights: Tensor | None = None,
+        logits: Tensor | None = None,
+    ) -> SoftFit:
+        """Fit every cloud softly.
+
+        Args:
+            points: ``(B, N, 3)`` metres (differentiable). mask: ``(B, N)`` bool.
+            generator: seeds the samples (and the Gumbel noise).
+            weights: ``(B, N)`` non-negative per-point weights (default 1); a cloud whose weights sum to 0 is
+                an error.
+            logits: ``(B, N)`` sampling logits, needed by ``gumbel`` and ``reinforce`` sampling.
+
+        Returns:
+            `SoftFit`; clouds with no valid hypothesis have ``found=False`` and ``volume`` 0 (never NaN, so a
+            loss can mask them out without NaN gradients).
+        """
+        prepared = prepare_points(points, mask, self.dim, self.sample_size)
+        point_weights = self._point_weights(weights, prepared)
+        design = _far_design(prepared)  # (B, N, P)
+        batch, num_points, num_coeffs = design.shape
+        index, sample_weight, log_prob = self._sample(prepared, logits, generator)  # (B, H, K)
+        rows = design.gather(1, index.reshape(batch, -1, 1).expand(-1, -1, num_coeffs))
+        rows = rows.view(batch, self.num_hypotheses, self.sample_size, num_coeffs) * sample_weight.unsqueeze(-1)
+        with torch.no_grad():
+            _, ok = solve_minimal(rows)
+        # singular samples are swapped for a harmless system before the differentiable solve: their solution is
+        # discarded anyway, but the backward of a singular solve would spread NaN into every gradient
+        harmless = torch.zeros_like(rows)
+        harmless[..., : self.sample_size] = torch.eye(self.sample_size, dtype=rows.dtype, device=rows.device)
+        coeffs, _ = solve_minimal(torch.where(ok.view(*ok.shape, 1, 1), rows, harmless))  # (B, H, P)
+        spread = _spread(prepared)
+        valid = ok & axis_filter(coeffs, spread, prepared.scale, *self.filters) & prepared.enough.unsqueeze(-1)
+        coeffs = torch.where(valid.unsqueeze(-1), coeffs, _unit_sphere_like(coeffs))  # finite everywhere
+        tau = (self.threshold / prepared.scale).to(design.dtype)  # (B,) normalised
+        beta = (5.0 / tau) if self.beta is None else self.beta * prepared.scale.to(design.dtype)
+        score = fused_soft_scores(design, coeffs, tau, beta, point_weights)  # (B, H)
+        if self.refit_top:
+            top = torch.where(valid, score, torch.full_like(score, -torch.inf)).topk(
+                min(self.refit_top, self.num_hypotheses), dim=1
+            )
+            picked = coeffs.gather(1, top.indices.unsqueeze(-1).expand(-1, -1, num_coeffs))
+            picked_distance = _sampson(design, picked)
+            soft = torch.sigmoid(beta.view(-1, 1, 1) * (tau.view(-1, 1, 1) - picked_distance))
+            grad_sq = gradient_norm_quadric(picked) @ design.transpose(1, 2)  # Sampson weighting, as hard LO
+            refit_weights = soft * point_weights.unsqueeze(1) / grad_sq.clamp_min(1e-6)
+            refit, refit_ok = weighted_refit(design, refit_weights, ridge=1e-10)
+            refit = refit.to(design.dtype)
+            refit_valid = (
+                refit_ok & axis_filter(refit, spread, prepared.scale, *self.filters) & torch.isfinite(top.values)
+            )
+            coeffs = torch.cat([coeffs, refit], dim=1)
+            valid = torch.cat([valid, refit_valid], dim=1)
+            score = torch.cat([score, fused_soft_scores(design, refit, tau, beta, point_weights)], dim=1)
+        found = valid.any(1)
+        logit = self.alpha * score / point_weights.sum(-1, keepdim=True)
+        logit = torch.where(valid, logit, torch.full_like(logit, -torch.inf))
+        # a cloud without any valid hypothesis gets a flat softmax (then zeroed): all −inf would give NaN
+        probability = torch.softmax(torch.where(found.unsqueeze(1), logit, torch.zeros_like(logit)), dim=1)
+        probability = torch.where(valid & found.unsqueeze(1), probability, torch.zeros_like(probability))
+        safe = torch.where(valid.unsqueeze(-1), coeffs, _unit_sphere_like(coeffs))
+        volumes = quadric_volume(safe) * prepared.scale.unsqueeze(-1).to(design.dtype) ** 3  # (B, H') m³
+        volumes = torch.where(valid, volumes, torch.zeros_like(volumes))
+        expected = (probability * volumes).sum(1)
+        variance = (probability * (volumes - expected.unsqueeze(1)).square()).sum(1)
+        best = probability.argmax(1)
+        hard = coeffs.gather(1, best.view(-1, 1, 1).expand(-1, 1, num_coeffs))[:, 0].detach()
+        with torch.no_grad():
+            inliers = inlier_mask(design, hard.unsqueeze(1), tau.square(), "sampson")[:, 0] & prepared.mask
+        drawn = torch.full((batch,), self.num_hypotheses, dtype=torch.long, device=design.device)
+        fit = fit_from_normalized(hard, prepared, inliers, found, drawn, valid[:, : self.num_hypotheses].sum(1))
+        values = {f.name: getattr(fit, f.name) for f in fields(EllipsoidFit)}
+        values["volume"] = expected
+        return SoftFit(
+            **values,
+            volume_std=variance.clamp_min(1e-30).sqrt() * found,
+            hypothesis_weights=probability,
+            hypothesis_volumes=volumes,
+            log_prob=log_prob,
+        )
+
+    def _point_weights(self, weights: Tensor | None, prepared: PreparedPoints) -> Tensor:
+        mask = prepared.mask.to(prepared.normalized.dtype)
+        if weights is None:
+            return mask
+        if weights.shape != prepared.mask.shape:
+            raise ValueError(f"weights must have shape {tuple(prepared.mask.shape)}, got {tuple(weights.shape)}")
+        if bool((weights < 0).any()):
+            raise ValueError("weights must be non-negative")
+        weights = weights.to(mask.dtype) * mask
+        empty = (weights.sum(-1) <= 0).nonzero().flatten().tolist()
+        if empty:
+            raise ValueError(f"point weights sum to 0 in clouds {empty}; give every cloud some weight")
+        return weights
+
+    def _sample(self, prepared: PreparedPoints, logits: Tensor | None, generator):
+        """Sample indices ``(B, H, K)``, a per-row factor for straight-through gradients, and log-probabilities."""
+        batch, num_points = prepared.mask.shape
+        dtype = prepared.normalized.dtype
+        ones = torch.ones(batch, self.num_hypotheses, self.sample_size, dtype=dtype, device=prepared.mask.device)
+        zero = torch.zeros(batch, dtype=dtype, device=prepared.mask.device)
+        if self.sampling == "uniform":
+            return sample_subsets(prepared.mask, self.num_hypotheses, self.sample_size, generator), ones, zero
+        if logits is None or logits.shape != prepared.mask.shape:
+            got = None if logits is None else tuple(logits.shape)
+            raise ValueError(f"{self.sampling} sampling needs logits of shape {tuple(prepared.mask.shape)}, got {got}")
+        masked = torch.where(prepared.mask, logits.to(dtype), torch.full_like(logits, -torch.inf, dtype=dtype))
+        uniform = torch.rand(
+            batch, self.num_hypotheses, num_points, generator=generator, dtype=dtype, device=logits.device
+        ).clamp(1e-12, 1 - 1e-12)
+        perturbed = masked.unsqueeze(1) - torch.log(-torch.log(uniform))  # Gumbel top-k = Plackett-Luce samples
+        index = perturbed.topk(self.sample_size, dim=-1).indices  # (B, H, K)
+        chosen = masked.unsqueeze(1).expand(-1, self.num_hypotheses, -1).gather(-1, index)  # (B, H, K)
+        if self.sampling == "gumbel":
+            soft = torch.softmax(perturbed, dim=-1).gather(-1, index)
+            return index, 1 + soft - soft.detach(), zero  # value 1, gradient of the soft sample
+        # Plackett-Luce log-probability of the ordered sample, for REINFORCE with a baseline
+        remaining = torch.logsumexp(masked, dim=-1, keepdim=True).unsqueeze(1).expand(-1, self.num_hypotheses, 1)
+        log_prob = []
+        removed = torch.full_like(remaining, -torch.inf)
+        for step in range(self.sample_size):
+            current = chosen[..., step : step + 1]
+            normaliser = _log_sub_exp(remaining, removed)
+            log_prob.append(current - normaliser)
+            removed = torch.logaddexp(removed, current)
+        return index, ones, torch.cat(log_prob, -1).sum((1, 2))
+
+
+def _sampson(design: Tensor, coefficients: Tensor) -> Tensor:
+    """Sampson distances ``(B, L, N)`` for a few hypotheses, with the differentiable mode's gradient floor."""
+    return squared_residuals(design, coefficients, "sampson", _MIN_GRADIENT_SQ).clamp_min(1e-12).sqrt()
+
+
+def _log_sub_exp(a: Tensor, b: Tensor) -> Tensor:
+    """log(exp(a) − exp(b)) for a ≥ b."""
+    return a + torch.log1p(-torch.exp((b - a).clamp(max=-1e-12)))
+
+
+def _unit_sphere_like(coefficients: Tensor) -> Tensor:
+    sphere = torch.zeros_like(coefficients)
+    sphere[..., :3] = 1.0
+    sphere[..., -1] = -1.0
+    return sphere
+
+
 register_model("ransac", kind="fitter")(RansacEllipsoid)
+register_model("soft_ransac", kind="fitter")(SoftRansacEllipsoid)
 register_model("ransac_ellipse", kind="fitter")(RansacEllipse)
 
 

@@ -1,0 +1,116 @@
+import pytest
+import torch
+
+from datasets import collate_crops
+from datasets.synthetic import generate_crop, named_set
+from models import build_model
+from models.ransac import RansacEllipsoid, SoftRansacEllipsoid, soft_inlier_scores
+from tests.conftest import random_ellipsoids, surface_points
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    crops = [generate_crop(named_set("noisy_segment"), 0, i) for i in range(12)]
+    batch = collate_crops(crops, dtype=torch.float64)
+    return batch, torch.tensor([c.volume for c in crops], dtype=torch.float64)
+
+
+def test_high_alpha_picks_what_the_hard_fitter_picks(noisy):
+    batch, _ = noisy
+    hard = RansacEllipsoid(num_hypotheses=128, threshold=5e-4, local_optimization=False, refit=False, confidence=None)
+    soft = SoftRansacEllipsoid(num_hypotheses=128, threshold=5e-4, alpha=1e4, beta=5e5, refit_top=0)
+    expected = hard(batch["points"], batch["mask"], generator=torch.Generator().manual_seed(3))
+    got = soft(batch["points"], batch["mask"], generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(got.volume, expected.volume, rtol=1e-6, atol=0)
+    assert got.found.all() and (got.volume_std / got.volume < 1e-3).all()
+    assert torch.allclose(got.hypothesis_weights.amax(1), torch.ones(len(got.volume), dtype=torch.float64))
+
+
+def test_known_answer_on_a_clean_ellipsoid(generator):
+    center, semiaxes, rotation = random_ellipsoids(2, generator=generator)
+    points = surface_points(center, semiaxes, rotation, 200, generator)
+    fit = SoftRansacEllipsoid(num_hypotheses=32, threshold=1e-4)(points, generator=generator)
+    torch.testing.assert_close(fit.volume, 4 / 3 * torch.pi * semiaxes.prod(-1), rtol=1e-6, atol=0)
+
+
+def test_gradcheck_points_and_weights():
+    generator = torch.Generator().manual_seed(0)
+    center, semiaxes, rotation = random_ellipsoids(1, generator=generator)
+    points = surface_points(center, semiaxes, rotation, 14, generator)
+    points = points + 1e-3 * torch.randn(points.shape, generator=generator, dtype=points.dtype)
+    weights = torch.rand(1, 14, generator=generator, dtype=torch.float64) + 0.5
+    model = SoftRansacEllipsoid(num_hypotheses=6, threshold=0.01, alpha=5.0, refit_top=2)
+
+    def volume(p, w):
+        return model(p, weights=w, generator=torch.Generator().manual_seed(1)).volume
+
+    assert torch.autograd.gradcheck(volume, (points.requires_grad_(), weights.requires_grad_()), eps=1e-7, atol=1e-5)
+
+
+def test_gradients_reach_sampling_logits(noisy):
+    batch, truth = noisy
+    for sampling in ("gumbel", "reinforce"):
+        logits = torch.zeros(batch["mask"].shape, dtype=torch.float64, requires_grad=True)
+        model = SoftRansacEllipsoid(num_hypotheses=64, threshold=5e-4, sampling=sampling)
+        fit = model(batch["points"], batch["mask"], generator=torch.Generator().manual_seed(0), logits=logits)
+        loss = ((fit.volume - truth).abs() / truth).mean()
+        if sampling == "reinforce":
+            loss = loss + (loss.detach() * fit.log_prob).mean()  # REINFORCE term (no baseline here)
+        loss.backward()
+        assert torch.isfinite(logits.grad).all() and logits.grad.abs().sum() > 0, sampling
+
+
+def test_soft_score_is_monotone_in_the_threshold():
+    distance = torch.rand(2, 5, 40, dtype=torch.float64)
+    weights = torch.ones(2, 40, dtype=torch.float64)
+    scores = [
+        soft_inlier_scores(distance, torch.full((2,), tau), torch.full((2,), 5 / tau), weights)
+        for tau in (0.05, 0.1, 0.2, 0.4)
+    ]
+    for low, high in zip(scores, scores[1:]):
+        assert (high > low).all()
+
+
+def test_degenerate_clouds_have_no_nan_gradients():
+    points = torch.zeros(3, 20, 3, dtype=torch.float64)
+    points[0] = torch.randn(20, 3, dtype=torch.float64) * torch.tensor([0.03, 0.03, 0.0])  # a plane
+    points[1, :, 0] = torch.linspace(0, 0.05, 20, dtype=torch.float64)  # a line
+    points[2] = torch.randn(20, 3, dtype=torch.float64) * 0.03  # a blob: may fit
+    mask = torch.ones(3, 20, dtype=torch.bool)
+    mask[1, 5:] = False  # and too few points
+    points.requires_grad_()
+    fit = SoftRansacEllipsoid(num_hypotheses=32, threshold=0.002)(
+        points, mask, generator=torch.Generator().manual_seed(0)
+    )
+    assert not fit.found[:2].any() and (fit.volume[:2] == 0).all()
+    (fit.volume * fit.found).sum().backward()
+    assert torch.isfinite(points.grad).all()
+
+
+def test_bad_arguments(noisy):
+    batch, _ = noisy
+    for kwargs, message in [
+        ({"threshold": 0.0}, "threshold must be a positive"),
+        ({"alpha": -1.0}, "alpha must be a positive"),
+        ({"beta": 0.0}, "beta must be a positive"),
+        ({"sampling": "magic"}, "valid samplings"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            SoftRansacEllipsoid(**kwargs)
+    model = SoftRansacEllipsoid(num_hypotheses=8)
+    weights = torch.ones(batch["mask"].shape, dtype=torch.float64)
+    weights[2] = 0
+    with pytest.raises(ValueError, match=r"point weights sum to 0 in clouds \[2\]"):
+        model(batch["points"], batch["mask"], weights=weights)
+    with pytest.raises(ValueError, match="non-negative"):
+        model(batch["points"], batch["mask"], weights=-weights)
+    with pytest.raises(ValueError, match="gumbel sampling needs logits"):
+        SoftRansacEllipsoid(sampling="gumbel")(batch["points"], batch["mask"])
+
+
+def test_registered_as_a_fitter(noisy):
+    batch, truth = noisy
+    fit = build_model("soft_ransac", num_hypotheses=64, threshold=5e-4, alpha=200.0)(
+        batch["points"], batch["mask"], generator=torch.Generator().manual_seed(0)
+    )
+    assert fit.found.all() and ((fit.volume - truth).abs() / truth).median() < 0.2
