@@ -46,6 +46,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/pointnet2_speed.py
 	$(PY) benchmarks/classifier_speed.py
 	$(PY) benchmarks/rgbd_speed.py
+	$(PY) benchmarks/diff_ransac_speed.py
 	$(PY) benchmarks/deploy.py --threads 2
 
 # ONNX export + robot-laptop profile only (trains small checkpoints first when there are none)

@@ -554,7 +554,7 @@ class SoftRansacEllipsoid(nn.Module):
         num_hypotheses: int = 256,
         threshold: float = 0.002,
         beta: float | None = None,
-        alpha: float = 20.0,
+        alpha: float = 100.0,
         sampling: str = "uniform",
         refit_top: int = 4,
         max_axis_ratio: float = 2.0,

@@ -59,7 +59,7 @@ def build_methods(names: str | Sequence[str], iterations: int | None = None, thr
                 f"unknown method {name!r}; valid methods: {list_models('fitter')} or LABEL=CHECKPOINT.ckpt"
             )
         kwargs = {}
-        if name.startswith("ransac"):
+        if "ransac" in name:
             if iterations is not None:
                 kwargs["num_hypotheses"] = iterations
             if threshold is not None:
@@ -154,7 +154,8 @@ def evaluate_crops(
         for name, method in methods.items():
             generator = torch.Generator().manual_seed(seed + start)
             began = time.perf_counter()
-            fit = method(batch["points"], batch["mask"], generator=generator)
+            with torch.no_grad():  # the differentiable fitter would otherwise build a graph nobody uses
+                fit = method(batch["points"], batch["mask"], generator=generator)
             seconds = (time.perf_counter() - began) / len(chunk)
             iou = _iou(fit, batch, seed + start)
             for i, crop in enumerate(chunk):
