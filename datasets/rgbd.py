@@ -238,6 +238,11 @@ def read_bag(path: str | Path, depth_scale: float | None = None) -> Iterator[RGB
         raise ValueError(f"{path}: Open3D cannot open it as a RealSense bag")
     try:
         metadata = reader.metadata
+        if str(metadata.depth_format) != "Z16":
+            raise ValueError(
+                f"{path} has no Z16 depth stream (depth format {str(metadata.depth_format) or 'none'}); record "
+                "the depth stream with the colour"
+            )
         intrinsic = metadata.intrinsics
         camera = Intrinsics(
             metadata.width, metadata.height, *intrinsic.get_focal_length(), *intrinsic.get_principal_point()
@@ -247,8 +252,10 @@ def read_bag(path: str | Path, depth_scale: float | None = None) -> Iterator[RGB
         while not reader.is_eof():
             rgbd = reader.next_frame()
             depth = np.asarray(rgbd.depth.to_legacy()).squeeze()
-            if depth.size == 0:
-                raise ValueError(f"{path} has no depth stream (record the Z16 depth stream with the colour)")
+            if depth.size == 0:  # the reader hands out an empty frame when it reaches the end
+                if index == 0:
+                    raise ValueError(f"{path}: no frame with depth could be read")
+                break
             color = np.asarray(rgbd.color.to_legacy())
             yield RGBDFrame(color, depth.astype(np.uint16), camera, scale, f"{index:06d}")
             index += 1

@@ -1,5 +1,6 @@
 import csv
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -28,6 +29,7 @@ from models import build_model
 from trainers.evaluation import load_crops
 
 SMALL = Intrinsics(40, 30, 50.0, 50.0, 19.5, 14.5)
+DATA = Path(__file__).resolve().parents[1] / "data"
 
 
 def _frame(depth_m: np.ndarray, color=None, frame_id="f0") -> RGBDFrame:
@@ -243,33 +245,33 @@ def test_bad_bag_files(tmp_path, monkeypatch):
 
     import open3d as o3d
 
-    class NoDepth:  # a bag whose recording has colour only
-        metadata = type(
-            "M",
-            (),
-            {
-                "width": 4,
-                "height": 3,
-                "depth_scale": 1000.0,
-                "intrinsics": o3d.camera.PinholeCameraIntrinsic(4, 3, 5.0, 5.0, 1.5, 1.0),
-            },
-        )()
+    class ColourOnly:  # a recording without a depth stream
+        metadata = type("Metadata", (), {"depth_format": ""})()
 
         def open(self, path):
             return True
 
-        def is_eof(self):
-            return False
-
-        def next_frame(self):
-            return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(np.zeros((3, 4, 3), np.uint8)), o3d.t.geometry.Image())
-
         def close(self):
             pass
 
-    monkeypatch.setattr(o3d.t.io, "RSBagReader", NoDepth)
-    with pytest.raises(ValueError, match="has no depth stream"):
+    monkeypatch.setattr(o3d.t.io, "RSBagReader", ColourOnly)
+    with pytest.raises(ValueError, match="has no Z16 depth stream"):
         list(read_bag(junk))
+
+
+def test_real_bag_recording():
+    """A 64×48 RealSense recording (scripts/make_test_bag.py): a red 16×16 square at 0.8 m before a 1.2 m board."""
+    frames = list(read_bag(DATA / "tiny.bag"))
+    assert len(frames) >= 1
+    frame = frames[0]
+    assert frame.shape == (48, 64) and frame.intrinsics.fx == pytest.approx(50.0)
+    assert frame.depth_scale == pytest.approx(1000.0, rel=1e-4)
+    points = frame.point_map()
+    np.testing.assert_allclose(points[16:32, 24:40, 2], 0.8, atol=1e-3)
+    np.testing.assert_allclose(points[0, 0, 2], 1.2, atol=1e-3)
+    red = ColourMask(ranges=(((0, 120, 80), (10, 255, 255)),), min_area=20, fruit="tomato")
+    (crop,), _ = crop_colour(frame, red, CropSettings(min_points=9))
+    assert len(crop.points) == 256 and crop.fruit == "tomato"
 
 
 def test_bad_settings():
