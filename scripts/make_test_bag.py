@@ -1,7 +1,7 @@
 """Write a tiny RealSense .bag (software device: Z16 depth + RGB8 colour) for the .bag reader's tests.
 
 Needs pyrealsense2, which the package itself does not: ``pip install pyrealsense2`` in any venv, then
-``python scripts/make_test_bag.py tests/data/tiny.bag``. The scene: a board at 1.2 m and a 0.8 m square in
+``python scripts/make_test_bag.py tests/fixtures/tiny.bag``. The scene: a board at 1.2 m and a 0.8 m square in
 the middle, colour red on the square; 3 frames, 64×48, 30 fps, depth units 1 mm.
 """
 

@@ -29,7 +29,7 @@ from models import build_model
 from trainers.evaluation import load_crops
 
 SMALL = Intrinsics(40, 30, 50.0, 50.0, 19.5, 14.5)
-DATA = Path(__file__).resolve().parents[1] / "data"
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
 
 
 def _frame(depth_m: np.ndarray, color=None, frame_id="f0") -> RGBDFrame:
@@ -261,7 +261,7 @@ def test_bad_bag_files(tmp_path, monkeypatch):
 
 def test_real_bag_recording():
     """A 64×48 RealSense recording (scripts/make_test_bag.py): a red 16×16 square at 0.8 m before a 1.2 m board."""
-    frames = list(read_bag(DATA / "tiny.bag"))
+    frames = list(read_bag(FIXTURES / "tiny.bag"))
     assert len(frames) >= 1
     frame = frames[0]
     assert frame.shape == (48, 64) and frame.intrinsics.fx == pytest.approx(50.0)
