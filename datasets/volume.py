@@ -90,8 +90,9 @@ class PointCloudSet(torch.utils.data.Dataset):
     """Crops resampled to ``num_points`` points, optionally augmented.
 
     Items: ``points (num_points, 3)`` float32 metres, ``mask (num_points,)``, ``volume ()`` m³ (NaN when
-    unknown), ``semiaxes (3,)`` metres, descending (NaN when unknown), ``index ()``; ``colors (num_points, 3)``
-    in [0, 1] when ``colors=True`` (zeros for crops without colour).
+    unknown), ``semiaxes (3,)`` metres, descending (NaN when unknown), ``weight ()`` the label's weight
+    (``extra['label_weight']``, 1 by default; pseudo-labels carry their confidence), ``index ()``;
+    ``colors (num_points, 3)`` in [0, 1] when ``colors=True`` (zeros for crops without colour).
 
     Without ``augment`` (evaluation), resampling is seeded by ``seed + index`` so each item is fixed; with it,
     the global torch RNG is used (seeded per worker by Lightning's ``seed_everything(workers=True)``).
@@ -132,6 +133,7 @@ class PointCloudSet(torch.utils.data.Dataset):
             "mask": torch.ones(self.num_points, dtype=torch.bool),
             "volume": torch.tensor(volume, dtype=torch.float32),
             "semiaxes": semiaxes,
+            "weight": torch.tensor(float(crop.extra.get("label_weight", 1.0)), dtype=torch.float32),
             "index": torch.tensor(index),
         }
         if self.colors:

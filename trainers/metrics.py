@@ -23,8 +23,13 @@ __all__ = [
 
 
 def volume_errors(predicted, true) -> dict[str, float]:
-    """MRVE, median RVE, total RVE (|Σv̂ − Σv| / Σv) and mean absolute error in cm³, from m³ tensors."""
+    """MRVE, median RVE, total RVE (|Σv̂ − Σv| / Σv) and mean absolute error in cm³, from m³ tensors.
+
+    Crops without a true volume (NaN: e.g. a teacher found no fit for them) are left out.
+    """
     predicted, true = predicted.double(), true.double()
+    known = torch.isfinite(true) & (true > 0)
+    predicted, true = predicted[known], true[known]
     rve = (predicted - true).abs() / true
     return {
         "mrve": float(rve.mean()),

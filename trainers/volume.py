@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +22,7 @@ from trainers.common import OptimConfig, RunConfig, build_optimizer, make_loader
 from trainers.config import to_dict
 from trainers.evaluation import load_crops
 from trainers.metrics import VolumeMetrics, volume_figure
+from trainers.teacher import TeacherConfig, pseudo_label
 
 __all__ = [
     "VolumeConfig",
@@ -99,6 +100,7 @@ class VolumeConfig(RunConfig):
     model: VolumeModelConfig = field(default_factory=VolumeModelConfig)
     data: VolumeDataConfig = field(default_factory=VolumeDataConfig)
     loss: VolumeLossConfig = field(default_factory=VolumeLossConfig)
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
 
     def test_set_names(self) -> list[str]:
         names = []
@@ -141,9 +143,11 @@ def load_volume_model(path: str | Path) -> nn.Module:
 class VolumeDataModule(L.LightningDataModule):
     """Synthetic crops generated once per split in memory (seeded), plus real crop directories."""
 
-    def __init__(self, config: VolumeDataConfig):
+    def __init__(self, config: VolumeDataConfig, teacher: TeacherConfig | None = None):
         super().__init__()
         self.config = config
+        self.teacher = teacher or TeacherConfig()
+        self.pseudo_label_stats: dict = {}
         self.train_set = self.val_set = None
         self.test_sets: dict[str, PointCloudSet] = {}
         self._real_parts: dict[str, list[Crop]] | None = None
@@ -184,6 +188,10 @@ class VolumeDataModule(L.LightningDataModule):
                 val += self._synthetic(s.val_count, "synthetic val", lambda i: randomised_crop(r, s.seed + 1, i))
             if not train or not val:
                 raise ValueError("no training or validation crops: enable data.synthetic or give data.crops")
+            if self.teacher.enabled:
+                self._pseudo_label(train, "train")
+                if self.teacher.label_val:
+                    self._pseudo_label(val, "val")
             self.train_set = PointCloudSet(train, c.num_points, c.augment, colors=c.colors)
             self.val_set = PointCloudSet(val, c.num_points, seed=1, colors=c.colors)
             log.info("volume data: %d train and %d val crops", len(train), len(val))
@@ -196,6 +204,21 @@ class VolumeDataModule(L.LightningDataModule):
                     self.test_sets[name] = PointCloudSet(crops, c.num_points, seed=2, colors=c.colors)
             if real.get("test"):
                 self.test_sets["crops"] = PointCloudSet(real["test"], c.num_points, seed=2, colors=c.colors)
+
+    def _pseudo_label(self, crops: list[Crop], split: str) -> None:
+        show = self.trainer is None or (self.trainer.is_global_zero and self.trainer.progress_bar_callback is not None)
+        stats = pseudo_label(crops, self.teacher, progress=show)
+        log.info(
+            "teacher %s on %s: %d crops (%d keep their true volume), %d without a fit (weight 0), mean weight %.3f, %s",
+            self.teacher.fitter,
+            split,
+            stats.crops,
+            stats.labelled,
+            stats.without_fit,
+            stats.mean_weight,
+            f"cached {stats.path}" if stats.cached else f"computed, cached in {stats.path}",
+        )
+        self.pseudo_label_stats[split] = stats
 
     def _loader(self, dataset, shuffle: bool) -> torch.utils.data.DataLoader:
         return make_loader(dataset, self.config.batch_size, self.config.num_workers, shuffle)
@@ -244,13 +267,18 @@ class VolumeTask(L.LightningModule):
         return self.model(batch["points"], batch["mask"], batch.get("colors"))
 
     def _loss(self, out: dict, batch: dict) -> torch.Tensor:
-        loss = (out["log_volume"] - torch.log(batch["volume"] * 1e6)).abs().mean()
-        weight = self.hparams.loss["semiaxes_weight"]
-        if weight > 0 and "log_semiaxes" in out:
-            known = torch.isfinite(batch["semiaxes"]).all(-1)
+        # per-crop label weights: 1 for ground truth, the teacher's confidence for pseudo-labels, 0 without a label
+        labelled = torch.isfinite(batch["volume"]) & (batch["volume"] > 0)
+        weight = torch.where(labelled, batch.get("weight", torch.ones_like(batch["volume"])), 0.0)
+        target = torch.log(torch.where(labelled, batch["volume"], 1.0) * 1e6)
+        loss = (weight * (out["log_volume"] - target).abs()).sum() / weight.sum().clamp_min(1e-6)
+        axes_weight = self.hparams.loss["semiaxes_weight"]
+        if axes_weight > 0 and "log_semiaxes" in out:
+            known = torch.isfinite(batch["semiaxes"]).all(-1) & (weight > 0)
             if bool(known.any()):
                 target = torch.log(batch["semiaxes"][known] * 100)
-                loss = loss + weight * (out["log_semiaxes"][known] - target).abs().mean()
+                per_crop = (out["log_semiaxes"][known] - target).abs().mean(-1)
+                loss = loss + axes_weight * (weight[known] * per_crop).sum() / weight[known].sum()
         return loss
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
@@ -305,4 +333,8 @@ CONFIG = VolumeConfig
 
 def build(config: VolumeConfig) -> tuple[VolumeTask, VolumeDataModule]:
     """The task module and DataModule of a volume config (the runner's entry point)."""
-    return VolumeTask.from_config(config), VolumeDataModule(config.data)
+    teacher = config.teacher
+    if teacher.enabled and teacher.cache_dir is None:  # next to the data: the crop folder, else the run outputs
+        root = Path(config.data.crops.root) / ".pseudo_labels" if config.data.crops.root else None
+        teacher = replace(teacher, cache_dir=str(root or Path(config.output_dir) / "pseudo_labels"))
+    return VolumeTask.from_config(config), VolumeDataModule(config.data, teacher)

@@ -1,0 +1,34 @@
+# PointNet++ trained on RANSAC pseudo-labels, never on a ground-truth volume: every training and validation
+# crop's volume is replaced by the hard fitter's estimate, weighted by its inlier ratio (crops without a fit
+# get weight 0). Labels are computed once and cached in runs/pseudo_labels/ (CROPS/.pseudo_labels for a crop
+# folder), keyed by the fitter settings and the crops' points. Mix in labelled crops with --set teacher.labelled_fraction=0.1; use the soft fitter with
+# --set teacher.fitter=soft_ransac. The test sets keep their true volumes.
+name: pointnet2_teacher
+task: volume
+seed: 0
+model:
+  name: pointnet2_volume
+  preset: paper
+data:
+  num_points: 512
+  batch_size: 16
+  synthetic:
+    train_count: 16000
+    val_count: 500
+    test_count: 500
+teacher:
+  enabled: true
+  fitter: ransac
+  args:
+    threshold: 0.002
+    num_hypotheses: 1000
+optim:
+  name: adamw
+  lr: 0.002
+  weight_decay: 0.0001
+  warmup_steps: 100
+trainer:
+  accelerator: auto
+  devices: 1
+  max_epochs: 4
+  gradient_clip_val: 1.0
