@@ -52,6 +52,7 @@ class SyntheticSplits:
 
     Train uses ``seed``, val ``seed + 1``; the test sets use ``test_seed`` (0 matches the crops that
     ``evaluate.py --synthetic NAME`` and the fitter study generate), so the three never share a crop.
+    ``train_set`` draws train and val from a named set (e.g. ``noisy_segment``) instead of the randomisation.
     """
 
     enabled: bool = True
@@ -62,6 +63,11 @@ class SyntheticSplits:
     randomisation: DomainRandomisation = field(default_factory=DomainRandomisation)
     test_sets: tuple[str, ...] = ("noisy_segment", "realsense_clutter")
     test_seed: int = 0
+    train_set: str | None = None
+
+    def __post_init__(self):
+        if self.train_set is not None:
+            named_set(self.train_set)  # unknown names raise, listing the valid ones
 
 
 @dataclass
@@ -183,9 +189,14 @@ class VolumeDataModule(L.LightningDataModule):
         if stage in (None, "fit", "validate") and self.train_set is None:
             train, val = list(real.get("train", [])), list(real.get("val", []))
             if s.enabled:
-                r = s.randomisation
-                train += self._synthetic(s.train_count, "synthetic train", lambda i: randomised_crop(r, s.seed, i))
-                val += self._synthetic(s.val_count, "synthetic val", lambda i: randomised_crop(r, s.seed + 1, i))
+                if s.train_set is None:
+                    r = s.randomisation
+                    make = lambda seed: lambda i: randomised_crop(r, seed, i)
+                else:
+                    spec = named_set(s.train_set)
+                    make = lambda seed: lambda i: generate_crop(spec, seed, i)
+                train += self._synthetic(s.train_count, "synthetic train", make(s.seed))
+                val += self._synthetic(s.val_count, "synthetic val", make(s.seed + 1))
             if not train or not val:
                 raise ValueError("no training or validation crops: enable data.synthetic or give data.crops")
             if self.teacher.enabled:

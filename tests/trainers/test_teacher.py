@@ -67,3 +67,24 @@ def test_bad_teacher_settings():
         TeacherConfig(fitter="llsq")
     with pytest.raises(ValueError, match="labelled_fraction"):
         TeacherConfig(labelled_fraction=1.5)
+
+
+def test_train_set_draws_train_and_val_from_a_named_set(tmp_path):
+    from trainers.volume import VolumeDataModule
+
+    config = load_run_config(
+        ROOT / "configs" / "volume" / "pointnet2_teacher.yaml",
+        [
+            "data.synthetic.train_set=noisy_segment",
+            "data.synthetic.train_count=6",
+            "data.synthetic.val_count=3",
+            "data.num_points=64",
+            f"teacher.cache_dir={tmp_path}",
+        ],
+    )
+    module = VolumeDataModule(config.data, config.teacher)
+    module.setup("fit")
+    assert len(module.train_set) == 6 and len(module.val_set) == 3
+    assert module.pseudo_label_stats["train"].crops == 6 and len(list(tmp_path.glob("ransac-*.npz"))) == 2
+    with pytest.raises(ValueError, match="unknown synthetic set 'bogus'"):
+        load_run_config(ROOT / "configs" / "volume" / "pointnet2.yaml", ["data.synthetic.train_set=bogus"])
