@@ -19,9 +19,13 @@ data:
 teacher:
   enabled: true
   fitter: ransac
+  # 1 mm and fruit-sized semi-axes (15–60 mm): without the bounds RANSAC's labels on cluttered crops fit the
+  # background or a neighbour (median label error 0.48 at 2 mm unbounded, 0.15 like this)
   args:
-    threshold: 0.002
+    threshold: 0.001
     num_hypotheses: 1000
+    min_semiaxis: 0.015
+    max_semiaxis: 0.06
 optim:
   name: adamw
   lr: 0.002
