@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from datasets.crops import Crop, save_crop
+from datasets.leaves import IMAGE_SUFFIXES
 from export.preprocess import MIN_POINTS
 
 __all__ = [
@@ -50,7 +51,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 SEPARATIONS = ("largest", "median", "none")
 
 

@@ -205,11 +205,11 @@ def from_checkpoint(path: str | Path) -> Exportable:
     """The network of one of our checkpoints, wrapped for export (task read from the checkpoint)."""
     from trainers.checkpoints import checkpoint_task, read_checkpoint
 
-    task = checkpoint_task(read_checkpoint(path))
+    checkpoint = read_checkpoint(path)
+    task = checkpoint_task(checkpoint)
     if task == "volume":
         from trainers.volume import load_volume_model
 
-        checkpoint = read_checkpoint(path)
         return _volume_exportable(load_volume_model(path), str(path), checkpoint["hyper_parameters"]["config"], True)
     if task == "mildew":
         from trainers.mildew import load_classifier

@@ -265,10 +265,9 @@ def _read_crop(path) -> np.ndarray:
 
 
 def _as_list(images) -> list:
+    """One image (a path or an ``(H, W, 3)`` array) or many (a list or an ``(B, H, W, 3)`` array) → a list."""
     if isinstance(images, (str, os.PathLike)) or (isinstance(images, np.ndarray) and images.ndim == 3):
         return [images]
-    if isinstance(images, np.ndarray) and images.ndim == 4:
-        return list(images)
     return list(images)
 
 
