@@ -116,6 +116,8 @@ class ParityCase:
 
 
 def _volume_exportable(model: nn.Module, source: str, config: dict, trained: bool) -> Exportable:
+    if not getattr(model, "onnx_exportable", True):
+        raise ValueError(f"{source}: {type(model).__name__} cannot be exported to ONNX: {model.onnx_reason}")
     use_colors = bool(getattr(model, "use_colors", False))
     wrapped = _VolumeGraph(model).eval()
     example_points, example_mask = _example_clouds([(2, 64)], seed=0)[0]

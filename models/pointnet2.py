@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -21,7 +22,7 @@ from torch import Tensor, nn
 from models.ops.grouping import ball_query, farthest_point_sample, gather_points
 from models.registry import register_model
 
-__all__ = ["PointNet2Volume", "SetAbstraction", "StageSpec", "PRESETS"]
+__all__ = ["PointNet2Volume", "SetAbstraction", "StageSpec", "Encoding", "PRESETS"]
 
 
 @dataclass(frozen=True)
@@ -78,6 +79,17 @@ class SetAbstraction(nn.Module):
             grouped = torch.cat([grouped, gather_points(features, group)], dim=-1)
         out = self.mlp(grouped.permute(0, 3, 1, 2)).amax(dim=-1)  # (B, C', S)
         return centroids, out.transpose(1, 2)
+
+
+class Encoding(NamedTuple):
+    """`PointNet2Volume.encode`: ``pooled (B, C)`` global feature, ``xyz (B, N, 3)`` the cloud in network units
+    (centred, divided by ``unit``; padding rows hold no point), ``centroid (B, 1, 3)`` metres and, per
+    set-abstraction stage, its centroids ``(B, S, 3)`` and features ``(B, S, C)``."""
+
+    pooled: Tensor
+    xyz: Tensor
+    centroid: Tensor
+    levels: tuple[tuple[Tensor, Tensor], ...]
 
 
 @register_model("pointnet2_volume", kind="regressor")
@@ -163,6 +175,10 @@ class PointNet2Volume(nn.Module):
             ``volume (B,)`` m³, ``log_volume (B,)`` (natural log of cm³) and, with the semi-axis head,
             ``semiaxes (B, 3)`` metres and ``log_semiaxes (B, 3)`` (log cm).
         """
+        return self.predict(self.encode(points, mask, colors).pooled)
+
+    def encode(self, points: Tensor, mask: Tensor | None = None, colors: Tensor | None = None) -> Encoding:
+        """The head's input: the global feature (with the depth feature) and the normalised cloud."""
         if points.dim() != 3 or points.shape[-1] != 3:
             raise ValueError(f"points must have shape (B, N, 3), got {tuple(points.shape)}")
         if mask is not None:
@@ -172,16 +188,23 @@ class PointNet2Volume(nn.Module):
         else:
             centroid = points.mean(1, keepdim=True)
         xyz = (points - centroid) / self.unit
+        normalised = xyz
         features = None
         if self.use_colors:
             if colors is None:
                 raise ValueError("this model was built with use_colors=True; pass colors (B, N, 3) in [0, 1]")
             features = colors.to(points.dtype)
+        levels = []
         for index, stage in enumerate(self.stages):
             xyz, features = stage(xyz, features, mask if index == 0 else None)
+            levels.append((xyz, features))
         pooled = self.global_mlp(torch.cat([xyz, features], dim=-1).transpose(1, 2)).amax(dim=-1)
         if self.depth_feature:
             pooled = torch.cat([pooled, centroid[:, 0, 2:] - 1.0], dim=-1)
+        return Encoding(pooled, normalised, centroid, tuple(levels))
+
+    def predict(self, pooled: Tensor) -> dict[str, Tensor]:
+        """The fully connected head on `encode`'s global feature."""
         out = self.head(pooled)
         # exp of the small residual times the prior (not exp of the summed log): one float32 rounding of a
         # log near 5 would already move a 300 cm³ volume by 1e-4 cm³

@@ -546,6 +546,8 @@ class SoftRansacEllipsoid(nn.Module):
         alpha: softmax temperature on the normalised soft score (> 0).
         sampling: ``uniform``, ``gumbel`` (straight-through) or ``reinforce``.
         refit_top: hypotheses refitted on their soft inliers (0: none).
+        refit_iterations: soft refits in a row for each of them (converging further than the hard
+            fitter's 3 + 1 keep-if-better steps).
         max_axis_ratio, max_axis_factor, min_semiaxis, max_semiaxis: the hard fitter's filters.
     """
 
@@ -554,9 +556,10 @@ class SoftRansacEllipsoid(nn.Module):
         num_hypotheses: int = 256,
         threshold: float = 0.002,
         beta: float | None = None,
-        alpha: float = 100.0,
+        alpha: float = 1000.0,
         sampling: str = "uniform",
         refit_top: int = 4,
+        refit_iterations: int = 5,
         max_axis_ratio: float = 2.0,
         max_axis_factor: float = 5.0,
         min_semiaxis: float | None = None,
@@ -568,10 +571,13 @@ class SoftRansacEllipsoid(nn.Module):
         _check_positive("beta", beta, allow_none=True)
         if sampling not in SAMPLINGS:
             raise ValueError(f"unknown sampling {sampling!r}; valid samplings: {list(SAMPLINGS)}")
-        if num_hypotheses < 1 or refit_top < 0:
-            raise ValueError(f"num_hypotheses must be ≥ 1 and refit_top ≥ 0, got {num_hypotheses}, {refit_top}")
+        if num_hypotheses < 1 or refit_top < 0 or refit_iterations < 1:
+            raise ValueError(
+                "num_hypotheses and refit_iterations must be ≥ 1 and refit_top ≥ 0, "
+                f"got {num_hypotheses}, {refit_iterations}, {refit_top}"
+            )
         self.num_hypotheses, self.threshold, self.beta, self.alpha = num_hypotheses, threshold, beta, alpha
-        self.sampling, self.refit_top = sampling, refit_top
+        self.sampling, self.refit_top, self.refit_iterations = sampling, refit_top, refit_iterations
         self.filters = (max_axis_ratio, max_axis_factor, min_semiaxis, max_semiaxis)
         self.dim, self.sample_size = 3, num_coefficients(3) - 1
 
@@ -582,6 +588,7 @@ class SoftRansacEllipsoid(nn.Module):
         generator: torch.Generator | None = None,
         weights: Tensor | None = None,
         logits: Tensor | None = None,
+        threshold: Tensor | None = None,
     ) -> SoftFit:
         """Fit every cloud softly.
 
@@ -591,6 +598,8 @@ class SoftRansacEllipsoid(nn.Module):
             weights: ``(B, N)`` non-negative per-point weights (default 1); a cloud whose weights sum to 0 is
                 an error.
             logits: ``(B, N)`` sampling logits, needed by ``gumbel`` and ``reinforce`` sampling.
+            threshold: ``(B,)`` per-cloud τ in metres (> 0, differentiable) instead of the module's; β follows
+                it as 5/τ unless ``beta`` was given.
 
         Returns:
             `SoftFit`; clouds with no valid hypothesis have ``found=False`` and ``volume`` 0 (never NaN, so a
@@ -613,23 +622,24 @@ class SoftRansacEllipsoid(nn.Module):
         spread = _spread(prepared)
         valid = ok & axis_filter(coeffs, spread, prepared.scale, *self.filters) & prepared.enough.unsqueeze(-1)
         coeffs = torch.where(valid.unsqueeze(-1), coeffs, _unit_sphere_like(coeffs))  # finite everywhere
-        tau = (self.threshold / prepared.scale).to(design.dtype)  # (B,) normalised
+        if threshold is None:
+            tau = (self.threshold / prepared.scale).to(design.dtype)  # (B,) normalised
+        else:
+            if threshold.shape != prepared.scale.shape or not bool((threshold > 0).all()):
+                raise ValueError(f"threshold must be a positive ({batch},) tensor, got shape {tuple(threshold.shape)}")
+            tau = (threshold / prepared.scale).to(design.dtype)
         beta = (5.0 / tau) if self.beta is None else self.beta * prepared.scale.to(design.dtype)
         score = fused_soft_scores(design, coeffs, tau, beta, point_weights)  # (B, H)
         if self.refit_top:
             top = torch.where(valid, score, torch.full_like(score, -torch.inf)).topk(
                 min(self.refit_top, self.num_hypotheses), dim=1
             )
-            picked = coeffs.gather(1, top.indices.unsqueeze(-1).expand(-1, -1, num_coeffs))
-            picked_distance = _sampson(design, picked)
-            soft = torch.sigmoid(beta.view(-1, 1, 1) * (tau.view(-1, 1, 1) - picked_distance))
-            grad_sq = gradient_norm_quadric(picked) @ design.transpose(1, 2)  # Sampson weighting, as hard LO
-            refit_weights = soft * point_weights.unsqueeze(1) / grad_sq.clamp_min(1e-6)
-            refit, refit_ok = weighted_refit(design, refit_weights, ridge=1e-10)
-            refit = refit.to(design.dtype)
-            refit_valid = (
-                refit_ok & axis_filter(refit, spread, prepared.scale, *self.filters) & torch.isfinite(top.values)
-            )
+            refit = coeffs.gather(1, top.indices.unsqueeze(-1).expand(-1, -1, num_coeffs))
+            refit_valid = torch.isfinite(top.values)
+            for _ in range(self.refit_iterations):  # iterated, like the hard fitter's local optimisation
+                refit, refit_ok = self._soft_refit(design, refit, tau, beta, point_weights)
+                refit_valid = refit_valid & refit_ok & axis_filter(refit, spread, prepared.scale, *self.filters)
+                refit = torch.where(refit_valid.unsqueeze(-1), refit, _unit_sphere_like(refit))
             coeffs = torch.cat([coeffs, refit], dim=1)
             valid = torch.cat([valid, refit_valid], dim=1)
             score = torch.cat([score, fused_soft_scores(design, refit, tau, beta, point_weights)], dim=1)
@@ -659,6 +669,15 @@ class SoftRansacEllipsoid(nn.Module):
             hypothesis_volumes=volumes,
             log_prob=log_prob,
         )
+
+    @staticmethod
+    def _soft_refit(design, coefficients, tau, beta, point_weights) -> tuple[Tensor, Tensor]:
+        """Least squares weighted by each hypothesis's soft inliers (Sampson-weighted, as the hard LO step)."""
+        distance = _sampson(design, coefficients)
+        soft = torch.sigmoid(beta.view(-1, 1, 1) * (tau.view(-1, 1, 1) - distance))
+        grad_sq = gradient_norm_quadric(coefficients) @ design.transpose(1, 2)
+        refit, ok = weighted_refit(design, soft * point_weights.unsqueeze(1) / grad_sq.clamp_min(1e-6), ridge=1e-10)
+        return refit.to(design.dtype), ok
 
     def _point_weights(self, weights: Tensor | None, prepared: PreparedPoints) -> Tensor:
         mask = prepared.mask.to(prepared.normalized.dtype)

@@ -96,9 +96,11 @@ class VolumeDataConfig:
 
 @dataclass
 class VolumeLossConfig:
-    """L1 on log-volume (≈ relative error) plus ``semiaxes_weight`` × L1 on log semi-axes where known."""
+    """L1 on log-volume (≈ relative error) plus ``semiaxes_weight`` × L1 on log semi-axes where known, plus
+    ``aux_weight`` × L1 on a model's auxiliary log-volume (the hybrid's regression fallback) when it has one."""
 
     semiaxes_weight: float = 0.1
+    aux_weight: float = 0.5
 
 
 @dataclass
@@ -282,7 +284,11 @@ class VolumeTask(L.LightningModule):
         labelled = torch.isfinite(batch["volume"]) & (batch["volume"] > 0)
         weight = torch.where(labelled, batch.get("weight", torch.ones_like(batch["volume"])), 0.0)
         target = torch.log(torch.where(labelled, batch["volume"], 1.0) * 1e6)
-        loss = (weight * (out["log_volume"] - target).abs()).sum() / weight.sum().clamp_min(1e-6)
+        total = weight.sum().clamp_min(1e-6)
+        loss = (weight * (out["log_volume"] - target).abs()).sum() / total
+        if "aux_log_volume" in out and self.hparams.loss.get("aux_weight", 0) > 0:
+            aux = (weight * (out["aux_log_volume"] - target).abs()).sum() / total
+            loss = loss + self.hparams.loss["aux_weight"] * aux
         axes_weight = self.hparams.loss["semiaxes_weight"]
         if axes_weight > 0 and "log_semiaxes" in out:
             known = torch.isfinite(batch["semiaxes"]).all(-1) & (weight > 0)
@@ -299,6 +305,10 @@ class VolumeTask(L.LightningModule):
         size = len(batch["volume"])
         self.log("train/loss", loss, prog_bar=True, batch_size=size)
         self.log("train/mrve", mrve, batch_size=size)
+        if "threshold" in out:  # the hybrid's diagnostics: predicted inlier threshold, fit rate, point weights
+            self.log("train/threshold_mm", out["threshold"].mean() * 1e3, batch_size=size)
+            self.log("train/found", out["found"].float().mean(), batch_size=size)
+            self.log("train/point_weight", out["point_weights"][batch["mask"]].mean(), batch_size=size)
         return loss
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:

@@ -1,0 +1,215 @@
+"""Hybrid volume model: PointNet++ tells the differentiable RANSAC which points to trust.
+
+A PointNet++ encoder (`PointNet2Volume`'s set abstraction) gives a global feature; a per-point head on the
+first stage's features, propagated back to every point (PointNet++'s inverse-distance interpolation), and on
+that global feature predicts an inlier weight and a sampling logit per point, and a
+per-cloud inlier threshold. `SoftRansacEllipsoid` turns them into an ellipsoid and a volume, and a small
+correction head, fed the fit's own statistics, adjusts its log-volume. Trained end to end on the volume loss.
+Where the fitter finds no ellipsoid the encoder's own regression head answers, so every crop gets a volume.
+
+Not exportable to ONNX (random sampling and batched linear solves have no ONNX operators): `export` refuses it
+with that reason; see the README for the choice.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from models.ops.grouping import gather_points, knn_query, square_distance
+from models.pointnet2 import PointNet2Volume, _mlp
+from models.ransac import SAMPLINGS, SoftRansacEllipsoid
+from models.registry import register_model
+
+__all__ = ["HybridRansacVolume"]
+
+_MIN_WEIGHT = 1e-3  # floor of the point weights: a cloud never has all-zero weights
+
+
+@register_model("hybrid_ransac", kind="regressor")
+class HybridRansacVolume(nn.Module):
+    """PointNet++ point weights and threshold → differentiable RANSAC → volume (m³).
+
+    Args:
+        preset: the encoder's `PointNet2Volume` preset (``paper`` or ``large``).
+        num_points: the point count the model is trained at (runtimes subsample larger crops to it).
+        threshold: the fitter's base inlier threshold τ₀, metres.
+        adaptive_threshold: predict a per-cloud τ = τ₀·exp(t), t ∈ [-1.5, 2.5] (noise differs with distance and
+            sensor); off, every cloud uses τ₀.
+        num_hypotheses, alpha, refit_top, refit_iterations, min_semiaxis, max_semiaxis, max_axis_ratio:
+            `SoftRansacEllipsoid`'s.
+        sampling: ``uniform`` or ``gumbel`` (minimal samples drawn from the predicted logits, straight-through).
+        neighbours: first-stage centroids each point's features are interpolated from (inverse distance).
+        point_widths: hidden widths of the per-point head.
+        correction: learn a log-volume correction of the fit from its statistics and the global feature.
+        fit_dtype: ``float64`` (default: the minimal solves of noisy partial views need it) or ``float32``.
+        encoder_args: further `PointNet2Volume` arguments (``unit``, ``volume_prior_cm3``, widths, ...).
+    """
+
+    onnx_exportable = False
+    onnx_reason = (
+        "its differentiable RANSAC draws random minimal samples and solves batched 9×9 systems, which ONNX has no "
+        "operators for; deploy a pointnet2_volume regressor, or run the hybrid in torch (evaluate.py)"
+    )
+
+    def __init__(
+        self,
+        preset: str = "paper",
+        num_points: int = 512,
+        threshold: float = 0.0005,
+        adaptive_threshold: bool = True,
+        num_hypotheses: int = 256,
+        alpha: float = 1000.0,
+        sampling: str = "uniform",
+        refit_top: int = 4,
+        refit_iterations: int = 5,
+        min_semiaxis: float | None = None,
+        max_semiaxis: float | None = None,
+        max_axis_ratio: float = 2.0,
+        neighbours: int = 3,
+        point_widths: Sequence[int] = (64, 32),
+        correction: bool = True,
+        fit_dtype: str = "float64",
+        **encoder_args,
+    ):
+        super().__init__()
+        if sampling not in SAMPLINGS[:2]:
+            raise ValueError(f"hybrid sampling must be 'uniform' or 'gumbel', got {sampling!r}")
+        if fit_dtype not in ("float32", "float64"):
+            raise ValueError(f"fit_dtype must be 'float32' or 'float64', got {fit_dtype!r}")
+        if neighbours < 1:
+            raise ValueError(f"neighbours must be ≥ 1, got {neighbours}")
+        self.encoder = PointNet2Volume(preset, num_points=num_points, **encoder_args)
+        self.fitter = SoftRansacEllipsoid(
+            num_hypotheses=num_hypotheses,
+            threshold=threshold,
+            alpha=alpha,
+            sampling=sampling,
+            refit_top=refit_top,
+            refit_iterations=refit_iterations,
+            min_semiaxis=min_semiaxis,
+            max_semiaxis=max_semiaxis,
+            max_axis_ratio=max_axis_ratio,
+        )
+        self.preset, self.num_points, self.threshold = preset, num_points, threshold
+        self.adaptive_threshold, self.correction, self.neighbours = adaptive_threshold, correction, neighbours
+        self.fit_dtype = getattr(torch, fit_dtype)
+        global_width = self.encoder.head[0].in_features
+
+        local_width = self.encoder.stages[0].out_channels
+        self.global_proj = nn.Sequential(nn.Linear(global_width, 64), nn.ReLU(inplace=True))
+        self.point_mlp = _mlp(point_widths, local_width + 64 + 3, dims=1)
+        self.point_out = nn.Conv1d(point_widths[-1], 2, 1)  # inlier-weight logit, sampling logit
+        nn.init.zeros_(self.point_out.weight)
+        with torch.no_grad():  # start near soft RANSAC: weights σ(3) ≈ 0.95 for every point, flat sampling
+            self.point_out.bias.copy_(torch.tensor([3.0, 0.0]))
+        self.threshold_head = nn.Linear(global_width, 1)
+        nn.init.zeros_(self.threshold_head.weight)
+        nn.init.zeros_(self.threshold_head.bias)
+        self.correction_head = nn.Sequential(nn.Linear(64 + 8, 64), nn.ReLU(inplace=True), nn.Linear(64, 1))
+        nn.init.zeros_(self.correction_head[-1].weight)
+        nn.init.zeros_(self.correction_head[-1].bias)
+
+    def forward(
+        self,
+        points: Tensor,
+        mask: Tensor | None = None,
+        colors: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, Tensor]:
+        """Fit every cloud.
+
+        Args:
+            points: ``(B, N, 3)`` metres (N ≥ 9 valid points for a fit). mask: ``(B, N)`` bool.
+            colors: ``(B, N, 3)`` for an encoder built with ``use_colors``.
+            generator: seeds the fitter's samples.
+
+        Returns:
+            ``volume (B,)`` m³, ``log_volume (B,)`` log cm³, ``aux_log_volume`` (the encoder's regression),
+            the encoder's ``semiaxes`` / ``log_semiaxes``, ``point_weights (B, N)``, ``threshold (B,)`` metres,
+            ``found (B,)`` (False: the regression answered) and ``fit_log_volume (B,)``.
+        """
+        if mask is None:
+            mask = torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
+        encoding = self.encoder.encode(points, mask, colors)
+        regression = self.encoder.predict(encoding.pooled)
+        context = self.global_proj(encoding.pooled)  # (B, 64)
+
+        xyz = encoding.xyz  # (B, N, 3) network units
+        local = _propagate(xyz, *encoding.levels[0], self.neighbours)  # (B, N, C₁): PointNet++ feature propagation
+        per_point = torch.cat([local, xyz, context.unsqueeze(1).expand(-1, xyz.shape[1], -1)], -1)
+        out = self.point_out(self.point_mlp(per_point.transpose(1, 2)))  # (B, 2, N)
+        weights = torch.sigmoid(out[:, 0]).clamp_min(_MIN_WEIGHT) * mask
+        logits = out[:, 1]
+
+        threshold = None
+        if self.adaptive_threshold:
+            shift = self.threshold_head(encoding.pooled)[:, 0].clamp(-1.5, 2.5)
+            threshold = (self.threshold * torch.exp(shift)).to(self.fit_dtype)
+        fit = self.fitter(
+            points.to(self.fit_dtype),
+            mask,
+            generator=generator,
+            weights=weights.to(self.fit_dtype),
+            logits=logits.to(self.fit_dtype) if self.fitter.sampling == "gumbel" else None,
+            threshold=threshold,
+        )
+        found = fit.found
+        fit_volume = torch.where(found, fit.volume, torch.ones_like(fit.volume)).clamp_min(1e-12)
+        fit_log = torch.log(fit_volume * 1e6).to(points.dtype)
+        log_volume = fit_log
+        if self.correction:
+            log_volume = log_volume + self._correction(context, fit, fit_log, regression, mask)
+        log_volume = torch.where(found, log_volume, regression["log_volume"])
+        return {
+            "volume": torch.exp(log_volume) * 1e-6,
+            "log_volume": log_volume,
+            "aux_log_volume": regression["log_volume"],
+            "semiaxes": regression["semiaxes"],
+            "log_semiaxes": regression["log_semiaxes"],
+            "fit_log_volume": torch.where(found, fit_log, torch.full_like(fit_log, math.nan)),
+            "point_weights": weights,
+            "threshold": (threshold if threshold is not None else torch.full_like(fit_log, self.threshold)).to(
+                points.dtype
+            ),
+            "found": found,
+        }
+
+    def _correction(self, context: Tensor, fit, fit_log: Tensor, regression: dict, mask: Tensor) -> Tensor:
+        """A bounded log-volume correction from the fit's statistics and the global feature, ``(B,)``."""
+        dtype = fit_log.dtype
+        found = fit.found
+        prior = self.encoder.log_volume_prior
+        semiaxes = torch.where(found.unsqueeze(-1), fit.semiaxes, torch.full_like(fit.semiaxes, 0.01))
+        log_axes = torch.log(semiaxes.clamp_min(1e-4) * 100).to(dtype) - self.encoder.log_axis_prior
+        spread = (fit.volume_std / fit.volume.clamp_min(1e-12)).clamp(0, 10).to(dtype)
+        ratio = (fit.num_inliers / mask.sum(-1).clamp_min(1)).to(dtype)
+        features = torch.cat(
+            [
+                (fit_log - prior).unsqueeze(-1),
+                log_axes,
+                torch.log1p(spread).unsqueeze(-1),
+                ratio.unsqueeze(-1),
+                (regression["log_volume"] - fit_log).unsqueeze(-1),
+                (torch.log(fit.semiaxes[:, :1] / fit.semiaxes[:, 2:].clamp_min(1e-6)).to(dtype)).nan_to_num(0.0),
+            ],
+            dim=-1,
+        )
+        features = torch.where(found.unsqueeze(-1), features, torch.zeros_like(features))
+        return 0.5 * torch.tanh(self.correction_head(torch.cat([context, features], -1))[:, 0])
+
+
+def _propagate(xyz: Tensor, centroids: Tensor, features: Tensor, k: int) -> Tensor:
+    """Features of the ``k`` nearest centroids interpolated at every point by inverse squared distance.
+
+    ``xyz (B, N, 3)``, ``centroids (B, S, 3)``, ``features (B, S, C)`` → ``(B, N, C)``.
+    """
+    k = min(k, centroids.shape[1])
+    index = knn_query(centroids, xyz, k)  # (B, N, k)
+    distance = square_distance(xyz, centroids).gather(-1, index)  # (B, N, k)
+    weight = 1.0 / (distance + 1e-8)
+    weight = weight / weight.sum(-1, keepdim=True)
+    return (gather_points(features, index) * weight.unsqueeze(-1)).sum(2)
