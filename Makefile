@@ -7,7 +7,7 @@ CONFIG ?= configs/volume/pointnet2.yaml
 RUN ?= runs/volume/pointnet2/latest
 PYTEST_ARGS ?=
 
-.PHONY: all train train-mildew compare test bench bench-deploy tensorboard study system-deps clean
+.PHONY: all train train-mildew compare compare-all test bench bench-deploy tensorboard study system-deps clean
 
 all: test
 
@@ -29,6 +29,16 @@ train: $(STAMP)
 compare: $(STAMP)
 	$(PY) evaluate.py --synthetic noisy_segment --count 500 --no-progress \
 		--methods ransac,pointnet2=$(RUN)/checkpoints/best.ckpt --threshold 0.0005 --json $(RUN)/compare_noisy_segment.json
+
+# Issue 6's comparison on the same 500 noisy_segment crops: hard and soft RANSAC, least squares, the regressor
+# trained on ground truth, the one trained on RANSAC pseudo-labels, and the hybrid (train the three first:
+# make train, train.py --config configs/volume/pointnet2_teacher.yaml, train.py --config configs/volume/hybrid.yaml)
+TEACHER_RUN ?= runs/volume/pointnet2_teacher/latest
+HYBRID_RUN ?= runs/volume/hybrid/latest
+compare-all: $(STAMP)
+	$(PY) evaluate.py --synthetic noisy_segment --count 500 --no-progress --threshold 0.0005 \
+		--methods ransac,soft_ransac,llsq,pointnet2=$(RUN)/checkpoints/best.ckpt,teacher=$(TEACHER_RUN)/checkpoints/best.ckpt,hybrid=$(HYBRID_RUN)/checkpoints/best.ckpt \
+		--json runs/compare_all_noisy_segment.json --csv runs/compare_all_noisy_segment.csv
 
 # The CPU-friendly mildew classifier on the embedded synthetic leaves.
 train-mildew: $(STAMP)

@@ -37,8 +37,9 @@ class HybridRansacVolume(nn.Module):
         preset: the encoder's `PointNet2Volume` preset (``paper`` or ``large``).
         num_points: the point count the model is trained at (runtimes subsample larger crops to it).
         threshold: the fitter's base inlier threshold τ₀, metres.
-        adaptive_threshold: predict a per-cloud τ = τ₀·exp(t), t ∈ [-1.5, 2.5] (noise differs with distance and
-            sensor); off, every cloud uses τ₀.
+        adaptive_threshold: predict a per-cloud τ = τ₀·exp(t), t = tanh(·) ∈ (−1, 1) (noise differs with distance
+            and sensor). Off by default: trained on the volume loss alone, τ ran to its lower bound within 150
+            steps on noisy_segment crops (the loss's local gradient favours tighter fits) and the fits got worse.
         num_hypotheses, alpha, refit_top, refit_iterations, min_semiaxis, max_semiaxis, max_axis_ratio:
             `SoftRansacEllipsoid`'s.
         sampling: ``uniform`` or ``gumbel`` (minimal samples drawn from the predicted logits, straight-through).
@@ -60,7 +61,7 @@ class HybridRansacVolume(nn.Module):
         preset: str = "paper",
         num_points: int = 512,
         threshold: float = 0.0005,
-        adaptive_threshold: bool = True,
+        adaptive_threshold: bool = False,
         num_hypotheses: int = 256,
         alpha: float = 1000.0,
         sampling: str = "uniform",
@@ -147,7 +148,7 @@ class HybridRansacVolume(nn.Module):
 
         threshold = None
         if self.adaptive_threshold:
-            shift = self.threshold_head(encoding.pooled)[:, 0].clamp(-1.5, 2.5)
+            shift = torch.tanh(self.threshold_head(encoding.pooled)[:, 0])  # smooth: never a dead gradient
             threshold = (self.threshold * torch.exp(shift)).to(self.fit_dtype)
         fit = self.fitter(
             points.to(self.fit_dtype),

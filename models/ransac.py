@@ -79,6 +79,38 @@ def solve_minimal(rows: Tensor) -> tuple[Tensor, Tensor]:
     return torch.cat([solution, -torch.ones_like(solution[..., :1])], dim=-1), ok
 
 
+class _MinimalSolve(torch.autograd.Function):
+    """`solve_minimal`'s ``A x = 1`` with one LU factorisation shared by forward and backward.
+
+    Singular samples get x = 0, ``ok = False`` and a zero gradient (instead of the NaN a singular solve's
+    backward spreads into every other gradient of the batch).
+    """
+
+    @staticmethod
+    def forward(ctx, matrix):
+        lu, pivots, info = torch.linalg.lu_factor_ex(matrix)
+        ones = torch.ones(matrix.shape[:-1] + (1,), dtype=matrix.dtype, device=matrix.device)
+        solution = torch.linalg.lu_solve(lu, pivots, ones)
+        ok = (info == 0) & torch.isfinite(solution).all(-1).all(-1)
+        solution = torch.where(ok.view(*ok.shape, 1, 1), solution, torch.zeros_like(solution))
+        ctx.save_for_backward(lu, pivots, solution, ok)
+        ctx.mark_non_differentiable(ok)
+        return solution.squeeze(-1), ok
+
+    @staticmethod
+    def backward(ctx, grad_solution, grad_ok):
+        lu, pivots, solution, ok = ctx.saved_tensors
+        adjoint = torch.linalg.lu_solve(lu, pivots, grad_solution.unsqueeze(-1), adjoint=True)  # A⁻ᵀ g
+        adjoint = torch.where(ok.view(*ok.shape, 1, 1), adjoint, torch.zeros_like(adjoint))
+        return -(adjoint @ solution.transpose(-1, -2))  # ∂L/∂A = −A⁻ᵀ g xᵀ
+
+
+def solve_minimal_differentiable(rows: Tensor) -> tuple[Tensor, Tensor]:
+    """`solve_minimal` with gradients to the rows (zero for singular samples), one factorisation."""
+    solution, ok = _MinimalSolve.apply(rows[..., :-1])
+    return torch.cat([solution, -torch.ones_like(solution[..., :1])], dim=-1), ok
+
+
 def axis_filter(
     coefficients: Tensor,
     spread: Tensor,
@@ -612,13 +644,7 @@ class SoftRansacEllipsoid(nn.Module):
         index, sample_weight, log_prob = self._sample(prepared, logits, generator)  # (B, H, K)
         rows = design.gather(1, index.reshape(batch, -1, 1).expand(-1, -1, num_coeffs))
         rows = rows.view(batch, self.num_hypotheses, self.sample_size, num_coeffs) * sample_weight.unsqueeze(-1)
-        with torch.no_grad():
-            _, ok = solve_minimal(rows)
-        # singular samples are swapped for a harmless system before the differentiable solve: their solution is
-        # discarded anyway, but the backward of a singular solve would spread NaN into every gradient
-        harmless = torch.zeros_like(rows)
-        harmless[..., : self.sample_size] = torch.eye(self.sample_size, dtype=rows.dtype, device=rows.device)
-        coeffs, _ = solve_minimal(torch.where(ok.view(*ok.shape, 1, 1), rows, harmless))  # (B, H, P)
+        coeffs, ok = solve_minimal_differentiable(rows)  # (B, H, P); singular samples: ok False, no gradient
         spread = _spread(prepared)
         valid = ok & axis_filter(coeffs, spread, prepared.scale, *self.filters) & prepared.enough.unsqueeze(-1)
         coeffs = torch.where(valid.unsqueeze(-1), coeffs, _unit_sphere_like(coeffs))  # finite everywhere

@@ -7,6 +7,7 @@ cannot look better by giving up on hard crops; ``found_rate`` is reported beside
 from __future__ import annotations
 
 import csv
+import inspect
 import json
 import logging
 import math
@@ -79,11 +80,13 @@ class RegressorMethod:
     def __init__(self, model: torch.nn.Module):
         self.model = model.eval()
         self.num_points = int(getattr(model, "num_points", 0)) or None
+        self.takes_generator = "generator" in inspect.signature(model.forward).parameters
 
     @torch.no_grad()
     def __call__(self, points: torch.Tensor, mask: torch.Tensor, generator: torch.Generator | None = None):
         points, mask = _subsample(points, mask, self.num_points, generator)
-        volume = self.model(points.float(), mask)["volume"].double()
+        seeded = {"generator": generator} if self.takes_generator else {}  # the hybrid's fitter samples
+        volume = self.model(points.float(), mask, **seeded)["volume"].double()
         batch, count = mask.shape
         nan = lambda *shape: torch.full(shape, float("nan"), dtype=torch.float64)
         return EllipsoidFit(

@@ -1,4 +1,4 @@
-# Hybrid (issue 6): PointNet++ predicts per-point inlier weights and a per-cloud inlier threshold, the
+# Hybrid (issue 6): PointNet++ predicts per-point inlier weights (and optionally a per-cloud threshold), the
 # differentiable RANSAC (soft_ransac) turns them into an ellipsoid and a volume, and a bounded correction head
 # adjusts the fit's log-volume; trained end to end on the volume loss (+ the encoder's own regression, which
 # answers where no ellipsoid is found). Trained on the thesis's noisy_segment-like crops (train seed 100,
@@ -11,7 +11,7 @@ model:
   name: hybrid_ransac
   preset: paper
   args:
-    threshold: 0.0005
+    threshold: 0.0005  # the fitter study's calibrated threshold for these crops
     num_hypotheses: 256
 data:
   num_points: 512

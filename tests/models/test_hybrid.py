@@ -35,7 +35,7 @@ def test_untrained_hybrid_is_the_soft_fitter(noisy):
 
 def test_gradients_reach_every_head(noisy):
     batch, truth = noisy
-    model = HybridRansacVolume(num_hypotheses=32, threshold=5e-4, sampling="gumbel")
+    model = HybridRansacVolume(num_hypotheses=32, threshold=5e-4, sampling="gumbel", adaptive_threshold=True)
     with torch.no_grad():  # give the zero-initialised output layers weights so that their inputs matter
         for layer in (model.point_out, model.threshold_head, model.correction_head[-1]):
             layer.weight.normal_(0, 0.01)

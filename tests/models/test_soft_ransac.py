@@ -114,3 +114,19 @@ def test_registered_as_a_fitter(noisy):
         batch["points"], batch["mask"], generator=torch.Generator().manual_seed(0)
     )
     assert fit.found.all() and ((fit.volume - truth).abs() / truth).median() < 0.2
+
+
+def test_differentiable_minimal_solve_matches_solve_and_zeroes_singular_gradients():
+    from models.ransac import solve_minimal, solve_minimal_differentiable
+
+    generator = torch.Generator().manual_seed(0)
+    rows = torch.randn(3, 9, 10, generator=generator, dtype=torch.float64)
+    rows[2, 1] = rows[2, 0]  # a singular sample
+    coeffs, ok = solve_minimal_differentiable(rows)
+    expected, expected_ok = solve_minimal(rows)
+    assert ok.tolist() == expected_ok.tolist() == [True, True, False]
+    torch.testing.assert_close(coeffs, expected)
+    assert torch.autograd.gradcheck(lambda r: solve_minimal_differentiable(r)[0], (rows[:2].clone().requires_grad_(),))
+    leaf = rows.clone().requires_grad_()
+    solve_minimal_differentiable(leaf)[0].sum().backward()
+    assert torch.isfinite(leaf.grad).all() and leaf.grad[2].abs().sum() == 0
