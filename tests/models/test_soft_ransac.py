@@ -130,3 +130,50 @@ def test_differentiable_minimal_solve_matches_solve_and_zeroes_singular_gradient
     leaf = rows.clone().requires_grad_()
     solve_minimal_differentiable(leaf)[0].sum().backward()
     assert torch.isfinite(leaf.grad).all() and leaf.grad[2].abs().sum() == 0
+
+
+def test_gradcheck_per_cloud_threshold():
+    generator = torch.Generator().manual_seed(0)
+    center, semiaxes, rotation = random_ellipsoids(2, generator=generator)
+    points = surface_points(center, semiaxes, rotation, 14, generator)
+    points = points + 1e-3 * torch.randn(points.shape, generator=generator, dtype=points.dtype)
+    model = SoftRansacEllipsoid(num_hypotheses=6, threshold=0.01, alpha=5.0, refit_top=2, refit_iterations=2)
+
+    def volume(threshold):
+        return model(points, generator=torch.Generator().manual_seed(1), threshold=threshold).volume
+
+    threshold = torch.tensor([0.002, 0.004], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(volume, (threshold,), eps=1e-8, atol=1e-5)
+
+
+@pytest.mark.parametrize("alpha", [1.0, 1000.0])
+def test_fused_scores_and_gradients_match_the_plain_formula(noisy, alpha):
+    # at α = 1000 most hypotheses get a negligible softmax weight and the fused backward skips them
+    from models.ellipsoid import prepare_points
+    from models.ops import monomials
+    from models.ransac import _sampson, fused_soft_scores
+
+    batch, _ = noisy
+    prepared = prepare_points(batch["points"], batch["mask"], 3, 9)
+    design = monomials(prepared.normalized).requires_grad_()
+    generator = torch.Generator().manual_seed(0)
+    coefficients = SoftRansacEllipsoid(num_hypotheses=96, threshold=5e-4)(batch["points"], batch["mask"]).coefficients
+    noise = torch.randn(len(coefficients), 96, 10, generator=generator, dtype=torch.float64)
+    spread = torch.linspace(0, 0.3, 96, dtype=torch.float64).view(1, -1, 1)  # from the fit to far from it
+    coefficients = (coefficients.unsqueeze(1) + spread * noise).requires_grad_()
+    weights = batch["mask"].double().requires_grad_()
+    tau = torch.full((len(coefficients),), 0.02, dtype=torch.float64, requires_grad=True)
+    values = torch.rand(len(coefficients), 96, generator=generator, dtype=torch.float64)
+
+    def loss(score):
+        return (torch.softmax(alpha * score / weights.sum(-1, keepdim=True), dim=1) * values).sum()
+
+    fused = fused_soft_scores(design, coefficients, tau, 5.0 / tau, weights)
+    plain = soft_inlier_scores(_sampson(design, coefficients), tau, 5.0 / tau, weights)
+    torch.testing.assert_close(fused, plain)
+    probability = torch.softmax(alpha * plain / weights.sum(-1, keepdim=True), dim=1)
+    skipped = (probability < 1e-12 * probability.amax(1, keepdim=True)).float().mean()
+    assert (skipped > 0.5) if alpha > 1 else (skipped == 0)
+    inputs = (design, coefficients, weights, tau)
+    for got, expected in zip(torch.autograd.grad(loss(fused), inputs), torch.autograd.grad(loss(plain), inputs)):
+        torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-9)
