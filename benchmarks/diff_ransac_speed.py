@@ -1,6 +1,8 @@
 """Differentiable RANSAC speed: forward + backward at B = 32 clouds, H = 1024 hypotheses, N = 512 points.
 
-.venv/bin/python benchmarks/diff_ransac_speed.py [--batch 32] [--hypotheses 1024] [--points 512] [--repeats 5]
+.venv/bin/python benchmarks/diff_ransac_speed.py [--batch 32] [--hypotheses 1024] [--points 512] [--alpha 1000]
+
+Backward skips hypotheses whose softmax weight is negligible, so a flatter softmax (smaller --alpha) costs more.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ def main(argv=None) -> None:
     parser.add_argument("--hypotheses", type=int, default=1024)
     parser.add_argument("--points", type=int, default=512)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--alpha", type=float, default=1000.0, help="softmax sharpness (the layer's default)")
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -35,8 +38,8 @@ def main(argv=None) -> None:
             for c in crops
         ]
     )
-    model = SoftRansacEllipsoid(num_hypotheses=args.hypotheses, threshold=5e-4)
-    sizes = f"B={args.batch} H={args.hypotheses} N={args.points}"
+    model = SoftRansacEllipsoid(num_hypotheses=args.hypotheses, threshold=5e-4, alpha=args.alpha)
+    sizes = f"B={args.batch} H={args.hypotheses} N={args.points} alpha={args.alpha:g}"
     print(f"torch {torch.__version__}, {args.threads} threads, float32, {sizes}, noisy_segment crops")
     for sampling in ("uniform", "gumbel"):
         model.sampling = sampling
