@@ -46,6 +46,11 @@ class HybridRansacVolume(nn.Module):
         neighbours: first-stage centroids each point's features are interpolated from (inverse distance).
         point_widths: hidden widths of the per-point head.
         correction: learn a log-volume correction of the fit from its statistics and the global feature.
+        gate: learn, per crop, how far to trust the fit against the encoder's regression (log-volume
+            g·fit + (1 − g)·regression, g from the same features; starts at g ≈ 0.95): for cluttered crops, where
+            a valid ellipsoid can be a leaf or a neighbour.
+        depth_threshold: τ grows with the crop's depth z as τ₀ + depth_threshold·z² (metres per m²; a RealSense
+            D4xx has σ_z ≈ 0.0025·z²), for sensor noise that grows with distance.
         fit_dtype: ``float64`` (default: the minimal solves of noisy partial views need it) or ``float32``.
         encoder_args: further `PointNet2Volume` arguments (``unit``, ``volume_prior_cm3``, widths, ...).
     """
@@ -73,6 +78,8 @@ class HybridRansacVolume(nn.Module):
         neighbours: int = 3,
         point_widths: Sequence[int] = (64, 32),
         correction: bool = True,
+        gate: bool = False,
+        depth_threshold: float = 0.0,
         fit_dtype: str = "float64",
         **encoder_args,
     ):
@@ -81,6 +88,8 @@ class HybridRansacVolume(nn.Module):
             raise ValueError(f"hybrid sampling must be 'uniform' or 'gumbel', got {sampling!r}")
         if fit_dtype not in ("float32", "float64"):
             raise ValueError(f"fit_dtype must be 'float32' or 'float64', got {fit_dtype!r}")
+        if depth_threshold < 0:
+            raise ValueError(f"depth_threshold must be ≥ 0, got {depth_threshold}")
         if neighbours < 1:
             raise ValueError(f"neighbours must be ≥ 1, got {neighbours}")
         self.encoder = PointNet2Volume(preset, num_points=num_points, **encoder_args)
@@ -97,6 +106,7 @@ class HybridRansacVolume(nn.Module):
         )
         self.preset, self.num_points, self.threshold = preset, num_points, threshold
         self.adaptive_threshold, self.correction, self.neighbours = adaptive_threshold, correction, neighbours
+        self.gate, self.depth_threshold = gate, depth_threshold
         self.fit_dtype = getattr(torch, fit_dtype)
         global_width = self.encoder.head[0].in_features
 
@@ -113,6 +123,10 @@ class HybridRansacVolume(nn.Module):
         self.correction_head = nn.Sequential(nn.Linear(64 + 8, 64), nn.ReLU(inplace=True), nn.Linear(64, 1))
         nn.init.zeros_(self.correction_head[-1].weight)
         nn.init.zeros_(self.correction_head[-1].bias)
+        if gate:
+            self.gate_head = nn.Sequential(nn.Linear(64 + 8, 64), nn.ReLU(inplace=True), nn.Linear(64, 1))
+            nn.init.zeros_(self.gate_head[-1].weight)
+            nn.init.constant_(self.gate_head[-1].bias, 3.0)
 
     def forward(
         self,
@@ -147,9 +161,12 @@ class HybridRansacVolume(nn.Module):
         logits = out[:, 1]
 
         threshold = None
+        if self.depth_threshold or self.adaptive_threshold:
+            depth = encoding.centroid[:, 0, 2].detach().clamp_min(0)
+            threshold = (self.threshold + self.depth_threshold * depth.square()).to(self.fit_dtype)
         if self.adaptive_threshold:
             shift = torch.tanh(self.threshold_head(encoding.pooled)[:, 0])  # smooth: never a dead gradient
-            threshold = (self.threshold * torch.exp(shift)).to(self.fit_dtype)
+            threshold = threshold * torch.exp(shift).to(self.fit_dtype)
         fit = self.fitter(
             points.to(self.fit_dtype),
             mask,
@@ -162,8 +179,13 @@ class HybridRansacVolume(nn.Module):
         fit_volume = torch.where(found, fit.volume, torch.ones_like(fit.volume)).clamp_min(1e-12)
         fit_log = torch.log(fit_volume * 1e6).to(points.dtype)
         log_volume = fit_log
-        if self.correction:
-            log_volume = log_volume + self._correction(context, fit, fit_log, regression, mask)
+        if self.correction or self.gate:
+            features = torch.cat([context, self._fit_features(fit, fit_log, regression, mask)], -1)
+            if self.correction:
+                log_volume = log_volume + 0.5 * torch.tanh(self.correction_head(features)[:, 0])  # bounded
+            if self.gate:
+                trust = torch.sigmoid(self.gate_head(features)[:, 0])
+                log_volume = trust * log_volume + (1 - trust) * regression["log_volume"]
         log_volume = torch.where(found, log_volume, regression["log_volume"])
         return {
             "volume": torch.exp(log_volume) * 1e-6,
@@ -179,8 +201,8 @@ class HybridRansacVolume(nn.Module):
             "found": found,
         }
 
-    def _correction(self, context: Tensor, fit, fit_log: Tensor, regression: dict, mask: Tensor) -> Tensor:
-        """A bounded log-volume correction from the fit's statistics and the global feature, ``(B,)``."""
+    def _fit_features(self, fit, fit_log: Tensor, regression: dict, mask: Tensor) -> Tensor:
+        """The fit's own statistics, ``(B, 8)`` (zeros where no fit was found): the correction and gate read them."""
         dtype = fit_log.dtype
         found = fit.found
         prior = self.encoder.log_volume_prior
@@ -199,8 +221,7 @@ class HybridRansacVolume(nn.Module):
             ],
             dim=-1,
         )
-        features = torch.where(found.unsqueeze(-1), features, torch.zeros_like(features))
-        return 0.5 * torch.tanh(self.correction_head(torch.cat([context, features], -1))[:, 0])
+        return torch.where(found.unsqueeze(-1), features, torch.zeros_like(features))
 
 
 def _propagate(xyz: Tensor, centroids: Tensor, features: Tensor, k: int) -> Tensor:

@@ -94,3 +94,18 @@ def test_per_cloud_threshold_of_the_soft_fitter(noisy):
             soft(points, batch["mask"], threshold=bad)
     with pytest.raises(ValueError, match="refit_iterations"):
         SoftRansacEllipsoid(refit_iterations=0)
+
+
+def test_depth_threshold_and_gate(noisy):
+    batch, truth = noisy
+    model = HybridRansacVolume(num_hypotheses=32, threshold=5e-4, depth_threshold=0.002, gate=True)
+    out = model(batch["points"], batch["mask"], generator=torch.Generator().manual_seed(0))
+    depth = (batch["points"] * batch["mask"].unsqueeze(-1)).sum(1)[:, 2] / batch["mask"].sum(1)
+    torch.testing.assert_close(out["threshold"], 5e-4 + 0.002 * depth.square(), rtol=1e-5, atol=0)
+    # the gate starts near the fit (σ(3) ≈ 0.95) and learns from the gap between fit and regression
+    fit, regression = out["fit_log_volume"], out["aux_log_volume"]
+    torch.testing.assert_close(out["log_volume"], 0.9526 * fit + 0.0474 * regression, rtol=0, atol=1e-3)
+    (out["log_volume"] - torch.log(truth * 1e6)).abs().mean().backward()
+    assert model.gate_head[-1].bias.grad.abs() > 0
+    with pytest.raises(ValueError, match="depth_threshold"):
+        HybridRansacVolume(depth_threshold=-1.0)
