@@ -64,7 +64,7 @@ def test_too_few_points_fall_back_to_the_regression(noisy):
     mask = batch["mask"].clone()
     mask[0, 6:] = False  # 6 valid points: no 9-point sample
     model = HybridRansacVolume(num_hypotheses=64, threshold=5e-4)
-    out = model(batch["points"], mask)
+    out = model(batch["points"], mask, generator=torch.Generator().manual_seed(0))
     assert not out["found"][0] and out["found"][1:].all()
     torch.testing.assert_close(out["log_volume"][0], out["aux_log_volume"][0])
     out["log_volume"].sum().backward()

@@ -157,10 +157,12 @@ def test_fused_scores_and_gradients_match_the_plain_formula(noisy, alpha):
     prepared = prepare_points(batch["points"], batch["mask"], 3, 9)
     design = monomials(prepared.normalized).requires_grad_()
     generator = torch.Generator().manual_seed(0)
-    coefficients = SoftRansacEllipsoid(num_hypotheses=96, threshold=5e-4)(batch["points"], batch["mask"]).coefficients
-    noise = torch.randn(len(coefficients), 96, 10, generator=generator, dtype=torch.float64)
-    spread = torch.linspace(0, 0.3, 96, dtype=torch.float64).view(1, -1, 1)  # from the fit to far from it
-    coefficients = (coefficients.unsqueeze(1) + spread * noise).requires_grad_()
+    fit = SoftRansacEllipsoid(num_hypotheses=96, threshold=5e-4)(batch["points"], batch["mask"], generator=generator)
+    noise = torch.randn(len(fit.coefficients), 96, 10, generator=generator, dtype=torch.float64)
+    # from near the fit to far from it; never exactly through a point, where |f| has a kink (and the plain
+    # formula's clamp of d² at 1e-12 zeroes the gradient while the fused one keeps sign(f)/‖∇f‖)
+    spread = torch.linspace(0.01, 0.3, 96, dtype=torch.float64).view(1, -1, 1)
+    coefficients = (fit.coefficients.unsqueeze(1) + spread * noise).requires_grad_()
     weights = batch["mask"].double().requires_grad_()
     tau = torch.full((len(coefficients),), 0.02, dtype=torch.float64, requires_grad=True)
     values = torch.rand(len(coefficients), 96, generator=generator, dtype=torch.float64)
