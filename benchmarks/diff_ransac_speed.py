@@ -2,6 +2,8 @@
 
 .venv/bin/python benchmarks/diff_ransac_speed.py [--batch 32] [--hypotheses 1024] [--points 512] [--alpha 1000]
 
+Also times the hybrid model's inference (batch 1 and 14 crops) and a training step (batch 16).
+
 Backward skips hypotheses whose softmax weight is negligible, so a flatter softmax (smaller --alpha) costs more.
 """
 
@@ -15,6 +17,7 @@ from _timing import timings
 
 from datasets.synthetic import generate_crop, named_set
 from datasets.volume import resample_indices
+from models.hybrid import HybridRansacVolume
 from models.ransac import SoftRansacEllipsoid
 
 
@@ -57,6 +60,38 @@ def main(argv=None) -> None:
         both = statistics.median(timings(forward_backward, args.repeats, warmup=1))
         only = statistics.median(timings(forward, args.repeats, warmup=1))
         print(f"  {sampling:<8} forward {only * 1e3:7.1f} ms, forward + backward {both * 1e3:7.1f} ms")
+    hybrid(crops, args.repeats)
+
+
+def hybrid(crops, repeats: int) -> None:
+    """The hybrid model (untrained weights; the cost does not depend on them): inference and a training step."""
+    model = HybridRansacVolume()
+    generator = torch.Generator().manual_seed(0)
+    print(f"hybrid_ransac ({model.fitter.num_hypotheses} hypotheses, {model.fit_dtype}), eager:")
+    for batch, count in ((1, 270), (14, 270), (16, 512)):
+        points = torch.stack(
+            [
+                torch.as_tensor(c.points, dtype=torch.float32)[resample_indices(len(c.points), count, generator)]
+                for c in crops[:batch]
+            ]
+        )
+
+        def infer():
+            with torch.no_grad():
+                model(points, generator=torch.Generator().manual_seed(0))
+
+        model.eval()
+        latency = statistics.median(timings(infer, repeats, warmup=1))
+        line = f"  B={batch:<3} N={count}: inference {latency * 1e3:7.1f} ms"
+        if batch == 16:
+            model.train()
+
+            def step():
+                model(points, generator=torch.Generator().manual_seed(0))["log_volume"].sum().backward()
+
+            seconds = statistics.median(timings(step, repeats, warmup=1))
+            line += f", training step (forward + backward) {seconds * 1e3:.1f} ms"
+        print(line)
 
 
 if __name__ == "__main__":
