@@ -117,12 +117,14 @@ class HybridRansacVolume(nn.Module):
         nn.init.zeros_(self.point_out.weight)
         with torch.no_grad():  # start near soft RANSAC: weights σ(3) ≈ 0.95 for every point, flat sampling
             self.point_out.bias.copy_(torch.tensor([3.0, 0.0]))
-        self.threshold_head = nn.Linear(global_width, 1)
-        nn.init.zeros_(self.threshold_head.weight)
-        nn.init.zeros_(self.threshold_head.bias)
-        self.correction_head = nn.Sequential(nn.Linear(64 + 8, 64), nn.ReLU(inplace=True), nn.Linear(64, 1))
-        nn.init.zeros_(self.correction_head[-1].weight)
-        nn.init.zeros_(self.correction_head[-1].bias)
+        if adaptive_threshold:  # heads exist only when used: DDP refuses parameters that get no gradient
+            self.threshold_head = nn.Linear(global_width, 1)
+            nn.init.zeros_(self.threshold_head.weight)
+            nn.init.zeros_(self.threshold_head.bias)
+        if correction:
+            self.correction_head = nn.Sequential(nn.Linear(64 + 8, 64), nn.ReLU(inplace=True), nn.Linear(64, 1))
+            nn.init.zeros_(self.correction_head[-1].weight)
+            nn.init.zeros_(self.correction_head[-1].bias)
         if gate:
             self.gate_head = nn.Sequential(nn.Linear(64 + 8, 64), nn.ReLU(inplace=True), nn.Linear(64, 1))
             nn.init.zeros_(self.gate_head[-1].weight)
