@@ -139,8 +139,10 @@ def test_real_crops_without_volume_name_the_file(tmp_path):
         run_training(config, _tiny(tmp_path, f"data.crops.train=[{crops}]", "trainer.fast_dev_run=true"))
 
 
-def test_two_process_ddp_on_cpu(tmp_path):
-    config = ROOT / "configs" / "volume" / "pointnet2.yaml"
+# the hybrid too: DDP refuses a model with parameters that get no gradient (a head that is built but unused)
+@pytest.mark.parametrize("name", ["pointnet2", "hybrid_realsense"])
+def test_two_process_ddp_on_cpu(tmp_path, name):
+    config = ROOT / "configs" / "volume" / f"{name}.yaml"
     overrides = _tiny(tmp_path) + [
         "trainer.devices=2",
         "trainer.strategy=ddp",
