@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -27,6 +28,17 @@ from models.registry import register_model
 __all__ = ["HybridRansacVolume"]
 
 _MIN_WEIGHT = 1e-3  # floor of the point weights: a cloud never has all-zero weights
+
+
+class HybridParts(NamedTuple):
+    """`HybridRansacVolume.network`'s output: the encoder's ``regression`` dict, the ``context (B, 64)`` feature,
+    ``weights (B, N)`` and sampling ``logits (B, N)`` per point, and the inlier ``threshold (B,)`` in metres."""
+
+    regression: dict
+    context: Tensor
+    weights: Tensor
+    logits: Tensor
+    threshold: Tensor
 
 
 @register_model("hybrid_ransac", kind="regressor")
@@ -151,75 +163,90 @@ class HybridRansacVolume(nn.Module):
         """
         if mask is None:
             mask = torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
-        encoding = self.encoder.encode(points, mask, colors)
-        regression = self.encoder.predict(encoding.pooled)
-        context = self.global_proj(encoding.pooled)  # (B, 64)
-
-        xyz = encoding.xyz  # (B, N, 3) network units
-        local = _propagate(xyz, *encoding.levels[0], self.neighbours)  # (B, N, C₁): PointNet++ feature propagation
-        per_point = torch.cat([local, xyz, context.unsqueeze(1).expand(-1, xyz.shape[1], -1)], -1)
-        out = self.point_out(self.point_mlp(per_point.transpose(1, 2)))  # (B, 2, N)
-        weights = torch.sigmoid(out[:, 0]).clamp_min(_MIN_WEIGHT) * mask
-        logits = out[:, 1]
-
-        threshold = None
-        if self.depth_threshold or self.adaptive_threshold:
-            depth = encoding.centroid[:, 0, 2].detach().clamp_min(0)
-            threshold = (self.threshold + self.depth_threshold * depth.square()).to(self.fit_dtype)
-        if self.adaptive_threshold:
-            shift = torch.tanh(self.threshold_head(encoding.pooled)[:, 0])  # smooth: never a dead gradient
-            threshold = threshold * torch.exp(shift).to(self.fit_dtype)
+        parts = self.network(points, mask, colors)
         fit = self.fitter(
             points.to(self.fit_dtype),
             mask,
             generator=generator,
-            weights=weights.to(self.fit_dtype),
-            logits=logits.to(self.fit_dtype) if self.fitter.sampling == "gumbel" else None,
-            threshold=threshold,
+            weights=parts.weights.to(self.fit_dtype),
+            logits=parts.logits.to(self.fit_dtype) if self.fitter.sampling == "gumbel" else None,
+            threshold=parts.threshold.to(self.fit_dtype) if self.depth_threshold or self.adaptive_threshold else None,
         )
-        found = fit.found
-        fit_volume = torch.where(found, fit.volume, torch.ones_like(fit.volume)).clamp_min(1e-12)
-        fit_log = torch.log(fit_volume * 1e6).to(points.dtype)
-        log_volume = fit_log
-        if self.correction or self.gate:
-            features = torch.cat([context, self._fit_features(fit, fit_log, regression, mask)], -1)
-            if self.correction:
-                log_volume = log_volume + 0.5 * torch.tanh(self.correction_head(features)[:, 0])  # bounded
-            if self.gate:
-                trust = torch.sigmoid(self.gate_head(features)[:, 0])
-                log_volume = trust * log_volume + (1 - trust) * regression["log_volume"]
-        log_volume = torch.where(found, log_volume, regression["log_volume"])
+        statistics = (fit.volume, fit.volume_std, fit.semiaxes, fit.num_inliers, fit.found)
+        log_volume, fit_log = self.combine(parts, mask, *statistics)
+        regression = parts.regression
         return {
             "volume": torch.exp(log_volume) * 1e-6,
             "log_volume": log_volume,
             "aux_log_volume": regression["log_volume"],
             "semiaxes": regression["semiaxes"],
             "log_semiaxes": regression["log_semiaxes"],
-            "fit_log_volume": torch.where(found, fit_log, torch.full_like(fit_log, math.nan)),
-            "point_weights": weights,
-            "threshold": (threshold if threshold is not None else torch.full_like(fit_log, self.threshold)).to(
-                points.dtype
-            ),
-            "found": found,
+            "fit_log_volume": torch.where(fit.found, fit_log, torch.full_like(fit_log, math.nan)),
+            "point_weights": parts.weights,
+            "threshold": parts.threshold.to(points.dtype),
+            "found": fit.found,
         }
 
-    def _fit_features(self, fit, fit_log: Tensor, regression: dict, mask: Tensor) -> Tensor:
+    def network(self, points: Tensor, mask: Tensor, colors: Tensor | None = None) -> HybridParts:
+        """Everything before the fitter: the encoder's regression, point weights and logits, the threshold."""
+        encoding = self.encoder.encode(points, mask, colors)
+        regression = self.encoder.predict(encoding.pooled)
+        context = self.global_proj(encoding.pooled)  # (B, 64)
+        xyz = encoding.xyz  # (B, N, 3) network units
+        local = _propagate(xyz, *encoding.levels[0], self.neighbours)  # (B, N, C₁): PointNet++ feature propagation
+        per_point = torch.cat([local, xyz, context.unsqueeze(1).expand(-1, xyz.shape[1], -1)], -1)
+        out = self.point_out(self.point_mlp(per_point.transpose(1, 2)))  # (B, 2, N)
+        weights = torch.sigmoid(out[:, 0]).clamp_min(_MIN_WEIGHT) * mask
+        depth = encoding.centroid[:, 0, 2].detach().clamp_min(0)
+        threshold = self.threshold + self.depth_threshold * depth.square()  # metres
+        if self.adaptive_threshold:
+            threshold = threshold * torch.exp(torch.tanh(self.threshold_head(encoding.pooled)[:, 0]))  # smooth
+        return HybridParts(regression, context, weights, out[:, 1], threshold)
+
+    def combine(
+        self,
+        parts: HybridParts,
+        mask: Tensor,
+        volume: Tensor,
+        volume_std: Tensor,
+        semiaxes: Tensor,
+        num_inliers: Tensor,
+        found: Tensor,
+    ) -> tuple[Tensor, Tensor]:
+        """The fit's statistics (volume, its std in m³, semi-axes in m, inlier count, found) and the network's
+        parts → ``log_volume (B,)`` (log cm³) and the fit's own log-volume."""
+        dtype = parts.context.dtype
+        fit_volume = torch.where(found, volume, torch.ones_like(volume)).clamp_min(1e-12)
+        fit_log = torch.log(fit_volume * 1e6).to(dtype)
+        regression_log = parts.regression["log_volume"]
+        log_volume = fit_log
+        if self.correction or self.gate:
+            statistics = (volume, volume_std, semiaxes, num_inliers, found)
+            features = torch.cat([parts.context, self._fit_features(*statistics, fit_log, regression_log, mask)], -1)
+            if self.correction:
+                log_volume = log_volume + 0.5 * torch.tanh(self.correction_head(features)[:, 0])  # bounded
+            if self.gate:
+                trust = torch.sigmoid(self.gate_head(features)[:, 0])
+                log_volume = trust * log_volume + (1 - trust) * regression_log
+        return torch.where(found, log_volume, regression_log), fit_log
+
+    def _fit_features(self, volume, volume_std, semiaxes, num_inliers, found, fit_log, regression_log, mask):
         """The fit's own statistics, ``(B, 8)`` (zeros where no fit was found): the correction and gate read them."""
         dtype = fit_log.dtype
-        found = fit.found
         prior = self.encoder.log_volume_prior
-        semiaxes = torch.where(found.unsqueeze(-1), fit.semiaxes, torch.full_like(fit.semiaxes, 0.01))
-        log_axes = torch.log(semiaxes.clamp_min(1e-4) * 100).to(dtype) - self.encoder.log_axis_prior
-        spread = (fit.volume_std / fit.volume.clamp_min(1e-12)).clamp(0, 10).to(dtype)
-        ratio = (fit.num_inliers / mask.sum(-1).clamp_min(1)).to(dtype)
+        safe_axes = torch.where(found.unsqueeze(-1), semiaxes, torch.full_like(semiaxes, 0.01))
+        log_axes = torch.log(safe_axes.clamp_min(1e-4) * 100).to(dtype) - self.encoder.log_axis_prior
+        spread = (volume_std / volume.clamp_min(1e-12)).clamp(0, 10).to(dtype)
+        ratio = (num_inliers / mask.sum(-1).clamp_min(1)).to(dtype)
+        elongation = torch.log(safe_axes[:, :1] / safe_axes[:, 2:].clamp_min(1e-6)).to(dtype)
         features = torch.cat(
             [
                 (fit_log - prior).unsqueeze(-1),
                 log_axes,
                 torch.log1p(spread).unsqueeze(-1),
                 ratio.unsqueeze(-1),
-                (regression["log_volume"] - fit_log).unsqueeze(-1),
-                (torch.log(fit.semiaxes[:, :1] / fit.semiaxes[:, 2:].clamp_min(1e-6)).to(dtype)).nan_to_num(0.0),
+                (regression_log - fit_log).unsqueeze(-1),
+                elongation,
             ],
             dim=-1,
         )
