@@ -1,0 +1,67 @@
+import numpy as np
+import pytest
+import torch
+
+from datasets import collate_crops
+from datasets.synthetic import generate_crop, named_set
+from export.soft_ransac_np import SoftRansacNumpy, sample_subsets
+from models.ellipsoid import prepare_points
+from models.ops import sample_subsets as sample_subsets_torch
+from models.ransac import SoftRansacEllipsoid
+
+
+def _settings(model: SoftRansacEllipsoid) -> dict:
+    ratio, factor, low, high = model.filters
+    return {
+        "num_hypotheses": model.num_hypotheses,
+        "alpha": model.alpha,
+        "beta": model.beta,
+        "refit_top": model.refit_top,
+        "refit_iterations": model.refit_iterations,
+        "max_axis_ratio": ratio,
+        "max_axis_factor": factor,
+        "min_semiaxis": low,
+        "max_semiaxis": high,
+    }
+
+
+def test_numpy_fitter_matches_torch_on_the_same_samples():
+    # partial views and cluttered crops (some without any valid fruit-sized ellipsoid), uneven point weights and
+    # per-cloud thresholds: every statistic the hybrid's correction reads must agree
+    crops = [generate_crop(named_set(name), 0, i) for name in ("noisy_segment", "realsense_clutter") for i in range(6)]
+    batch = collate_crops(crops, dtype=torch.float64)
+    generator = torch.Generator().manual_seed(5)
+    weights = torch.rand(batch["mask"].shape, generator=generator, dtype=torch.float64) + 0.1
+    threshold = 5e-4 + 2e-3 * torch.rand(12, generator=generator, dtype=torch.float64)
+    model = SoftRansacEllipsoid(num_hypotheses=96, threshold=5e-4, min_semiaxis=0.015, max_semiaxis=0.06)
+    fit = model(
+        batch["points"], batch["mask"], generator=torch.Generator().manual_seed(3), weights=weights, threshold=threshold
+    )
+    mask = prepare_points(batch["points"], batch["mask"], 3, 9).mask
+    subsets = sample_subsets_torch(mask, 96, 9, torch.Generator().manual_seed(3)).numpy()
+    got = SoftRansacNumpy(_settings(model)).fit(
+        batch["points"].numpy(), batch["mask"].numpy(), weights.numpy(), threshold.numpy(), subsets=subsets
+    )
+    assert got.found.tolist() == fit.found.tolist() and 0 < got.found.sum() < 12
+    np.testing.assert_allclose(got.volume * 1e6, fit.volume.numpy() * 1e6, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(got.volume_std * 1e6, fit.volume_std.numpy() * 1e6, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(got.semiaxes, fit.semiaxes.numpy(), rtol=1e-9, equal_nan=True)
+    np.testing.assert_array_equal(got.num_inliers, fit.num_inliers.numpy())
+
+
+def test_numpy_subsets_are_distinct_valid_points():
+    mask = np.zeros((3, 40), dtype=bool)
+    mask[0, :40], mask[1, 5:17], mask[2, :9] = True, True, True
+    subsets = sample_subsets(mask, 200, np.random.default_rng(0))
+    assert subsets.shape == (3, 200, 9)
+    for b in range(3):
+        assert mask[b][subsets[b]].all()
+        assert all(len(set(row)) == 9 for row in subsets[b].tolist())
+    assert sorted(set(subsets[2].ravel().tolist())) == list(range(9))
+
+
+def test_numpy_fitter_rejects_zero_weights():
+    points = np.random.default_rng(0).normal(size=(1, 20, 3))
+    fitter = SoftRansacNumpy(_settings(SoftRansacEllipsoid()))
+    with pytest.raises(ValueError, match="weights sum to 0"):
+        fitter.fit(points, np.ones((1, 20), bool), np.zeros((1, 20)), np.array([0.002]), np.random.default_rng(0))
