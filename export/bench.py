@@ -189,7 +189,8 @@ def _measure_onnx(path: str, provider: str, threads: int, plan: dict) -> dict:
             feeds = model.prepare(crops)
             prepare = lambda crops=crops: model.prepare(crops)
             out["input"] = f"{plan['points']} points per crop"
-        timings[str(batch)] = _stats(time_calls(lambda feeds=feeds: model.run(feeds), *plan["repeat"]), batch)
+        call = model.run if out["task"] == "mildew" else model.infer  # a hybrid: two passes around its fitter
+        timings[str(batch)] = _stats(time_calls(lambda feeds=feeds, call=call: call(feeds), *plan["repeat"]), batch)
         timings[str(batch)]["preprocess_ms"] = float(np.median(time_calls(prepare, 2, 20, None)) * 1e3)
     out["timings"] = timings
     out["peak_rss_mib"] = peak_rss_mib()

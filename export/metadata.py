@@ -29,7 +29,17 @@ __all__ = ["SCHEMA_KEY", "SCHEMA_VERSION", "TASKS", "encode", "decode", "Metadat
 SCHEMA_KEY = "greenhouse_vision"
 SCHEMA_VERSION = "1"
 TASKS = ("volume", "mildew")
-_JSON_KEYS = ("inputs", "outputs", "preprocessing", "class_names", "units", "model", "trained", "decision_threshold")
+_JSON_KEYS = (
+    "inputs",
+    "outputs",
+    "preprocessing",
+    "class_names",
+    "units",
+    "model",
+    "trained",
+    "decision_threshold",
+    "hybrid",
+)
 _REQUIRED = ("task", "inputs", "outputs", "preprocessing", "units", "package_version", "config_digest")
 
 

@@ -59,6 +59,31 @@ class _VolumeGraph(nn.Module):
         return (out["volume"], out["semiaxes"]) if "semiaxes" in out else (out["volume"],)
 
 
+class _HybridGraph(nn.Module):
+    """The hybrid's network around its fitter, run twice by the runtime: pass 1 (any fit statistics) gives the
+    point weights and the inlier threshold; the runtime's numpy fitter (`export.soft_ransac_np`) turns them into
+    an ellipsoid; pass 2, fed that fit's statistics, gives the volume with the learned correction and gate."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, points, mask, fit_volume, fit_volume_std, fit_semiaxes, fit_num_inliers, fit_found):
+        parts = self.model.network(points, mask)
+        statistics = (fit_volume, fit_volume_std, fit_semiaxes, fit_num_inliers, fit_found)
+        log_volume, _ = self.model.combine(parts, mask, *statistics)
+        return parts.weights, parts.threshold, torch.exp(log_volume) * 1e-6
+
+
+_FIT_INPUTS = [
+    {"name": "fit_volume", "shape": ["B"], "dtype": "float32"},
+    {"name": "fit_volume_std", "shape": ["B"], "dtype": "float32"},
+    {"name": "fit_semiaxes", "shape": ["B", 3], "dtype": "float32"},
+    {"name": "fit_num_inliers", "shape": ["B"], "dtype": "float32"},
+    {"name": "fit_found", "shape": ["B"], "dtype": "bool"},
+]
+
+
 class _ClassifierGraph(nn.Module):
     """Logits → softmax probabilities, so the runtime needs no post-processing."""
 
@@ -82,17 +107,15 @@ class Exportable:
     metadata: dict = field(default_factory=dict)
 
     def dynamic_shapes(self) -> tuple[dict, ...]:
-        batch = torch.export.Dim("B", min=1, max=1024)
-        if self.task == "mildew":
-            return ({0: batch},)
-        count = torch.export.Dim("N", min=MIN_POINTS, max=MAX_POINTS)
-        return tuple({0: batch, 1: count} for _ in self.input_names)
+        """Batch ``B`` and point count ``N`` dynamic wherever the metadata's input shapes name them."""
+        dims = {"B": torch.export.Dim("B", min=1, max=1024), "N": torch.export.Dim("N", min=MIN_POINTS, max=MAX_POINTS)}
+        return tuple(
+            {axis: dims[d] for axis, d in enumerate(spec["shape"]) if d in dims} for spec in self.metadata["inputs"]
+        )
 
     def dynamic_axes(self) -> dict[str, dict[int, str]]:
-        if self.task == "mildew":
-            return {"image": {0: "B"}, "probabilities": {0: "B"}}
-        axes = {name: {0: "B", 1: "N"} for name in self.input_names}
-        return axes | {name: {0: "B"} for name in self.output_names}
+        specs = self.metadata["inputs"] + self.metadata["outputs"]
+        return {spec["name"]: {axis: d for axis, d in enumerate(spec["shape"]) if d in ("B", "N")} for spec in specs}
 
 
 @dataclass
@@ -115,9 +138,82 @@ class ParityCase:
     argmax_equal: bool | None = None
 
 
+def _volume_preprocessing(model: nn.Module, use_colors: bool) -> dict:
+    return {
+        "num_points": int(getattr(model, "num_points", 0) or 0) or None,
+        "min_points": MIN_POINTS,
+        "max_points": MAX_POINTS,
+        "centring": "centroid of the valid points, inside the model (no scaling: size is kept)",
+        "subsample": "a random subset of num_points when a crop has more",
+        "padding": "zeros with mask false",
+        "colors": "RGB in [0, 1]" if use_colors else None,
+    }
+
+
+def _hybrid_exportable(model: nn.Module, source: str, config: dict, trained: bool) -> Exportable:
+    if getattr(model.encoder, "use_colors", False) or model.fitter.sampling != "uniform":
+        raise ValueError(f"{source}: the runtime runs colour-free hybrids with uniform sampling only")
+    points, mask = _example_clouds([(2, 64)], seed=0)[0]
+    inputs = [
+        {"name": "points", "shape": ["B", "N", 3], "dtype": "float32"},
+        {"name": "mask", "shape": ["B", "N"], "dtype": "bool"},
+        *_FIT_INPUTS,
+    ]
+    outputs = [
+        {"name": "point_weights", "shape": ["B", "N"], "dtype": "float32"},
+        {"name": "threshold", "shape": ["B"], "dtype": "float32"},
+        {"name": "volume", "shape": ["B"], "dtype": "float32"},
+    ]
+    fitter = model.fitter
+    ratio, factor, low, high = fitter.filters
+    settings = {
+        "num_hypotheses": fitter.num_hypotheses,
+        "alpha": fitter.alpha,
+        "beta": fitter.beta,
+        "refit_top": fitter.refit_top,
+        "refit_iterations": fitter.refit_iterations,
+        "max_axis_ratio": ratio,
+        "max_axis_factor": factor,
+        "min_semiaxis": low,
+        "max_semiaxis": high,
+    }
+    return Exportable(
+        module=_HybridGraph(model).eval(),
+        task="volume",
+        input_names=[i["name"] for i in inputs],
+        output_names=[o["name"] for o in outputs],
+        example=(points, mask, *_example_fit(points, mask, seed=0)),
+        metadata={
+            "task": "volume",
+            "inputs": inputs,
+            "outputs": outputs,
+            "preprocessing": _volume_preprocessing(model, False),
+            "hybrid": {
+                "fitter": settings,
+                "passes": "run 1 (fit inputs ignored) → point_weights, threshold; soft RANSAC in numpy on the "
+                "crop with those → its statistics; run 2 with them → volume",
+            },
+            "class_names": [],
+            "units": {"points": "m", "volume": "m^3", "threshold": "m", "fit_volume": "m^3", "fit_semiaxes": "m"},
+            **_common_metadata(config, source, trained),
+        },
+    )
+
+
+def _example_fit(points: torch.Tensor, mask: torch.Tensor, seed: int) -> tuple[torch.Tensor, ...]:
+    """Plausible fit statistics for a batch (every other cloud without a fit), for tracing and parity."""
+    generator = torch.Generator().manual_seed(seed)
+    batch = len(points)
+    volume = (50 + 150 * torch.rand(batch, generator=generator)) * 1e-6
+    semiaxes = (0.02 + 0.02 * torch.rand(batch, 3, generator=generator)).sort(-1, descending=True).values
+    inliers = mask.sum(1).float() * (0.5 + 0.5 * torch.rand(batch, generator=generator))
+    found = torch.arange(batch) % 2 == 0
+    return volume, 0.05 * volume, semiaxes, inliers, found
+
+
 def _volume_exportable(model: nn.Module, source: str, config: dict, trained: bool) -> Exportable:
-    if not getattr(model, "onnx_exportable", True):
-        raise ValueError(f"{source}: {type(model).__name__} cannot be exported to ONNX: {model.onnx_reason}")
+    if hasattr(model, "network") and hasattr(model, "combine"):
+        return _hybrid_exportable(model, source, config, trained)
     use_colors = bool(getattr(model, "use_colors", False))
     wrapped = _VolumeGraph(model).eval()
     example_points, example_mask = _example_clouds([(2, 64)], seed=0)[0]
@@ -134,7 +230,6 @@ def _volume_exportable(model: nn.Module, source: str, config: dict, trained: boo
     outputs = [{"name": "volume", "shape": ["B"], "dtype": "float32"}]
     if has_semiaxes:
         outputs.append({"name": "semiaxes", "shape": ["B", 3], "dtype": "float32"})
-    num_points = int(getattr(model, "num_points", 0) or 0) or None
     return Exportable(
         module=wrapped,
         task="volume",
@@ -145,15 +240,7 @@ def _volume_exportable(model: nn.Module, source: str, config: dict, trained: boo
             "task": "volume",
             "inputs": inputs,
             "outputs": outputs,
-            "preprocessing": {
-                "num_points": num_points,
-                "min_points": MIN_POINTS,
-                "max_points": MAX_POINTS,
-                "centring": "centroid of the valid points, inside the model (no scaling: size is kept)",
-                "subsample": "a random subset of num_points when a crop has more",
-                "padding": "zeros with mask false",
-                "colors": "RGB in [0, 1]" if use_colors else None,
-            },
+            "preprocessing": _volume_preprocessing(model, use_colors),
             "class_names": [],
             "units": {"points": "m", "volume": "m^3", "semiaxes": "m"},
             **_common_metadata(config, source, trained),
@@ -369,7 +456,7 @@ def check_parity(
 
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     cases = []
-    scales = {"volume": 1e6, "semiaxes": 1e3, "probabilities": 1.0}  # cm³, mm
+    scales = {"volume": 1e6, "semiaxes": 1e3, "threshold": 1e3, "probabilities": 1.0, "point_weights": 1.0}  # cm³, mm
     for label, inputs in _parity_inputs(exportable, seed):
         with torch.no_grad():
             expected = exportable.module(*inputs)
@@ -408,8 +495,10 @@ def _parity_inputs(exportable: Exportable, seed: int):
     shapes = [(1, MIN_POINTS), (3, 130), (2, 830), (1, MAX_POINTS)]
     clouds = [(f"batch {b}, N {n}", c) for (b, n), c in zip(shapes, _example_clouds(shapes, seed))]
     clouds.append(("batch 4, N 300 ragged mask", _example_clouds([(4, 300)], seed + 1, ragged=True)[0]))
-    for label, (points, mask) in clouds:
+    for index, (label, (points, mask)) in enumerate(clouds):
         inputs = (points, mask)
+        if "fit_volume" in exportable.input_names:
+            inputs = (*inputs, *_example_fit(points, mask, seed + index))
         if "colors" in exportable.input_names:
             inputs = (*inputs, torch.rand(*points.shape, generator=torch.Generator().manual_seed(seed)))
         yield label, inputs
@@ -424,7 +513,7 @@ def format_report(result: ExportResult, cases: list[ParityCase] | None, task: st
     if result.fallback_reason:
         lines.append(f"  (dynamo failed: {result.fallback_reason})")
     if cases:
-        units = {"volume": "cm³", "semiaxes": "mm", "probabilities": ""}
+        units = {"volume": "cm³", "semiaxes": "mm", "threshold": "mm", "probabilities": "", "point_weights": ""}
         lines.append("parity with torch on onnxruntime CPU (max |difference|):")
         for case in cases:
             diffs = ", ".join(f"{k} {v:.2e} {units[k]}".rstrip() for k, v in case.max_abs_diff.items())

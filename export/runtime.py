@@ -25,6 +25,7 @@ import onnxruntime
 
 from export.metadata import decode
 from export.preprocess import check_points, normalise_images, pad_crops, read_image, square_resize
+from export.soft_ransac_np import SoftRansacNumpy
 
 __all__ = ["PROVIDERS", "OnnxModel", "VolumeEstimator", "MildewClassifier", "load", "create_session"]
 
@@ -128,6 +129,9 @@ class VolumeEstimator(OnnxModel):
         self.num_points = self.metadata["preprocessing"].get("num_points")
         self.rng = np.random.default_rng(seed)
         self.batch_size = batch_size
+        hybrid = self.metadata.get("hybrid")
+        # the hybrid model: its graph runs twice around the differentiable RANSAC's forward pass in numpy
+        self.fitter = SoftRansacNumpy(hybrid["fitter"]) if hybrid else None
 
     def prepare(self, points, mask=None) -> dict[str, np.ndarray]:
         """Crops → the model's feeds (``points``, ``mask``), checked and padded; see `predict`."""
@@ -135,6 +139,36 @@ class VolumeEstimator(OnnxModel):
 
     def _feeds(self, crops: list[np.ndarray]) -> dict[str, np.ndarray]:
         return dict(zip(("points", "mask"), pad_crops(crops, self.num_points, self.rng)))
+
+    def infer(self, feeds: dict[str, np.ndarray], subsets: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Run the model on `prepare`'s feeds: one session call, or for a hybrid model two around its fitter.
+
+        ``subsets (B, H, 9)`` fixes the hybrid's minimal samples (to reproduce a torch run); by default they are
+        drawn from the estimator's seeded generator. A hybrid's ``semiaxes`` are its fit's (NaN without one).
+        """
+        if self.fitter is None:
+            return self.run(feeds)
+        batch = len(feeds["points"])
+        empty = {
+            "fit_volume": np.zeros(batch, np.float32),
+            "fit_volume_std": np.zeros(batch, np.float32),
+            "fit_semiaxes": np.full((batch, 3), 0.01, np.float32),
+            "fit_num_inliers": np.zeros(batch, np.float32),
+            "fit_found": np.zeros(batch, bool),
+        }
+        first = self.run({**feeds, **empty})
+        fit = self.fitter.fit(
+            feeds["points"], feeds["mask"], first["point_weights"], first["threshold"], self.rng, subsets
+        )
+        statistics = {
+            "fit_volume": fit.volume.astype(np.float32),
+            "fit_volume_std": fit.volume_std.astype(np.float32),
+            "fit_semiaxes": np.nan_to_num(fit.semiaxes, nan=0.01).astype(np.float32),
+            "fit_num_inliers": fit.num_inliers.astype(np.float32),
+            "fit_found": fit.found,
+        }
+        second = self.run({**feeds, **statistics})
+        return {"volume": second["volume"], "semiaxes": fit.semiaxes, "point_weights": first["point_weights"]}
 
     def predict(self, points, mask=None, return_semiaxes: bool = False):
         """Volumes of fruit crops.
@@ -153,7 +187,7 @@ class VolumeEstimator(OnnxModel):
         crops = _as_crops(points, mask)
         volumes, semiaxes = [], []
         for start in range(0, len(crops), self.batch_size):
-            out = self.run(self._feeds(crops[start : start + self.batch_size]))
+            out = self.infer(self._feeds(crops[start : start + self.batch_size]))
             volumes.append(out["volume"])
             semiaxes.append(out.get("semiaxes"))
         volume = np.concatenate(volumes).astype(np.float64)

@@ -7,8 +7,8 @@ per-cloud inlier threshold. `SoftRansacEllipsoid` turns them into an ellipsoid a
 correction head, fed the fit's own statistics, adjusts its log-volume. Trained end to end on the volume loss.
 Where the fitter finds no ellipsoid the encoder's own regression head answers, so every crop gets a volume.
 
-Not exportable to ONNX (random sampling and batched linear solves have no ONNX operators): `export` refuses it
-with that reason; see the README for the choice.
+ONNX export covers everything but the fitter (random sampling and batched solves have no ONNX operators): the
+robot's runtime runs the graph twice around a numpy port of the fitter (`export.soft_ransac_np`).
 """
 
 from __future__ import annotations
@@ -66,12 +66,6 @@ class HybridRansacVolume(nn.Module):
         fit_dtype: ``float64`` (default: the minimal solves of noisy partial views need it) or ``float32``.
         encoder_args: further `PointNet2Volume` arguments (``unit``, ``volume_prior_cm3``, widths, ...).
     """
-
-    onnx_exportable = False
-    onnx_reason = (
-        "its differentiable RANSAC draws random minimal samples and solves batched 9×9 systems, which ONNX has no "
-        "operators for; deploy a pointnet2_volume regressor, or run the hybrid in torch (evaluate.py)"
-    )
 
     def __init__(
         self,
@@ -196,7 +190,7 @@ class HybridRansacVolume(nn.Module):
         local = _propagate(xyz, *encoding.levels[0], self.neighbours)  # (B, N, C₁): PointNet++ feature propagation
         per_point = torch.cat([local, xyz, context.unsqueeze(1).expand(-1, xyz.shape[1], -1)], -1)
         out = self.point_out(self.point_mlp(per_point.transpose(1, 2)))  # (B, 2, N)
-        weights = torch.sigmoid(out[:, 0]).clamp_min(_MIN_WEIGHT) * mask
+        weights = torch.where(mask, torch.sigmoid(out[:, 0]).clamp_min(_MIN_WEIGHT), 0.0)
         depth = encoding.centroid[:, 0, 2].detach().clamp_min(0)
         threshold = self.threshold + self.depth_threshold * depth.square()  # metres
         if self.adaptive_threshold:
@@ -261,6 +255,7 @@ def _propagate(xyz: Tensor, centroids: Tensor, features: Tensor, k: int) -> Tens
     k = min(k, centroids.shape[1])
     index = knn_query(centroids, xyz, k)  # (B, N, k)
     distance = square_distance(xyz, centroids).gather(-1, index)  # (B, N, k)
-    weight = 1.0 / (distance + 1e-8)
+    # clamp, not + 1e-8: the ONNX exporter's optimiser folds the addition of a tiny constant away (→ 1/0 = inf)
+    weight = 1.0 / distance.clamp_min(1e-8)
     weight = weight / weight.sum(-1, keepdim=True)
     return (gather_points(features, index) * weight.unsqueeze(-1)).sum(2)

@@ -136,7 +136,3 @@ def test_dynamo_warnings_do_not_leak(volume_onnx, tmp_path):
         export_onnx(volume_onnx[0], tmp_path / "quiet.onnx")
     assert not [w for w in caught if "fall" in str(w.message)]
 
-
-def test_hybrid_is_refused_with_the_reason():
-    with pytest.raises(ValueError, match="HybridRansacVolume cannot be exported to ONNX: .*RANSAC"):
-        from_config(ROOT / "configs" / "volume" / "hybrid.yaml")
