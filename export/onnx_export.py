@@ -164,19 +164,6 @@ def _hybrid_exportable(model: nn.Module, source: str, config: dict, trained: boo
         {"name": "threshold", "shape": ["B"], "dtype": "float32"},
         {"name": "volume", "shape": ["B"], "dtype": "float32"},
     ]
-    fitter = model.fitter
-    ratio, factor, low, high = fitter.filters
-    settings = {
-        "num_hypotheses": fitter.num_hypotheses,
-        "alpha": fitter.alpha,
-        "beta": fitter.beta,
-        "refit_top": fitter.refit_top,
-        "refit_iterations": fitter.refit_iterations,
-        "max_axis_ratio": ratio,
-        "max_axis_factor": factor,
-        "min_semiaxis": low,
-        "max_semiaxis": high,
-    }
     return Exportable(
         module=_HybridGraph(model).eval(),
         task="volume",
@@ -189,7 +176,7 @@ def _hybrid_exportable(model: nn.Module, source: str, config: dict, trained: boo
             "outputs": outputs,
             "preprocessing": _volume_preprocessing(model, False),
             "hybrid": {
-                "fitter": settings,
+                "fitter": model.fitter.settings(),
                 "passes": "run 1 (fit inputs ignored) → point_weights, threshold; soft RANSAC in numpy on the "
                 "crop with those → its statistics; run 2 with them → volume",
             },

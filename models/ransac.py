@@ -645,6 +645,22 @@ class SoftRansacEllipsoid(nn.Module):
         self.filters = (max_axis_ratio, max_axis_factor, min_semiaxis, max_semiaxis)
         self.dim, self.sample_size = 3, num_coefficients(3) - 1
 
+    def settings(self) -> dict:
+        """The fitter's settings as plain values (what `export.soft_ransac_np.SoftRansacNumpy` takes)."""
+        ratio, factor, low, high = self.filters
+        return {
+            "num_hypotheses": self.num_hypotheses,
+            "threshold": self.threshold,
+            "alpha": self.alpha,
+            "beta": self.beta,
+            "refit_top": self.refit_top,
+            "refit_iterations": self.refit_iterations,
+            "max_axis_ratio": ratio,
+            "max_axis_factor": factor,
+            "min_semiaxis": low,
+            "max_semiaxis": high,
+        }
+
     def forward(
         self,
         points: Tensor,

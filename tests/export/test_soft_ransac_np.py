@@ -10,21 +10,6 @@ from models.ops import sample_subsets as sample_subsets_torch
 from models.ransac import SoftRansacEllipsoid
 
 
-def _settings(model: SoftRansacEllipsoid) -> dict:
-    ratio, factor, low, high = model.filters
-    return {
-        "num_hypotheses": model.num_hypotheses,
-        "alpha": model.alpha,
-        "beta": model.beta,
-        "refit_top": model.refit_top,
-        "refit_iterations": model.refit_iterations,
-        "max_axis_ratio": ratio,
-        "max_axis_factor": factor,
-        "min_semiaxis": low,
-        "max_semiaxis": high,
-    }
-
-
 def test_numpy_fitter_matches_torch_on_the_same_samples():
     # partial views and cluttered crops (some without any valid fruit-sized ellipsoid), uneven point weights and
     # per-cloud thresholds: every statistic the hybrid's correction reads must agree
@@ -39,7 +24,7 @@ def test_numpy_fitter_matches_torch_on_the_same_samples():
     )
     mask = prepare_points(batch["points"], batch["mask"], 3, 9).mask
     subsets = sample_subsets_torch(mask, 96, 9, torch.Generator().manual_seed(3)).numpy()
-    got = SoftRansacNumpy(_settings(model)).fit(
+    got = SoftRansacNumpy(model.settings()).fit(
         batch["points"].numpy(), batch["mask"].numpy(), weights.numpy(), threshold.numpy(), subsets=subsets
     )
     assert got.found.tolist() == fit.found.tolist() and 0 < got.found.sum() < 12
@@ -62,6 +47,6 @@ def test_numpy_subsets_are_distinct_valid_points():
 
 def test_numpy_fitter_rejects_zero_weights():
     points = np.random.default_rng(0).normal(size=(1, 20, 3))
-    fitter = SoftRansacNumpy(_settings(SoftRansacEllipsoid()))
+    fitter = SoftRansacNumpy(SoftRansacEllipsoid().settings())
     with pytest.raises(ValueError, match="weights sum to 0"):
         fitter.fit(points, np.ones((1, 20), bool), np.zeros((1, 20)), np.array([0.002]), np.random.default_rng(0))
