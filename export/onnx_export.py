@@ -60,22 +60,43 @@ class _VolumeGraph(nn.Module):
 
 
 class _HybridGraph(nn.Module):
-    """The hybrid's network around its fitter, run twice by the runtime: pass 1 (any fit statistics) gives the
-    point weights and the inlier threshold; the runtime's numpy fitter (`export.soft_ransac_np`) turns them into
-    an ellipsoid; pass 2, fed that fit's statistics, gives the volume with the learned correction and gate."""
+    """The hybrid's network and head around its fitter, as two independent parts of one graph.
+
+    Part 1, ``points, mask`` → ``point_weights``, ``threshold`` and the head's inputs ``features`` and
+    ``regression_log_volume``; the runtime's numpy fitter (`export.soft_ransac_np`) turns the weights into an
+    ellipsoid; part 2, those head inputs + ``num_valid`` + the fit's statistics → ``volume`` with the learned
+    correction and gate. ONNX inputs are all required, so each run feeds placeholders to the part it does not
+    need (a 9-point cloud for the network in the second run): the network runs once per crop batch.
+    """
 
     def __init__(self, model: nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, points, mask, fit_volume, fit_volume_std, fit_semiaxes, fit_num_inliers, fit_found):
+    def forward(
+        self,
+        points,
+        mask,
+        head_features,
+        head_regression_log_volume,
+        num_valid,
+        fit_volume,
+        fit_volume_std,
+        fit_semiaxes,
+        fit_num_inliers,
+        fit_found,
+    ):
         parts = self.model.network(points, mask)
         statistics = (fit_volume, fit_volume_std, fit_semiaxes, fit_num_inliers, fit_found)
-        log_volume, _ = self.model.combine(parts, mask, *statistics)
-        return parts.weights, parts.threshold, torch.exp(log_volume) * 1e-6
+        log_volume, _ = self.model.combine(head_features, head_regression_log_volume, num_valid, *statistics)
+        regression_log = parts.regression["log_volume"]
+        return parts.weights, parts.threshold, parts.context, regression_log, torch.exp(log_volume) * 1e-6
 
 
-_FIT_INPUTS = [
+_HEAD_INPUTS = [
+    {"name": "head_features", "shape": ["B", 64], "dtype": "float32"},
+    {"name": "head_regression_log_volume", "shape": ["B"], "dtype": "float32"},
+    {"name": "num_valid", "shape": ["B"], "dtype": "float32"},
     {"name": "fit_volume", "shape": ["B"], "dtype": "float32"},
     {"name": "fit_volume_std", "shape": ["B"], "dtype": "float32"},
     {"name": "fit_semiaxes", "shape": ["B", 3], "dtype": "float32"},
@@ -157,11 +178,13 @@ def _hybrid_exportable(model: nn.Module, source: str, config: dict, trained: boo
     inputs = [
         {"name": "points", "shape": ["B", "N", 3], "dtype": "float32"},
         {"name": "mask", "shape": ["B", "N"], "dtype": "bool"},
-        *_FIT_INPUTS,
+        *_HEAD_INPUTS,
     ]
     outputs = [
         {"name": "point_weights", "shape": ["B", "N"], "dtype": "float32"},
         {"name": "threshold", "shape": ["B"], "dtype": "float32"},
+        {"name": "features", "shape": ["B", 64], "dtype": "float32"},
+        {"name": "regression_log_volume", "shape": ["B"], "dtype": "float32"},
         {"name": "volume", "shape": ["B"], "dtype": "float32"},
     ]
     return Exportable(
@@ -177,8 +200,9 @@ def _hybrid_exportable(model: nn.Module, source: str, config: dict, trained: boo
             "preprocessing": _volume_preprocessing(model, False),
             "hybrid": {
                 "fitter": model.fitter.settings(),
-                "passes": "run 1 (fit inputs ignored) → point_weights, threshold; soft RANSAC in numpy on the "
-                "crop with those → its statistics; run 2 with them → volume",
+                "passes": "run 1 on the crop (head inputs ignored) → point_weights, threshold, features, "
+                "regression_log_volume; soft RANSAC in numpy on the crop with those → its statistics; run 2 with "
+                "them, the features and num_valid (and a 9-point placeholder cloud) → volume",
             },
             "class_names": [],
             "units": {"points": "m", "volume": "m^3", "threshold": "m", "fit_volume": "m^3", "fit_semiaxes": "m"},
@@ -188,14 +212,18 @@ def _hybrid_exportable(model: nn.Module, source: str, config: dict, trained: boo
 
 
 def _example_fit(points: torch.Tensor, mask: torch.Tensor, seed: int) -> tuple[torch.Tensor, ...]:
-    """Plausible fit statistics for a batch (every other cloud without a fit), for tracing and parity."""
+    """Plausible head inputs and fit statistics for a batch (every other cloud without a fit), for tracing and
+    parity."""
     generator = torch.Generator().manual_seed(seed)
     batch = len(points)
+    features = torch.rand(batch, 64, generator=generator)
+    regression = torch.log(torch.full((batch,), 100.0)) + 0.3 * torch.randn(batch, generator=generator)
+    num_valid = mask.sum(1).float()
     volume = (50 + 150 * torch.rand(batch, generator=generator)) * 1e-6
     semiaxes = (0.02 + 0.02 * torch.rand(batch, 3, generator=generator)).sort(-1, descending=True).values
-    inliers = mask.sum(1).float() * (0.5 + 0.5 * torch.rand(batch, generator=generator))
+    inliers = num_valid * (0.5 + 0.5 * torch.rand(batch, generator=generator))
     found = torch.arange(batch) % 2 == 0
-    return volume, 0.05 * volume, semiaxes, inliers, found
+    return features, regression, num_valid, volume, 0.05 * volume, semiaxes, inliers, found
 
 
 def _volume_exportable(model: nn.Module, source: str, config: dict, trained: bool) -> Exportable:
@@ -443,7 +471,7 @@ def check_parity(
 
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     cases = []
-    scales = {"volume": 1e6, "semiaxes": 1e3, "threshold": 1e3, "probabilities": 1.0, "point_weights": 1.0}  # cm³, mm
+    scales = {"volume": 1e6, "semiaxes": 1e3, "threshold": 1e3}  # cm³, mm; others as they are
     for label, inputs in _parity_inputs(exportable, seed):
         with torch.no_grad():
             expected = exportable.module(*inputs)
@@ -452,7 +480,7 @@ def check_parity(
         got = session.run(exportable.output_names, feeds)
         diffs, passed = {}, True
         for name, want, have in zip(exportable.output_names, expected, got):
-            want, have = want * scales[name], have * scales[name]
+            want, have = want * scales.get(name, 1.0), have * scales.get(name, 1.0)
             diffs[name] = float(np.abs(want - have).max())
             passed &= bool(np.allclose(have, want, rtol=rtol, atol=atol))
         argmax = None
@@ -484,7 +512,7 @@ def _parity_inputs(exportable: Exportable, seed: int):
     clouds.append(("batch 4, N 300 ragged mask", _example_clouds([(4, 300)], seed + 1, ragged=True)[0]))
     for index, (label, (points, mask)) in enumerate(clouds):
         inputs = (points, mask)
-        if "fit_volume" in exportable.input_names:
+        if "head_features" in exportable.input_names:
             inputs = (*inputs, *_example_fit(points, mask, seed + index))
         if "colors" in exportable.input_names:
             inputs = (*inputs, torch.rand(*points.shape, generator=torch.Generator().manual_seed(seed)))
@@ -500,13 +528,13 @@ def format_report(result: ExportResult, cases: list[ParityCase] | None, task: st
     if result.fallback_reason:
         lines.append(f"  (dynamo failed: {result.fallback_reason})")
     if cases:
-        units = {"volume": "cm³", "semiaxes": "mm", "threshold": "mm", "probabilities": "", "point_weights": ""}
+        units = {"volume": "cm³", "semiaxes": "mm", "threshold": "mm"}
         lines.append("parity with torch on onnxruntime CPU (max |difference|):")
         for case in cases:
-            diffs = ", ".join(f"{k} {v:.2e} {units[k]}".rstrip() for k, v in case.max_abs_diff.items())
+            diffs = ", ".join(f"{k} {v:.2e} {units.get(k, '')}".rstrip() for k, v in case.max_abs_diff.items())
             extra = "" if case.argmax_equal is None else f", argmax {'identical' if case.argmax_equal else 'DIFFERS'}"
             status = "ok" if case.passed else "FAIL"
             lines.append(f"  {case.label:<28} {diffs}{extra}  {status}")
         worst = {k: max(c.max_abs_diff[k] for c in cases) for k in cases[0].max_abs_diff}
-        lines.append("  worst: " + ", ".join(f"{k} {v:.2e} {units[k]}".rstrip() for k, v in worst.items()))
+        lines.append("  worst: " + ", ".join(f"{k} {v:.2e} {units.get(k, '')}".rstrip() for k, v in worst.items()))
     return "\n".join(lines)

@@ -24,7 +24,7 @@ import numpy as np
 import onnxruntime
 
 from export.metadata import decode
-from export.preprocess import check_points, normalise_images, pad_crops, read_image, square_resize
+from export.preprocess import MIN_POINTS, check_points, normalise_images, pad_crops, read_image, square_resize
 from export.soft_ransac_np import SoftRansacNumpy
 
 __all__ = ["PROVIDERS", "OnnxModel", "VolumeEstimator", "MildewClassifier", "load", "create_session"]
@@ -149,25 +149,36 @@ class VolumeEstimator(OnnxModel):
         if self.fitter is None:
             return self.run(feeds)
         batch = len(feeds["points"])
-        empty = {
-            "fit_volume": np.zeros(batch, np.float32),
-            "fit_volume_std": np.zeros(batch, np.float32),
+        zeros = np.zeros(batch, np.float32)
+        head = {
+            "head_features": np.zeros((batch, 64), np.float32),
+            "head_regression_log_volume": zeros,
+            "num_valid": zeros,
+            "fit_volume": zeros,
+            "fit_volume_std": zeros,
             "fit_semiaxes": np.full((batch, 3), 0.01, np.float32),
-            "fit_num_inliers": np.zeros(batch, np.float32),
+            "fit_num_inliers": zeros,
             "fit_found": np.zeros(batch, bool),
         }
-        first = self.run({**feeds, **empty})
+        first = self.run({**feeds, **head})  # the network on the crops
         fit = self.fitter.fit(
             feeds["points"], feeds["mask"], first["point_weights"], first["threshold"], self.rng, subsets
         )
-        statistics = {
+        head = {
+            "head_features": first["features"],
+            "head_regression_log_volume": first["regression_log_volume"],
+            "num_valid": feeds["mask"].sum(1).astype(np.float32),
             "fit_volume": fit.volume.astype(np.float32),
             "fit_volume_std": fit.volume_std.astype(np.float32),
             "fit_semiaxes": np.nan_to_num(fit.semiaxes, nan=0.01).astype(np.float32),
             "fit_num_inliers": fit.num_inliers.astype(np.float32),
             "fit_found": fit.found,
         }
-        second = self.run({**feeds, **statistics})
+        placeholder = {
+            "points": np.zeros((batch, MIN_POINTS, 3), np.float32),
+            "mask": np.ones((batch, MIN_POINTS), bool),
+        }
+        second = self.run({**placeholder, **head})  # the head, with a 9-point placeholder for the network
         return {"volume": second["volume"], "semiaxes": fit.semiaxes, "point_weights": first["point_weights"]}
 
     def predict(self, points, mask=None, return_semiaxes: bool = False):

@@ -167,7 +167,7 @@ class HybridRansacVolume(nn.Module):
             threshold=parts.threshold.to(self.fit_dtype) if self.depth_threshold or self.adaptive_threshold else None,
         )
         statistics = (fit.volume, fit.volume_std, fit.semiaxes, fit.num_inliers, fit.found)
-        log_volume, fit_log = self.combine(parts, mask, *statistics)
+        log_volume, fit_log = self.combine(parts.context, parts.regression["log_volume"], mask.sum(-1), *statistics)
         regression = parts.regression
         return {
             "volume": torch.exp(log_volume) * 1e-6,
@@ -199,24 +199,25 @@ class HybridRansacVolume(nn.Module):
 
     def combine(
         self,
-        parts: HybridParts,
-        mask: Tensor,
+        context: Tensor,
+        regression_log: Tensor,
+        num_valid: Tensor,
         volume: Tensor,
         volume_std: Tensor,
         semiaxes: Tensor,
         num_inliers: Tensor,
         found: Tensor,
     ) -> tuple[Tensor, Tensor]:
-        """The fit's statistics (volume, its std in m³, semi-axes in m, inlier count, found) and the network's
-        parts → ``log_volume (B,)`` (log cm³) and the fit's own log-volume."""
-        dtype = parts.context.dtype
+        """`network`'s ``context`` and regression log-volume, the crop's valid point count and the fit's
+        statistics (volume and its std in m³, semi-axes in m, inlier count, found) → ``log_volume (B,)`` (log cm³)
+        and the fit's own log-volume."""
+        dtype = context.dtype
         fit_volume = torch.where(found, volume, torch.ones_like(volume)).clamp_min(1e-12)
         fit_log = torch.log(fit_volume * 1e6).to(dtype)
-        regression_log = parts.regression["log_volume"]
         log_volume = fit_log
         if self.correction or self.gate:
             statistics = (volume, volume_std, semiaxes, num_inliers, found)
-            features = torch.cat([parts.context, self._fit_features(*statistics, fit_log, regression_log, mask)], -1)
+            features = torch.cat([context, self._fit_features(*statistics, fit_log, regression_log, num_valid)], -1)
             if self.correction:
                 log_volume = log_volume + 0.5 * torch.tanh(self.correction_head(features)[:, 0])  # bounded
             if self.gate:
@@ -224,14 +225,14 @@ class HybridRansacVolume(nn.Module):
                 log_volume = trust * log_volume + (1 - trust) * regression_log
         return torch.where(found, log_volume, regression_log), fit_log
 
-    def _fit_features(self, volume, volume_std, semiaxes, num_inliers, found, fit_log, regression_log, mask):
+    def _fit_features(self, volume, volume_std, semiaxes, num_inliers, found, fit_log, regression_log, num_valid):
         """The fit's own statistics, ``(B, 8)`` (zeros where no fit was found): the correction and gate read them."""
         dtype = fit_log.dtype
         prior = self.encoder.log_volume_prior
         safe_axes = torch.where(found.unsqueeze(-1), semiaxes, torch.full_like(semiaxes, 0.01))
         log_axes = torch.log(safe_axes.clamp_min(1e-4) * 100).to(dtype) - self.encoder.log_axis_prior
         spread = (volume_std / volume.clamp_min(1e-12)).clamp(0, 10).to(dtype)
-        ratio = (num_inliers / mask.sum(-1).clamp_min(1)).to(dtype)
+        ratio = (num_inliers / num_valid.clamp_min(1)).to(dtype)
         elongation = torch.log(safe_axes[:, :1] / safe_axes[:, 2:].clamp_min(1e-6)).to(dtype)
         features = torch.cat(
             [

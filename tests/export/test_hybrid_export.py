@@ -38,7 +38,8 @@ def test_hybrid_graph_parity_and_metadata(hybrid):
 
     meta = decode({p.key: p.value for p in onnx.load(str(path)).metadata_props})
     assert meta["hybrid"]["fitter"]["num_hypotheses"] == 48 and meta["hybrid"]["fitter"]["min_semiaxis"] == 0.015
-    assert [o["name"] for o in meta["outputs"]] == ["point_weights", "threshold", "volume"]
+    outputs = ["point_weights", "threshold", "features", "regression_log_volume", "volume"]
+    assert [o["name"] for o in meta["outputs"]] == outputs and meta["exporter"] == "dynamo"
 
 
 def test_runtime_matches_the_torch_hybrid_on_the_same_samples(hybrid):
