@@ -141,8 +141,10 @@ def _gradient_quadric(c: np.ndarray) -> np.ndarray:
 
 
 def _values(design: np.ndarray, c: np.ndarray):
-    """f and ‖∇f‖² ``(B, H, N)`` of hypotheses ``c (B, H, 10)`` at the design ``(B, N, 10)``."""
-    return c @ np.swapaxes(design, 1, 2), _gradient_quadric(c) @ np.swapaxes(design, 1, 2)
+    """f and ‖∇f‖² ``(B, H, N)`` of hypotheses ``c (B, H, 10)`` at the design ``(B, N, 10)`` (one product)."""
+    count = c.shape[1]
+    values = np.concatenate([c, _gradient_quadric(c)], 1) @ np.ascontiguousarray(np.swapaxes(design, 1, 2))
+    return values[:, :count], values[:, count:]
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
@@ -157,7 +159,7 @@ def _unit_sphere(shape) -> np.ndarray:
 
 def _weighted_refit(design: np.ndarray, weights: np.ndarray, ridge: float):
     reduced = design[..., :-1]  # (B, N, 9)
-    normal = np.einsum("bln,bnk,bnm->blkm", weights, reduced, reduced)
+    normal = np.einsum("bln,bnk,bnm->blkm", weights, reduced, reduced, optimize=True)
     trace = np.maximum(np.trace(normal, axis1=-2, axis2=-1), 1e-12)
     normal = normal + (ridge * trace / 9)[..., None, None] * np.eye(9)
     rhs = np.einsum("bln,bnk->blk", weights, reduced)
