@@ -115,7 +115,6 @@ class HybridRansacVolume(nn.Module):
         self.gate, self.depth_threshold = gate, depth_threshold
         self.fit_dtype = getattr(torch, fit_dtype)
         global_width = self.encoder.head[0].in_features
-
         local_width = self.encoder.stages[0].out_channels
         self.global_proj = nn.Sequential(nn.Linear(global_width, 64), nn.ReLU(inplace=True))
         self.point_mlp = _mlp(point_widths, local_width + 64 + 3, dims=1)

@@ -135,4 +135,3 @@ def test_dynamo_warnings_do_not_leak(volume_onnx, tmp_path):
         warnings.simplefilter("always")
         export_onnx(volume_onnx[0], tmp_path / "quiet.onnx")
     assert not [w for w in caught if "fall" in str(w.message)]
-
