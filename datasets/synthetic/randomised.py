@@ -30,6 +30,9 @@ class DomainRandomisation:
         relative_noise: extra σ as a fraction of the mean semi-axis.
         dropout: fraction of pixels without depth.
         outlier_fraction: share of uniform outliers in the crop's frustum.
+        outlier_depth: half-range (metres) of the outliers' depth about the fruit centre, drawn independently
+            of the fruit's size (a size-scaled spread would tell the network the volume).
+        no_outliers: probability that a crop has no outliers at all (a clean segmentation).
         max_points: the crop's point budget (the sensor resolution and detector box vary).
         background, leaf, neighbour: probability that the box also holds a background plane, an occluding leaf,
             a neighbouring fruit (a perfect segmentation otherwise).
@@ -41,6 +44,8 @@ class DomainRandomisation:
     relative_noise: tuple[float, float] = (0.0, 0.02)
     dropout: tuple[float, float] = (0.0, 0.3)
     outlier_fraction: tuple[float, float] = (0.0, 0.3)
+    outlier_depth: tuple[float, float] = (0.05, 0.3)
+    no_outliers: float = 0.2
     max_points: tuple[int, int] = (100, 800)
     background: float = 0.3
     leaf: float = 0.3
@@ -50,12 +55,17 @@ class DomainRandomisation:
         unknown = sorted(set(self.fruits) - set(FRUIT_PRESETS))
         if unknown or not self.fruits:
             raise ValueError(f"unknown fruits {unknown or list(self.fruits)}; valid fruit: {sorted(FRUIT_PRESETS)}")
-        for name in ("distance", "depth_noise", "relative_noise", "dropout", "outlier_fraction", "max_points"):
+        names = ("distance", "depth_noise", "relative_noise", "dropout", "outlier_fraction", "outlier_depth", "max_points")
+        for name in names:
             low, high = getattr(self, name)
             if not 0 <= low <= high:
                 raise ValueError(f"{name} must be a range 0 ≤ low ≤ high, got {(low, high)}")
         if self.outlier_fraction[1] >= 1 or self.dropout[1] >= 1:
             raise ValueError("outlier_fraction and dropout must stay below 1")
+        if self.outlier_depth[0] <= 0:
+            raise ValueError(f"outlier_depth must be a range of positive half-widths, got {self.outlier_depth}")
+        if not 0 <= self.no_outliers <= 1:
+            raise ValueError(f"no_outliers must be a probability, got {self.no_outliers}")
         if self.distance[0] <= 0.2:
             raise ValueError(f"distance must start beyond 0.2 m (the fruit must fit in front), got {self.distance}")
         if self.max_points[0] < 9:
@@ -76,13 +86,17 @@ def randomised_crop(
     fruit = r.fruits[int(torch.randint(len(r.fruits), (), generator=generator))]
     clutter = [float(torch.rand((), generator=generator)) < p for p in (r.background, r.leaf, r.neighbour)]
     low, high = r.max_points
+    outlier_fraction = _uniform(r.outlier_fraction, generator)
+    if float(torch.rand((), generator=generator)) < r.no_outliers:
+        outlier_fraction = 0.0
     config = RaycastConfig(
         fruit=fruit,
         distance=r.distance,
         depth_noise=_uniform(r.depth_noise, generator),
         relative_noise=_uniform(r.relative_noise, generator),
         dropout=_uniform(r.dropout, generator),
-        outlier_fraction=_uniform(r.outlier_fraction, generator),
+        outlier_fraction=outlier_fraction,
+        outlier_depth=_uniform(r.outlier_depth, generator),
         background=clutter[0],
         leaf=clutter[1],
         neighbour=clutter[2],

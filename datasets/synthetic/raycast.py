@@ -66,6 +66,9 @@ class RaycastConfig:
         relative_noise: extra depth noise σ as a fraction of the fruit's mean semi-axis.
         dropout: fraction of pixels that return no depth.
         outlier_fraction: fraction of the final crop made of uniform outliers in the box's frustum.
+        outlier_depth: half-range (metres) of the outliers' depth about the fruit centre; None spreads them over
+            ± 3 × the fruit's largest semi-axis (the thesis sets), which ties their extent to the fruit's size —
+            a cue no real sensor gives, so training sets draw it independently.
         background, leaf, neighbour: clutter inside the box (points labelled non-fruit).
         segment_only: keep only the fruit's own points (a perfect segmentation), before outliers.
         box_margin: the box grows by this fraction of its size on each side.
@@ -78,12 +81,17 @@ class RaycastConfig:
     relative_noise: float = 0.0
     dropout: float = 0.0
     outlier_fraction: float = 0.0
+    outlier_depth: float | None = None
     background: bool = False
     leaf: bool = False
     neighbour: bool = False
     segment_only: bool = True
     box_margin: float = 0.1
     max_points: int | None = 600
+
+    def __post_init__(self):
+        if self.outlier_depth is not None and self.outlier_depth <= 0:
+            raise ValueError(f"outlier_depth must be None or > 0 metres, got {self.outlier_depth}")
 
 
 def intersect_ellipsoid(rays: Tensor, center: Tensor, semiaxes: Tensor, rotation: Tensor) -> Tensor:
@@ -207,7 +215,9 @@ def render_crop(
         count = round(config.outlier_fraction / (1 - config.outlier_fraction) * len(points))
         ou = u0 + (u1 - u0) * torch.rand(count, generator=generator, dtype=torch.float64)
         ov = v0 + (v1 - v0) * torch.rand(count, generator=generator, dtype=torch.float64)
-        oz = depth + largest * (6 * torch.rand(count, generator=generator, dtype=torch.float64) - 3)
+        spread = 3 * largest if config.outlier_depth is None else config.outlier_depth
+        oz = depth + spread * (2 * torch.rand(count, generator=generator, dtype=torch.float64) - 1)
+        oz = oz.clamp_min(0.1)  # in front of the camera
         points = torch.cat([points, camera.rays(ou, ov) * oz.unsqueeze(-1)])
         label = torch.cat([label, torch.full((count,), OUTLIER)])
     return {

@@ -77,6 +77,24 @@ def test_raycast_noise_outliers_and_clutter():
     assert torch.equal(crop["inlier"], label == 0)
 
 
+@pytest.mark.parametrize("outlier_depth", [None, 0.2])
+def test_outlier_depth_spread(outlier_depth):
+    """The outliers' depth range is ± 3 × the largest semi-axis by default, or a fixed size-independent one."""
+    spreads = {}
+    for fruit in ("tomato", "tangerine"):
+        config = RaycastConfig(fruit=fruit, outlier_fraction=0.3, outlier_depth=outlier_depth, max_points=None)
+        crop = render_crop(config, Camera(), torch.Generator().manual_seed(5))
+        depth = crop["points"][crop["label"] == 4, 2] - crop["center"][2]
+        expected = 3 * float(crop["semiaxes"].max()) if outlier_depth is None else outlier_depth
+        assert float(depth.abs().max()) <= expected + 1e-9
+        assert float(depth.abs().max()) > 0.9 * expected  # the range is filled
+        spreads[fruit] = float(depth.abs().max())
+    if outlier_depth is not None:
+        assert abs(spreads["tomato"] - spreads["tangerine"]) < 0.02, "a fixed range must not follow the fruit"
+    with pytest.raises(ValueError, match="outlier_depth"):
+        RaycastConfig(outlier_depth=0.0)
+
+
 def test_sets_are_deterministic_and_write_ground_truth(tmp_path):
     spec = THESIS_SETS["noisy_segment"]
     a, b = generate_crop(spec, 0, 3), generate_crop(spec, 0, 3)

@@ -88,3 +88,19 @@ def test_randomised_crops_are_seeded_and_disjoint():
         DomainRandomisation(fruits=("banana",))
     with pytest.raises(ValueError, match="max_points"):
         DomainRandomisation(max_points=(3, 10))
+    with pytest.raises(ValueError, match="outlier_depth"):
+        DomainRandomisation(outlier_depth=(0.0, 0.1))
+    with pytest.raises(ValueError, match="no_outliers"):
+        DomainRandomisation(no_outliers=1.5)
+
+
+def test_randomised_outliers_are_sometimes_absent_and_never_sized_by_the_fruit():
+    crops = [randomised_crop(DomainRandomisation(background=0, leaf=0, neighbour=0), 100, i) for i in range(60)]
+    clean = [c for c in crops if c.inlier.all()]
+    assert 4 <= len(clean) <= 24  # no_outliers = 0.2 (all other clutter off)
+    ratio = []
+    for c in crops:
+        if (~c.inlier).sum() >= 10:
+            spread = np.abs(c.points[~c.inlier, 2] - c.center[2]).max()
+            ratio.append(spread / c.semiaxes.max())
+    assert max(ratio) > 4.5, "outlier depth ranges are drawn in metres, not as a multiple of the fruit (3 ×)"
