@@ -37,7 +37,7 @@ def main(argv=None) -> None:
     methods = build_methods(args.methods, threshold=args.threshold)
     base = named_set(args.set)
     results = {name: [] for name in methods}
-    print(f"{args.set}, {args.count} crops per outlier fraction (seed {args.seed}); RANSAC threshold {args.threshold} m")
+    print(f"{args.set}, {args.count} crops per outlier fraction (seed {args.seed}); RANSAC at {args.threshold} m")
     print("| outliers | " + " | ".join(f"{name} MRVE (bias)" for name in methods) + " |")
     print("|---" * (len(methods) + 1) + "|")
     for fraction in fractions:

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from models.ops.grouping import ball_query, farthest_point_sample, gather_points
+from models.ops.grouping import ball_query, dense_points, farthest_point_sample, gather_points
 from models.registry import register_model
 
 __all__ = ["PointNet2Volume", "SetAbstraction", "StageSpec", "Encoding", "PRESETS"]
@@ -108,6 +108,10 @@ class PointNet2Volume(nn.Module):
         unit: metres per normalised unit (a fixed scale, so size is kept).
         volume_prior_cm3: the head's output is log-volume relative to this.
         num_points: the point count the network is trained at; runtimes subsample larger crops to it.
+        density_filter: when set, the network reads only the points whose ``density_k``-th neighbour lies within
+            this many times the cloud's median such distance (`models.ops.grouping.dense_points`): isolated
+            outliers then neither draw FPS centroids nor shift the centroid. None reads every point.
+        density_k: the neighbour rank of the density filter.
     """
 
     def __init__(
@@ -123,12 +127,16 @@ class PointNet2Volume(nn.Module):
         unit: float = 0.05,
         volume_prior_cm3: float = 100.0,
         num_points: int = 512,
+        density_filter: float | None = None,
+        density_k: int = 8,
     ):
         super().__init__()
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; valid presets: {sorted(PRESETS)}")
         if unit <= 0 or volume_prior_cm3 <= 0:
             raise ValueError("unit and volume_prior_cm3 must be > 0")
+        if (density_filter is not None and density_filter <= 0) or density_k < 1:
+            raise ValueError(f"density_filter must be None or > 0 and density_k ≥ 1, got {density_filter}, {density_k}")
         base = PRESETS[preset]
         stages = [
             s if isinstance(s, StageSpec) else StageSpec(int(s[0]), float(s[1]), int(s[2]), tuple(s[3]))
@@ -140,6 +148,8 @@ class PointNet2Volume(nn.Module):
         self.depth_feature = depth_feature
         self.semiaxes_head = semiaxes_head
         self.num_points = num_points
+        self.density_filter = density_filter
+        self.density_k = density_k
         self.log_volume_prior = math.log(volume_prior_cm3)
         # The semi-axes of a sphere of the prior volume, in cm.
         self.log_axis_prior = math.log((3 * volume_prior_cm3 / (4 * math.pi)) ** (1 / 3))
@@ -183,6 +193,9 @@ class PointNet2Volume(nn.Module):
             raise ValueError(f"points must have shape (B, N, 3), got {tuple(points.shape)}")
         if mask is not None:
             points = torch.where(mask.unsqueeze(-1), points, torch.zeros_like(points))
+        if self.density_filter is not None:
+            mask = dense_points(points, self.density_k, self.density_filter, mask)
+        if mask is not None:
             weight = mask.to(points.dtype).unsqueeze(-1)
             centroid = (points * weight).sum(1, keepdim=True) / weight.sum(1, keepdim=True).clamp_min(1)
         else:

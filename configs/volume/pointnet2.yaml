@@ -7,6 +7,8 @@ seed: 0
 model:
   name: pointnet2_volume
   preset: paper
+  args:
+    dropout: 0.0          # 0.3 in the head shrank predictions toward the mean
 data:
   num_points: 512
   batch_size: 16

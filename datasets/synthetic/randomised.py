@@ -55,8 +55,8 @@ class DomainRandomisation:
         unknown = sorted(set(self.fruits) - set(FRUIT_PRESETS))
         if unknown or not self.fruits:
             raise ValueError(f"unknown fruits {unknown or list(self.fruits)}; valid fruit: {sorted(FRUIT_PRESETS)}")
-        names = ("distance", "depth_noise", "relative_noise", "dropout", "outlier_fraction", "outlier_depth", "max_points")
-        for name in names:
+        ranges = ("distance", "depth_noise", "relative_noise", "dropout", "outlier_fraction", "outlier_depth")
+        for name in (*ranges, "max_points"):
             low, high = getattr(self, name)
             if not 0 <= low <= high:
                 raise ValueError(f"{name} must be a range 0 ≤ low ≤ high, got {(low, high)}")

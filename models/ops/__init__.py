@@ -3,6 +3,8 @@
 from models.ops.grouping import (
     ball_query,
     ball_query_naive,
+    dense_points,
+    dense_points_naive,
     farthest_point_sample,
     farthest_point_sample_naive,
     gather_points,
@@ -38,6 +40,8 @@ __all__ = [
     "ball_query",
     "ball_query_naive",
     "coefficients_to_matrix",
+    "dense_points",
+    "dense_points_naive",
     "dim_from_coefficients",
     "ellipsoid_iou",
     "ellipsoid_iou_grid",

@@ -17,8 +17,10 @@ COMMON = [
     "trainer.limit_train_batches=1",
     "trainer.limit_val_batches=1",
 ]
+# With the density filter of the shipped configs, so its kNN / sort / topk export with a dynamic point count.
 TINY_POINTNET = (
-    "model.args={stages: [[16, 0.012, 8, [8, 16]], [8, 0.03, 8, [16, 16]]], global_widths: [16, 32], head_widths: [16]}"
+    "model.args={stages: [[16, 0.012, 8, [8, 16]], [8, 0.03, 8, [16, 16]]], global_widths: [16, 32], "
+    "head_widths: [16], density_filter: 2.0}"
 )
 
 

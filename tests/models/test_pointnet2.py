@@ -69,6 +69,28 @@ def test_keeps_metric_scale_and_is_translation_invariant_in_xy():
     assert float((base - shifted).abs()) < 1e-5
 
 
+def _isolated(count: int, seed: int) -> torch.Tensor:
+    """Outliers 6-12 cm from the fruit's centre (at 1 m), each far from every other point."""
+    generator = torch.Generator().manual_seed(seed)
+    away = torch.randn(1, count, 3, generator=generator)
+    radius = 0.06 + 0.06 * torch.rand(1, count, 1, generator=generator)
+    return away / away.norm(dim=-1, keepdim=True) * radius + torch.tensor([0.0, 0.0, 1.0])
+
+
+def test_density_filter_ignores_isolated_outliers():
+    cloud = _fruit(300)
+    first, second = torch.cat([cloud, _isolated(30, 1)], 1), torch.cat([cloud, _isolated(30, 2)], 1)
+    filtered = _randomise_head(PointNet2Volume(density_filter=2.0))
+    plain = _randomise_head(PointNet2Volume())
+    with torch.no_grad():
+        a, b = filtered(first)["log_volume"], filtered(second)["log_volume"]
+        c, d = plain(first)["log_volume"], plain(second)["log_volume"]
+    assert torch.equal(a, b), "moving isolated outliers must not change a filtered prediction"
+    assert float((c - d).abs()) > 1e-3, "without the filter the outliers reach the prediction"
+    with pytest.raises(ValueError, match="density_filter"):
+        PointNet2Volume(density_filter=0.0)
+
+
 def test_colors_and_bad_input():
     model = _randomise_head(PointNet2Volume(use_colors=True))
     cloud = _fruit(50)

@@ -4,6 +4,8 @@ import torch
 from models.ops import (
     ball_query,
     ball_query_naive,
+    dense_points,
+    dense_points_naive,
     farthest_point_sample,
     farthest_point_sample_naive,
     gather_points,
@@ -84,6 +86,31 @@ def test_gather_points_shape_and_values():
     assert torch.equal(out[0, 0, 0], values[0, 3]) and torch.equal(out[1, 0, 1], values[1, 1])
 
 
+@pytest.mark.parametrize("k, ratio", [(1, 1.0), (4, 2.0), (8, 1.5)])
+def test_dense_points_match_naive(k, ratio):
+    points, mask = _clouds()
+    assert torch.equal(dense_points(points, k, ratio), dense_points_naive(points, k, ratio))
+    masked = dense_points(points, k, ratio, mask)
+    assert torch.equal(masked, dense_points_naive(points, k, ratio, mask))
+    assert not bool(masked[~mask].any()), "padding is never dense"
+
+
+def test_dense_points_drop_isolated_points_and_keep_small_clouds():
+    generator = torch.Generator().manual_seed(1)
+    direction = torch.randn(1, 200, 3, generator=generator, dtype=torch.float64)
+    sphere = 0.03 * direction / direction.norm(dim=-1, keepdim=True)  # a dense surface
+    away = torch.randn(1, 20, 3, generator=generator, dtype=torch.float64)  # 6-10 cm from the centre
+    outliers = away / away.norm(dim=-1, keepdim=True) * (0.06 + 0.04 * torch.rand(1, 20, 1, generator=generator))
+    dense = dense_points(torch.cat([sphere, outliers], dim=1))
+    assert bool(dense[0, :200].float().mean() > 0.95) and not bool(dense[0, 200:].any())
+    cloud = torch.cat([sphere, outliers], dim=1)
+    repeats = torch.cat([cloud, cloud[:, torch.randint(220, (150,), generator=generator)]], dim=1)
+    assert torch.equal(dense_points(repeats)[:, :220], dense), "repeated points are not neighbours of themselves"
+    few = torch.randn(2, 6, 3, generator=generator)
+    mask = torch.tensor([[True] * 6, [True, True] + [False] * 4])
+    assert torch.equal(dense_points(few, k=8, mask=mask), mask), "clouds of ≤ k points keep every valid point"
+
+
 def test_bad_arguments():
     points, mask = _clouds()
     with pytest.raises(ValueError, match="num_samples"):
@@ -94,3 +121,5 @@ def test_bad_arguments():
         knn_query(points, points[:, :2], 0)
     with pytest.raises(ValueError, match="mask must have shape"):
         farthest_point_sample(points, 4, mask[:, :5])
+    with pytest.raises(ValueError, match="ratio"):
+        dense_points(points, ratio=0.0)
