@@ -89,13 +89,8 @@ def _rotation_z(angle: float) -> Tensor:
 class PointCloudSet(torch.utils.data.Dataset):
     """Crops resampled to ``num_points`` points, optionally augmented.
 
-    Larger crops are randomly subsampled; smaller ones keep every point once and are padded with masked-out
-    rows (zeros), as `evaluate.py` and the ONNX runtime batch them. (Padding by repeating points instead
-    tells a network how many points the crop had — a size cue that inference never gives: a regressor trained
-    that way had MRVE 0.080 on 500-point crops with 12 repeats and 0.106 on the same crops as they are.)
-
-    Items: ``points (num_points, 3)`` float32 metres, ``mask (num_points,)`` (False on padding), ``volume ()``
-    m³ (NaN when unknown), ``semiaxes (3,)`` metres, descending (NaN when unknown), ``weight ()`` the label's weight
+    Items: ``points (num_points, 3)`` float32 metres, ``mask (num_points,)``, ``volume ()`` m³ (NaN when
+    unknown), ``semiaxes (3,)`` metres, descending (NaN when unknown), ``weight ()`` the label's weight
     (``extra['label_weight']``, 1 by default; pseudo-labels carry their confidence), ``index ()``;
     ``colors (num_points, 3)`` in [0, 1] when ``colors=True`` (zeros for crops without colour).
 
@@ -125,20 +120,17 @@ class PointCloudSet(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict[str, Tensor]:
         crop = self.crops[index]
         generator = None if self.augment else torch.Generator().manual_seed(self.seed + index)
-        count = min(len(crop.points), self.num_points)
-        pick = resample_indices(len(crop.points), self.num_points, generator)[:count]
-        points = torch.zeros(self.num_points, 3)
-        points[:count] = torch.as_tensor(np.asarray(crop.points), dtype=torch.float32)[pick]
-        mask = torch.arange(self.num_points) < count
+        pick = resample_indices(len(crop.points), self.num_points, generator)
+        points = torch.as_tensor(np.asarray(crop.points), dtype=torch.float32)[pick]
         volume = float("nan") if crop.volume is None else float(crop.volume)
         semiaxes = torch.full((3,), float("nan"))
         if crop.semiaxes is not None:
             semiaxes = torch.as_tensor(np.sort(np.asarray(crop.semiaxes, dtype=np.float32))[::-1].copy())
         if self.augment is not None:
-            points[:count], volume, semiaxes = self._augment(points[:count], volume, semiaxes)
+            points, volume, semiaxes = self._augment(points, volume, semiaxes)
         item = {
             "points": points,
-            "mask": mask,
+            "mask": torch.ones(self.num_points, dtype=torch.bool),
             "volume": torch.tensor(volume, dtype=torch.float32),
             "semiaxes": semiaxes,
             "weight": torch.tensor(float(crop.extra.get("label_weight", 1.0)), dtype=torch.float32),
@@ -147,7 +139,7 @@ class PointCloudSet(torch.utils.data.Dataset):
         if self.colors:
             rgb = torch.zeros(self.num_points, 3)
             if crop.colors is not None:
-                rgb[:count] = torch.as_tensor(np.asarray(crop.colors), dtype=torch.float32)[pick] / 255.0
+                rgb = torch.as_tensor(np.asarray(crop.colors), dtype=torch.float32)[pick] / 255.0
             item["colors"] = rgb
         return item
 

@@ -27,12 +27,6 @@ def test_point_cloud_set_items_and_determinism():
     item = dataset[1]
     assert item["points"].shape == (128, 3) and item["points"].dtype == torch.float32
     assert bool(item["mask"].all())
-    small = dataset[0]  # 40 points: each once, then masked padding (never repeats, which would reveal the count)
-    assert small["points"].shape == (128, 3) and int(small["mask"].sum()) == 40 and not bool(small["mask"][40:].any())
-    kept = small["points"][:40].double().numpy()
-    assert np.allclose(np.sort(kept, axis=0), np.sort(crops[0].points, axis=0), atol=1e-6)
-    augmented = PointCloudSet(crops, num_points=128, augment=Augment(scale=(2.0, 2.0)))[0]
-    assert int(augmented["mask"].sum()) == 40 and bool((augmented["points"][40:] == 0).all())
     assert torch.equal(item["semiaxes"], torch.tensor([0.03, 0.025, 0.02]))  # sorted descending
     assert torch.equal(dataset[1]["points"], item["points"]), "evaluation items are fixed"
     assert torch.isclose(item["volume"], torch.tensor(1e-4))
