@@ -135,8 +135,8 @@ class PointNet2Volume(nn.Module):
             raise ValueError(f"unknown preset {preset!r}; valid presets: {sorted(PRESETS)}")
         if unit <= 0 or volume_prior_cm3 <= 0:
             raise ValueError("unit and volume_prior_cm3 must be > 0")
-        if (density_filter is not None and density_filter <= 0) or density_k < 1:
-            raise ValueError(f"density_filter must be None or > 0 and density_k ≥ 1, got {density_filter}, {density_k}")
+        if (density_filter is not None and density_filter < 1) or density_k < 1:
+            raise ValueError(f"density_filter must be None or ≥ 1 and density_k ≥ 1, got {density_filter}, {density_k}")
         base = PRESETS[preset]
         stages = [
             s if isinstance(s, StageSpec) else StageSpec(int(s[0]), float(s[1]), int(s[2]), tuple(s[3]))

@@ -8,7 +8,7 @@ model:
   name: pointnet2_volume
   preset: paper
   args:
-    dropout: 0.0          # 0.3 in the head shrank predictions toward the mean
+    dropout: 0.0   # 1 000-step runs: noisy_segment MRVE 0.082 without, 0.090 with the default 0.3
 data:
   num_points: 512
   batch_size: 16

@@ -186,10 +186,10 @@ def dense_points(points: Tensor, k: int = 8, ratio: float = 2.0, mask: Tensor | 
     median distance, are kept, so every cloud keeps at least one.
 
     Args:
-        points: ``(B, N, 3)``; k: neighbours (≥ 1); ratio: > 0; mask: ``(B, N)`` valid points.
+        points: ``(B, N, 3)``; k: neighbours (≥ 1); ratio: ≥ 1; mask: ``(B, N)`` valid points.
     """
-    if ratio <= 0:
-        raise ValueError(f"ratio must be > 0, got {ratio}")
+    if ratio < 1:  # below 1 even the median point would go, and a cloud could lose every point
+        raise ValueError(f"ratio must be ≥ 1, got {ratio}")
     if k < 1:
         raise ValueError(f"k must be ≥ 1, got {k}")
     valid = _valid(points, mask)

@@ -122,4 +122,4 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="mask must have shape"):
         farthest_point_sample(points, 4, mask[:, :5])
     with pytest.raises(ValueError, match="ratio"):
-        dense_points(points, ratio=0.0)
+        dense_points(points, ratio=0.9)
