@@ -18,7 +18,7 @@ from dataclasses import replace
 import numpy as np
 
 from datasets.synthetic import NAMED_SETS, generate_crop, named_set
-from trainers.evaluation import build_methods, evaluate_crops
+from trainers.evaluation import build_methods, evaluate_crops, summarize
 
 
 def main(argv=None) -> None:
@@ -44,11 +44,13 @@ def main(argv=None) -> None:
         spec = replace(base, outlier_fraction=fraction)
         crops = [generate_crop(spec, args.seed, i) for i in range(args.count)]
         rows = evaluate_crops(crops, methods, seed=args.seed, progress=False)
+        summary = summarize(rows)
         cells = []
         for name in methods:
-            ratio = np.array([r["volume_cm3"] / r["true_volume_cm3"] - 1 for r in rows if r["method"] == name])
-            ratio = ratio[np.isfinite(ratio)]
-            mrve, bias = (float(np.abs(ratio).mean()), float(ratio.mean())) if len(ratio) else (math.nan, math.nan)
+            signed = np.array([r["volume_cm3"] / r["true_volume_cm3"] - 1 for r in rows if r["method"] == name])
+            signed = signed[np.isfinite(signed)]
+            mrve = summary[name]["mrve"] if summary[name]["mrve"] is not None else math.nan
+            bias = float(signed.mean()) if len(signed) else math.nan
             results[name].append(mrve)
             cells.append(f"{mrve:.4f} ({bias:+.3f})")
         print(f"| {fraction:.2f} | " + " | ".join(cells) + " |", flush=True)

@@ -48,6 +48,12 @@ def _valid(points: Tensor, mask: Tensor | None) -> Tensor:
     return mask
 
 
+def _masked_centroid(points: Tensor, valid: Tensor) -> Tensor:
+    """The centroid ``(B, 1, 3)`` of the valid points (the origin for a cloud without any)."""
+    weight = valid.to(points.dtype).unsqueeze(-1)
+    return (points * weight).sum(1, keepdim=True) / weight.sum(1, keepdim=True).clamp_min(1)
+
+
 def farthest_point_sample(points: Tensor, num_samples: int, mask: Tensor | None = None) -> Tensor:
     """Indices ``(B, num_samples)`` of a farthest-point sampling of each cloud.
 
@@ -65,8 +71,7 @@ def farthest_point_sample(points: Tensor, num_samples: int, mask: Tensor | None 
     if num_samples < 1:
         raise ValueError(f"num_samples must be ≥ 1, got {num_samples}")
     valid = _valid(points, mask)
-    weight = valid.to(points.dtype).unsqueeze(-1)
-    centroid = (points * weight).sum(1, keepdim=True) / weight.sum(1, keepdim=True).clamp_min(1)
+    centroid = _masked_centroid(points, valid)
     padding = torch.full(points.shape[:2], -1.0, dtype=points.dtype, device=points.device)
     # Invalid points sit at −1, below any real distance, and stay there under the running minimum.
     nearest = torch.where(valid, (points - centroid).square().sum(-1), padding)
@@ -196,11 +201,9 @@ def dense_points(points: Tensor, k: int = 8, ratio: float = 2.0, mask: Tensor | 
     # |a|² + |b|² − 2ab on centred points, (B, N, N + k) in one product (10× faster than differences; its
     # rounding, ~1e-7 of the squared radius in float32, stays far below the duplicate tolerance). k invalid
     # columns make topk see enough candidates whatever N is, with static shapes.
-    weight = valid.to(points.dtype).unsqueeze(-1)
-    count = weight.sum(1, keepdim=True).clamp_min(1)
-    centred = (points - (points * weight).sum(1, keepdim=True) / count) * weight
+    centred = (points - _masked_centroid(points, valid)) * valid.unsqueeze(-1)
     norms = centred.square().sum(-1)
-    same = 1e-6 * norms.sum(1, keepdim=True).unsqueeze(-1) / count  # (1e-3 × RMS radius)²
+    same = 1e-6 * _masked_centroid(norms.unsqueeze(-1), valid)  # (1e-3 × RMS radius)², (B, 1, 1)
     columns = torch.cat([centred, torch.zeros_like(centred[:, :k])], dim=1)
     column_valid = torch.cat([valid, torch.zeros_like(valid[:, :k])], dim=1)
     d2 = norms.unsqueeze(-1) + columns.square().sum(-1).unsqueeze(1)

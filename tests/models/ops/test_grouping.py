@@ -104,8 +104,12 @@ def test_dense_points_drop_isolated_points_and_keep_small_clouds():
     dense = dense_points(torch.cat([sphere, outliers], dim=1))
     assert bool(dense[0, :200].float().mean() > 0.95) and not bool(dense[0, 200:].any())
     cloud = torch.cat([sphere, outliers], dim=1)
-    repeats = torch.cat([cloud, cloud[:, torch.randint(220, (150,), generator=generator)]], dim=1)
-    assert torch.equal(dense_points(repeats)[:, :220], dense), "repeated points are not neighbours of themselves"
+    # copies 1 µm off (resampling repeats after jitter / float rounding), far below the duplicate tolerance
+    copies = cloud[:, torch.randint(220, (150,), generator=generator)] + 1e-6
+    repeats = torch.cat([cloud, copies], dim=1)
+    for k in (1, 8):  # at k = 1 a copied outlier would otherwise be its own copy's dense neighbour
+        alone = dense_points(cloud, k=k)
+        assert torch.equal(dense_points(repeats, k=k)[:, :220], alone), "copies are not neighbours of their point"
     few = torch.randn(2, 6, 3, generator=generator)
     mask = torch.tensor([[True] * 6, [True, True] + [False] * 4])
     assert torch.equal(dense_points(few, k=8, mask=mask), mask), "clouds of ≤ k points keep every valid point"
