@@ -73,10 +73,20 @@ def check_crops(crops: Sequence[Crop], strict: bool = False, require_volume: boo
     return kept
 
 
-def resample_indices(count: int, num_points: int, generator: torch.Generator | None = None) -> Tensor:
-    """``num_points`` indices into ``count`` points: a random subset, or every point plus random repeats."""
-    if count >= num_points:
+def resample_indices(
+    count: int, num_points: int, generator: torch.Generator | None = None, repeat: str = "random"
+) -> Tensor:
+    """``num_points`` indices into ``count`` points: a random subset, or every point plus repeats.
+
+    ``repeat="random"`` draws the repeats (training); ``"even"`` repeats each point ⌊num_points / count⌋ or
+    ⌈num_points / count⌉ times in order, as the ONNX runtime does (`export.preprocess.resample_points`).
+    """
+    if repeat not in ("random", "even"):
+        raise ValueError(f"unknown repeat {repeat!r}; valid: 'random', 'even'")
+    if count > num_points or (count == num_points and repeat == "random"):
         return torch.randperm(count, generator=generator)[:num_points]
+    if repeat == "even":
+        return torch.arange(num_points) * count // num_points
     extra = torch.randint(count, (num_points - count,), generator=generator)
     return torch.cat([torch.arange(count), extra])
 
@@ -94,8 +104,9 @@ class PointCloudSet(torch.utils.data.Dataset):
     (``extra['label_weight']``, 1 by default; pseudo-labels carry their confidence), ``index ()``;
     ``colors (num_points, 3)`` in [0, 1] when ``colors=True`` (zeros for crops without colour).
 
-    Without ``augment`` (evaluation), resampling is seeded by ``seed + index`` so each item is fixed; with it,
-    the global torch RNG is used (seeded per worker by Lightning's ``seed_everything(workers=True)``).
+    Without ``augment`` (evaluation), resampling is seeded by ``seed + index`` so each item is fixed and small crops
+    repeat their points evenly, as at inference (`evaluate.py`, the ONNX runtime); with it, subsets and repeats are
+    drawn from the global torch RNG (seeded per worker by Lightning's ``seed_everything(workers=True)``).
     """
 
     def __init__(
@@ -120,7 +131,7 @@ class PointCloudSet(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict[str, Tensor]:
         crop = self.crops[index]
         generator = None if self.augment else torch.Generator().manual_seed(self.seed + index)
-        pick = resample_indices(len(crop.points), self.num_points, generator)
+        pick = resample_indices(len(crop.points), self.num_points, generator, "random" if self.augment else "even")
         points = torch.as_tensor(np.asarray(crop.points), dtype=torch.float32)[pick]
         volume = float("nan") if crop.volume is None else float(crop.volume)
         semiaxes = torch.full((3,), float("nan"))

@@ -210,7 +210,7 @@ def _measure_torch(ckpt: str, threads: int, plan: dict) -> dict:
         from trainers.volume import load_volume_model
 
         model = load_volume_model(ckpt)
-        num_points = getattr(model, "num_points", None)
+        num_points, padding = getattr(model, "num_points", None), getattr(model, "padding", "mask")
     else:
         from trainers.mildew import load_classifier
 
@@ -218,7 +218,9 @@ def _measure_torch(ckpt: str, threads: int, plan: dict) -> dict:
     timings = {}
     for batch in plan["batches"]:
         if task == "volume":
-            points, mask = pad_crops(_crops(batch, plan["points"], seed=batch), num_points, np.random.default_rng(0))
+            points, mask = pad_crops(
+                _crops(batch, plan["points"], seed=batch), num_points, np.random.default_rng(0), padding
+            )
             inputs = (torch.from_numpy(points), torch.from_numpy(mask))
         else:
             rng = np.random.default_rng(batch)

@@ -166,7 +166,7 @@ def _volume_preprocessing(model: nn.Module, use_colors: bool) -> dict:
         "max_points": MAX_POINTS,
         "centring": "centroid of the valid points, inside the model (no scaling: size is kept)",
         "subsample": "a random subset of num_points when a crop has more",
-        "padding": "zeros with mask false",
+        "padding": getattr(model, "padding", "mask"),
         "colors": "RGB in [0, 1]" if use_colors else None,
     }
 

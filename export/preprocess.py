@@ -11,7 +11,16 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["MIN_POINTS", "read_image", "square_resize", "normalise_images", "check_points", "pad_crops"]
+__all__ = [
+    "MIN_POINTS",
+    "read_image",
+    "square_resize",
+    "normalise_images",
+    "check_points",
+    "resample_points",
+    "PADDINGS",
+    "pad_crops",
+]
 
 MIN_POINTS = 9  # a quadric needs nine points; fewer carry too little shape for any method
 
@@ -75,19 +84,42 @@ def check_points(points, name: str = "points") -> np.ndarray:
     return array
 
 
+def resample_points(points: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
+    """Exactly ``num_points`` rows of ``points``: a random subset of a larger crop; every point of a smaller one,
+    each repeated ⌊num_points / N⌋ or ⌈num_points / N⌉ times, spread evenly over the crop's order.
+
+    The regressors train on crops resampled to ``num_points`` with repeats (`datasets.volume.PointCloudSet`);
+    a crop fed padded and masked instead reads as a sparser cloud than any they saw (noisy_segment MRVE 0.088
+    masked vs 0.081 resampled, the `make train` checkpoint, 200 crops).
+    """
+    if len(points) > num_points:
+        return points[rng.permutation(len(points))[:num_points]]
+    return points[np.arange(num_points) * len(points) // num_points]
+
+
+PADDINGS = ("repeat", "mask")
+
+
 def pad_crops(
-    crops: Sequence[np.ndarray], num_points: int | None, rng: np.random.Generator
+    crops: Sequence[np.ndarray], num_points: int | None, rng: np.random.Generator, padding: str = "mask"
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Checked ``(N_i, 3)`` crops → padded ``points (B, N, 3)`` and ``mask (B, N)``.
+    """Checked ``(N_i, 3)`` crops → ``points (B, N, 3)`` and ``mask (B, N)``, as the model was trained.
 
     Crops with more than ``num_points`` points (the count the network was trained at) are reduced to a random
-    subset of that size, as `evaluate.py` does on the torch side; smaller crops are padded and masked.
+    subset of that size, as `evaluate.py` does on the torch side. Smaller crops are, with ``padding="repeat"``
+    (the PointNet++ regressor), resampled to exactly ``num_points`` by `resample_points` under an all-true
+    mask; with ``"mask"`` (the hybrid, whose fitter would draw repeated points into its minimal samples), padded
+    with zeros to the longest crop and masked.
     """
-    kept = []
-    for crop in crops:
-        if num_points and len(crop) > num_points:
-            crop = crop[rng.permutation(len(crop))[:num_points]]
-        kept.append(crop)
+    if padding not in PADDINGS:
+        raise ValueError(f"unknown padding {padding!r}; valid: {list(PADDINGS)}")
+    if num_points and padding == "repeat":
+        points = np.stack([resample_points(crop, num_points, rng) for crop in crops]).astype(np.float32, copy=False)
+        return points, np.ones(points.shape[:2], bool)
+    kept = [
+        crop[rng.permutation(len(crop))[:num_points]] if num_points and len(crop) > num_points else crop
+        for crop in crops
+    ]
     width = max(len(c) for c in kept)
     points = np.zeros((len(kept), width, 3), np.float32)
     mask = np.zeros((len(kept), width), bool)

@@ -127,6 +127,8 @@ class VolumeEstimator(OnnxModel):
     def __init__(self, path, providers=None, threads=None, seed: int = 0, batch_size: int = 64):
         super().__init__(path, providers, threads)
         self.num_points = self.metadata["preprocessing"].get("num_points")
+        # "repeat": small crops evenly repeated up to num_points; "mask" (and files from before the key): padded
+        self.padding = "repeat" if self.metadata["preprocessing"].get("padding") == "repeat" else "mask"
         self.rng = np.random.default_rng(seed)
         self.batch_size = batch_size
         hybrid = self.metadata.get("hybrid")
@@ -138,7 +140,7 @@ class VolumeEstimator(OnnxModel):
         return self._feeds(_as_crops(points, mask))
 
     def _feeds(self, crops: list[np.ndarray]) -> dict[str, np.ndarray]:
-        return dict(zip(("points", "mask"), pad_crops(crops, self.num_points, self.rng)))
+        return dict(zip(("points", "mask"), pad_crops(crops, self.num_points, self.rng, self.padding)))
 
     def infer(self, feeds: dict[str, np.ndarray], subsets: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Run the model on `prepare`'s feeds: one session call, or for a hybrid model two around its fitter.

@@ -67,6 +67,8 @@ class HybridRansacVolume(nn.Module):
         encoder_args: further `PointNet2Volume` arguments (``unit``, ``volume_prior_cm3``, widths, ...).
     """
 
+    padding = "mask"  # repeated points would enter the fitter's minimal samples
+
     def __init__(
         self,
         preset: str = "paper",

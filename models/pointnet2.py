@@ -112,7 +112,12 @@ class PointNet2Volume(nn.Module):
             this many times the cloud's median such distance (`models.ops.grouping.dense_points`): isolated
             outliers then neither draw FPS centroids nor shift the centroid. None reads every point.
         density_k: the neighbour rank of the density filter.
+
+    Trained on crops resampled to ``num_points`` with repeats, it reads a masked, zero-padded crop as a sparser
+    cloud than any it saw: `padding` tells evaluation and the ONNX runtime to feed it resampled crops too.
     """
+
+    padding = "repeat"
 
     def __init__(
         self,

@@ -20,6 +20,7 @@ import torch
 from tqdm import tqdm
 
 from datasets.crops import Crop, CropDataset, CropError, collate_crops
+from datasets.volume import resample_indices
 from models import EllipsoidFit, build_model, list_models
 from models.ops import ellipsoid_iou
 
@@ -72,22 +73,24 @@ def build_methods(names: str | Sequence[str], iterations: int | None = None, thr
 class RegressorMethod:
     """A trained volume regressor behind the fitters' call signature (returns an `EllipsoidFit`).
 
-    Crops with more valid points than the network was trained at are subsampled to ``model.num_points``
-    (seeded by the generator), as the ONNX runtime does. The fit carries only volumes: no ellipsoid (so no
+    Crops are prepared as the ONNX runtime does: a random subset (seeded by the generator) of a crop with more
+    points than the network was trained at (``model.num_points``), and smaller crops evenly repeated up to it or
+    padded and masked, by the model's ``padding`` attribute. The fit carries only volumes: no ellipsoid (so no
     IoU) and no inliers.
     """
 
     def __init__(self, model: torch.nn.Module):
         self.model = model.eval()
         self.num_points = int(getattr(model, "num_points", 0)) or None
+        self.padding = getattr(model, "padding", "mask")
         self.takes_generator = "generator" in inspect.signature(model.forward).parameters
 
     @torch.no_grad()
     def __call__(self, points: torch.Tensor, mask: torch.Tensor, generator: torch.Generator | None = None):
-        points, mask = _subsample(points, mask, self.num_points, generator)
+        batch, count = mask.shape
+        points, mask = _resample(points, mask, self.num_points, self.padding, generator)
         seeded = {"generator": generator} if self.takes_generator else {}  # the hybrid's fitter samples
         volume = self.model(points.float(), mask, **seeded)["volume"].double()
-        batch, count = mask.shape
         nan = lambda *shape: torch.full(shape, float("nan"), dtype=torch.float64)
         return EllipsoidFit(
             center=nan(batch, 3),
@@ -104,17 +107,19 @@ class RegressorMethod:
         )
 
 
-def _subsample(points, mask, limit: int | None, generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """At most ``limit`` valid points per cloud (random subset), re-padded."""
-    if limit is None or int(mask.sum(1).max()) <= limit:
+def _resample(points, mask, num_points: int | None, padding: str, generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """The crops as `export.preprocess.pad_crops` gives them to the ONNX model: at most ``num_points`` valid
+    points per cloud (a random subset) and, with ``padding="repeat"``, smaller crops evenly repeated up to it
+    (`datasets.volume.resample_indices`); unchanged when ``num_points`` is None."""
+    if num_points is None or (padding == "mask" and int(mask.sum(1).max()) <= num_points):
         return points, mask
-    width = min(points.shape[1], limit)
+    width = num_points if padding == "repeat" else min(points.shape[1], num_points)
     out = torch.zeros(len(points), width, 3, dtype=points.dtype)
     keep = torch.zeros(len(points), width, dtype=torch.bool)
     for i in range(len(points)):
         valid = points[i, mask[i]]
-        if len(valid) > limit:
-            valid = valid[torch.randperm(len(valid), generator=generator)[:limit]]
+        if len(valid) > num_points or padding == "repeat":
+            valid = valid[resample_indices(len(valid), num_points, generator, repeat="even")]
         out[i, : len(valid)], keep[i, : len(valid)] = valid, True
     return out, keep
 

@@ -7,6 +7,7 @@ import torch
 from datasets.crops import Crop
 from datasets.synthetic import DomainRandomisation, randomised_crop
 from datasets.volume import Augment, PointCloudSet, check_crops, resample_indices, split_crops
+from export.preprocess import resample_points
 
 
 def _crop(count=50, volume=1e-4, name="a", seed=0):
@@ -19,6 +20,23 @@ def test_resample_indices():
     assert len(set(subset.tolist())) == 30
     grown = resample_indices(10, 25, torch.Generator().manual_seed(0))
     assert len(grown) == 25 and set(grown[:10].tolist()) == set(range(10)) and int(grown.max()) < 10
+    with pytest.raises(ValueError, match="valid: 'random', 'even'"):
+        resample_indices(10, 25, repeat="tile")
+
+
+@pytest.mark.parametrize("count", [9, 100, 511, 512, 700])
+def test_even_resampling_matches_the_runtime(count):
+    """Evaluation (torch) and the ONNX runtime (numpy) resample a crop the same way."""
+    points = np.random.default_rng(count).normal(size=(count, 3)).astype(np.float32)
+    indices = resample_indices(count, 512, torch.Generator().manual_seed(0), repeat="even")
+    if count <= 512:  # every point, each ⌊512 / count⌋ or ⌈512 / count⌉ times, in the crop's order
+        np.testing.assert_array_equal(resample_points(points, 512, np.random.default_rng(0)), points[indices])
+        repeats = np.bincount(indices.numpy(), minlength=count)
+        assert repeats.min() == 512 // count and repeats.max() == -(-512 // count)
+        assert (np.diff(indices.numpy()) >= 0).all()
+    else:  # a random subset of distinct points on both sides
+        assert len(set(indices.tolist())) == 512
+        assert len(np.unique(resample_points(points, 512, np.random.default_rng(0)), axis=0)) == 512
 
 
 def test_point_cloud_set_items_and_determinism():

@@ -12,7 +12,9 @@ import torch
 from datasets.crops import Crop, save_crop
 from export.metadata import MetadataError
 from export.onnx_export import _example_clouds
+from export.preprocess import PADDINGS, pad_crops
 from export.runtime import MildewClassifier, VolumeEstimator, create_session, load
+from trainers.evaluation import RegressorMethod, _resample
 from trainers.mildew import classify_images
 from trainers.volume import load_volume_model
 
@@ -30,9 +32,13 @@ def test_volume_runtime_matches_torch(volume_onnx, volume_checkpoint, tmp_path):
     estimator = VolumeEstimator(result.path, providers=["cpu"], threads=2)
     assert estimator.provider == "CPUExecutionProvider" and estimator.num_points == 64
     model = load_volume_model(volume_checkpoint)
-    # the 830-point crop is subsampled to num_points (64) by the runtime: feed torch the same subset
+    # every crop is resampled to num_points (64), as in training: the 830-point one to a random subset, the
+    # 9-point one to each of its points 7 or 8 times; feed torch the same points
     feeds = estimator.prepare(crops)
-    assert feeds["points"].shape == (3, 64, 3) and feeds["mask"].sum(1).tolist() == [9, 64, 64]
+    assert feeds["points"].shape == (3, 64, 3) and feeds["mask"].all()
+    rows, counts = np.unique(feeds["points"][0], axis=0, return_counts=True)
+    assert len(rows) == 9 and set(counts.tolist()) == {7, 8}
+    np.testing.assert_array_equal(np.unique(crops[0], axis=0), rows)
     with torch.no_grad():
         expected = model(torch.from_numpy(feeds["points"]), torch.from_numpy(feeds["mask"]))["volume"].numpy()
     got = estimator.run(feeds)["volume"]
@@ -53,6 +59,15 @@ def test_volume_runtime_matches_torch(volume_onnx, volume_checkpoint, tmp_path):
     for i, crop in enumerate(small):
         padded[i, : len(crop)], mask[i, : len(crop)] = crop, True
     np.testing.assert_allclose(estimator.predict(padded, mask), volumes, rtol=1e-5)
+    # evaluate.py's torch path gives the network the same points (even repeats up to num_points, not a mask)
+    for padding in PADDINGS:
+        want_points, want_mask = pad_crops(small, 64, np.random.default_rng(0), padding)
+        got_points, got_mask = _resample(torch.from_numpy(padded), torch.from_numpy(mask), 64, padding, None)
+        np.testing.assert_array_equal(got_points.numpy(), want_points)
+        np.testing.assert_array_equal(got_mask.numpy(), want_mask)
+    assert estimator.padding == "repeat" and want_mask.sum(1).tolist() == [9, 50]
+    fit = RegressorMethod(model)(torch.from_numpy(padded).double(), torch.from_numpy(mask))
+    np.testing.assert_allclose(fit.volume.numpy(), volumes, rtol=1e-5)
     volume, semiaxes = estimator.predict(small, return_semiaxes=True)
     assert semiaxes.shape == (2, 3)
 
