@@ -53,7 +53,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/ransac_speed.py
-	$(PY) benchmarks/pointnet2_speed.py
+	$(PY) benchmarks/pointnet2_speed.py --test-rotations 1 4
 	$(PY) benchmarks/classifier_speed.py
 	$(PY) benchmarks/rgbd_speed.py
 	$(PY) benchmarks/diff_ransac_speed.py

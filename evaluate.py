@@ -36,6 +36,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--methods", default="ransac,llsq,direct", help="comma-separated fitters and LABEL=CHECKPOINT regressors"
     )
     parser.add_argument("--iterations", type=int, help="RANSAC hypotheses per cloud (default 1000)")
+    parser.add_argument(
+        "--test-rotations",
+        type=int,
+        metavar="K",
+        help="PointNet++ regressors average K rolls of each crop (default: the checkpoint's setting)",
+    )
     parser.add_argument("--threshold", type=float, help="RANSAC inlier threshold in metres (default 0.002)")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
@@ -59,7 +65,7 @@ def main(argv=None) -> int:
         run_fit_study(load_config(args.config, FitStudyConfig, args.set), progress=not args.no_progress)
         return 0
     try:
-        methods = build_methods(args.methods, args.iterations, args.threshold)
+        methods = build_methods(args.methods, args.iterations, args.threshold, args.test_rotations)
         spec = named_set(args.synthetic) if args.synthetic else None
     except (FileNotFoundError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)

@@ -19,6 +19,9 @@ def main(argv: list[str] | None = None) -> int:
     source.add_argument("--config", help="a training config: export its architecture untrained, for timing")
     onnx.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="overrides for --config")
     onnx.add_argument("--out", required=True, help="the .onnx file to write")
+    onnx.add_argument(
+        "--test-rotations", type=int, metavar="K", help="a PointNet++ regressor averages K rolls of each crop"
+    )
     onnx.add_argument("--opset", type=int, default=18)
     onnx.add_argument("--exporter", default="auto", choices=["auto", "dynamo", "torchscript"])
     onnx.add_argument("--no-parity", action="store_true", help="skip the onnxruntime-vs-torch check")
@@ -46,7 +49,9 @@ def main(argv: list[str] | None = None) -> int:
 def _onnx(args) -> int:
     from export.onnx_export import ParityError, check_parity, export_onnx, format_report, from_checkpoint, from_config
 
-    exportable = from_checkpoint(args.ckpt) if args.ckpt else from_config(args.config, args.set)
+    if args.test_rotations is not None and not args.ckpt:
+        raise ValueError("--test-rotations applies to --ckpt; with --config, set model.args.test_rotations")
+    exportable = from_checkpoint(args.ckpt, args.test_rotations) if args.ckpt else from_config(args.config, args.set)
     result = export_onnx(exportable, args.out, opset=args.opset, exporter=args.exporter)
     try:
         cases = None if args.no_parity else check_parity(exportable, result.path)

@@ -167,6 +167,7 @@ def _volume_preprocessing(model: nn.Module, use_colors: bool) -> dict:
         "centring": "centroid of the valid points, inside the model (no scaling: size is kept)",
         "subsample": "a random subset of num_points when a crop has more",
         "padding": getattr(model, "padding", "mask"),
+        "test_rotations": int(getattr(model, "test_rotations", 1)),  # rolls averaged inside the graph
         "colors": "RGB in [0, 1]" if use_colors else None,
     }
 
@@ -305,8 +306,9 @@ def _common_metadata(config: dict, source: str, trained: bool) -> dict:
     }
 
 
-def from_checkpoint(path: str | Path) -> Exportable:
-    """The network of one of our checkpoints, wrapped for export (task read from the checkpoint)."""
+def from_checkpoint(path: str | Path, test_rotations: int | None = None) -> Exportable:
+    """The network of one of our checkpoints, wrapped for export (task read from the checkpoint);
+    ``test_rotations`` overrides a PointNet++ regressor's test-time rolls (`trainers.volume.load_volume_model`)."""
     from trainers.checkpoints import checkpoint_task, read_checkpoint
 
     checkpoint = read_checkpoint(path)
@@ -314,7 +316,10 @@ def from_checkpoint(path: str | Path) -> Exportable:
     if task == "volume":
         from trainers.volume import load_volume_model
 
-        return _volume_exportable(load_volume_model(path), str(path), checkpoint["hyper_parameters"]["config"], True)
+        model = load_volume_model(path, test_rotations)
+        return _volume_exportable(model, str(path), checkpoint["hyper_parameters"]["config"], True)
+    if test_rotations is not None:
+        raise ValueError(f"{path}: test_rotations applies to volume regressors, not to a {task!r} model")
     if task == "mildew":
         from trainers.mildew import load_classifier
 

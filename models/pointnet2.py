@@ -112,6 +112,10 @@ class PointNet2Volume(nn.Module):
             this many times the cloud's median such distance (`models.ops.grouping.dense_points`): isolated
             outliers then neither draw FPS centroids nor shift the centroid. None reads every point.
         density_k: the neighbour rank of the density filter.
+        test_rotations: in eval mode, average the head's log-volume over this many rolls of the crop about the
+            optical axis (0°, 360°/K, ...), the training augmentation's rotations: the network is not exactly
+            invariant to them, and the mean of K views is a better estimate than one (test-time augmentation;
+            K times the compute). Inference only; training and `encode` / `predict` ignore it.
 
     Trained on crops resampled to ``num_points`` with repeats, it reads a masked, zero-padded crop as a sparser
     cloud than any it saw: `padding` tells evaluation and the ONNX runtime to feed it resampled crops too.
@@ -134,6 +138,7 @@ class PointNet2Volume(nn.Module):
         num_points: int = 512,
         density_filter: float | None = None,
         density_k: int = 8,
+        test_rotations: int = 1,
     ):
         super().__init__()
         if preset not in PRESETS:
@@ -142,6 +147,8 @@ class PointNet2Volume(nn.Module):
             raise ValueError("unit and volume_prior_cm3 must be > 0")
         if (density_filter is not None and density_filter < 1) or density_k < 1:
             raise ValueError(f"density_filter must be None or ≥ 1 and density_k ≥ 1, got {density_filter}, {density_k}")
+        if test_rotations < 1:
+            raise ValueError(f"test_rotations must be ≥ 1, got {test_rotations}")
         base = PRESETS[preset]
         stages = [
             s if isinstance(s, StageSpec) else StageSpec(int(s[0]), float(s[1]), int(s[2]), tuple(s[3]))
@@ -155,6 +162,7 @@ class PointNet2Volume(nn.Module):
         self.num_points = num_points
         self.density_filter = density_filter
         self.density_k = density_k
+        self.test_rotations = test_rotations
         self.log_volume_prior = math.log(volume_prior_cm3)
         # The semi-axes of a sphere of the prior volume, in cm.
         self.log_axis_prior = math.log((3 * volume_prior_cm3 / (4 * math.pi)) ** (1 / 3))
@@ -190,7 +198,17 @@ class PointNet2Volume(nn.Module):
             ``volume (B,)`` m³, ``log_volume (B,)`` (natural log of cm³) and, with the semi-axis head,
             ``semiaxes (B, 3)`` metres and ``log_semiaxes (B, 3)`` (log cm).
         """
-        return self.predict(self.encode(points, mask, colors).pooled)
+        views = 1 if self.training else self.test_rotations
+        if views == 1:
+            return self.predict(self.encode(points, mask, colors).pooled)
+        batch = points.shape[0]
+        angles = torch.arange(views, dtype=points.dtype, device=points.device) * (2 * math.pi / views)
+        c, s = torch.cos(angles).view(-1, 1, 1), torch.sin(angles).view(-1, 1, 1)
+        x, y, z = points.unbind(-1)  # (B, N) each; the K views are (K, B, N, 3), flattened to K·B crops
+        rolled = torch.stack([c * x - s * y, s * x + c * y, z.expand(views, -1, -1)], dim=-1).flatten(0, 1)
+        repeat = lambda t: None if t is None else t.repeat(views, *([1] * (t.dim() - 1)))
+        out = self.head(self.encode(rolled, repeat(mask), repeat(colors)).pooled)
+        return self._outputs(out.unflatten(0, (views, batch)).mean(0))
 
     def encode(self, points: Tensor, mask: Tensor | None = None, colors: Tensor | None = None) -> Encoding:
         """The head's input: the global feature (with the depth feature) and the normalised cloud."""
@@ -223,7 +241,10 @@ class PointNet2Volume(nn.Module):
 
     def predict(self, pooled: Tensor) -> dict[str, Tensor]:
         """The fully connected head on `encode`'s global feature."""
-        out = self.head(pooled)
+        return self._outputs(self.head(pooled))
+
+    def _outputs(self, out: Tensor) -> dict[str, Tensor]:
+        """The head's raw ``(B, 1 | 4)`` output → log-volume, volume (and semi-axes) around the priors."""
         # exp of the small residual times the prior (not exp of the summed log): one float32 rounding of a
         # log near 5 would already move a 300 cm³ volume by 1e-4 cm³
         log_volume = out[:, 0] + self.log_volume_prior

@@ -39,10 +39,15 @@ log = logging.getLogger(__name__)
 SUMMARY_KEYS = ("mean_iou", "mrve", "median_rve", "total_rve", "found_rate", "sec_per_cloud")
 
 
-def build_methods(names: str | Sequence[str], iterations: int | None = None, threshold: float | None = None) -> dict:
+def build_methods(
+    names: str | Sequence[str],
+    iterations: int | None = None,
+    threshold: float | None = None,
+    test_rotations: int | None = None,
+) -> dict:
     """``"ransac,llsq,direct"`` → ``{name: fitter}``; unknown names raise ValueError listing the choices.
 
-    ``iterations`` and ``threshold`` apply to the RANSAC fitter.
+    ``iterations`` and ``threshold`` apply to the RANSAC fitter, ``test_rotations`` to PointNet++ regressors.
     """
     if isinstance(names, str):
         names = [n.strip() for n in names.split(",") if n.strip()]
@@ -54,7 +59,7 @@ def build_methods(names: str | Sequence[str], iterations: int | None = None, thr
             label, path = (part.strip() for part in name.split("=", 1))
             from trainers.volume import load_volume_model  # lazy: trainers.volume imports this module
 
-            methods[label] = RegressorMethod(load_volume_model(path))
+            methods[label] = RegressorMethod(load_volume_model(path, test_rotations))
             continue
         if name not in list_models("fitter"):
             raise ValueError(

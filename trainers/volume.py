@@ -134,8 +134,12 @@ def build_volume_model(model: dict, num_points: int) -> nn.Module:
     return network
 
 
-def load_volume_model(path: str | Path) -> nn.Module:
-    """A trained regressor from a checkpoint, in eval mode; clear errors for other kinds of checkpoint."""
+def load_volume_model(path: str | Path, test_rotations: int | None = None) -> nn.Module:
+    """A trained regressor from a checkpoint, in eval mode; clear errors for other kinds of checkpoint.
+
+    ``test_rotations`` overrides the PointNet++ regressor's test-time rolls (`PointNet2Volume`): an inference
+    setting, so any checkpoint can be evaluated or exported with more or fewer views than it was trained with.
+    """
     checkpoint = read_checkpoint(path)
     if checkpoint_task(checkpoint) != "volume":
         raise ValueError(f"{path} holds a {checkpoint_task(checkpoint)!r} model, not a volume regressor")
@@ -145,6 +149,12 @@ def load_volume_model(path: str | Path) -> nn.Module:
         network.load_state_dict(model_state_dict(checkpoint))
     except RuntimeError as error:
         raise ValueError(f"{path}: weights do not match model {hparams['model']}: {error}") from error
+    if test_rotations is not None:
+        if not hasattr(network, "test_rotations"):
+            raise ValueError(f"{path}: a {hparams['model']['name']} model takes no test_rotations")
+        if test_rotations < 1:
+            raise ValueError(f"test_rotations must be ≥ 1, got {test_rotations}")
+        network.test_rotations = int(test_rotations)
     return network.eval()
 
 

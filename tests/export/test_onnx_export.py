@@ -32,6 +32,7 @@ def test_volume_export_dynamic_batch_and_points(volume_onnx, volume_checkpoint):
     hparams = read_checkpoint(volume_checkpoint)["hyper_parameters"]
     assert meta["task"] == "volume" and meta["trained"] is True
     assert meta["preprocessing"]["num_points"] == hparams["num_points"] == 64
+    assert meta["preprocessing"]["padding"] == "repeat" and meta["preprocessing"]["test_rotations"] == 3
     assert meta["units"]["volume"] == "m^3"
     assert [i["name"] for i in meta["inputs"]] == ["points", "mask"]
     assert [o["name"] for o in meta["outputs"]] == ["volume", "semiaxes"]
@@ -91,10 +92,16 @@ def test_untrained_export_from_config(tmp_path):
 
 def test_cli_prints_parity_and_timing(volume_checkpoint, tmp_path, capsys):
     out = tmp_path / "cli.onnx"
-    assert main(["onnx", "--ckpt", str(volume_checkpoint), "--out", str(out), "--opset", "18"]) == 0
+    args = ["onnx", "--ckpt", str(volume_checkpoint), "--out", str(out), "--opset", "18", "--test-rotations", "1"]
+    assert main(args) == 0
     printed = capsys.readouterr().out
     assert "dynamo exporter" in printed and "nodes" in printed and "N 830" in printed and "worst" in printed
-    assert out.is_file()
+    assert _props(out)["preprocessing"]["test_rotations"] == 1  # the checkpoint's 3 overridden
+    config = str(ROOT / "configs" / "volume" / "pointnet2.yaml")
+    assert main(["onnx", "--config", config, "--out", str(out), "--test-rotations", "2"]) == 2
+    assert "set model.args.test_rotations" in capsys.readouterr().err
+    assert main(["onnx", "--ckpt", str(volume_checkpoint), "--out", str(out), "--test-rotations", "0"]) == 2
+    assert "test_rotations must be ≥ 1" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

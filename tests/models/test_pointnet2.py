@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 
@@ -112,3 +114,29 @@ def test_gradients_reach_every_parameter():
     out = model(torch.cat([_fruit(64), _fruit(64, seed=1)]))
     (out["log_volume"].sum() + out["log_semiaxes"].sum()).backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
+
+
+def _roll(points: torch.Tensor, angle: float) -> torch.Tensor:
+    c, s = math.cos(angle), math.sin(angle)
+    return points @ torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
+
+
+def test_test_rotations_average_rolled_views():
+    model = _randomise_head(PointNet2Volume())
+    clouds = torch.cat([_fruit(80) + torch.tensor([0.05, -0.02, 0.0]), _fruit(80, seed=1)])
+    padded = torch.cat([clouds, torch.full((2, 10, 3), float("nan"))], dim=1)
+    mask = torch.arange(90) < 80
+    with torch.no_grad():
+        views = [model(_roll(clouds, 2 * math.pi * k / 4)) for k in range(4)]
+        assert not torch.allclose(views[0]["log_volume"], views[1]["log_volume"], rtol=1e-4)  # not invariant
+        model.test_rotations = 4
+        out = model(padded, mask.expand(2, -1))
+    expected = torch.stack([v["log_volume"] for v in views]).mean(0)
+    assert torch.allclose(out["log_volume"], expected, atol=1e-5)
+    assert torch.allclose(out["volume"], torch.exp(expected) * 1e-6, rtol=1e-5)
+    axes = torch.stack([v["log_semiaxes"] for v in views]).mean(0)
+    assert torch.allclose(out["log_semiaxes"], axes, atol=1e-5)
+    model.train()  # training sees one view (the augmentation rolls the crops)
+    assert model(clouds)["log_volume"].shape == (2,)
+    with pytest.raises(ValueError, match="test_rotations"):
+        PointNet2Volume(test_rotations=0)

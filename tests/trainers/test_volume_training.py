@@ -100,6 +100,12 @@ def test_checkpoint_loads_and_rejects_other_models(tmp_path):
     methods = json.loads(out.read_text())["methods"]
     assert set(methods) == {"ransac", "pointnet2"} and methods["pointnet2"]["count"] == 6
     assert methods["pointnet2"]["mean_iou"] is None and methods["pointnet2"]["mrve"] is not None
+    # --test-rotations overrides the checkpoint's test-time rolls (an inference setting)
+    assert evaluate.main([*args, "--json", str(out), "--no-progress", "--test-rotations", "3"]) == 0
+    assert json.loads(out.read_text())["methods"]["pointnet2"]["count"] == 6
+    assert load_volume_model(best, test_rotations=3).test_rotations == 3
+    with pytest.raises(ValueError, match="test_rotations must be ≥ 1"):
+        load_volume_model(best, test_rotations=0)
     junk = tmp_path / "junk.ckpt"
     junk.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="not a readable PyTorch checkpoint"):
