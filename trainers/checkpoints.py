@@ -44,8 +44,18 @@ def model_state_dict(checkpoint: dict) -> dict[str, torch.Tensor]:
     return {k[len(prefix) :]: v for k, v in checkpoint["state_dict"].items() if k.startswith(prefix)}
 
 
+# model arguments that change inference only (not the weights): a checkpoint may differ in them
+INFERENCE_ONLY_ARGS = ("test_rotations",)
+
+
 def check_same_model(saved: dict, wanted: dict, path: str | Path) -> None:
-    """Raise ValueError when a checkpoint's model config differs from ``wanted`` in name, preset or arguments."""
+    """Raise ValueError when a checkpoint's model config differs from ``wanted`` in name, preset or arguments
+    (other than `INFERENCE_ONLY_ARGS`)."""
+    weights = lambda model: {
+        **model,
+        "args": {k: v for k, v in (model.get("args") or {}).items() if k not in INFERENCE_ONLY_ARGS},
+    }
+    saved, wanted = weights(saved), weights(wanted)
     differences = [
         f"{key}: checkpoint {saved.get(key)!r}, config {wanted.get(key)!r}"
         for key in ("name", "preset", "args")

@@ -94,6 +94,17 @@ def test_checkpoint_loads_and_rejects_other_models(tmp_path):
         run_training(
             config, _tiny(tmp_path, "trainer.fast_dev_run=true", "model.preset=large", f"model.checkpoint_path={best}")
         )
+    # test-time rolls change inference only: fine-tuning with another value is allowed, other arguments are not
+    tuned = run_training(
+        config,
+        _tiny(tmp_path, "trainer.fast_dev_run=true", "model.args.test_rotations=2", f"model.checkpoint_path={best}"),
+    )
+    assert tuned["global_step"] == 1
+    with pytest.raises(ValueError, match="different model.*dropout"):
+        run_training(
+            config,
+            _tiny(tmp_path, "trainer.fast_dev_run=true", "model.args.dropout=0.5", f"model.checkpoint_path={best}"),
+        )
     out = tmp_path / "compare.json"
     args = ["--synthetic", "noisy_segment", "--count", "6", "--methods", f"ransac,pointnet2={best}"]
     assert evaluate.main([*args, "--json", str(out), "--no-progress"]) == 0
