@@ -89,8 +89,8 @@ def resample_points(points: np.ndarray, num_points: int, rng: np.random.Generato
     each repeated ⌊num_points / N⌋ or ⌈num_points / N⌉ times, spread evenly over the crop's order.
 
     The regressors train on crops resampled to ``num_points`` with repeats (`datasets.volume.PointCloudSet`);
-    a crop fed padded and masked instead reads as a sparser cloud than any they saw (noisy_segment MRVE 0.088
-    masked vs 0.081 resampled, the `make train` checkpoint, 200 crops).
+    a crop fed padded and masked instead reads as a sparser cloud than any they saw (the `make train`
+    checkpoint, one view, 500 noisy_segment crops: MRVE 0.0905 masked, 0.0876 resampled).
     """
     if len(points) > num_points:
         return points[rng.permutation(len(points))[:num_points]]
