@@ -65,7 +65,8 @@ def test_volume_runtime_matches_torch(volume_onnx, volume_checkpoint, tmp_path):
         got_points, got_mask = _resample(torch.from_numpy(padded), torch.from_numpy(mask), 64, padding, None)
         np.testing.assert_array_equal(got_points.numpy(), want_points)
         np.testing.assert_array_equal(got_mask.numpy(), want_mask)
-    assert estimator.padding == "repeat" and want_mask.sum(1).tolist() == [9, 50]
+    assert estimator.padding == "repeat"
+    assert pad_crops(small, 64, np.random.default_rng(0), "mask")[1].sum(1).tolist() == [9, 50]  # padded, masked
     fit = RegressorMethod(model)(torch.from_numpy(padded).double(), torch.from_numpy(mask))
     np.testing.assert_allclose(fit.volume.numpy(), volumes, rtol=1e-5)
     volume, semiaxes = estimator.predict(small, return_semiaxes=True)
