@@ -10,8 +10,7 @@ import statistics
 
 import torch
 from _timing import timings
-
-from models import build_model
+from greenhouse_vision.models import build_model
 
 
 def _median_seconds(fn, repeats: int, warmup: int = 2) -> float:

@@ -1,5 +1,5 @@
 """Deployment benchmark: export the default checkpoints (training small ones first when none exist) and every
-classifier architecture at 1056 px, then run ``python -m export bench`` on them against the robot-laptop profile.
+classifier architecture at 1056 px, then run ``gv-export bench`` on them against the robot-laptop profile.
 
 .venv/bin/python benchmarks/deploy.py [--threads 2] [--out runs/export] [--models mobilenetv3_small,...]
 
@@ -21,7 +21,7 @@ sys.path.insert(0, str(ROOT))
 
 # only torch-free imports at the top: the harness's spawned children re-import this module, and their peak RSS
 # must be the model's, not torch's
-from export.bench import bench, format_table, load_profile, write_reports  # noqa: E402
+from greenhouse_vision.export.bench import bench, format_table, load_profile, write_reports  # noqa: E402
 
 DEFAULTS = {
     "pointnet2": ("configs/volume/pointnet2.yaml", "runs/volume/pointnet2/latest/checkpoints/best.ckpt"),
@@ -60,7 +60,7 @@ def _checkpoint(name: str) -> Path:
 
 
 def _export(exportable, out: Path, source: str) -> dict:
-    from export.onnx_export import check_parity, export_onnx, format_report
+    from greenhouse_vision.export.onnx_export import check_parity, export_onnx, format_report
 
     result = export_onnx(exportable, out)
     cases = check_parity(exportable, result.path)
@@ -82,10 +82,10 @@ def main(argv=None) -> None:
     parser.add_argument("--out", default="runs/export")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--models", default=",".join(CLASSIFIERS), help="classifier architectures at 1056 px")
-    parser.add_argument("--profile", default="configs/profiles/robot_laptop.yaml")
+    parser.add_argument("--profile", default="profiles/robot_laptop")
     parser.add_argument("--time-limit", type=float, default=20.0, help="seconds per batch for untrained models")
     args = parser.parse_args(argv)
-    from export.onnx_export import from_checkpoint, from_config
+    from greenhouse_vision.export.onnx_export import from_checkpoint, from_config
 
     out = ROOT / args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -108,7 +108,7 @@ def main(argv=None) -> None:
         name = Path(e["onnx"]).stem
         print(f"  {name:<26} {e['exporter']:<8} {e['seconds']:6.1f} {e['nodes']:6d} {e['mib']:7.1f}  {diffs}")
 
-    profile = load_profile(ROOT / args.profile)
+    profile = load_profile(args.profile)
     report = bench(trained, profile, ckpts=checkpoints, threads=args.threads)
     # mobilenetv3_small at 1056 px is the budget's reference model: full 100 runs; the rest within a time limit
     first, rest = untrained[:1], untrained[1:]

@@ -14,11 +14,10 @@ import statistics
 
 import torch
 from _timing import timings
-
-from datasets.synthetic import generate_crop, named_set
-from datasets.volume import resample_indices
-from models.hybrid import HybridRansacVolume
-from models.ransac import SoftRansacEllipsoid
+from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+from greenhouse_vision.datasets.volume import resample_indices
+from greenhouse_vision.models.hybrid import HybridRansacVolume
+from greenhouse_vision.models.ransac import SoftRansacEllipsoid
 
 
 def main(argv=None) -> None:

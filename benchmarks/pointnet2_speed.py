@@ -17,9 +17,8 @@ import statistics
 import numpy as np
 import torch
 from _timing import timings
-
-from export.preprocess import resample_points
-from models.pointnet2 import PointNet2Volume
+from greenhouse_vision.export.preprocess import resample_points
+from greenhouse_vision.models.pointnet2 import PointNet2Volume
 
 
 def _cloud(batch: int, count: int, generator: torch.Generator) -> torch.Tensor:

@@ -24,11 +24,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from datasets.crops import collate_crops  # noqa: E402
-from datasets.synthetic import THESIS_SETS, generate_crop  # noqa: E402
-from models.ellipsoid import prepare_points  # noqa: E402
-from models.ops import ellipsoid_iou, monomials, sample_subsets  # noqa: E402
-from models.ransac import RansacEllipse, RansacEllipsoid, ransac_naive  # noqa: E402
+from greenhouse_vision.datasets.crops import collate_crops  # noqa: E402
+from greenhouse_vision.datasets.synthetic import THESIS_SETS, generate_crop  # noqa: E402
+from greenhouse_vision.models.ellipsoid import prepare_points  # noqa: E402
+from greenhouse_vision.models.ops import ellipsoid_iou, monomials, sample_subsets  # noqa: E402
+from greenhouse_vision.models.ransac import RansacEllipse, RansacEllipsoid, ransac_naive  # noqa: E402
 
 THRESHOLD = 0.0005
 

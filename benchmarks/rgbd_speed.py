@@ -14,9 +14,8 @@ import tempfile
 from pathlib import Path
 
 from _timing import timings
-
-from datasets.rgbd import crop_boxes, read_boxes, read_frame_folder
-from datasets.synthetic.scene import SceneSpec, render_scene
+from greenhouse_vision.datasets.rgbd import crop_boxes, read_boxes, read_frame_folder
+from greenhouse_vision.datasets.synthetic.scene import SceneSpec, render_scene
 
 
 def main(argv=None) -> None:

@@ -16,9 +16,8 @@ import math
 from dataclasses import replace
 
 import numpy as np
-
-from datasets.synthetic import NAMED_SETS, generate_crop, named_set
-from trainers.evaluation import build_methods, evaluate_crops, summarize
+from greenhouse_vision.datasets.synthetic import NAMED_SETS, generate_crop, named_set
+from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops, summarize
 
 
 def main(argv=None) -> None:

@@ -1,6 +1,6 @@
 """Annotator agreement on shared images: pairwise fraction matching, Cohen's κ, the consensus subset.
 
-    python -m datasets.annotators labels.csv [--out runs/agreement] [--min-annotators 2]
+    python -m greenhouse_vision.datasets.annotators labels.csv [--out runs/agreement] [--min-annotators 2]
 
 ``labels.csv`` has ``image,annotator,label``. Agreement between two annotators is measured on the images both
 labelled; the mean off-diagonal agreement is the ceiling a model can be expected to reach against any single

@@ -12,7 +12,8 @@ depth beyond ``truncation`` (default 1.5 m, where the D435's error grows fast) i
 
 Each fruit is cut out either by a detector's 2D box (pixels in the box, then the fruit's own depth cluster, so
 the board behind and leaves in front are dropped) or by an HSV colour mask whose connected components are the
-objects. ``python -m datasets.rgbd --help`` writes crop ``.npz`` files (DESIGN format) with frame and object ids.
+objects. ``python -m greenhouse_vision.datasets.rgbd --help`` writes crop ``.npz`` files (DESIGN format) with
+frame and object ids.
 """
 
 from __future__ import annotations
@@ -26,10 +27,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-
-from datasets.crops import Crop, save_crop
-from datasets.leaves import IMAGE_SUFFIXES
-from export.preprocess import MIN_POINTS
+from greenhouse_vision.datasets.crops import Crop, save_crop
+from greenhouse_vision.datasets.leaves import IMAGE_SUFFIXES
+from greenhouse_vision.export.preprocess import MIN_POINTS
 
 __all__ = [
     "Intrinsics",
@@ -559,7 +559,7 @@ def main(argv: list[str] | None = None) -> int:
     import yaml
 
     parser = argparse.ArgumentParser(
-        prog="python -m datasets.rgbd", description="RealSense captures → per-fruit crop .npz files"
+        prog="python -m greenhouse_vision.datasets.rgbd", description="RealSense captures → per-fruit crop .npz files"
     )
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--frames", help="folder with color/, depth/ (16-bit PNG) and intrinsic.json")

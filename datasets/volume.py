@@ -10,10 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from greenhouse_vision.datasets.crops import Crop
+from greenhouse_vision.export.preprocess import MIN_POINTS
 from torch import Tensor
-
-from datasets.crops import Crop
-from export.preprocess import MIN_POINTS
 
 __all__ = ["MIN_POINTS", "Augment", "crop_problem", "check_crops", "resample_indices", "PointCloudSet", "split_crops"]
 

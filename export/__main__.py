@@ -1,4 +1,5 @@
-"""``python -m export onnx ...`` (checkpoint → ONNX + parity) and ``python -m export bench ...`` (harness).
+"""``gv-export onnx ...`` (checkpoint → ONNX + parity) and ``gv-export bench ...`` (harness); also
+``python -m greenhouse_vision.export ...``.
 
 ``bench`` imports torch only with ``--ckpt`` (the torch-eager comparison), so it runs on the robot too.
 """
@@ -10,14 +11,16 @@ import sys
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m export", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="gv-export", description=__doc__.split("\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
 
     onnx = commands.add_parser("onnx", help="export a checkpoint to ONNX and check it against torch")
     source = onnx.add_mutually_exclusive_group(required=True)
     source.add_argument("--ckpt", help="a checkpoint written by train.py (RUN/checkpoints/best.ckpt)")
     source.add_argument("--config", help="a training config: export its architecture untrained, for timing")
-    onnx.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="overrides for --config")
+    onnx.add_argument(
+        "--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE", help="overrides for --config"
+    )
     onnx.add_argument("--out", required=True, help="the .onnx file to write")
     onnx.add_argument(
         "--test-rotations", type=int, metavar="K", help="a PointNet++ regressor averages K rolls of each crop"
@@ -27,8 +30,8 @@ def main(argv: list[str] | None = None) -> int:
     onnx.add_argument("--no-parity", action="store_true", help="skip the onnxruntime-vs-torch check")
 
     bench = commands.add_parser("bench", help="time ONNX models against a deployment profile")
-    bench.add_argument("models", nargs="+", help="ONNX files written by `python -m export onnx`")
-    bench.add_argument("--profile", default="configs/profiles/robot_laptop.yaml")
+    bench.add_argument("models", nargs="+", help="ONNX files written by `python -m greenhouse_vision.export onnx`")
+    bench.add_argument("--profile", default="profiles/robot_laptop", help="a profile file or a shipped profile's name")
     bench.add_argument("--ckpt", action="append", default=[], help="checkpoint per model for torch eager beside")
     bench.add_argument("--threads", type=int, help="intra-op threads (capped by the profile)")
     bench.add_argument("--provider", default="auto", choices=["auto", "cuda", "cpu"])
@@ -47,7 +50,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _onnx(args) -> int:
-    from export.onnx_export import ParityError, check_parity, export_onnx, format_report, from_checkpoint, from_config
+    from greenhouse_vision.export.onnx_export import (
+        ParityError,
+        check_parity,
+        export_onnx,
+        format_report,
+        from_checkpoint,
+        from_config,
+    )
 
     if args.test_rotations is not None and not args.ckpt:
         raise ValueError("--test-rotations applies to --ckpt; with --config, set model.args.test_rotations")
@@ -64,7 +74,7 @@ def _onnx(args) -> int:
 
 
 def _bench(args) -> int:
-    from export.bench import bench, format_table, load_profile, write_reports
+    from greenhouse_vision.export.bench import bench, format_table, load_profile, write_reports
 
     report = bench(
         args.models,

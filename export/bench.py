@@ -49,9 +49,9 @@ class Profile:
 def load_profile(path: str | Path) -> Profile:
     import yaml
 
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"profile {path} does not exist")
+    from greenhouse_vision.resources import find_config
+
+    path = find_config(path, group="profiles")
     data = yaml.safe_load(path.read_text()) or {}
     unknown = sorted(set(data) - {"name", "host", "threads", "budgets"})
     if unknown:
@@ -163,7 +163,7 @@ def _measure_onnx(path: str, provider: str, threads: int, plan: dict) -> dict:
     """In a child process: time one ONNX model through the runtime (preprocessing timed apart)."""
     import warnings
 
-    from export.runtime import load
+    from greenhouse_vision.export.runtime import load
 
     providers = {"auto": None, "cuda": ["cuda", "cpu"], "cpu": ["cpu"]}[provider]
     with warnings.catch_warnings(record=True) as caught:
@@ -200,19 +200,18 @@ def _measure_onnx(path: str, provider: str, threads: int, plan: dict) -> dict:
 def _measure_torch(ckpt: str, threads: int, plan: dict) -> dict:
     """In a child process: the checkpoint in torch eager on CPU, same inputs as the ONNX run."""
     import torch
-
-    from export.preprocess import normalise_images, pad_crops, square_resize
-    from trainers.checkpoints import checkpoint_task, read_checkpoint
+    from greenhouse_vision.export.preprocess import normalise_images, pad_crops, square_resize
+    from greenhouse_vision.trainers.checkpoints import checkpoint_task, read_checkpoint
 
     torch.set_num_threads(threads)
     task = checkpoint_task(read_checkpoint(ckpt))
     if task == "volume":
-        from trainers.volume import load_volume_model
+        from greenhouse_vision.trainers.volume import load_volume_model
 
         model = load_volume_model(ckpt)
         num_points, padding = getattr(model, "num_points", None), getattr(model, "padding", "mask")
     else:
-        from trainers.mildew import load_classifier
+        from greenhouse_vision.trainers.mildew import load_classifier
 
         model, hparams = load_classifier(ckpt)
     timings = {}
@@ -257,7 +256,7 @@ def bench(
     """Benchmark each ONNX file (and the matching checkpoint in torch eager) against ``profile``.
 
     Args:
-        models: ONNX files written by ``python -m export onnx``.
+        models: ONNX files written by ``python -m greenhouse_vision.export onnx``.
         profile: the deployment target (thread cap, batches, budgets).
         ckpts: checkpoints for a torch-eager comparison, one per model in order (or none).
         threads: intra-op threads, capped by the profile (default: the cap).
@@ -266,7 +265,7 @@ def bench(
         time_limit: stop timing a batch size after this many seconds (at least 10 runs); for very large models.
         frame_hw: the camera frame classifier inputs are cut from (height, width).
     """
-    from export.runtime import load
+    from greenhouse_vision.export.runtime import load
 
     if provider not in _PROVIDER_CHOICES:
         raise ValueError(f"unknown provider {provider!r}; valid providers: {list(_PROVIDER_CHOICES)}")

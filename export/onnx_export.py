@@ -19,10 +19,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from greenhouse_vision.export import metadata as meta
+from greenhouse_vision.export.preprocess import MIN_POINTS, normalise_images
 from torch import nn
-
-from export import metadata as meta
-from export.preprocess import MIN_POINTS, normalise_images
 
 __all__ = [
     "MAX_POINTS",
@@ -294,8 +293,8 @@ def _mildew_exportable(model: nn.Module, hparams: dict, source: str, trained: bo
 
 
 def _common_metadata(config: dict, source: str, trained: bool) -> dict:
-    from trainers.checkpoints import package_version
-    from trainers.config import config_digest
+    from greenhouse_vision.trainers.checkpoints import package_version
+    from greenhouse_vision.trainers.config import config_digest
 
     return {
         "model": config.get("model", {}),
@@ -309,19 +308,19 @@ def _common_metadata(config: dict, source: str, trained: bool) -> dict:
 def from_checkpoint(path: str | Path, test_rotations: int | None = None) -> Exportable:
     """The network of one of our checkpoints, wrapped for export (task read from the checkpoint);
     ``test_rotations`` overrides a PointNet++ regressor's test-time rolls (`trainers.volume.load_volume_model`)."""
-    from trainers.checkpoints import checkpoint_task, read_checkpoint
+    from greenhouse_vision.trainers.checkpoints import checkpoint_task, read_checkpoint
 
     checkpoint = read_checkpoint(path)
     task = checkpoint_task(checkpoint)
     if task == "volume":
-        from trainers.volume import load_volume_model
+        from greenhouse_vision.trainers.volume import load_volume_model
 
         model = load_volume_model(path, test_rotations)
         return _volume_exportable(model, str(path), checkpoint["hyper_parameters"]["config"], True)
     if test_rotations is not None:
         raise ValueError(f"{path}: test_rotations applies to volume regressors, not to a {task!r} model")
     if task == "mildew":
-        from trainers.mildew import load_classifier
+        from greenhouse_vision.trainers.mildew import load_classifier
 
         model, hparams = load_classifier(path)
         return _mildew_exportable(model, hparams, str(path), True)
@@ -330,18 +329,18 @@ def from_checkpoint(path: str | Path, test_rotations: int | None = None) -> Expo
 
 def from_config(path: str | Path, overrides: list[str] | None = None) -> Exportable:
     """The network a training config builds (random weights unless ``model.checkpoint_path``): for timing."""
-    from trainers.config import to_dict
-    from trainers.runner import load_run_config
+    from greenhouse_vision.trainers.config import to_dict
+    from greenhouse_vision.trainers.runner import load_run_config
 
     config = load_run_config(path, overrides or [])
     trained = bool(config.model.checkpoint_path)
     if config.task == "volume":
-        from trainers.volume import build_volume_model
+        from greenhouse_vision.trainers.volume import build_volume_model
 
         model = build_volume_model(asdict(config.model), config.data.num_points).eval()
         return _volume_exportable(model, str(path), to_dict(config), trained)
-    from datasets.leaves import IMAGENET_MEAN, IMAGENET_STD
-    from trainers.mildew import build_classifier
+    from greenhouse_vision.datasets.leaves import IMAGENET_MEAN, IMAGENET_STD
+    from greenhouse_vision.trainers.mildew import build_classifier
 
     hparams = {
         "image_size": config.data.image_size,
@@ -370,7 +369,7 @@ def _calibrate_batchnorm(model: nn.Module, image_size: int, batches: int = 3, se
     for norm in norms:
         norm.reset_running_stats()
         norm.momentum = None  # cumulative average over the calibration batches
-    from datasets.leaves import IMAGENET_MEAN, IMAGENET_STD
+    from greenhouse_vision.datasets.leaves import IMAGENET_MEAN, IMAGENET_STD
 
     rng = np.random.default_rng(seed)
     size = min(image_size, 256)

@@ -1,9 +1,9 @@
 """The robot's runtime: our ONNX files on onnxruntime with numpy and OpenCV, no torch.
 
-Preprocessing is read from the file's metadata (written by ``python -m export onnx``), so it is the one the
+Preprocessing is read from the file's metadata (written by ``gv-export onnx``), so it is the one the
 model was trained with::
 
-    from export.runtime import MildewClassifier, VolumeEstimator
+    from greenhouse_vision.export.runtime import MildewClassifier, VolumeEstimator
 
     volumes_m3 = VolumeEstimator("pointnet2.onnx").predict([crop_a, crop_b])   # (N_i, 3) metres each
     p_mildew = MildewClassifier("mobilenetv3_small.onnx").predict(["leaf.jpg", rgb_array])
@@ -22,10 +22,16 @@ from pathlib import Path
 
 import numpy as np
 import onnxruntime
-
-from export.metadata import decode
-from export.preprocess import MIN_POINTS, check_points, normalise_images, pad_crops, read_image, square_resize
-from export.soft_ransac_np import SoftRansacNumpy
+from greenhouse_vision.export.metadata import decode
+from greenhouse_vision.export.preprocess import (
+    MIN_POINTS,
+    check_points,
+    normalise_images,
+    pad_crops,
+    read_image,
+    square_resize,
+)
+from greenhouse_vision.export.soft_ransac_np import SoftRansacNumpy
 
 __all__ = ["PROVIDERS", "OnnxModel", "VolumeEstimator", "MildewClassifier", "load", "create_session"]
 

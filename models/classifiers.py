@@ -10,10 +10,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
+from greenhouse_vision.models.registry import register_model
+from greenhouse_vision.models.yolo_cls import YoloClassifier
 from torch import nn
-
-from models.registry import register_model
-from models.yolo_cls import YoloClassifier
 
 __all__ = ["TIMM_NAMES", "CLASSIFIER_FAMILIES", "build_timm", "load_weights"]
 

@@ -18,12 +18,11 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
+from greenhouse_vision.models.ops.grouping import gather_points, knn_query, square_distance
+from greenhouse_vision.models.pointnet2 import PointNet2Volume, _mlp
+from greenhouse_vision.models.ransac import SAMPLINGS, SoftRansacEllipsoid
+from greenhouse_vision.models.registry import register_model
 from torch import Tensor, nn
-
-from models.ops.grouping import gather_points, knn_query, square_distance
-from models.pointnet2 import PointNet2Volume, _mlp
-from models.ransac import SAMPLINGS, SoftRansacEllipsoid
-from models.registry import register_model
 
 __all__ = ["HybridRansacVolume"]
 

@@ -16,11 +16,10 @@ from __future__ import annotations
 import math
 
 import torch
+from greenhouse_vision.models.ellipsoid import fit_from_normalized, prepare_points
+from greenhouse_vision.models.ops import ellipsoid_to_quadric
+from greenhouse_vision.models.registry import register_model
 from torch import Tensor, nn
-
-from models.ellipsoid import fit_from_normalized, prepare_points
-from models.ops import ellipsoid_to_quadric
-from models.registry import register_model
 
 __all__ = ["AlgebraicEllipsoidFit", "DirectEllipsoidFit", "SphereFit"]
 

@@ -18,10 +18,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
-from torch import Tensor, nn
-
-from models.ellipsoid import EllipsoidFit, PreparedPoints, fit_from_normalized, prepare_points
-from models.ops import (
+from greenhouse_vision.models.ellipsoid import EllipsoidFit, PreparedPoints, fit_from_normalized, prepare_points
+from greenhouse_vision.models.ops import (
     coefficients_to_matrix,
     dim_from_coefficients,
     ellipsoid_iou,
@@ -34,7 +32,8 @@ from models.ops import (
     shape_eigenvalue_range,
     shape_invariants,
 )
-from models.registry import register_model
+from greenhouse_vision.models.registry import register_model
+from torch import Tensor, nn
 
 __all__ = [
     "RansacEllipsoid",

@@ -17,6 +17,8 @@ from typing import Any, TypeVar
 
 import yaml
 
+from greenhouse_vision.resources import find_config
+
 __all__ = ["load_config", "from_dict", "to_dict", "apply_overrides", "save_config", "config_digest", "ConfigError"]
 
 T = TypeVar("T")
@@ -132,9 +134,7 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
 
 def load_config(path: str | Path, schema: type[T], overrides: list[str] | None = None) -> T:
     """Read YAML ``path``, apply ``overrides`` and validate against ``schema``."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"config file {path} does not exist")
+    path = find_config(path)
     data = yaml.safe_load(path.read_text()) or {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: the top level must be a mapping")

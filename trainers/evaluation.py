@@ -17,12 +17,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from greenhouse_vision.datasets.crops import Crop, CropDataset, CropError, collate_crops
+from greenhouse_vision.datasets.volume import resample_indices
+from greenhouse_vision.models import EllipsoidFit, build_model, list_models
+from greenhouse_vision.models.ops import ellipsoid_iou
 from tqdm import tqdm
-
-from datasets.crops import Crop, CropDataset, CropError, collate_crops
-from datasets.volume import resample_indices
-from models import EllipsoidFit, build_model, list_models
-from models.ops import ellipsoid_iou
 
 __all__ = [
     "RegressorMethod",
@@ -57,7 +56,7 @@ def build_methods(
     for name in names:
         if "=" in name:
             label, path = (part.strip() for part in name.split("=", 1))
-            from trainers.volume import load_volume_model  # lazy: trainers.volume imports this module
+            from greenhouse_vision.trainers.volume import load_volume_model  # lazy: trainers.volume imports this module
 
             methods[label] = RegressorMethod(load_volume_model(path, test_rotations))
             continue

@@ -12,13 +12,12 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
-
-from datasets.crops import collate_crops
-from datasets.synthetic.sets import SyntheticSpec, generate_crop, thesis_sets, write_synthetic_set
-from models import build_model
-from models.ransac import search_threshold
-from trainers.config import save_config, to_dict
-from trainers.evaluation import build_methods, evaluate_crops, load_crops, markdown_table, summarize
+from greenhouse_vision.datasets.crops import collate_crops
+from greenhouse_vision.datasets.synthetic.sets import SyntheticSpec, generate_crop, thesis_sets, write_synthetic_set
+from greenhouse_vision.models import build_model
+from greenhouse_vision.models.ransac import search_threshold
+from greenhouse_vision.trainers.config import save_config, to_dict
+from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops, load_crops, markdown_table, summarize
 
 __all__ = ["FitStudyConfig", "run_fit_study"]
 

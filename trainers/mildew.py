@@ -10,19 +10,8 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.pytorch.loggers import TensorBoardLogger
-from torch import nn
-from torchmetrics.classification import (
-    BinaryAccuracy,
-    BinaryAUROC,
-    BinaryConfusionMatrix,
-    BinaryF1Score,
-    BinaryPrecision,
-    BinaryRecall,
-)
-
-from datasets.augment import AugmentConfig, standard_suite, strong_suite
-from datasets.leaves import (
+from greenhouse_vision.datasets.augment import AugmentConfig, standard_suite, strong_suite
+from greenhouse_vision.datasets.leaves import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     VARIANTS,
@@ -33,13 +22,23 @@ from datasets.leaves import (
     index_images,
     split_records,
 )
-from datasets.synthetic.leaves import SyntheticLeafSpec, write_synthetic_leaves
-from models import build_model, list_models
-from models.classifiers import load_weights
-from trainers.checkpoints import checkpoint_task, model_state_dict, read_checkpoint
-from trainers.common import CheckpointConfig, OptimConfig, RunConfig, build_optimizer, make_loader
-from trainers.config import to_dict
-from trainers.metrics import Collector, best_threshold, binary_at
+from greenhouse_vision.datasets.synthetic.leaves import SyntheticLeafSpec, write_synthetic_leaves
+from greenhouse_vision.models import build_model, list_models
+from greenhouse_vision.models.classifiers import load_weights
+from greenhouse_vision.trainers.checkpoints import checkpoint_task, model_state_dict, read_checkpoint
+from greenhouse_vision.trainers.common import CheckpointConfig, OptimConfig, RunConfig, build_optimizer, make_loader
+from greenhouse_vision.trainers.config import to_dict
+from greenhouse_vision.trainers.metrics import Collector, best_threshold, binary_at
+from lightning.pytorch.loggers import TensorBoardLogger
+from torch import nn
+from torchmetrics.classification import (
+    BinaryAccuracy,
+    BinaryAUROC,
+    BinaryConfusionMatrix,
+    BinaryF1Score,
+    BinaryPrecision,
+    BinaryRecall,
+)
 
 __all__ = ["MildewConfig", "MildewDataModule", "MildewTask", "load_classifier", "CONFIG", "build"]
 
@@ -331,7 +330,7 @@ class MildewTask(L.LightningModule):
     def _figures(self, tag: str, confusion: torch.Tensor) -> None:
         if not isinstance(self.logger, TensorBoardLogger) or not self.trainer.is_global_zero:
             return
-        from trainers.metrics import confusion_figure, image_grid_figure
+        from greenhouse_vision.trainers.metrics import confusion_figure, image_grid_figure
 
         writer = self.logger.experiment
         writer.add_figure(

@@ -15,10 +15,18 @@ from pathlib import Path
 
 import lightning as L
 import yaml
+from greenhouse_vision.trainers.config import (
+    ConfigError,
+    apply_overrides,
+    config_digest,
+    from_dict,
+    save_config,
+    to_dict,
+)
 from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
 
-from trainers.config import ConfigError, apply_overrides, config_digest, from_dict, save_config, to_dict
+from greenhouse_vision.resources import find_config
 
 __all__ = ["TASKS", "load_run_config", "train", "RUN_DIR_ENV"]
 
@@ -36,9 +44,7 @@ def _task_module(task: str):
 
 def load_run_config(path: str | Path, overrides: Sequence[str] = ()):
     """Read a training config, apply ``--set`` overrides and validate it against its task's schema."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"config file {path} does not exist")
+    path = find_config(path)
     data = apply_overrides(yaml.safe_load(path.read_text()) or {}, list(overrides))
     module = _task_module(data.get("task", "volume"))
     return from_dict(module.CONFIG, data, where=path.name)

@@ -18,11 +18,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from greenhouse_vision.datasets import collate_crops
+from greenhouse_vision.datasets.crops import Crop
+from greenhouse_vision.models import build_model, list_models
 from tqdm import tqdm
-
-from datasets import collate_crops
-from datasets.crops import Crop
-from models import build_model, list_models
 
 __all__ = ["TeacherConfig", "PseudoLabelStats", "pseudo_label", "cache_key"]
 

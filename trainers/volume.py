@@ -9,20 +9,19 @@ from typing import Any
 
 import lightning as L
 import torch
+from greenhouse_vision.datasets.crops import Crop
+from greenhouse_vision.datasets.synthetic import DomainRandomisation, generate_crop, named_set, randomised_crop
+from greenhouse_vision.datasets.volume import Augment, PointCloudSet, check_crops, split_crops
+from greenhouse_vision.models import build_model, list_models
+from greenhouse_vision.trainers.checkpoints import check_same_model, checkpoint_task, model_state_dict, read_checkpoint
+from greenhouse_vision.trainers.common import OptimConfig, RunConfig, build_optimizer, make_loader
+from greenhouse_vision.trainers.config import to_dict
+from greenhouse_vision.trainers.evaluation import load_crops
+from greenhouse_vision.trainers.metrics import VolumeMetrics, volume_figure
+from greenhouse_vision.trainers.teacher import TeacherConfig, pseudo_label
 from lightning.pytorch.loggers import TensorBoardLogger
 from torch import nn
 from tqdm import tqdm
-
-from datasets.crops import Crop
-from datasets.synthetic import DomainRandomisation, generate_crop, named_set, randomised_crop
-from datasets.volume import Augment, PointCloudSet, check_crops, split_crops
-from models import build_model, list_models
-from trainers.checkpoints import check_same_model, checkpoint_task, model_state_dict, read_checkpoint
-from trainers.common import OptimConfig, RunConfig, build_optimizer, make_loader
-from trainers.config import to_dict
-from trainers.evaluation import load_crops
-from trainers.metrics import VolumeMetrics, volume_figure
-from trainers.teacher import TeacherConfig, pseudo_label
 
 __all__ = [
     "VolumeConfig",

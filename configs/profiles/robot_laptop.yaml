@@ -1,4 +1,4 @@
-# The greenhouse robot's on-board computer and its budgets (DESIGN.md). `python -m export bench` runs ONNX
+# The greenhouse robot's on-board computer and its budgets (DESIGN.md). `python -m greenhouse_vision.export bench` runs ONNX
 # models with this profile's thread cap on whatever host it is on, says which host that was, and gives a
 # pass/fail per budget.
 name: robot_laptop

@@ -10,7 +10,7 @@ model:
     dropout: 0.0   # 1 000-step runs: noisy_segment MRVE 0.082 without, 0.090 with the default 0.3
     # evaluation and export average 4 rolls of each crop about the optical axis (the make-train checkpoint:
     # noisy_segment MRVE 0.0876 with one view, 0.0785 with 4; 8.4 → 15.4 ms per crop at batch 1). Override
-    # at inference with `evaluate.py --test-rotations K` or `python -m export onnx --test-rotations K`.
+    # at inference with `evaluate.py --test-rotations K` or `python -m greenhouse_vision.export onnx --test-rotations K`.
     test_rotations: 4
 data:
   num_points: 512

@@ -1,10 +1,22 @@
 """Synthetic fruit: random ellipsoids, a whole-surface sampler, a ray-cast RealSense-like camera, named and
 domain-randomised crop sets."""
 
-from datasets.synthetic.fruit import FRUIT_PRESETS, Ellipsoid, random_rotation, sample_fruit, sample_surface
-from datasets.synthetic.randomised import DomainRandomisation, randomised_crop
-from datasets.synthetic.raycast import Camera, RaycastConfig, intersect_ellipsoid, render_crop, render_crops
-from datasets.synthetic.sets import (
+from greenhouse_vision.datasets.synthetic.fruit import (
+    FRUIT_PRESETS,
+    Ellipsoid,
+    random_rotation,
+    sample_fruit,
+    sample_surface,
+)
+from greenhouse_vision.datasets.synthetic.randomised import DomainRandomisation, randomised_crop
+from greenhouse_vision.datasets.synthetic.raycast import (
+    Camera,
+    RaycastConfig,
+    intersect_ellipsoid,
+    render_crop,
+    render_crops,
+)
+from greenhouse_vision.datasets.synthetic.sets import (
     NAMED_SETS,
     REALSENSE_SETS,
     THESIS_SETS,

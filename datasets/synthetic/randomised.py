@@ -10,11 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-
-from datasets.crops import Crop
-from datasets.synthetic.fruit import FRUIT_PRESETS
-from datasets.synthetic.raycast import Camera, RaycastConfig, render_crop
-from datasets.synthetic.sets import rendered_to_crop
+from greenhouse_vision.datasets.crops import Crop
+from greenhouse_vision.datasets.synthetic.fruit import FRUIT_PRESETS
+from greenhouse_vision.datasets.synthetic.raycast import Camera, RaycastConfig, render_crop
+from greenhouse_vision.datasets.synthetic.sets import rendered_to_crop
 
 __all__ = ["DomainRandomisation", "randomised_crop"]
 

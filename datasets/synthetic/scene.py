@@ -15,9 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-from datasets.synthetic.fruit import sample_fruit
-from datasets.synthetic.raycast import Camera, intersect_ellipsoid
+from greenhouse_vision.datasets.synthetic.fruit import sample_fruit
+from greenhouse_vision.datasets.synthetic.raycast import Camera, intersect_ellipsoid
 
 __all__ = ["SceneSpec", "render_scene"]
 
@@ -76,7 +75,7 @@ def render_scene(out: str | Path, spec: SceneSpec = SceneSpec(), camera: Camera 
         for i, object_id in enumerate(ids):
             axes = " ".join(f"{2000 * a:.2f}" for a in fruit.semiaxes[i].tolist())
             writer.writerow([object_id, f"{volumes[i].item() * 1e6:.4f}", axes])
-    from datasets.rgbd import Intrinsics
+    from greenhouse_vision.datasets.rgbd import Intrinsics
 
     Intrinsics(camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy).to_json(
         out / "intrinsic.json", spec.depth_scale
@@ -165,7 +164,9 @@ def _write(path: Path, image: np.ndarray) -> None:
 def main(argv: list[str] | None = None) -> None:
     import argparse
 
-    parser = argparse.ArgumentParser(prog="python -m datasets.synthetic.scene", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m greenhouse_vision.datasets.synthetic.scene", description=__doc__.split("\n")[0]
+    )
     parser.add_argument("out", help="folder to write the capture to")
     parser.add_argument("--frames", type=int, default=5)
     parser.add_argument("--count", type=int, default=14)

@@ -1,6 +1,6 @@
 """Pure, batched torch functions: quadric algebra, distances, sampling, point grouping and ellipsoid IoU."""
 
-from models.ops.grouping import (
+from greenhouse_vision.models.ops.grouping import (
     ball_query,
     ball_query_naive,
     dense_points,
@@ -12,8 +12,8 @@ from models.ops.grouping import (
     knn_query_naive,
     square_distance,
 )
-from models.ops.iou import DEFAULT_IOU_SAMPLES, ellipsoid_iou, ellipsoid_iou_grid, inside_ellipsoid
-from models.ops.quadric import (
+from greenhouse_vision.models.ops.iou import DEFAULT_IOU_SAMPLES, ellipsoid_iou, ellipsoid_iou_grid, inside_ellipsoid
+from greenhouse_vision.models.ops.quadric import (
     algebraic_distance,
     coefficients_to_matrix,
     dim_from_coefficients,
@@ -32,7 +32,12 @@ from models.ops.quadric import (
     shape_invariants,
     unit_ball_volume,
 )
-from models.ops.sampling import sample_in_ellipsoid, sample_in_unit_ball, sample_subsets, sample_subsets_naive
+from greenhouse_vision.models.ops.sampling import (
+    sample_in_ellipsoid,
+    sample_in_unit_ball,
+    sample_subsets,
+    sample_subsets_naive,
+)
 
 __all__ = [
     "DEFAULT_IOU_SAMPLES",

@@ -2,8 +2,7 @@ import csv
 
 import numpy as np
 import pytest
-
-from datasets.annotators import agreement, cohen_kappa, main, read_annotations
+from greenhouse_vision.datasets.annotators import agreement, cohen_kappa, main, read_annotations
 
 
 def _write(path, rows):

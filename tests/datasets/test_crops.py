@@ -1,8 +1,7 @@
 import numpy as np
 import pytest
 import torch
-
-from datasets import Crop, CropDataset, CropError, collate_crops, find_crops, load_crop, save_crop
+from greenhouse_vision.datasets import Crop, CropDataset, CropError, collate_crops, find_crops, load_crop, save_crop
 
 
 def test_npz_round_trip(tmp_path):

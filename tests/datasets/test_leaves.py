@@ -4,9 +4,8 @@ from collections import Counter
 
 import numpy as np
 import pytest
-
-from datasets.augment import AugmentConfig, standard_suite, strong_suite
-from datasets.leaves import (
+from greenhouse_vision.datasets.augment import AugmentConfig, standard_suite, strong_suite
+from greenhouse_vision.datasets.leaves import (
     LeafImages,
     LeafRecord,
     balance,
@@ -16,7 +15,7 @@ from datasets.leaves import (
     split_records,
     square_resize,
 )
-from datasets.synthetic.leaves import SyntheticLeafSpec, render_leaf_image, write_synthetic_leaves
+from greenhouse_vision.datasets.synthetic.leaves import SyntheticLeafSpec, render_leaf_image, write_synthetic_leaves
 
 CLASSES = {"negative": ["healthy"], "positive": ["powdery_mildew"]}
 

@@ -6,10 +6,8 @@ import cv2
 import numpy as np
 import pytest
 import torch
-
-import evaluate
-from datasets.crops import load_crop
-from datasets.rgbd import (
+from greenhouse_vision.datasets.crops import load_crop
+from greenhouse_vision.datasets.rgbd import (
     Box,
     ColourMask,
     CropSettings,
@@ -24,9 +22,11 @@ from datasets.rgbd import (
     read_intrinsics,
     read_truth,
 )
-from datasets.synthetic.scene import SceneSpec, render_scene
-from models import build_model
-from trainers.evaluation import load_crops
+from greenhouse_vision.datasets.synthetic.scene import SceneSpec, render_scene
+from greenhouse_vision.models import build_model
+from greenhouse_vision.trainers.evaluation import load_crops
+
+from greenhouse_vision import evaluate
 
 SMALL = Intrinsics(40, 30, 50.0, 50.0, 19.5, 14.5)
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"
@@ -145,7 +145,7 @@ def test_rendered_scene_round_trip(scene):
             assert (labels[rows, cols] != index).mean() <= 0.05
         crops += frame_crops
     fitter = build_model("ransac", threshold=0.002)
-    from datasets import collate_crops
+    from greenhouse_vision.datasets import collate_crops
 
     batch = collate_crops(crops)
     fit = fitter(batch["points"], batch["mask"], generator=torch.Generator().manual_seed(0))

@@ -1,8 +1,7 @@
 import numpy as np
 import pytest
 import torch
-
-from datasets.synthetic import (
+from greenhouse_vision.datasets.synthetic import (
     FRUIT_PRESETS,
     THESIS_SETS,
     Camera,
@@ -14,7 +13,7 @@ from datasets.synthetic import (
     sample_surface,
     write_synthetic_set,
 )
-from models.ops import ellipsoid_to_quadric, monomials
+from greenhouse_vision.models.ops import ellipsoid_to_quadric, monomials
 
 
 @pytest.mark.parametrize("fruit", sorted(FRUIT_PRESETS))

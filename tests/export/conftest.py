@@ -3,9 +3,8 @@
 from pathlib import Path
 
 import pytest
-
-from export.onnx_export import export_onnx, from_checkpoint
-from trainers.runner import train as run_training
+from greenhouse_vision.export.onnx_export import export_onnx, from_checkpoint
+from greenhouse_vision.trainers.runner import train as run_training
 
 ROOT = Path(__file__).resolve().parents[2]
 COMMON = [
@@ -44,7 +43,7 @@ def volume_checkpoint(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def leaf_folder(tmp_path_factory) -> Path:
-    from datasets.synthetic.leaves import SyntheticLeafSpec, write_synthetic_leaves
+    from greenhouse_vision.datasets.synthetic.leaves import SyntheticLeafSpec, write_synthetic_leaves
 
     root = tmp_path_factory.mktemp("export_leaves")
     return write_synthetic_leaves(root, SyntheticLeafSpec(count=24, image_size=80), progress=False)

@@ -1,9 +1,8 @@
 import json
 
 import pytest
-
-from export.__main__ import main
-from export.bench import Profile, bench, format_markdown, format_table, load_profile
+from greenhouse_vision.export.__main__ import main
+from greenhouse_vision.export.bench import Profile, bench, format_markdown, format_table, load_profile
 
 from .conftest import ROOT
 

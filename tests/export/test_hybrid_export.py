@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 import torch
+from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+from greenhouse_vision.export.metadata import decode
+from greenhouse_vision.export.onnx_export import check_parity, export_onnx, from_config
+from greenhouse_vision.export.runtime import load
+from greenhouse_vision.models.ops import sample_subsets
 
-from datasets.synthetic import generate_crop, named_set
-from export.metadata import decode
-from export.onnx_export import check_parity, export_onnx, from_config
-from export.runtime import load
-from models.ops import sample_subsets
 from tests.export.conftest import ROOT
 
 TINY = (

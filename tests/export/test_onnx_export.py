@@ -1,16 +1,15 @@
 import warnings
 
+import greenhouse_vision.export.onnx_export as onnx_export
 import numpy as np
 import onnx
 import pytest
 import torch
-
-import export.onnx_export as onnx_export
-from export.__main__ import main
-from export.metadata import decode
-from export.onnx_export import ParityError, check_parity, export_onnx, from_checkpoint, from_config
-from trainers.checkpoints import read_checkpoint
-from trainers.config import config_digest
+from greenhouse_vision.export.__main__ import main
+from greenhouse_vision.export.metadata import decode
+from greenhouse_vision.export.onnx_export import ParityError, check_parity, export_onnx, from_checkpoint, from_config
+from greenhouse_vision.trainers.checkpoints import read_checkpoint
+from greenhouse_vision.trainers.config import config_digest
 
 from .conftest import ROOT
 

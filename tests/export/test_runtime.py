@@ -8,15 +8,14 @@ import onnx
 import onnxruntime
 import pytest
 import torch
-
-from datasets.crops import Crop, save_crop
-from export.metadata import MetadataError
-from export.onnx_export import _example_clouds
-from export.preprocess import PADDINGS, pad_crops
-from export.runtime import MildewClassifier, VolumeEstimator, create_session, load
-from trainers.evaluation import RegressorMethod, _resample
-from trainers.mildew import classify_images
-from trainers.volume import load_volume_model
+from greenhouse_vision.datasets.crops import Crop, save_crop
+from greenhouse_vision.export.metadata import MetadataError
+from greenhouse_vision.export.onnx_export import _example_clouds
+from greenhouse_vision.export.preprocess import PADDINGS, pad_crops
+from greenhouse_vision.export.runtime import MildewClassifier, VolumeEstimator, create_session, load
+from greenhouse_vision.trainers.evaluation import RegressorMethod, _resample
+from greenhouse_vision.trainers.mildew import classify_images
+from greenhouse_vision.trainers.volume import load_volume_model
 
 from .conftest import ROOT
 
@@ -97,7 +96,7 @@ def test_runtime_imports_and_predicts_without_torch(volume_onnx, mildew_onnx, le
 import json, sys
 sys.modules["torch"] = None  # any torch import now fails
 import numpy as np
-from export.runtime import MildewClassifier, VolumeEstimator
+from greenhouse_vision.export.runtime import MildewClassifier, VolumeEstimator
 crops = [np.array(c, np.float32) for c in json.loads(sys.argv[1])]
 volume = VolumeEstimator({str(volume_onnx[1].path)!r}).predict(crops)
 p = MildewClassifier({str(mildew_onnx[1].path)!r}).predict([{str(image)!r}])

@@ -1,13 +1,12 @@
 import numpy as np
 import pytest
 import torch
-
-from datasets import collate_crops
-from datasets.synthetic import generate_crop, named_set
-from export.soft_ransac_np import SoftRansacNumpy, sample_subsets
-from models.ellipsoid import prepare_points
-from models.ops import sample_subsets as sample_subsets_torch
-from models.ransac import SoftRansacEllipsoid
+from greenhouse_vision.datasets import collate_crops
+from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+from greenhouse_vision.export.soft_ransac_np import SoftRansacNumpy, sample_subsets
+from greenhouse_vision.models.ellipsoid import prepare_points
+from greenhouse_vision.models.ops import sample_subsets as sample_subsets_torch
+from greenhouse_vision.models.ransac import SoftRansacEllipsoid
 
 
 def test_numpy_fitter_matches_torch_on_the_same_samples():

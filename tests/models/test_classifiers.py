@@ -1,9 +1,8 @@
 import pytest
 import torch
-
-from models import build_model, list_models
-from models.classifiers import CLASSIFIER_FAMILIES
-from models.yolo_cls import YoloClassifier
+from greenhouse_vision.models import build_model, list_models
+from greenhouse_vision.models.classifiers import CLASSIFIER_FAMILIES
+from greenhouse_vision.models.yolo_cls import YoloClassifier
 
 EXPECTED = {
     "yolov8n_cls",

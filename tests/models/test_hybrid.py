@@ -1,11 +1,10 @@
 import pytest
 import torch
-
-from datasets import collate_crops
-from datasets.synthetic import generate_crop, named_set
-from models import build_model, list_models
-from models.hybrid import HybridRansacVolume
-from models.ransac import SoftRansacEllipsoid
+from greenhouse_vision.datasets import collate_crops
+from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+from greenhouse_vision.models import build_model, list_models
+from greenhouse_vision.models.hybrid import HybridRansacVolume
+from greenhouse_vision.models.ransac import SoftRansacEllipsoid
 
 
 @pytest.fixture(scope="module")

@@ -2,9 +2,8 @@ import math
 
 import pytest
 import torch
-
-from models import build_model, list_models
-from models.pointnet2 import PointNet2Volume
+from greenhouse_vision.models import build_model, list_models
+from greenhouse_vision.models.pointnet2 import PointNet2Volume
 
 
 def _randomise_head(model: PointNet2Volume, seed: int = 0) -> PointNet2Volume:

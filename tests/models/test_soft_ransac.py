@@ -1,10 +1,10 @@
 import pytest
 import torch
+from greenhouse_vision.datasets import collate_crops
+from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+from greenhouse_vision.models import build_model
+from greenhouse_vision.models.ransac import RansacEllipsoid, SoftRansacEllipsoid, soft_inlier_scores
 
-from datasets import collate_crops
-from datasets.synthetic import generate_crop, named_set
-from models import build_model
-from models.ransac import RansacEllipsoid, SoftRansacEllipsoid, soft_inlier_scores
 from tests.conftest import random_ellipsoids, surface_points
 
 
@@ -117,7 +117,7 @@ def test_registered_as_a_fitter(noisy):
 
 
 def test_differentiable_minimal_solve_matches_solve_and_zeroes_singular_gradients():
-    from models.ransac import solve_minimal, solve_minimal_differentiable
+    from greenhouse_vision.models.ransac import solve_minimal, solve_minimal_differentiable
 
     generator = torch.Generator().manual_seed(0)
     rows = torch.randn(3, 9, 10, generator=generator, dtype=torch.float64)
@@ -149,9 +149,9 @@ def test_gradcheck_per_cloud_threshold():
 @pytest.mark.parametrize("alpha", [1.0, 1000.0])
 def test_fused_scores_and_gradients_match_the_plain_formula(noisy, alpha):
     # at α = 1000 most hypotheses get a negligible softmax weight and the fused backward skips them
-    from models.ellipsoid import prepare_points
-    from models.ops import monomials
-    from models.ransac import _sampson, fused_soft_scores
+    from greenhouse_vision.models.ellipsoid import prepare_points
+    from greenhouse_vision.models.ops import monomials
+    from greenhouse_vision.models.ransac import _sampson, fused_soft_scores
 
     batch, _ = noisy
     prepared = prepare_points(batch["points"], batch["mask"], 3, 9)

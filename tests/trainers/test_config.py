@@ -3,9 +3,10 @@ from pathlib import Path
 
 import pytest
 import yaml
+from greenhouse_vision.trainers.config import ConfigError, apply_overrides, from_dict, load_config, save_config, to_dict
+from greenhouse_vision.trainers.fit_study import FitStudyConfig
 
-from trainers.config import ConfigError, apply_overrides, from_dict, load_config, save_config, to_dict
-from trainers.fit_study import FitStudyConfig
+from greenhouse_vision.resources import config_dir, find_config, list_configs
 
 CONFIGS = sorted((Path(__file__).resolve().parents[2] / "configs" / "fit").glob("*.yaml"))
 
@@ -61,5 +62,15 @@ def test_every_fit_config_loads_and_round_trips(path, tmp_path):
 
 
 def test_missing_config_file(tmp_path):
-    with pytest.raises(FileNotFoundError, match="does not exist"):
+    with pytest.raises(FileNotFoundError, match="neither a file nor a shipped config"):
         load_config(tmp_path / "nope.yaml", FitStudyConfig)
+
+
+def test_shipped_configs_are_found_by_name_from_any_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for name in ("fit/quick", "fit/quick.yaml", "configs/fit/quick.yaml"):
+        assert find_config(name) == config_dir() / "fit" / "quick.yaml"
+    assert find_config("robot_laptop", group="profiles").name == "robot_laptop.yaml"
+    assert "volume/pointnet2" in list_configs("volume") and "mildew/pointnet2" not in list_configs()
+    with pytest.raises(FileNotFoundError, match="did you mean 'volume/pointnet2'"):
+        find_config("volume/pointnet")

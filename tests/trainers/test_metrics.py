@@ -1,7 +1,6 @@
 import pytest
 import torch
-
-from trainers.metrics import best_threshold, binary_at, volume_errors
+from greenhouse_vision.trainers.metrics import best_threshold, binary_at, volume_errors
 
 
 def test_best_threshold_known_answers():

@@ -2,9 +2,8 @@ import json
 from pathlib import Path
 
 import pytest
-
-from trainers.runner import load_run_config
-from trainers.runner import train as run_training
+from greenhouse_vision.trainers.runner import load_run_config
+from greenhouse_vision.trainers.runner import train as run_training
 
 ROOT = Path(__file__).resolve().parents[2]
 MILDEW_CONFIGS = sorted((ROOT / "configs" / "mildew").glob("*.yaml"))
@@ -12,7 +11,7 @@ MILDEW_CONFIGS = sorted((ROOT / "configs" / "mildew").glob("*.yaml"))
 
 @pytest.fixture(scope="module")
 def leaves(tmp_path_factory):
-    from datasets.synthetic.leaves import SyntheticLeafSpec, write_synthetic_leaves
+    from greenhouse_vision.datasets.synthetic.leaves import SyntheticLeafSpec, write_synthetic_leaves
 
     root = tmp_path_factory.mktemp("leaves")
     return write_synthetic_leaves(root, SyntheticLeafSpec(count=48, image_size=64), progress=False)
@@ -79,7 +78,7 @@ def test_mildew_bad_configs(tmp_path, leaves):
 
 
 def test_evaluate_classifier_cli(tmp_path, leaves, capsys):
-    import evaluate
+    from greenhouse_vision import evaluate
 
     config = ROOT / "configs" / "mildew" / "quick.yaml"
     metrics = run_training(config, _tiny(tmp_path, leaves, "trainer.max_epochs=1", "trainer.limit_train_batches=2"))

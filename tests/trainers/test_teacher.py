@@ -1,15 +1,14 @@
 from pathlib import Path
 
+import greenhouse_vision.trainers.teacher as teacher_module
 import numpy as np
 import pytest
 import torch
-
-import trainers.teacher as teacher_module
-from datasets.crops import Crop
-from datasets.synthetic import generate_crop, named_set
-from trainers.runner import load_run_config
-from trainers.teacher import TeacherConfig, pseudo_label
-from trainers.volume import VolumeTask
+from greenhouse_vision.datasets.crops import Crop
+from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+from greenhouse_vision.trainers.runner import load_run_config
+from greenhouse_vision.trainers.teacher import TeacherConfig, pseudo_label
+from greenhouse_vision.trainers.volume import VolumeTask
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -70,7 +69,7 @@ def test_bad_teacher_settings():
 
 
 def test_train_set_draws_train_and_val_from_a_named_set(tmp_path):
-    from trainers.volume import VolumeDataModule
+    from greenhouse_vision.trainers.volume import VolumeDataModule
 
     config = load_run_config(
         ROOT / "configs" / "volume" / "pointnet2_teacher.yaml",

@@ -8,13 +8,12 @@ import lightning as L
 import pytest
 import torch
 import yaml
+from greenhouse_vision.trainers.checkpoints import read_checkpoint
+from greenhouse_vision.trainers.runner import load_run_config
+from greenhouse_vision.trainers.runner import train as run_training
+from greenhouse_vision.trainers.volume import load_volume_model
 
-import evaluate
-import train
-from trainers.checkpoints import read_checkpoint
-from trainers.runner import load_run_config
-from trainers.runner import train as run_training
-from trainers.volume import load_volume_model
+from greenhouse_vision import evaluate, train
 
 ROOT = Path(__file__).resolve().parents[2]
 VOLUME_CONFIGS = sorted((ROOT / "configs" / "volume").glob("*.yaml"))
@@ -145,7 +144,7 @@ def test_bad_configs_and_resume(tmp_path, capsys):
 
 
 def test_real_crops_without_volume_name_the_file(tmp_path):
-    from datasets.crops import Crop, save_crop
+    from greenhouse_vision.datasets.crops import Crop, save_crop
 
     crops = tmp_path / "crops"
     for i in range(4):
@@ -186,9 +185,9 @@ def test_two_process_ddp_on_cpu(tmp_path, name):
 
 
 def test_real_crop_directory_is_split_by_object_and_tested(tmp_path):
-    from datasets.crops import save_crop
-    from datasets.synthetic import named_set
-    from datasets.synthetic.sets import generate_crop
+    from greenhouse_vision.datasets.crops import save_crop
+    from greenhouse_vision.datasets.synthetic import named_set
+    from greenhouse_vision.datasets.synthetic.sets import generate_crop
 
     crops = tmp_path / "crops"
     spec = named_set("realsense_segment")

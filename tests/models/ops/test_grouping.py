@@ -1,7 +1,6 @@
 import pytest
 import torch
-
-from models.ops import (
+from greenhouse_vision.models.ops import (
     ball_query,
     ball_query_naive,
     dense_points,

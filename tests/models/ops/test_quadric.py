@@ -2,8 +2,7 @@ import math
 
 import pytest
 import torch
-
-from models.ops import (
+from greenhouse_vision.models.ops import (
     algebraic_distance,
     coefficients_to_matrix,
     ellipsoid_to_quadric,
@@ -18,6 +17,7 @@ from models.ops import (
     sampson_distance,
     unit_ball_volume,
 )
+
 from tests.conftest import random_ellipsoids
 
 

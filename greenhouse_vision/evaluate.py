@@ -1,0 +1,148 @@
+"""Evaluate volume methods on crops, or run a fitter study from a config.
+
+gv-evaluate --data DIR --methods ransac,llsq,direct [--iterations 1000] [--threshold 0.001]
+            [--json out.json] [--csv per_crop.csv] [--yield-report OUT_DIR]
+gv-evaluate --synthetic noisy_segment [--count 500] --methods ransac,pointnet2=RUN/checkpoints/best.ckpt
+gv-evaluate --config fit/thesis_tables [--set data.count=50]
+gv-evaluate --classifier RUN/checkpoints/best.ckpt --images DIR_OR_LABELS_CSV [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from greenhouse_vision.datasets.synthetic import NAMED_SETS, generate_crop, named_set
+from greenhouse_vision.trainers.config import load_config
+from greenhouse_vision.trainers.evaluation import (
+    build_methods,
+    evaluate_crops,
+    load_crops,
+    markdown_table,
+    summarize,
+    write_outputs,
+)
+from greenhouse_vision.trainers.fit_study import FitStudyConfig, run_fit_study
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="gv-evaluate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--data", help="crop directory (.npz / .ply / .pcd, searched recursively)")
+    source.add_argument("--config", help="a study config, e.g. configs/fit/thesis_tables.yaml")
+    source.add_argument("--classifier", metavar="CKPT", help="a mildew classifier checkpoint (with --images)")
+    parser.add_argument("--images", help="image folder or labels.csv for --classifier")
+    source.add_argument("--synthetic", metavar="SET", help=f"a named synthetic set: {', '.join(sorted(NAMED_SETS))}")
+    parser.add_argument("--count", type=int, default=500, help="crops of the --synthetic set (default 500)")
+    parser.add_argument("--data-seed", type=int, default=0, help="seed of the --synthetic set (training's test seed)")
+    parser.add_argument(
+        "--set",
+        nargs="+",
+        action="extend",
+        default=[],
+        metavar="KEY=VALUE",
+        help="study config overrides (YAML values)",
+    )
+    parser.add_argument(
+        "--methods", default="ransac,llsq,direct", help="comma-separated fitters and LABEL=CHECKPOINT regressors"
+    )
+    parser.add_argument("--iterations", type=int, help="RANSAC hypotheses per cloud (default 1000)")
+    parser.add_argument(
+        "--test-rotations",
+        type=int,
+        metavar="K",
+        help="PointNet++ regressors average K rolls of each crop (default: the checkpoint's setting)",
+    )
+    parser.add_argument("--threshold", type=float, help="RANSAC inlier threshold in metres (default 0.002)")
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", help="write per-method metrics here")
+    parser.add_argument("--csv", help="write one row per crop and method here")
+    parser.add_argument(
+        "--yield-report",
+        metavar="OUT_DIR",
+        help="per-object volumes over frames, per-frame totals, total relative error and a plot (needs object ids)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    return parser.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    args = parse_args(argv)
+    if args.classifier:
+        return _classify(args)
+    if args.config:
+        run_fit_study(load_config(args.config, FitStudyConfig, args.set), progress=not args.no_progress)
+        return 0
+    try:
+        methods = build_methods(args.methods, args.iterations, args.threshold, args.test_rotations)
+        spec = named_set(args.synthetic) if args.synthetic else None
+    except (FileNotFoundError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    if spec is not None:
+        crops = [generate_crop(spec, args.data_seed, i) for i in range(args.count)]
+        skipped, source = [], f"synthetic {args.synthetic} (seed {args.data_seed})"
+    else:
+        crops, skipped = load_crops(args.data)
+        source = args.data
+    if not crops:
+        print(f"no readable crops under {args.data} ({len(skipped)} unreadable)", file=sys.stderr)
+        return 1
+    rows = evaluate_crops(crops, methods, args.batch_size, args.seed, progress=not args.no_progress)
+    summary = summarize(rows)
+    print(markdown_table(summary, title=f"{len(crops)} crops from {source} ({len(skipped)} unreadable, skipped)"))
+    extra = {"data": source, "num_crops": len(crops), "skipped_files": skipped}
+    write_outputs(rows, summary, args.json, args.csv, extra)
+    if args.yield_report:
+        from greenhouse_vision.trainers.yield_report import write_yield, yield_markdown, yield_report
+
+        report = yield_report(rows)
+        print(yield_markdown(report))
+        paths = write_yield(report, rows, args.yield_report)
+        print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def _classify(args) -> int:
+    from greenhouse_vision.trainers.mildew import classify_images
+
+    if not args.images:
+        print("error: --classifier needs --images DIR_OR_CSV", file=sys.stderr)
+        return 2
+    try:
+        result = classify_images(args.classifier, args.images, args.batch_size, progress=not args.no_progress)
+    except (FileNotFoundError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    metrics = result["metrics"]
+    keys = ("accuracy", "precision", "recall", "f1", "false_negative_rate", "roc_auc")
+    print(f"**{metrics['count']} images from {args.images}**\n")
+    print("| " + " | ".join(keys) + " | tn | fp | fn | tp |")
+    print("|" + "---|" * (len(keys) + 4))
+    print(
+        "| "
+        + " | ".join(f"{metrics[k]:.4f}" for k in keys)
+        + " | "
+        + " | ".join(str(metrics[k]) for k in ("tn", "fp", "fn", "tp"))
+        + " |"
+    )
+    print(
+        f"\nat the checkpoint's validation-chosen threshold P(mildew) ≥ {metrics['val_threshold']:.3f}: accuracy "
+        f"{metrics['accuracy_at_val_threshold']:.4f}, precision {metrics['precision_at_val_threshold']:.4f}, "
+        f"recall {metrics['recall_at_val_threshold']:.4f}"
+    )
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

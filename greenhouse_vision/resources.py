@@ -1,0 +1,48 @@
+"""The configs shipped with the package, found by name from any folder (torch-free).
+
+``find_config("volume/pointnet2")``, ``find_config("volume/pointnet2.yaml")`` and a path to an existing file all
+work; a name that matches nothing raises ``FileNotFoundError`` listing the shipped configs and the closest ones.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib.util
+from pathlib import Path
+
+__all__ = ["config_dir", "find_config", "list_configs"]
+
+
+def config_dir() -> Path:
+    """The folder of the shipped configs (``configs/`` of the source tree, or inside the installed package)."""
+    spec = importlib.util.find_spec("greenhouse_vision.configs")
+    if spec is None or not spec.submodule_search_locations:
+        raise FileNotFoundError("greenhouse_vision.configs is not installed (a broken install?)")
+    return Path(next(iter(spec.submodule_search_locations)))
+
+
+def list_configs(group: str | None = None) -> list[str]:
+    """Shipped config names (``volume/pointnet2``, ``profiles/robot_laptop``...), optionally one group's."""
+    root = config_dir()
+    names = sorted(p.relative_to(root).with_suffix("").as_posix() for p in root.rglob("*.yaml"))
+    return [n for n in names if group is None or n.startswith(f"{group}/")]
+
+
+def find_config(name: str | Path, group: str | None = None) -> Path:
+    """A config file: ``name`` as an existing path, else a shipped config's name with or without ``.yaml``
+    (``configs/`` in front is allowed, so the repository's relative paths work from any folder). ``group``
+    (``volume``, ``mildew``, ``fit``, ``profiles``) lets a bare name like ``robot_laptop`` resolve."""
+    path = Path(name)
+    if path.is_file():
+        return path
+    key = path.as_posix().removesuffix(".yaml").removeprefix("configs/").removeprefix("./configs/")
+    candidates = [key] + ([f"{group}/{key}"] if group and not key.startswith(f"{group}/") else [])
+    root = config_dir()
+    for candidate in candidates:
+        found = root / f"{candidate}.yaml"
+        if found.is_file():
+            return found
+    shipped = list_configs()
+    close = difflib.get_close_matches(candidates[-1], shipped, n=3, cutoff=0.5)
+    hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+    raise FileNotFoundError(f"config {str(name)!r} is neither a file nor a shipped config{hint} (shipped: {shipped})")
