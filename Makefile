@@ -7,17 +7,24 @@ CONFIG ?= configs/volume/pointnet2.yaml
 RUN ?= runs/volume/pointnet2/latest
 PYTEST_ARGS ?=
 
-.PHONY: all train train-mildew compare compare-all test bench bench-deploy tensorboard study system-deps clean
+.PHONY: all train train-mildew compare compare-all test test-all bench bench-deploy tensorboard study system-deps \
+	check-system-deps clean
 
 all: test
 
+# Installs the Debian libraries the stack needs (libusb-1.0-0 for open3d); every other target only checks for them
+# and prints the command when one is missing.
 system-deps:
+	@bash scripts/system_deps.sh --install
+
+check-system-deps:
 	@bash scripts/system_deps.sh
 
-$(STAMP): pyproject.toml | system-deps
+# constraints.txt pins the exact torch / torchvision pair this machine needs; pyproject.toml states a range.
+$(STAMP): pyproject.toml constraints.txt | check-system-deps
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev]'
 	@touch $(STAMP)
 
 # Train the volume regressor, then compare it with RANSAC on the same noisy_segment test crops.
@@ -47,7 +54,12 @@ train-mildew: $(STAMP)
 study: $(STAMP)
 	$(PY) evaluate.py --config configs/fit/thesis_tables.yaml
 
+# The fast suite (no training, export or DDP: about 30 s on 2 cores); test-all runs everything (CI: about 3 min).
 test: $(STAMP)
+	$(PY) -m ruff check .
+	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+
+test-all: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m pytest $(PYTEST_ARGS)
 
@@ -63,8 +75,10 @@ bench: $(STAMP)
 bench-deploy: $(STAMP)
 	$(PY) benchmarks/deploy.py --threads 2
 
+# Serves runs/ on localhost only; `make tensorboard TB_HOST=0.0.0.0` to reach it from another machine.
+TB_HOST ?= localhost
 tensorboard: $(STAMP)
-	$(VENV)/bin/tensorboard --logdir runs --bind_all
+	$(VENV)/bin/tensorboard --logdir runs --host $(TB_HOST)
 
 clean:
 	rm -rf $(VENV) runs outputs .pytest_cache

@@ -10,6 +10,7 @@ import statistics
 
 import torch
 from _timing import timings
+
 from greenhouse_vision.models import build_model
 
 

@@ -14,6 +14,7 @@ import statistics
 
 import torch
 from _timing import timings
+
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
 from greenhouse_vision.datasets.volume import resample_indices
 from greenhouse_vision.models.hybrid import HybridRansacVolume

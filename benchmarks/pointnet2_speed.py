@@ -17,6 +17,7 @@ import statistics
 import numpy as np
 import torch
 from _timing import timings
+
 from greenhouse_vision.export.preprocess import resample_points
 from greenhouse_vision.models.pointnet2 import PointNet2Volume
 

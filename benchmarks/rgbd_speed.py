@@ -14,6 +14,7 @@ import tempfile
 from pathlib import Path
 
 from _timing import timings
+
 from greenhouse_vision.datasets.rgbd import crop_boxes, read_boxes, read_frame_folder
 from greenhouse_vision.datasets.synthetic.scene import SceneSpec, render_scene
 

@@ -16,6 +16,7 @@ import math
 from dataclasses import replace
 
 import numpy as np
+
 from greenhouse_vision.datasets.synthetic import NAMED_SETS, generate_crop, named_set
 from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops, summarize
 

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from greenhouse_vision.export.preprocess import read_image, square_resize
 
 __all__ = [

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
 from greenhouse_vision.datasets.crops import Crop, save_crop
 from greenhouse_vision.datasets.leaves import IMAGE_SUFFIXES
 from greenhouse_vision.export.preprocess import MIN_POINTS

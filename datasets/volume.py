@@ -10,9 +10,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torch import Tensor
+
 from greenhouse_vision.datasets.crops import Crop
 from greenhouse_vision.export.preprocess import MIN_POINTS
-from torch import Tensor
 
 __all__ = ["MIN_POINTS", "Augment", "crop_problem", "check_crops", "resample_indices", "PointCloudSet", "split_crops"]
 

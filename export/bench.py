@@ -200,6 +200,7 @@ def _measure_onnx(path: str, provider: str, threads: int, plan: dict) -> dict:
 def _measure_torch(ckpt: str, threads: int, plan: dict) -> dict:
     """In a child process: the checkpoint in torch eager on CPU, same inputs as the ONNX run."""
     import torch
+
     from greenhouse_vision.export.preprocess import normalise_images, pad_crops, square_resize
     from greenhouse_vision.trainers.checkpoints import checkpoint_task, read_checkpoint
 

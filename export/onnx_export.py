@@ -19,9 +19,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
+
 from greenhouse_vision.export import metadata as meta
 from greenhouse_vision.export.preprocess import MIN_POINTS, normalise_images
-from torch import nn
 
 __all__ = [
     "MAX_POINTS",

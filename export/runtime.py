@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import onnxruntime
+
 from greenhouse_vision.export.metadata import decode
 from greenhouse_vision.export.preprocess import (
     MIN_POINTS,

@@ -10,9 +10,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
+from torch import nn
+
 from greenhouse_vision.models.registry import register_model
 from greenhouse_vision.models.yolo_cls import YoloClassifier
-from torch import nn
 
 __all__ = ["TIMM_NAMES", "CLASSIFIER_FAMILIES", "build_timm", "load_weights"]
 

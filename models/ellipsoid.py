@@ -5,8 +5,9 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import torch
-from greenhouse_vision.models.ops import ellipsoid_to_quadric, is_ellipsoid, quadric_to_ellipsoid, quadric_volume
 from torch import Tensor
+
+from greenhouse_vision.models.ops import ellipsoid_to_quadric, is_ellipsoid, quadric_to_ellipsoid, quadric_volume
 
 __all__ = ["EllipsoidFit", "PreparedPoints", "prepare_points", "fit_from_normalized"]
 

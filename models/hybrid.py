@@ -18,11 +18,12 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
+from torch import Tensor, nn
+
 from greenhouse_vision.models.ops.grouping import gather_points, knn_query, square_distance
 from greenhouse_vision.models.pointnet2 import PointNet2Volume, _mlp
 from greenhouse_vision.models.ransac import SAMPLINGS, SoftRansacEllipsoid
 from greenhouse_vision.models.registry import register_model
-from torch import Tensor, nn
 
 __all__ = ["HybridRansacVolume"]
 

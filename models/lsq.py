@@ -16,10 +16,11 @@ from __future__ import annotations
 import math
 
 import torch
+from torch import Tensor, nn
+
 from greenhouse_vision.models.ellipsoid import fit_from_normalized, prepare_points
 from greenhouse_vision.models.ops import ellipsoid_to_quadric
 from greenhouse_vision.models.registry import register_model
-from torch import Tensor, nn
 
 __all__ = ["AlgebraicEllipsoidFit", "DirectEllipsoidFit", "SphereFit"]
 

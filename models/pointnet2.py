@@ -17,9 +17,10 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
+from torch import Tensor, nn
+
 from greenhouse_vision.models.ops.grouping import ball_query, dense_points, farthest_point_sample, gather_points
 from greenhouse_vision.models.registry import register_model
-from torch import Tensor, nn
 
 __all__ = ["PointNet2Volume", "SetAbstraction", "StageSpec", "Encoding", "PRESETS"]
 

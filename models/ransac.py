@@ -18,6 +18,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
+from torch import Tensor, nn
+
 from greenhouse_vision.models.ellipsoid import EllipsoidFit, PreparedPoints, fit_from_normalized, prepare_points
 from greenhouse_vision.models.ops import (
     coefficients_to_matrix,
@@ -33,7 +35,6 @@ from greenhouse_vision.models.ops import (
     shape_invariants,
 )
 from greenhouse_vision.models.registry import register_model
-from torch import Tensor, nn
 
 __all__ = [
     "RansacEllipsoid",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 from collections.abc import Callable
 
 __all__ = ["register_model", "build_model", "list_models", "model_kind"]
@@ -39,4 +40,6 @@ def build_model(name: str, **kwargs):
 
 def _check(name: str) -> None:
     if name not in _REGISTRY:
-        raise ValueError(f"unknown model {name!r}; valid models: {list_models()}")
+        close = difflib.get_close_matches(str(name), list_models(), n=3, cutoff=0.6)
+        hint = f" (did you mean {', '.join(repr(c) for c in close)}?)" if close else ""
+        raise ValueError(f"unknown model {name!r}{hint}; valid models: {list_models()}")

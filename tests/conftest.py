@@ -36,6 +36,16 @@ def surface_points(center, semiaxes, rotation, num_points: int, generator, cap: 
     return center.unsqueeze(1) + (u * semiaxes.unsqueeze(1)) @ rotation.transpose(1, 2)
 
 
+def pytest_collection_modifyitems(config, items):
+    """``gpu`` tests run only where CUDA is (the device machine); elsewhere they are skipped, never failed."""
+    if torch.cuda.is_available():
+        return
+    skip = pytest.mark.skip(reason="needs a CUDA device")
+    for item in items:
+        if "gpu" in item.keywords:
+            item.add_marker(skip)
+
+
 @pytest.fixture
 def generator():
     return torch.Generator().manual_seed(1234)

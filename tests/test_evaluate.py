@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from greenhouse_vision.datasets import Crop, save_crop
-from greenhouse_vision.datasets.synthetic import THESIS_SETS, write_synthetic_set
 
 from greenhouse_vision import evaluate
+from greenhouse_vision.datasets import Crop, save_crop
+from greenhouse_vision.datasets.synthetic import THESIS_SETS, write_synthetic_set
 
 ROOT = Path(__file__).resolve().parents[1]
 

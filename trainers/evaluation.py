@@ -17,11 +17,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
+
 from greenhouse_vision.datasets.crops import Crop, CropDataset, CropError, collate_crops
 from greenhouse_vision.datasets.volume import resample_indices
 from greenhouse_vision.models import EllipsoidFit, build_model, list_models
 from greenhouse_vision.models.ops import ellipsoid_iou
-from tqdm import tqdm
 
 __all__ = [
     "RegressorMethod",

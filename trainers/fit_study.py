@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
+
 from greenhouse_vision.datasets.crops import collate_crops
 from greenhouse_vision.datasets.synthetic.sets import SyntheticSpec, generate_crop, thesis_sets, write_synthetic_set
 from greenhouse_vision.models import build_model

@@ -10,6 +10,17 @@ from typing import Any
 
 import lightning as L
 import torch
+from lightning.pytorch.loggers import TensorBoardLogger
+from torch import nn
+from torchmetrics.classification import (
+    BinaryAccuracy,
+    BinaryAUROC,
+    BinaryConfusionMatrix,
+    BinaryF1Score,
+    BinaryPrecision,
+    BinaryRecall,
+)
+
 from greenhouse_vision.datasets.augment import AugmentConfig, standard_suite, strong_suite
 from greenhouse_vision.datasets.leaves import (
     IMAGENET_MEAN,
@@ -29,16 +40,6 @@ from greenhouse_vision.trainers.checkpoints import checkpoint_task, model_state_
 from greenhouse_vision.trainers.common import CheckpointConfig, OptimConfig, RunConfig, build_optimizer, make_loader
 from greenhouse_vision.trainers.config import to_dict
 from greenhouse_vision.trainers.metrics import Collector, best_threshold, binary_at
-from lightning.pytorch.loggers import TensorBoardLogger
-from torch import nn
-from torchmetrics.classification import (
-    BinaryAccuracy,
-    BinaryAUROC,
-    BinaryConfusionMatrix,
-    BinaryF1Score,
-    BinaryPrecision,
-    BinaryRecall,
-)
 
 __all__ = ["MildewConfig", "MildewDataModule", "MildewTask", "load_classifier", "CONFIG", "build"]
 

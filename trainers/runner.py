@@ -15,6 +15,10 @@ from pathlib import Path
 
 import lightning as L
 import yaml
+from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.loggers import TensorBoardLogger
+
+from greenhouse_vision.resources import find_config
 from greenhouse_vision.trainers.config import (
     ConfigError,
     apply_overrides,
@@ -23,10 +27,6 @@ from greenhouse_vision.trainers.config import (
     save_config,
     to_dict,
 )
-from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
-from lightning.pytorch.loggers import TensorBoardLogger
-
-from greenhouse_vision.resources import find_config
 
 __all__ = ["TASKS", "load_run_config", "train", "RUN_DIR_ENV"]
 

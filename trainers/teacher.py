@@ -18,10 +18,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
+
 from greenhouse_vision.datasets import collate_crops
 from greenhouse_vision.datasets.crops import Crop
 from greenhouse_vision.models import build_model, list_models
-from tqdm import tqdm
 
 __all__ = ["TeacherConfig", "PseudoLabelStats", "pseudo_label", "cache_key"]
 

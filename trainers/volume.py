@@ -9,6 +9,10 @@ from typing import Any
 
 import lightning as L
 import torch
+from lightning.pytorch.loggers import TensorBoardLogger
+from torch import nn
+from tqdm import tqdm
+
 from greenhouse_vision.datasets.crops import Crop
 from greenhouse_vision.datasets.synthetic import DomainRandomisation, generate_crop, named_set, randomised_crop
 from greenhouse_vision.datasets.volume import Augment, PointCloudSet, check_crops, split_crops
@@ -19,9 +23,6 @@ from greenhouse_vision.trainers.config import to_dict
 from greenhouse_vision.trainers.evaluation import load_crops
 from greenhouse_vision.trainers.metrics import VolumeMetrics, volume_figure
 from greenhouse_vision.trainers.teacher import TeacherConfig, pseudo_label
-from lightning.pytorch.loggers import TensorBoardLogger
-from torch import nn
-from tqdm import tqdm
 
 __all__ = [
     "VolumeConfig",

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+
 from greenhouse_vision.datasets.crops import Crop
 from greenhouse_vision.datasets.synthetic.fruit import FRUIT_PRESETS
 from greenhouse_vision.datasets.synthetic.raycast import Camera, RaycastConfig, render_crop

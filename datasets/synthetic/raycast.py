@@ -11,8 +11,9 @@ import math
 from dataclasses import dataclass
 
 import torch
-from greenhouse_vision.datasets.synthetic.fruit import Ellipsoid, sample_fruit
 from torch import Tensor
+
+from greenhouse_vision.datasets.synthetic.fruit import Ellipsoid, sample_fruit
 
 __all__ = ["Camera", "RaycastConfig", "render_crop", "render_crops", "intersect_ellipsoid"]
 

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from greenhouse_vision.datasets.synthetic.fruit import sample_fruit
 from greenhouse_vision.datasets.synthetic.raycast import Camera, intersect_ellipsoid
 

@@ -10,10 +10,11 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
+from tqdm import tqdm
+
 from greenhouse_vision.datasets.crops import Crop, save_crop
 from greenhouse_vision.datasets.synthetic.fruit import FRUIT_PRESETS, sample_fruit, sample_surface
 from greenhouse_vision.datasets.synthetic.raycast import Camera, RaycastConfig, render_crop
-from tqdm import tqdm
 
 __all__ = [
     "SyntheticSpec",

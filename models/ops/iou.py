@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import torch
+from torch import Tensor
+
 from greenhouse_vision.models.ops.quadric import unit_ball_volume
 from greenhouse_vision.models.ops.sampling import sample_in_ellipsoid
-from torch import Tensor
 
 __all__ = ["inside_ellipsoid", "ellipsoid_iou", "ellipsoid_iou_grid"]
 

@@ -2,6 +2,7 @@ import csv
 
 import numpy as np
 import pytest
+
 from greenhouse_vision.datasets.annotators import agreement, cohen_kappa, main, read_annotations
 
 

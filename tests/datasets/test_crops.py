@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import torch
+
 from greenhouse_vision.datasets import Crop, CropDataset, CropError, collate_crops, find_crops, load_crop, save_crop
 
 

@@ -4,6 +4,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
+
 from greenhouse_vision.datasets.augment import AugmentConfig, standard_suite, strong_suite
 from greenhouse_vision.datasets.leaves import (
     LeafImages,

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import torch
+
 from greenhouse_vision.datasets.synthetic import (
     FRUIT_PRESETS,
     THESIS_SETS,

@@ -3,6 +3,7 @@ import logging
 import numpy as np
 import pytest
 import torch
+
 from greenhouse_vision.datasets.crops import Crop
 from greenhouse_vision.datasets.synthetic import DomainRandomisation, randomised_crop
 from greenhouse_vision.datasets.volume import Augment, PointCloudSet, check_crops, resample_indices, split_crops

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import pytest
+
 from greenhouse_vision.export.onnx_export import export_onnx, from_checkpoint
 from greenhouse_vision.trainers.runner import train as run_training
 

@@ -1,10 +1,13 @@
 import json
 
 import pytest
+
 from greenhouse_vision.export.__main__ import main
 from greenhouse_vision.export.bench import Profile, bench, format_markdown, format_table, load_profile
 
 from .conftest import ROOT
+
+pytestmark = pytest.mark.slow  # trains, exports or times models
 
 PROFILE = ROOT / "configs" / "profiles" / "robot_laptop.yaml"
 TIMING_KEYS = {"batch", "runs", "p50_ms", "p95_ms", "p99_ms", "mean_ms", "items_per_s", "preprocess_ms"}

@@ -3,13 +3,15 @@
 import numpy as np
 import pytest
 import torch
+
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
 from greenhouse_vision.export.metadata import decode
 from greenhouse_vision.export.onnx_export import check_parity, export_onnx, from_config
 from greenhouse_vision.export.runtime import load
 from greenhouse_vision.models.ops import sample_subsets
-
 from tests.export.conftest import ROOT
+
+pytestmark = pytest.mark.slow  # trains, exports or times models
 
 TINY = (
     "model.args={threshold: 0.0005, depth_threshold: 0.002, min_semiaxis: 0.015, max_semiaxis: 0.06, gate: true, "

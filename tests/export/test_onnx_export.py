@@ -1,10 +1,11 @@
 import warnings
 
-import greenhouse_vision.export.onnx_export as onnx_export
 import numpy as np
 import onnx
 import pytest
 import torch
+
+import greenhouse_vision.export.onnx_export as onnx_export
 from greenhouse_vision.export.__main__ import main
 from greenhouse_vision.export.metadata import decode
 from greenhouse_vision.export.onnx_export import ParityError, check_parity, export_onnx, from_checkpoint, from_config
@@ -12,6 +13,8 @@ from greenhouse_vision.trainers.checkpoints import read_checkpoint
 from greenhouse_vision.trainers.config import config_digest
 
 from .conftest import ROOT
+
+pytestmark = pytest.mark.slow  # trains, exports or times models
 
 
 def _props(path) -> dict:

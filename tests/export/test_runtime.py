@@ -8,6 +8,7 @@ import onnx
 import onnxruntime
 import pytest
 import torch
+
 from greenhouse_vision.datasets.crops import Crop, save_crop
 from greenhouse_vision.export.metadata import MetadataError
 from greenhouse_vision.export.onnx_export import _example_clouds
@@ -18,6 +19,8 @@ from greenhouse_vision.trainers.mildew import classify_images
 from greenhouse_vision.trainers.volume import load_volume_model
 
 from .conftest import ROOT
+
+pytestmark = pytest.mark.slow  # trains and exports models (session fixtures)
 
 
 def _ragged_crops(seed=0):

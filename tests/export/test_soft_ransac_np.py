@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import torch
+
 from greenhouse_vision.datasets import collate_crops
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
 from greenhouse_vision.export.soft_ransac_np import SoftRansacNumpy, sample_subsets

@@ -1,5 +1,6 @@
 import pytest
 import torch
+
 from greenhouse_vision.models import build_model, list_models
 from greenhouse_vision.models.classifiers import CLASSIFIER_FAMILIES
 from greenhouse_vision.models.yolo_cls import YoloClassifier
@@ -29,7 +30,7 @@ def test_yolov8_cls_parameter_counts_match_the_published_models():
     assert counts == {"n": 2_719_288, "s": 6_361_736, "m": 17_053_336}
 
 
-@pytest.mark.parametrize("name", sorted(EXPECTED))
+@pytest.mark.parametrize("name", list_models("classifier"))
 def test_every_classifier_runs_forward_at_a_small_size(name):
     model = build_model(name, num_classes=2).eval()
     with torch.no_grad():

@@ -1,5 +1,6 @@
 import pytest
 import torch
+
 from greenhouse_vision.datasets import collate_crops
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
 from greenhouse_vision.models import build_model, list_models

@@ -2,8 +2,8 @@ import math
 
 import pytest
 import torch
-from greenhouse_vision.models import build_model, list_models
 
+from greenhouse_vision.models import build_model, list_models
 from tests.conftest import random_ellipsoids, surface_points
 
 

@@ -2,6 +2,7 @@ import math
 
 import pytest
 import torch
+
 from greenhouse_vision.models import build_model, list_models
 from greenhouse_vision.models.pointnet2 import PointNet2Volume
 

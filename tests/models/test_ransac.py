@@ -3,10 +3,10 @@ import math
 import numpy as np
 import pytest
 import torch
+
 from greenhouse_vision.models import build_model
 from greenhouse_vision.models.ops import sample_subsets
 from greenhouse_vision.models.ransac import RansacEllipse, RansacEllipsoid, ransac_naive, search_threshold
-
 from tests.conftest import random_ellipsoids, surface_points
 
 

@@ -1,10 +1,10 @@
 import pytest
 import torch
+
 from greenhouse_vision.datasets import collate_crops
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
 from greenhouse_vision.models import build_model
 from greenhouse_vision.models.ransac import RansacEllipsoid, SoftRansacEllipsoid, soft_inlier_scores
-
 from tests.conftest import random_ellipsoids, surface_points
 
 

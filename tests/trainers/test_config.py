@@ -3,10 +3,10 @@ from pathlib import Path
 
 import pytest
 import yaml
-from greenhouse_vision.trainers.config import ConfigError, apply_overrides, from_dict, load_config, save_config, to_dict
-from greenhouse_vision.trainers.fit_study import FitStudyConfig
 
 from greenhouse_vision.resources import config_dir, find_config, list_configs
+from greenhouse_vision.trainers.config import ConfigError, apply_overrides, from_dict, load_config, save_config, to_dict
+from greenhouse_vision.trainers.fit_study import FitStudyConfig
 
 CONFIGS = sorted((Path(__file__).resolve().parents[2] / "configs" / "fit").glob("*.yaml"))
 

@@ -1,5 +1,6 @@
 import pytest
 import torch
+
 from greenhouse_vision.trainers.metrics import best_threshold, binary_at, volume_errors
 
 

@@ -2,8 +2,11 @@ import json
 from pathlib import Path
 
 import pytest
+
 from greenhouse_vision.trainers.runner import load_run_config
 from greenhouse_vision.trainers.runner import train as run_training
+
+pytestmark = pytest.mark.slow  # trains, exports or times models
 
 ROOT = Path(__file__).resolve().parents[2]
 MILDEW_CONFIGS = sorted((ROOT / "configs" / "mildew").glob("*.yaml"))

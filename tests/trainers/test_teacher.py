@@ -1,9 +1,10 @@
 from pathlib import Path
 
-import greenhouse_vision.trainers.teacher as teacher_module
 import numpy as np
 import pytest
 import torch
+
+import greenhouse_vision.trainers.teacher as teacher_module
 from greenhouse_vision.datasets.crops import Crop
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
 from greenhouse_vision.trainers.runner import load_run_config

@@ -8,12 +8,12 @@ import lightning as L
 import pytest
 import torch
 import yaml
+
+from greenhouse_vision import evaluate, train
 from greenhouse_vision.trainers.checkpoints import read_checkpoint
 from greenhouse_vision.trainers.runner import load_run_config
 from greenhouse_vision.trainers.runner import train as run_training
 from greenhouse_vision.trainers.volume import load_volume_model
-
-from greenhouse_vision import evaluate, train
 
 ROOT = Path(__file__).resolve().parents[2]
 VOLUME_CONFIGS = sorted((ROOT / "configs" / "volume").glob("*.yaml"))
@@ -36,6 +36,7 @@ def _tiny(tmp_path, *extra):
     return [f"output_dir={tmp_path}", *TINY, *extra]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("config", VOLUME_CONFIGS, ids=lambda p: p.name)
 def test_fast_dev_run_every_volume_config(config, tmp_path):
     metrics = run_training(config, _tiny(tmp_path, "trainer.fast_dev_run=true"))
@@ -60,6 +61,7 @@ class _KillAtSecondEpoch(L.Callback):
             raise _Kill("simulated kill")
 
 
+@pytest.mark.slow
 def test_run_folder_checkpoints_and_resume(tmp_path):
     config = ROOT / "configs" / "volume" / "pointnet2.yaml"
     whole = run_training(config, _two_epochs(tmp_path / "whole"))
@@ -82,6 +84,7 @@ def test_run_folder_checkpoints_and_resume(tmp_path):
     assert lr(killed / "checkpoints" / "last.ckpt") == pytest.approx(lr(run / "checkpoints" / "last.ckpt"))
 
 
+@pytest.mark.slow
 def test_checkpoint_loads_and_rejects_other_models(tmp_path):
     config = ROOT / "configs" / "volume" / "pointnet2.yaml"
     metrics = run_training(config, _tiny(tmp_path, "trainer.max_epochs=1"))
@@ -156,6 +159,7 @@ def test_real_crops_without_volume_name_the_file(tmp_path):
 
 
 # the hybrid too: DDP refuses a model with parameters that get no gradient (a head that is built but unused)
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["pointnet2", "hybrid_realsense"])
 def test_two_process_ddp_on_cpu(tmp_path, name):
     config = ROOT / "configs" / "volume" / f"{name}.yaml"
@@ -184,6 +188,7 @@ def test_two_process_ddp_on_cpu(tmp_path, name):
     assert "GLOBAL_RANK: 1, MEMBER: 2/2" in result.stderr + result.stdout
 
 
+@pytest.mark.slow
 def test_real_crop_directory_is_split_by_object_and_tested(tmp_path):
     from greenhouse_vision.datasets.crops import save_crop
     from greenhouse_vision.datasets.synthetic import named_set

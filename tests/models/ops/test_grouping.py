@@ -1,5 +1,6 @@
 import pytest
 import torch
+
 from greenhouse_vision.models.ops import (
     ball_query,
     ball_query_naive,

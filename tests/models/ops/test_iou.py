@@ -1,7 +1,7 @@
 import pytest
 import torch
-from greenhouse_vision.models.ops import ellipsoid_iou, ellipsoid_iou_grid
 
+from greenhouse_vision.models.ops import ellipsoid_iou, ellipsoid_iou_grid
 from tests.conftest import random_ellipsoids
 
 

@@ -2,6 +2,7 @@ import math
 
 import pytest
 import torch
+
 from greenhouse_vision.models.ops import (
     algebraic_distance,
     coefficients_to_matrix,
@@ -17,7 +18,6 @@ from greenhouse_vision.models.ops import (
     sampson_distance,
     unit_ball_volume,
 )
-
 from tests.conftest import random_ellipsoids
 
 

@@ -1,6 +1,6 @@
 import torch
-from greenhouse_vision.models.ops import sample_in_ellipsoid, sample_subsets, sample_subsets_naive
 
+from greenhouse_vision.models.ops import sample_in_ellipsoid, sample_subsets, sample_subsets_naive
 from tests.conftest import random_ellipsoids
 
 
