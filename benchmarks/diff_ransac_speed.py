@@ -18,7 +18,7 @@ from _timing import timings
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
 from greenhouse_vision.datasets.volume import resample_indices
 from greenhouse_vision.models.hybrid import HybridRansacVolume
-from greenhouse_vision.models.ransac import SoftRansacEllipsoid
+from greenhouse_vision.models.soft_ransac import SoftRansacEllipsoid
 
 
 def main(argv=None) -> None:

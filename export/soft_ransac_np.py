@@ -1,9 +1,31 @@
 """The differentiable RANSAC's forward pass in numpy, for the torch-free runtime (no gradients).
 
-A line-for-line port of `models.ransac.SoftRansacEllipsoid.forward` (uniform sampling) in float64, so that the
+A line-for-line port of `models.soft_ransac.SoftRansacEllipsoid.forward` (uniform sampling) in float64, so that the
 robot can run the hybrid model: its ONNX graph predicts the point weights, this fitter turns them into an
 ellipsoid, and the graph's second pass adds the learned correction. The tests compare it with the torch fitter
-on the same minimal samples.
+on the same minimal samples, once per setting of `SoftRansacEllipsoid.settings()` changed from its default.
+
+Why a port and not the fitter inside the ONNX graph: the graph would need the random subsets as an input, the
+9×9 solves as an unrolled elimination (no batched ``solve`` in ONNX) and the refit's variable-size least squares;
+those make a large, slow graph whose failures are hard to read, while this file is 300 lines that a test pins to
+the torch code. Where each piece comes from:
+
+| numpy (here)                          | torch                                                            |
+|---------------------------------------|------------------------------------------------------------------|
+| `sample_subsets`                      | `models.ops.sampling.sample_subsets` (same algorithm, own RNG)   |
+| `SoftRansacNumpy.fit` normalisation   | `models.ellipsoid.prepare_points`                                |
+| `_monomials`                          | `models.ops.quadric.monomials`                                   |
+| `_solve` (minimal samples)            | `models.ops.minimal.solve_minimal_differentiable` (forward)      |
+| `_invariants`, `_is_ellipsoid`        | `models.ops.quadric.shape_invariants`, `is_ellipsoid`            |
+| `_eigenvalue_range`                   | `models.ops.quadric.shape_eigenvalue_range`                      |
+| `_axis_filter`                        | `models.ops.hypotheses.axis_filter`                              |
+| `_gradient_quadric`                   | `models.ops.quadric.gradient_norm_quadric`                       |
+| `_values`                             | the paired products in `models.ops.soft_score`                   |
+| `SoftRansacNumpy._score`              | `models.ops.soft_score.fused_soft_scores` (forward)              |
+| `_weighted_refit`                     | `models.ops.hypotheses.weighted_refit` (with the ridge)          |
+| `_volume`                             | `models.ops.quadric.quadric_volume`                              |
+| `_semiaxes`                           | `models.ops.quadric.quadric_to_ellipsoid` (semi-axes only)       |
+| `_unit_sphere`                        | `models.soft_ransac._unit_sphere_like`                           |
 """
 
 from __future__ import annotations

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 
 import torch
@@ -9,7 +10,7 @@ from torch import Tensor
 
 from greenhouse_vision.models.ops import ellipsoid_to_quadric, is_ellipsoid, quadric_to_ellipsoid, quadric_volume
 
-__all__ = ["EllipsoidFit", "PreparedPoints", "prepare_points", "fit_from_normalized"]
+__all__ = ["EllipsoidFit", "PreparedPoints", "check_positive", "prepare_points", "fit_from_normalized"]
 
 
 @dataclass
@@ -140,3 +141,11 @@ def fit_from_normalized(
         num_dropped_points=prepared.num_dropped,
         found=found,
     )
+
+
+def check_positive(name: str, value, allow_none: bool = False) -> None:
+    """Raise ValueError naming ``name`` unless ``value`` is a positive finite number (or None when allowed)."""
+    if value is None and allow_none:
+        return
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0 or not math.isfinite(value):
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")

@@ -22,8 +22,8 @@ from torch import Tensor, nn
 
 from greenhouse_vision.models.ops.grouping import gather_points, knn_query, square_distance
 from greenhouse_vision.models.pointnet2 import PointNet2Volume, _mlp
-from greenhouse_vision.models.ransac import SAMPLINGS, SoftRansacEllipsoid
 from greenhouse_vision.models.registry import register_model
+from greenhouse_vision.models.soft_ransac import SAMPLINGS, SoftRansacEllipsoid
 
 __all__ = ["HybridRansacVolume"]
 

@@ -8,15 +8,19 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
+from torch import Tensor
 
 from greenhouse_vision.datasets.crops import collate_crops
 from greenhouse_vision.datasets.synthetic.sets import SyntheticSpec, generate_crop, thesis_sets, write_synthetic_set
 from greenhouse_vision.models import build_model
-from greenhouse_vision.models.ransac import search_threshold
+from greenhouse_vision.models.ellipsoid import check_positive
+from greenhouse_vision.models.ops import ellipsoid_iou
+from greenhouse_vision.models.ransac import RansacEllipsoid
 from greenhouse_vision.trainers.config import save_config, to_dict
 from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops, load_crops, markdown_table, summarize
 
@@ -194,3 +198,57 @@ def _plots(results: dict, config: FitStudyConfig, out: Path) -> None:
     figure.tight_layout()
     figure.savefig(out / "volume_ratio_hist.png", dpi=120)
     plt.close(figure)
+
+
+def search_threshold(
+    fitter: RansacEllipsoid,
+    batches: Iterable[tuple[Tensor, Tensor, dict]],
+    thresholds: Iterable[float],
+    metric: str = "iou",
+    seed: int = 0,
+) -> tuple[float, dict[float, float]]:
+    """The threshold that maximises mean IoU (``metric="iou"``) or minimises mean relative volume error
+    (``metric="rve"``) over a dataset.
+
+    Args:
+        fitter: the fitter whose ``threshold`` is varied (restored afterwards).
+        batches: ``(points, mask, truth)`` with truth holding ``center``, ``semiaxes``, ``rotation``, ``volume``.
+        thresholds: candidates, metres.
+
+    Returns:
+        ``(best_threshold, {threshold: score})``; failed fits count as IoU 0 / relative error 1.
+    """
+    if metric not in ("iou", "rve"):
+        raise ValueError(f"metric must be one of ['iou', 'rve'], got {metric!r}")
+    batches = list(batches)
+    thresholds = [float(t) for t in thresholds]
+    for t in thresholds:
+        check_positive("threshold", t)
+    original = fitter.threshold
+    scores = {}
+    try:
+        for threshold in thresholds:
+            fitter.threshold = threshold
+            values = []
+            for points, mask, truth in batches:
+                fit = fitter(points, mask, generator=torch.Generator(points.device).manual_seed(seed))
+                if metric == "iou":
+                    fit = fit.to(torch.float64)
+                    iou, _ = ellipsoid_iou(
+                        fit.center,
+                        fit.semiaxes,
+                        fit.rotation,
+                        truth["center"].double(),
+                        truth["semiaxes"].double(),
+                        truth["rotation"].double(),
+                        generator=torch.Generator(points.device).manual_seed(seed),
+                    )
+                    values.append(torch.nan_to_num(iou, nan=0.0))
+                else:
+                    rve = ((fit.volume - truth["volume"]).abs() / truth["volume"]).clamp(max=1.0)
+                    values.append(torch.nan_to_num(rve, nan=1.0))
+            scores[threshold] = float(torch.cat(values).mean())
+    finally:
+        fitter.threshold = original
+    pick = max if metric == "iou" else min
+    return pick(scores, key=scores.get), scores

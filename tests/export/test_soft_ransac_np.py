@@ -7,7 +7,7 @@ from greenhouse_vision.datasets.synthetic import generate_crop, named_set
 from greenhouse_vision.export.soft_ransac_np import SoftRansacNumpy, sample_subsets
 from greenhouse_vision.models.ellipsoid import prepare_points
 from greenhouse_vision.models.ops import sample_subsets as sample_subsets_torch
-from greenhouse_vision.models.ransac import SoftRansacEllipsoid
+from greenhouse_vision.models.soft_ransac import SoftRansacEllipsoid
 
 
 def test_numpy_fitter_matches_torch_on_the_same_samples():
@@ -31,6 +31,44 @@ def test_numpy_fitter_matches_torch_on_the_same_samples():
     np.testing.assert_allclose(got.volume * 1e6, fit.volume.numpy() * 1e6, rtol=0, atol=1e-8)
     np.testing.assert_allclose(got.volume_std * 1e6, fit.volume_std.numpy() * 1e6, rtol=0, atol=1e-8)
     np.testing.assert_allclose(got.semiaxes, fit.semiaxes.numpy(), rtol=1e-9, equal_nan=True)
+    np.testing.assert_array_equal(got.num_inliers, fit.num_inliers.numpy())
+
+
+# every setting of SoftRansacEllipsoid.settings() moved off its default once (num_hypotheses is the subsets' width)
+SETTING_CHANGES = {
+    "threshold": 0.001,
+    "alpha": 30.0,
+    "beta": 4000.0,
+    "refit_top": 0,
+    "refit_iterations": 1,
+    "max_axis_ratio": 1.5,
+    "max_axis_factor": 2.0,
+    "min_semiaxis": 0.02,
+    "max_semiaxis": 0.04,
+}
+
+
+def test_every_setting_is_ported():
+    assert set(SETTING_CHANGES) | {"num_hypotheses"} == set(SoftRansacEllipsoid().settings())
+
+
+@pytest.mark.parametrize("name", sorted(SETTING_CHANGES))
+def test_numpy_fitter_matches_torch_at_each_setting(name):
+    crops = [generate_crop(named_set(n), 1, i) for n in ("noisy_segment", "realsense_segment") for i in range(4)]
+    batch = collate_crops(crops, dtype=torch.float64)
+    settings = {"num_hypotheses": 48, "threshold": 5e-4, name: SETTING_CHANGES[name]}
+    model = SoftRansacEllipsoid(**settings)
+    assert model.settings()[name] == SETTING_CHANGES[name]
+    fit = model(batch["points"], batch["mask"], generator=torch.Generator().manual_seed(2))
+    mask = prepare_points(batch["points"], batch["mask"], 3, 9).mask
+    subsets = sample_subsets_torch(mask, 48, 9, torch.Generator().manual_seed(2)).numpy()
+    ones = batch["mask"].double().numpy()
+    got = SoftRansacNumpy(model.settings()).fit(
+        batch["points"].numpy(), batch["mask"].numpy(), ones, np.full(8, model.threshold), subsets=subsets
+    )
+    assert got.found.tolist() == fit.found.tolist()
+    np.testing.assert_allclose(got.volume * 1e6, fit.volume.numpy() * 1e6, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(got.volume_std * 1e6, fit.volume_std.numpy() * 1e6, rtol=0, atol=1e-8)
     np.testing.assert_array_equal(got.num_inliers, fit.num_inliers.numpy())
 
 

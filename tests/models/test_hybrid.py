@@ -5,7 +5,7 @@ from greenhouse_vision.datasets import collate_crops
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
 from greenhouse_vision.models import build_model, list_models
 from greenhouse_vision.models.hybrid import HybridRansacVolume
-from greenhouse_vision.models.ransac import SoftRansacEllipsoid
+from greenhouse_vision.models.soft_ransac import SoftRansacEllipsoid
 
 
 @pytest.fixture(scope="module")

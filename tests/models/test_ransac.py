@@ -6,7 +6,8 @@ import torch
 
 from greenhouse_vision.models import build_model
 from greenhouse_vision.models.ops import sample_subsets
-from greenhouse_vision.models.ransac import RansacEllipse, RansacEllipsoid, ransac_naive, search_threshold
+from greenhouse_vision.models.ransac import RansacEllipse, RansacEllipsoid, ransac_naive
+from greenhouse_vision.trainers.fit_study import search_threshold
 from tests.conftest import random_ellipsoids, surface_points
 
 

@@ -4,7 +4,9 @@ import torch
 from greenhouse_vision.datasets import collate_crops
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
 from greenhouse_vision.models import build_model
-from greenhouse_vision.models.ransac import RansacEllipsoid, SoftRansacEllipsoid, soft_inlier_scores
+from greenhouse_vision.models.ops.soft_score import soft_inlier_scores
+from greenhouse_vision.models.ransac import RansacEllipsoid
+from greenhouse_vision.models.soft_ransac import SoftRansacEllipsoid
 from tests.conftest import random_ellipsoids, surface_points
 
 
@@ -117,7 +119,7 @@ def test_registered_as_a_fitter(noisy):
 
 
 def test_differentiable_minimal_solve_matches_solve_and_zeroes_singular_gradients():
-    from greenhouse_vision.models.ransac import solve_minimal, solve_minimal_differentiable
+    from greenhouse_vision.models.ops.minimal import solve_minimal, solve_minimal_differentiable
 
     generator = torch.Generator().manual_seed(0)
     rows = torch.randn(3, 9, 10, generator=generator, dtype=torch.float64)
@@ -151,7 +153,7 @@ def test_fused_scores_and_gradients_match_the_plain_formula(noisy, alpha):
     # at α = 1000 most hypotheses get a negligible softmax weight and the fused backward skips them
     from greenhouse_vision.models.ellipsoid import prepare_points
     from greenhouse_vision.models.ops import monomials
-    from greenhouse_vision.models.ransac import _sampson, fused_soft_scores
+    from greenhouse_vision.models.ops.soft_score import fused_soft_scores, fused_soft_scores_naive
 
     batch, _ = noisy
     prepared = prepare_points(batch["points"], batch["mask"], 3, 9)
@@ -171,7 +173,7 @@ def test_fused_scores_and_gradients_match_the_plain_formula(noisy, alpha):
         return (torch.softmax(alpha * score / weights.sum(-1, keepdim=True), dim=1) * values).sum()
 
     fused = fused_soft_scores(design, coefficients, tau, 5.0 / tau, weights)
-    plain = soft_inlier_scores(_sampson(design, coefficients), tau, 5.0 / tau, weights)
+    plain = fused_soft_scores_naive(design, coefficients, tau, 5.0 / tau, weights)
     torch.testing.assert_close(fused, plain)
     probability = torch.softmax(alpha * plain / weights.sum(-1, keepdim=True), dim=1)
     skipped = (probability < 1e-12 * probability.amax(1, keepdim=True)).float().mean()

@@ -1,0 +1,304 @@
+"""Hypothesis operations of the RANSAC fitters: semi-axis filters, residuals, scoring, inliers and refits.
+
+All batched over clouds B, hypotheses H (or a few candidates L) and points N, in the normalised frame of
+`models.ellipsoid.prepare_points`. Each has a slow ``_naive`` twin below it (a Python loop per hypothesis, with
+eigen-decompositions where the fast op uses closed-form invariants) that the tests hold it to.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+from greenhouse_vision.models.ops.quadric import (
+    coefficients_to_matrix,
+    dim_from_coefficients,
+    gradient_norm_quadric,
+    is_ellipsoid,
+    monomials,
+    shape_eigenvalue_range,
+    shape_invariants,
+)
+
+__all__ = [
+    "axis_filter",
+    "axis_filter_naive",
+    "cloud_spread",
+    "far_design",
+    "inlier_mask",
+    "sampson_weights",
+    "score_hypotheses",
+    "score_hypotheses_naive",
+    "squared_residuals",
+    "squared_residuals_naive",
+    "weighted_refit",
+    "weighted_refit_naive",
+]
+
+
+def axis_filter(
+    coefficients: Tensor,
+    spread: Tensor,
+    scale: Tensor,
+    max_axis_ratio: float,
+    max_axis_factor: float,
+    min_semiaxis: float | None,
+    max_semiaxis: float | None,
+) -> Tensor:
+    """Real ellipsoids whose semi-axes pass the thesis's filters (closed forms: no LU or eigensolver).
+
+    Args:
+        coefficients: ``(B, H, P)`` in the normalised frame.
+        spread: ``(B,)`` largest bounding-box side of the normalised cloud.
+        scale: ``(B,)`` metres per normalised unit, for the optional metric size bounds.
+
+    Returns:
+        ``(B, H)`` bool.
+    """
+    dim = dim_from_coefficients(coefficients)
+    valid = is_ellipsoid(coefficients)
+    oriented = torch.where(coefficients[..., :dim].sum(-1, keepdim=True) < 0, -coefficients, coefficients)
+    _, _, det_shape, det_form, _ = shape_invariants(oriented)
+    radius_sq = -det_form / torch.where(valid, det_shape, torch.ones_like(det_shape))  # -f(centre)
+    low, high = shape_eigenvalue_range(oriented)
+    largest = (radius_sq / low).clamp_min(0).sqrt()
+    smallest = (radius_sq / high).clamp_min(0).sqrt()
+    valid = valid & (largest <= max_axis_ratio * smallest) & (largest <= max_axis_factor * spread.unsqueeze(-1))
+    if min_semiaxis is not None:
+        valid = valid & (smallest * scale.unsqueeze(-1) >= min_semiaxis)
+    if max_semiaxis is not None:
+        valid = valid & (largest * scale.unsqueeze(-1) <= max_semiaxis)
+    return valid & torch.isfinite(largest)
+
+
+def squared_residuals(design: Tensor, coefficients: Tensor, residual: str, min_gradient_sq: float = 0.0) -> Tensor:
+    """Squared residuals of all points to all hypotheses from one matrix product.
+
+    Args:
+        design: ``(B, N, P)`` monomials of the (normalised) points.
+        coefficients: ``(B, H, P)``.
+        residual: ``"sampson"`` (``f²/‖∇f‖²``) or ``"algebraic"`` (``f²`` for unit-norm coefficients).
+        min_gradient_sq: floor of ``‖∇f‖²`` (the differentiable mode needs one well above 0 for finite gradients).
+
+    Returns:
+        ``(B, H, N)``.
+    """
+    num_hypotheses = coefficients.shape[1]
+    if residual == "sampson":
+        stacked = torch.cat([coefficients, gradient_norm_quadric(coefficients)], dim=1)  # (B, 2H, P)
+        values = stacked @ design.transpose(1, 2)  # (B, 2H, N)
+        value, grad_sq = values[:, :num_hypotheses], values[:, num_hypotheses:]
+        return value.square() / grad_sq.clamp_min(max(min_gradient_sq, torch.finfo(values.dtype).tiny))
+    unit = coefficients / coefficients.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(coefficients.dtype).tiny)
+    return (unit @ design.transpose(1, 2)).square()  # (B, H, N)
+
+
+def score_hypotheses(
+    design: Tensor, coefficients: Tensor, threshold_sq: Tensor, residual: str, buffer: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """Inlier count of every hypothesis and the score that breaks its ties by residual sum.
+
+    One batched matrix product gives ``f`` and ``τ²‖∇f‖²`` for all hypotheses and points; the rest are in-place
+    passes over that product (allocation, not arithmetic, dominates on CPU): ``s = min(r²/τ², 1)``, then
+    ``Σs`` and ``Σ⌊s⌋`` (the outliers). Padded points must sit far away (see `far_design`), so no mask is needed.
+
+    Args:
+        design: ``(B, N, P)`` monomials of the normalised points, padding replaced by far points.
+        coefficients: ``(B, H, P)``.
+        threshold_sq: ``(B,)`` squared threshold in normalised units.
+        buffer: optional flat scratch tensor with at least ``B·2H·N`` elements, reused across calls.
+
+    Returns:
+        ``key (B, H)`` float64 = count − Σ_inliers (r²/τ²) / N, so ordering by key is ordering by count, then
+        by the smaller residual sum; ``count (B, H)``.
+    """
+    batch, num_points, _ = design.shape
+    num_hypotheses = coefficients.shape[1]
+    coefficients = coefficients.to(design.dtype)
+    tiny = torch.finfo(design.dtype).tiny
+    if residual == "sampson":
+        gradient = gradient_norm_quadric(coefficients) * threshold_sq.view(-1, 1, 1).to(design.dtype)
+        stacked = torch.cat([coefficients, gradient], dim=1)  # (B, 2H, P)
+    else:
+        norm = coefficients.norm(dim=-1, keepdim=True).clamp_min(tiny)
+        stacked = coefficients / (norm * threshold_sq.sqrt().view(-1, 1, 1).to(design.dtype))  # (B, H, P)
+    shape = (batch, stacked.shape[1], num_points)
+    if buffer is None or buffer.numel() < math.prod(shape):
+        values = torch.empty(shape, dtype=design.dtype, device=design.device)
+    else:
+        values = buffer[: math.prod(shape)].view(shape)
+    torch.bmm(stacked, design.transpose(1, 2), out=values)  # (B, 2H, N)
+    scaled = values[:, :num_hypotheses]
+    scaled.mul_(scaled)
+    if residual == "sampson":
+        scaled.div_(values[:, num_hypotheses:])
+    scaled.clamp_max_(1.0)  # s = min(r²/τ², 1)
+    total = scaled.sum(-1).double()
+    outliers = scaled.floor_().sum(-1).double()
+    count = num_points - outliers
+    key = count - (total - outliers) / num_points
+    return key, count.long()
+
+
+def inlier_mask(design: Tensor, coefficients: Tensor, threshold_sq: Tensor, residual: str) -> Tensor:
+    """``(B, H, N)`` bool: residual below the threshold (padding, placed far away, never is)."""
+    residual_sq = squared_residuals(design, coefficients.to(design.dtype), residual)
+    return residual_sq < threshold_sq.view(-1, 1, 1).to(design.dtype)
+
+
+def far_design(normalized: Tensor, mask: Tensor) -> Tensor:
+    """Monomials ``(B, N, P)`` of normalised points ``(B, N, d)`` with padding (``mask (B, N)`` False) moved 1000
+    units away.
+
+    For any hypothesis that passes the axis filters (ratio ≤ max_axis_ratio, size ≤ a few units) such a point has
+    a Sampson and algebraic residual in the hundreds, so it is never an inlier and scoring needs no mask.
+    """
+    far = torch.full_like(normalized, 1e3)
+    return monomials(torch.where(mask.unsqueeze(-1), normalized, far))
+
+
+def weighted_refit(design: Tensor, weights: Tensor, ridge: float = 0.0) -> tuple[Tensor, Tensor]:
+    """Weighted least squares with the constant fixed to -1: ``min Σ wᵢ (Dᵢθ - 1)²``.
+
+    ``ridge`` adds ``ridge · trace / K`` to the normal matrix's diagonal: the differentiable mode uses a tiny one
+    so that a degenerate cloud's solve, and so its backward, stays finite.
+
+    Args:
+        design: ``(B, N, P)``.
+        weights: ``(B, L, N)`` non-negative.
+
+    Returns:
+        ``coefficients (B, L, P)`` and ``ok (B, L)``.
+    """
+    reduced = design[..., :-1].to(torch.float64)  # (B, N, K)
+    weighted = weights.to(torch.float64).unsqueeze(-1) * reduced.unsqueeze(1)  # (B, L, N, K)
+    normal = weighted.transpose(-1, -2) @ reduced.unsqueeze(1)  # (B, L, K, K)
+    if ridge:
+        size = normal.shape[-1]
+        trace = normal.diagonal(dim1=-2, dim2=-1).sum(-1).clamp_min(1e-12)
+        normal = normal + (ridge * trace / size).view(*trace.shape, 1, 1) * torch.eye(
+            size, dtype=normal.dtype, device=normal.device
+        )
+    rhs = weighted.sum(-2, keepdim=True).transpose(-1, -2)  # (B, L, K, 1)
+    solution, info = torch.linalg.solve_ex(normal, rhs)
+    solution = solution.squeeze(-1)
+    ok = (info == 0) & torch.isfinite(solution).all(-1)
+    solution = torch.where(ok.unsqueeze(-1), solution, torch.zeros_like(solution))
+    return torch.cat([solution, -torch.ones_like(solution[..., :1])], dim=-1), ok
+
+
+def sampson_weights(design: Tensor, coefficients: Tensor, inliers: Tensor) -> Tensor:
+    """``inlier / ‖∇f(x)‖²``: weights that make the algebraic refit approximate a geometric fit."""
+    grad_sq = gradient_norm_quadric(coefficients.to(design.dtype)) @ design.transpose(1, 2)  # (B, L, N)
+    weight = inliers.to(design.dtype)
+    typical = (grad_sq * weight).sum(-1, keepdim=True) / weight.sum(-1, keepdim=True).clamp_min(1)
+    return weight / torch.maximum(grad_sq, 1e-3 * typical.clamp_min(1e-12))
+
+
+def cloud_spread(normalized: Tensor, mask: Tensor) -> Tensor:
+    """Largest side ``(B,)`` of each normalised cloud's bounding box (valid points of ``mask (B, N)`` only; 0 for
+    an empty cloud)."""
+    mask = mask.unsqueeze(-1)
+    high = torch.where(mask, normalized, torch.full_like(normalized, -torch.inf)).amax(1)
+    low = torch.where(mask, normalized, torch.full_like(normalized, torch.inf)).amin(1)
+    spread = (high - low).amax(-1)
+    return torch.where(torch.isfinite(spread), spread, torch.zeros_like(spread))
+
+
+def _points_of(design: Tensor) -> tuple[Tensor, int]:
+    """The points back from their monomials ``[x², ..., xy, ..., x, ..., 1]`` (the linear columns)."""
+    num_coeffs = design.shape[-1]
+    dim = 3 if num_coeffs == 10 else 2
+    return design[..., num_coeffs - 1 - dim : num_coeffs - 1], dim
+
+
+def _sampson_sq_naive(coefficients: Tensor, points: Tensor, dim: int) -> Tensor:
+    """f²/‖∇f‖² of one quadric at ``points (N, d)``, with ∇f from the symmetric matrix form."""
+    matrix = coefficients_to_matrix(coefficients)
+    homogeneous = torch.cat([points, torch.ones_like(points[:, :1])], dim=1)
+    value = ((homogeneous @ matrix) * homogeneous).sum(1)
+    gradient = 2 * homogeneous @ matrix[:, :dim]
+    return value.square() / gradient.square().sum(1).clamp_min(torch.finfo(points.dtype).tiny)
+
+
+def squared_residuals_naive(design: Tensor, coefficients: Tensor, residual: str) -> Tensor:
+    """`squared_residuals` one hypothesis at a time, from the points and the quadric's matrix."""
+    points, dim = _points_of(design)
+    out = torch.empty(coefficients.shape[:2] + design.shape[1:2], dtype=design.dtype)
+    for b in range(coefficients.shape[0]):
+        for h in range(coefficients.shape[1]):
+            theta = coefficients[b, h].to(design.dtype)
+            if residual == "sampson":
+                out[b, h] = _sampson_sq_naive(theta, points[b], dim)
+            else:
+                out[b, h] = (design[b] @ (theta / theta.norm())).square()
+    return out
+
+
+def score_hypotheses_naive(
+    design: Tensor, coefficients: Tensor, threshold_sq: Tensor, residual: str
+) -> tuple[Tensor, Tensor]:
+    """`score_hypotheses` as written in the thesis: count the inliers, break ties by their residual sum."""
+    residual_sq = squared_residuals_naive(design, coefficients, residual)
+    keys = torch.empty(coefficients.shape[:2], dtype=torch.float64)
+    counts = torch.empty(coefficients.shape[:2], dtype=torch.long)
+    num_points = design.shape[1]
+    for b in range(coefficients.shape[0]):
+        for h in range(coefficients.shape[1]):
+            ratio = residual_sq[b, h] / threshold_sq[b]
+            inliers = ratio < 1
+            counts[b, h] = int(inliers.sum())
+            keys[b, h] = float(inliers.sum()) - float(ratio[inliers].sum()) / num_points
+    return keys, counts
+
+
+def axis_filter_naive(
+    coefficients: Tensor,
+    spread: Tensor,
+    scale: Tensor,
+    max_axis_ratio: float,
+    max_axis_factor: float,
+    min_semiaxis: float | None,
+    max_semiaxis: float | None,
+) -> Tensor:
+    """`axis_filter` one hypothesis at a time: centre by a solve, semi-axes from an eigen-decomposition."""
+    dim = dim_from_coefficients(coefficients)
+    valid = torch.zeros(coefficients.shape[:2], dtype=torch.bool)
+    for b in range(coefficients.shape[0]):
+        for h in range(coefficients.shape[1]):
+            theta = coefficients[b, h].double()
+            matrix = coefficients_to_matrix(theta / theta.norm())
+            if torch.trace(matrix[:dim, :dim]) < 0:
+                matrix = -matrix
+            shape = matrix[:dim, :dim]
+            eigenvalues = torch.linalg.eigvalsh(shape)
+            if eigenvalues[0] <= 1e-12 * eigenvalues[-1].abs().clamp_min(1e-300):
+                continue
+            center = -torch.linalg.solve(shape, matrix[:dim, dim])
+            radius_sq = -(matrix[dim, dim] + matrix[:dim, dim] @ center)
+            if radius_sq <= 0:
+                continue
+            semiaxes = (radius_sq / eigenvalues).sqrt()  # descending (eigenvalues ascending)
+            largest, smallest = float(semiaxes[0]), float(semiaxes[-1])
+            ok = largest <= max_axis_ratio * smallest and largest <= max_axis_factor * float(spread[b])
+            ok = ok and (min_semiaxis is None or smallest * float(scale[b]) >= min_semiaxis)
+            ok = ok and (max_semiaxis is None or largest * float(scale[b]) <= max_semiaxis)
+            valid[b, h] = ok
+    return valid
+
+
+def weighted_refit_naive(design: Tensor, weights: Tensor) -> tuple[Tensor, Tensor]:
+    """`weighted_refit` (no ridge) as one weighted least-squares problem per candidate (`torch.linalg.lstsq`)."""
+    reduced = design[..., :-1].double()
+    out = torch.zeros(weights.shape[:2] + design.shape[-1:], dtype=torch.float64)
+    ok = torch.zeros(weights.shape[:2], dtype=torch.bool)
+    for b in range(weights.shape[0]):
+        for candidate in range(weights.shape[1]):
+            root = weights[b, candidate].double().clamp_min(0).sqrt().unsqueeze(-1)
+            solution = torch.linalg.lstsq(root * reduced[b], root[:, 0], driver="gelsd").solution
+            if torch.isfinite(solution).all():
+                out[b, candidate] = torch.cat([solution, solution.new_tensor([-1.0])])
+                ok[b, candidate] = True
+    return out, ok
