@@ -2,7 +2,7 @@
 the training step (forward + backward + AdamW) at the training config's batch size.
 
 Crops are resampled to the network's 512 points as `evaluate.py` and the ONNX runtime feed them
-(`export.preprocess.resample_points`; ``--raw`` feeds the N points as they are), for each number of
+(`greenhouse_vision.preprocess.resample_points`; ``--raw`` feeds the N points as they are), for each number of
 test-time rolls in ``--test-rotations``.
 
     .venv/bin/python benchmarks/pointnet2_speed.py [--preset paper] [--threads 2] [--test-rotations 1 4 8]
@@ -18,8 +18,8 @@ import numpy as np
 import torch
 from _timing import timings
 
-from greenhouse_vision.export.preprocess import resample_points
 from greenhouse_vision.models.pointnet2 import PointNet2Volume
+from greenhouse_vision.preprocess import resample_points
 
 
 def _cloud(batch: int, count: int, generator: torch.Generator) -> torch.Tensor:

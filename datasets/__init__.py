@@ -10,4 +10,4 @@ from greenhouse_vision.datasets.crops import (
     save_crop,
 )
 
-__all__ = ["Crop", "CropDataset", "CropError", "collate_crops", "find_crops", "load_crop", "save_crop"]
+__all__ = ["Crop", "CropDataset", "CropError", "collate_crops", "find_crops", "load_crop", "load_crops", "save_crop"]

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["Crop", "CropError", "save_crop", "load_crop", "find_crops", "CropDataset", "collate_crops"]
+__all__ = ["load_crops", "Crop", "CropError", "save_crop", "load_crop", "find_crops", "CropDataset", "collate_crops"]
 
 log = logging.getLogger(__name__)
 
@@ -203,3 +203,18 @@ def collate_crops(crops: list[Crop], dtype: torch.dtype = torch.float32) -> dict
         "rotation": rotation,
         "paths": [c.path for c in crops],
     }
+
+
+def load_crops(root: str | Path) -> tuple[list[Crop], list[str]]:
+    """Read every crop under ``root``; unreadable files are named in a warning, counted and skipped."""
+    dataset = CropDataset(root)
+    crops, skipped = [], []
+    for index in range(len(dataset)):
+        try:
+            crops.append(dataset[index])
+        except CropError as error:
+            log.warning("skipping unreadable crop: %s", error)
+            skipped.append(str(error))
+    if skipped:
+        log.warning("%d of %d crop files could not be read and were skipped", len(skipped), len(dataset))
+    return crops, skipped

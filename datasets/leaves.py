@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from greenhouse_vision.export.preprocess import read_image, square_resize
+from greenhouse_vision.preprocess import read_image, square_resize
 
 __all__ = [
     "IMAGE_SUFFIXES",

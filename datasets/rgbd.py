@@ -30,7 +30,7 @@ import numpy as np
 
 from greenhouse_vision.datasets.crops import Crop, save_crop
 from greenhouse_vision.datasets.leaves import IMAGE_SUFFIXES
-from greenhouse_vision.export.preprocess import MIN_POINTS
+from greenhouse_vision.preprocess import MIN_POINTS
 
 __all__ = [
     "Intrinsics",

@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 
 from greenhouse_vision.datasets.crops import Crop
-from greenhouse_vision.export.preprocess import MIN_POINTS
+from greenhouse_vision.preprocess import MIN_POINTS, crop_indices
 
 __all__ = ["MIN_POINTS", "Augment", "crop_problem", "check_crops", "resample_indices", "PointCloudSet", "split_crops"]
 
@@ -78,17 +78,23 @@ def resample_indices(
 ) -> Tensor:
     """``num_points`` indices into ``count`` points: a random subset, or every point plus repeats.
 
-    ``repeat="random"`` draws the repeats (training); ``"even"`` repeats each point ⌊num_points / count⌋ or
-    ⌈num_points / count⌉ times in order, as the ONNX runtime does (`export.preprocess.resample_points`).
+    ``repeat="random"`` draws the repeats (training); ``"even"`` is inference's rule,
+    `greenhouse_vision.preprocess.crop_indices` (each point repeated ⌊num_points / count⌋ or ⌈num_points / count⌉
+    times in order), with the subset of a larger crop drawn from ``generator``.
     """
     if repeat not in ("random", "even"):
         raise ValueError(f"unknown repeat {repeat!r}; valid: 'random', 'even'")
-    if count > num_points or (count == num_points and repeat == "random"):
-        return torch.randperm(count, generator=generator)[:num_points]
     if repeat == "even":
-        return torch.arange(num_points) * count // num_points
+        return torch.from_numpy(crop_indices(count, num_points, "repeat", torch_permutation(generator)))
+    if count >= num_points:
+        return torch.randperm(count, generator=generator)[:num_points]
     extra = torch.randint(count, (num_points - count,), generator=generator)
     return torch.cat([torch.arange(count), extra])
+
+
+def torch_permutation(generator: torch.Generator | None):
+    """``n → torch.randperm(n, generator)`` as numpy: the torch side's RNG for `crop_indices`."""
+    return lambda n: torch.randperm(n, generator=generator).numpy()
 
 
 def _rotation_z(angle: float) -> Tensor:

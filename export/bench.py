@@ -15,6 +15,7 @@ import resource
 import shutil
 import subprocess
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing import get_context
@@ -159,6 +160,57 @@ def _crops(count: int, points: int, seed: int) -> list[np.ndarray]:
     return crops
 
 
+def _frames(count: int, plan: dict, seed: int) -> list[np.ndarray]:
+    """Random uint8 camera frames of the plan's size (what the classifier's preprocessing cuts from)."""
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, (*plan["frame_hw"], 3), dtype=np.uint8) for _ in range(count)]
+
+
+@dataclass(frozen=True)
+class _TaskBench:
+    """What benchmarking one task needs: the profile's batch key, synthetic inputs, how the runtime prepares and
+    runs them, and how a batch's time becomes the budget's rate."""
+
+    batch_key: str
+    inputs: Callable[[int, dict], list]  # (batch, plan) → raw inputs (seeded by the batch size)
+    describe: Callable[[dict, object], str]
+    feeds: Callable[[object, list], dict]  # (runtime model, raw inputs) → the graph's feeds
+    call: str  # the runtime method that runs prepared feeds (the hybrid's infer runs two passes around its fitter)
+    unit: Callable[[int], str]
+    rate: Callable[[int, float], float]  # (batch, seconds per batch) → frames per second
+
+
+# the task table's benchmark column
+_TASKS = {
+    "volume": _TaskBench(
+        batch_key="crops_per_frame",
+        inputs=lambda batch, plan: _crops(batch, plan["points"], seed=batch),
+        describe=lambda plan, model: f"{plan['points']} points per crop",
+        feeds=lambda model, crops: model.prepare(crops),
+        call="infer",
+        unit=lambda batch: f"depth frames/s ({batch} crops each)",
+        rate=lambda batch, seconds: 1 / seconds,
+    ),
+    "mildew": _TaskBench(
+        batch_key="batch",
+        inputs=lambda batch, plan: _frames(batch, plan, seed=batch),
+        describe=lambda plan, model: (
+            f"{plan['frame_hw'][1]}×{plan['frame_hw'][0]} frame → {model.image_size}×{model.image_size}"
+        ),
+        feeds=lambda model, frames: {"image": model.prepare(frames)},
+        call="run",
+        unit=lambda batch: "classified frames/s",
+        rate=lambda batch, seconds: batch / seconds,
+    ),
+}
+
+
+def _task_bench(task: str) -> _TaskBench:
+    if task not in _TASKS:
+        raise ValueError(f"cannot benchmark task {task!r}; valid tasks: {sorted(_TASKS)}")
+    return _TASKS[task]
+
+
 def _measure_onnx(path: str, provider: str, threads: int, plan: dict) -> dict:
     """In a child process: time one ONNX model through the runtime (preprocessing timed apart)."""
     import warnings
@@ -175,62 +227,39 @@ def _measure_onnx(path: str, provider: str, threads: int, plan: dict) -> dict:
         "task": model.metadata["task"],
         "trained": model.trained,
     }
+    task = _task_bench(out["task"])
+    out["input"] = task.describe(plan, model)
+    call = getattr(model, task.call)
     timings = {}
     for batch in plan["batches"]:
-        if out["task"] == "mildew":
-            size = model.image_size
-            rng = np.random.default_rng(batch)
-            frames = [rng.integers(0, 256, (*plan["frame_hw"], 3), dtype=np.uint8) for _ in range(batch)]
-            feeds = {"image": model.prepare(frames)}
-            prepare = lambda frames=frames: model.prepare(frames)
-            out["input"] = f"{plan['frame_hw'][1]}×{plan['frame_hw'][0]} frame → {size}×{size}"
-        else:
-            crops = _crops(batch, plan["points"], seed=batch)
-            feeds = model.prepare(crops)
-            prepare = lambda crops=crops: model.prepare(crops)
-            out["input"] = f"{plan['points']} points per crop"
-        call = model.run if out["task"] == "mildew" else model.infer  # a hybrid: two passes around its fitter
-        timings[str(batch)] = _stats(time_calls(lambda feeds=feeds, call=call: call(feeds), *plan["repeat"]), batch)
+        items = task.inputs(batch, plan)
+        feeds = task.feeds(model, items)
+        prepare = lambda items=items: task.feeds(model, items)
+        timings[str(batch)] = _stats(time_calls(lambda feeds=feeds: call(feeds), *plan["repeat"]), batch)
         timings[str(batch)]["preprocess_ms"] = float(np.median(time_calls(prepare, 2, 20, None)) * 1e3)
     out["timings"] = timings
     out["peak_rss_mib"] = peak_rss_mib()
     return out
 
 
-def _measure_torch(ckpt: str, threads: int, plan: dict) -> dict:
-    """In a child process: the checkpoint in torch eager on CPU, same inputs as the ONNX run."""
+def _measure_torch(ckpt: str, onnx_path: str, threads: int, plan: dict) -> dict:
+    """In a child process: the checkpoint in torch eager on CPU, fed what the runtime prepares from the same
+    inputs as the ONNX run."""
     import torch
 
-    from greenhouse_vision.export.preprocess import normalise_images, pad_crops, square_resize
-    from greenhouse_vision.trainers.checkpoints import checkpoint_task, read_checkpoint
+    from greenhouse_vision.export.runtime import load
+    from greenhouse_vision.trainers.tasks import load_model
 
     torch.set_num_threads(threads)
-    task = checkpoint_task(read_checkpoint(ckpt))
-    if task == "volume":
-        from greenhouse_vision.trainers.volume import load_volume_model
-
-        model = load_volume_model(ckpt)
-        num_points, padding = getattr(model, "num_points", None), getattr(model, "padding", "mask")
-    else:
-        from greenhouse_vision.trainers.mildew import load_classifier
-
-        model, hparams = load_classifier(ckpt)
+    trained = load_model(ckpt)
+    task = _task_bench(trained.task)
+    runtime = load(onnx_path, providers=["cpu"])
     timings = {}
     for batch in plan["batches"]:
-        if task == "volume":
-            points, mask = pad_crops(
-                _crops(batch, plan["points"], seed=batch), num_points, np.random.default_rng(0), padding
-            )
-            inputs = (torch.from_numpy(points), torch.from_numpy(mask))
-        else:
-            rng = np.random.default_rng(batch)
-            size = hparams["image_size"]
-            images = [square_resize(rng.integers(0, 256, (*plan["frame_hw"], 3), dtype=np.uint8), size)]
-            inputs = (torch.from_numpy(normalise_images(images * batch, hparams["mean"], hparams["std"])),)
-        with torch.inference_mode():
-            timings[str(batch)] = _stats(time_calls(lambda inputs=inputs: model(*inputs), *plan["repeat"]), batch)
+        feeds = task.feeds(runtime, task.inputs(batch, plan))
+        timings[str(batch)] = _stats(time_calls(lambda feeds=feeds: trained.run_feeds(feeds), *plan["repeat"]), batch)
     return {
-        "task": task,
+        "task": trained.task,
         "timings": timings,
         "threads": torch.get_num_threads(),
         "peak_rss_mib": peak_rss_mib(),
@@ -290,7 +319,7 @@ def bench(
         meta = load(path, providers=["cpu"]).metadata  # validates the file before a child is spawned
         task = meta["task"]
         budget = profile.budgets.get(task, {})
-        batch = int(budget.get("batch" if task == "mildew" else "crops_per_frame", 1))
+        batch = int(budget.get(_task_bench(task).batch_key, 1))
         plan = {
             "batches": sorted({1, batch}),
             "repeat": (warmup, runs, time_limit),
@@ -303,7 +332,7 @@ def bench(
         entry["model_config"] = meta.get("model", {})
         if ckpts:
             progress(f"  torch eager: {ckpts[index]} ...")
-            entry["torch"] = _in_child(_measure_torch, str(ckpts[index]), applied, plan)
+            entry["torch"] = _in_child(_measure_torch, str(ckpts[index]), str(path), applied, plan)
         entry["verdicts"] = _verdicts(entry, meta, budget, batch, host, profile)
         report["models"].append(entry)
     return report
@@ -315,20 +344,17 @@ def _verdicts(entry: dict, meta: dict, budget: dict, batch: int, host: dict, pro
     timing = entry["timings"][str(batch)]
     # end to end: the model call plus its preprocessing (resize + normalise, or padding), per profile batch
     seconds = (timing["mean_ms"] + timing["preprocess_ms"]) / 1e3
-    if entry["task"] == "mildew":
-        measured, unit = batch / seconds, "classified frames/s"
-        wanted_size = budget.get("image_size")
-        size = meta["preprocessing"]["image_size"]
-        if wanted_size and size != wanted_size:
-            return [
-                {
-                    "budget": f"≥ {budget['frames_per_second']} {unit} at {wanted_size} px",
-                    "measured": measured,
-                    "verdict": f"n/a (model runs at {size} px)",
-                }
-            ]
-    else:
-        measured, unit = 1 / seconds, f"depth frames/s ({batch} crops each)"
+    task = _task_bench(entry["task"])
+    measured, unit = task.rate(batch, seconds), task.unit(batch)
+    wanted_size, size = budget.get("image_size"), meta["preprocessing"].get("image_size")
+    if wanted_size and size and size != wanted_size:
+        return [
+            {
+                "budget": f"≥ {budget['frames_per_second']} {unit} at {wanted_size} px",
+                "measured": measured,
+                "verdict": f"n/a (model runs at {size} px)",
+            }
+        ]
     wanted = float(budget["frames_per_second"])
     where = "this host" if _same_cpu(host, profile) else f"this host ({host['cpu']}), not the {profile.name}"
     return [

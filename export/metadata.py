@@ -8,7 +8,7 @@ Every value is a string; structured values are JSON. Keys:
 ``inputs``          ``[{"name", "shape", "dtype"}]``, symbolic dimensions as strings (``"B"``, ``"N"``)
 ``outputs``         same, for the outputs
 ``preprocessing``   volume: ``num_points``, ``min_points``, ``max_points``, ``centring``, ``subsample``,
-                    ``padding`` (``repeat`` or ``mask``, see `export.preprocess.pad_crops`), ``test_rotations``;
+                    ``padding`` (``repeat`` or ``mask``, see `preprocess.pad_crops`), ``test_rotations``;
                     mildew: ``image_size``, ``resize``, ``color``, ``scale``, ``mean``, ``std``, ``layout``
 ``class_names``     mildew: the two class names, index order; volume: ``[]``
 ``units``           e.g. ``{"points": "m", "volume": "m^3", "semiaxes": "m"}``

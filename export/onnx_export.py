@@ -14,7 +14,7 @@ import io
 import logging
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from greenhouse_vision.export import metadata as meta
-from greenhouse_vision.export.preprocess import MIN_POINTS, normalise_images
+from greenhouse_vision.preprocess import MIN_POINTS, normalise_images
 
 __all__ = [
     "MAX_POINTS",
@@ -227,7 +227,8 @@ def _example_fit(points: torch.Tensor, mask: torch.Tensor, seed: int) -> tuple[t
     return features, regression, num_valid, volume, 0.05 * volume, semiaxes, inliers, found
 
 
-def _volume_exportable(model: nn.Module, source: str, config: dict, trained: bool) -> Exportable:
+def _volume_exportable(loaded) -> Exportable:
+    model, source, config, trained = loaded.network, loaded.source, loaded.hparams["config"], loaded.trained
     if hasattr(model, "network") and hasattr(model, "combine"):
         return _hybrid_exportable(model, source, config, trained)
     use_colors = bool(getattr(model, "use_colors", False))
@@ -264,8 +265,12 @@ def _volume_exportable(model: nn.Module, source: str, config: dict, trained: boo
     )
 
 
-def _mildew_exportable(model: nn.Module, hparams: dict, source: str, trained: bool) -> Exportable:
+def _mildew_exportable(loaded) -> Exportable:
+    model, hparams, source, trained = loaded.network, loaded.hparams, loaded.source, loaded.trained
     size = int(hparams["image_size"])
+    if not trained:  # random weights: give batch norm realistic statistics first
+        _calibrate_batchnorm(model, size)
+        model.eval()
     return Exportable(
         module=_ClassifierGraph(model).eval(),
         task="mildew",
@@ -306,54 +311,32 @@ def _common_metadata(config: dict, source: str, trained: bool) -> dict:
     }
 
 
+# task → how its trained model becomes an exportable graph (the task table's export column)
+_EXPORTABLES = {"volume": _volume_exportable, "mildew": _mildew_exportable}
+
+
+def _exportable(loaded) -> Exportable:
+    if loaded.task not in _EXPORTABLES:
+        raise ValueError(f"{loaded.source}: cannot export task {loaded.task!r}; valid tasks: {sorted(_EXPORTABLES)}")
+    return _EXPORTABLES[loaded.task](loaded)
+
+
 def from_checkpoint(path: str | Path, test_rotations: int | None = None) -> Exportable:
     """The network of one of our checkpoints, wrapped for export (task read from the checkpoint);
-    ``test_rotations`` overrides a PointNet++ regressor's test-time rolls (`trainers.volume.load_volume_model`)."""
-    from greenhouse_vision.trainers.checkpoints import checkpoint_task, read_checkpoint
+    ``test_rotations`` overrides a PointNet++ regressor's test-time rolls (an inference setting)."""
+    from greenhouse_vision.trainers.tasks import load_model
 
-    checkpoint = read_checkpoint(path)
-    task = checkpoint_task(checkpoint)
-    if task == "volume":
-        from greenhouse_vision.trainers.volume import load_volume_model
-
-        model = load_volume_model(path, test_rotations)
-        return _volume_exportable(model, str(path), checkpoint["hyper_parameters"]["config"], True)
-    if test_rotations is not None:
-        raise ValueError(f"{path}: test_rotations applies to volume regressors, not to a {task!r} model")
-    if task == "mildew":
-        from greenhouse_vision.trainers.mildew import load_classifier
-
-        model, hparams = load_classifier(path)
-        return _mildew_exportable(model, hparams, str(path), True)
-    raise ValueError(f"{path}: cannot export task {task!r}; valid tasks: {list(meta.TASKS)}")
+    return _exportable(load_model(path, test_rotations=test_rotations))
 
 
 def from_config(path: str | Path, overrides: list[str] | None = None) -> Exportable:
     """The network a training config builds (random weights unless ``model.checkpoint_path``): for timing."""
-    from greenhouse_vision.trainers.config import to_dict
     from greenhouse_vision.trainers.runner import load_run_config
+    from greenhouse_vision.trainers.tasks import build_untrained
 
-    config = load_run_config(path, overrides or [])
-    trained = bool(config.model.checkpoint_path)
-    if config.task == "volume":
-        from greenhouse_vision.trainers.volume import build_volume_model
-
-        model = build_volume_model(asdict(config.model), config.data.num_points).eval()
-        return _volume_exportable(model, str(path), to_dict(config), trained)
-    from greenhouse_vision.datasets.leaves import IMAGENET_MEAN, IMAGENET_STD
-    from greenhouse_vision.trainers.mildew import build_classifier
-
-    hparams = {
-        "image_size": config.data.image_size,
-        "class_names": config.data.class_names,
-        "mean": IMAGENET_MEAN,
-        "std": IMAGENET_STD,
-        "config": to_dict(config),
-    }
-    model = build_classifier(asdict(config.model))
-    if not trained:
-        _calibrate_batchnorm(model, config.data.image_size)
-    return _mildew_exportable(model.eval(), hparams, str(path), trained)
+    loaded = build_untrained(load_run_config(path, overrides or []))
+    loaded.source = str(path)
+    return _exportable(loaded)
 
 
 @torch.no_grad()
@@ -477,7 +460,7 @@ def check_parity(
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     cases = []
     scales = {"volume": 1e6, "semiaxes": 1e3, "threshold": 1e3}  # cm³, mm; others as they are
-    for label, inputs in _parity_inputs(exportable, seed):
+    for label, inputs in _PARITY_INPUTS[exportable.task](exportable, seed):
         with torch.no_grad():
             expected = exportable.module(*inputs)
         expected = [t.numpy() for t in (expected if isinstance(expected, tuple) else (expected,))]
@@ -489,8 +472,9 @@ def check_parity(
             diffs[name] = float(np.abs(want - have).max())
             passed &= bool(np.allclose(have, want, rtol=rtol, atol=atol))
         argmax = None
-        if exportable.task == "mildew":
-            argmax = bool((expected[0].argmax(1) == got[0].argmax(1)).all())
+        if "probabilities" in exportable.output_names:  # a classifier must also pick the same class
+            index = exportable.output_names.index("probabilities")
+            argmax = bool((expected[index].argmax(1) == got[index].argmax(1)).all())
             passed &= argmax
         cases.append(ParityCase(label, diffs, passed, argmax))
     failed = [c for c in cases if not c.passed]
@@ -502,16 +486,17 @@ def check_parity(
     return cases
 
 
-def _parity_inputs(exportable: Exportable, seed: int):
-    if exportable.task == "mildew":
-        size = exportable.example[0].shape[-1]
-        rng = np.random.default_rng(seed)
-        preprocessing = exportable.metadata["preprocessing"]
-        for batch in (1, 3):
-            images = rng.integers(0, 256, (batch, size, size, 3), dtype=np.uint8)
-            tensor = torch.from_numpy(normalise_images(list(images), preprocessing["mean"], preprocessing["std"]))
-            yield f"batch {batch}, {size}×{size}", (tensor,)
-        return
+def _image_parity_inputs(exportable: Exportable, seed: int):
+    size = exportable.example[0].shape[-1]
+    rng = np.random.default_rng(seed)
+    preprocessing = exportable.metadata["preprocessing"]
+    for batch in (1, 3):
+        images = rng.integers(0, 256, (batch, size, size, 3), dtype=np.uint8)
+        tensor = torch.from_numpy(normalise_images(list(images), preprocessing["mean"], preprocessing["std"]))
+        yield f"batch {batch}, {size}×{size}", (tensor,)
+
+
+def _cloud_parity_inputs(exportable: Exportable, seed: int):
     shapes = [(1, MIN_POINTS), (3, 130), (2, 830), (1, MAX_POINTS)]
     clouds = [(f"batch {b}, N {n}", c) for (b, n), c in zip(shapes, _example_clouds(shapes, seed))]
     clouds.append(("batch 4, N 300 ragged mask", _example_clouds([(4, 300)], seed + 1, ragged=True)[0]))
@@ -522,6 +507,10 @@ def _parity_inputs(exportable: Exportable, seed: int):
         if "colors" in exportable.input_names:
             inputs = (*inputs, torch.rand(*points.shape, generator=torch.Generator().manual_seed(seed)))
         yield label, inputs
+
+
+# task → the inputs its graph is checked on
+_PARITY_INPUTS = {"volume": _cloud_parity_inputs, "mildew": _image_parity_inputs}
 
 
 def format_report(result: ExportResult, cases: list[ParityCase] | None, task: str) -> str:

@@ -24,7 +24,8 @@ import numpy as np
 import onnxruntime
 
 from greenhouse_vision.export.metadata import decode
-from greenhouse_vision.export.preprocess import (
+from greenhouse_vision.export.soft_ransac_np import SoftRansacNumpy
+from greenhouse_vision.preprocess import (
     MIN_POINTS,
     check_points,
     normalise_images,
@@ -32,7 +33,6 @@ from greenhouse_vision.export.preprocess import (
     read_image,
     square_resize,
 )
-from greenhouse_vision.export.soft_ransac_np import SoftRansacNumpy
 
 __all__ = ["PROVIDERS", "OnnxModel", "VolumeEstimator", "MildewClassifier", "load", "create_session"]
 

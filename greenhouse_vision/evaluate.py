@@ -15,12 +15,12 @@ import logging
 import sys
 from pathlib import Path
 
+from greenhouse_vision.datasets.crops import load_crops
 from greenhouse_vision.datasets.synthetic import NAMED_SETS, generate_crop, named_set
 from greenhouse_vision.trainers.config import load_config
 from greenhouse_vision.trainers.evaluation import (
     build_methods,
     evaluate_crops,
-    load_crops,
     markdown_table,
     summarize,
     write_outputs,

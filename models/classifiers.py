@@ -7,15 +7,13 @@ one of our Lightning checkpoints). ``forward`` returns logits ``(B, num_classes)
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import torch
 from torch import nn
 
+from greenhouse_vision.models.checkpoint import load_weights
 from greenhouse_vision.models.registry import register_model
 from greenhouse_vision.models.yolo_cls import YoloClassifier
 
-__all__ = ["TIMM_NAMES", "CLASSIFIER_FAMILIES", "build_timm", "load_weights"]
+__all__ = ["TIMM_NAMES", "CLASSIFIER_FAMILIES", "build_timm"]
 
 # our registry name → timm architecture
 TIMM_NAMES = {
@@ -29,27 +27,6 @@ TIMM_NAMES = {
 }
 # registry name → family ("yolo" trains at lr 0.01, "timm" at 0.001 in the reference thesis)
 CLASSIFIER_FAMILIES = {**{f"yolov8{s}_cls": "yolo" for s in "nsm"}, **dict.fromkeys(TIMM_NAMES, "timm")}
-
-
-def load_weights(model: nn.Module, checkpoint_path: str | Path) -> nn.Module:
-    """Load a user's weights into ``model``; missing files and mismatched keys give a clear error."""
-    path = Path(checkpoint_path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint_path {path} does not exist")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # noqa: BLE001
-        raise ValueError(f"{path} is not a readable PyTorch checkpoint ({type(error).__name__}: {error})") from error
-    for key in ("state_dict", "model"):
-        if isinstance(state, dict) and isinstance(state.get(key), dict):
-            state = state[key]
-    if any(k.startswith("model.") for k in state):  # our Lightning checkpoints
-        state = {k[len("model.") :]: v for k, v in state.items() if k.startswith("model.")}
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as error:
-        raise ValueError(f"{path}: weights do not fit {type(model).__name__}: {error}") from error
-    return model
 
 
 def build_timm(name: str, num_classes: int = 2, checkpoint_path: str | None = None, **kwargs) -> nn.Module:

@@ -2,6 +2,7 @@
 / ``models`` packages, from a folder outside the repository."""
 
 import json
+import shutil
 import site
 import subprocess
 import sys
@@ -16,6 +17,10 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("wheel")
+    # a copy of the sources: setuptools leaves build/ beside them, whose stale files would leak into later wheels
+    source = out / "source"
+    ignore = shutil.ignore_patterns(".git", ".venv", "build", "runs", "outputs", "data", "*.egg-info", "__pycache__")
+    shutil.copytree(ROOT, source, ignore=ignore)
     subprocess.run(
         [
             sys.executable,
@@ -27,7 +32,7 @@ def wheel(tmp_path_factory) -> Path:
             "--no-build-isolation",
             "-w",
             str(out),
-            str(ROOT),
+            str(source),
         ],
         check=True,
         capture_output=True,

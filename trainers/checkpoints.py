@@ -7,6 +7,8 @@ from pathlib import Path
 
 import torch
 
+from greenhouse_vision.models.checkpoint import clean_state_dict, read_state
+
 __all__ = ["package_version", "read_checkpoint", "checkpoint_task", "model_state_dict", "check_same_model"]
 
 
@@ -18,14 +20,8 @@ def package_version() -> str:
 
 
 def read_checkpoint(path: str | Path) -> dict:
-    """Load a checkpoint on CPU; missing, unreadable or non-greenhouse-vision files raise a clear error."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # noqa: BLE001 - any loader failure means the file is not a usable checkpoint
-        raise ValueError(f"{path} is not a readable PyTorch checkpoint ({type(error).__name__}: {error})") from error
+    """Load one of our checkpoints on CPU; missing, unreadable or non-greenhouse-vision files raise a clear error."""
+    checkpoint = read_state(path)
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise ValueError(f"{path} is not a Lightning checkpoint (no 'state_dict')")
     hparams = checkpoint.get("hyper_parameters") or {}
@@ -40,8 +36,7 @@ def checkpoint_task(checkpoint: dict) -> str:
 
 def model_state_dict(checkpoint: dict) -> dict[str, torch.Tensor]:
     """The network's weights (the task module's ``model.`` prefix removed)."""
-    prefix = "model."
-    return {k[len(prefix) :]: v for k, v in checkpoint["state_dict"].items() if k.startswith(prefix)}
+    return clean_state_dict(checkpoint)
 
 
 # model arguments that change inference only (not the weights): a checkpoint may differ in them

@@ -19,16 +19,17 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from greenhouse_vision.datasets.crops import Crop, CropDataset, CropError, collate_crops
-from greenhouse_vision.datasets.volume import resample_indices
+from greenhouse_vision.datasets.crops import Crop, collate_crops
+from greenhouse_vision.datasets.volume import torch_permutation
 from greenhouse_vision.models import EllipsoidFit, build_model, list_models
 from greenhouse_vision.models.ops import ellipsoid_iou
+from greenhouse_vision.preprocess import crop_indices
+from greenhouse_vision.trainers.tasks import load_model
 
 __all__ = [
     "RegressorMethod",
     "build_methods",
     "evaluate_crops",
-    "load_crops",
     "summarize",
     "markdown_table",
     "write_outputs",
@@ -57,9 +58,7 @@ def build_methods(
     for name in names:
         if "=" in name:
             label, path = (part.strip() for part in name.split("=", 1))
-            from greenhouse_vision.trainers.volume import load_volume_model  # lazy: trainers.volume imports this module
-
-            methods[label] = RegressorMethod(load_volume_model(path, test_rotations))
+            methods[label] = RegressorMethod(load_model(path, task="volume", test_rotations=test_rotations).network)
             continue
         if name not in list_models("fitter"):
             raise ValueError(
@@ -113,9 +112,8 @@ class RegressorMethod:
 
 
 def _resample(points, mask, num_points: int | None, padding: str, generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """The crops as `export.preprocess.pad_crops` gives them to the ONNX model: at most ``num_points`` valid
-    points per cloud (a random subset) and, with ``padding="repeat"``, smaller crops evenly repeated up to it
-    (`datasets.volume.resample_indices`); unchanged when ``num_points`` is None."""
+    """The crops as `greenhouse_vision.preprocess.pad_crops` gives them to the ONNX model (the same
+    `crop_indices` rule, the subsets drawn from ``generator``); unchanged when ``num_points`` is None."""
     if num_points is None or (padding == "mask" and int(mask.sum(1).max()) <= num_points):
         return points, mask
     width = num_points if padding == "repeat" else min(points.shape[1], num_points)
@@ -123,25 +121,9 @@ def _resample(points, mask, num_points: int | None, padding: str, generator) -> 
     keep = torch.zeros(len(points), width, dtype=torch.bool)
     for i in range(len(points)):
         valid = points[i, mask[i]]
-        if len(valid) > num_points or padding == "repeat":
-            valid = valid[resample_indices(len(valid), num_points, generator, repeat="even")]
+        valid = valid[torch.from_numpy(crop_indices(len(valid), num_points, padding, torch_permutation(generator)))]
         out[i, : len(valid)], keep[i, : len(valid)] = valid, True
     return out, keep
-
-
-def load_crops(root: str | Path) -> tuple[list[Crop], list[str]]:
-    """Read every crop under ``root``; unreadable files are named in a warning, counted and skipped."""
-    dataset = CropDataset(root)
-    crops, skipped = [], []
-    for index in range(len(dataset)):
-        try:
-            crops.append(dataset[index])
-        except CropError as error:
-            log.warning("skipping unreadable crop: %s", error)
-            skipped.append(str(error))
-    if skipped:
-        log.warning("%d of %d crop files could not be read and were skipped", len(skipped), len(dataset))
-    return crops, skipped
 
 
 def evaluate_crops(

@@ -15,14 +15,14 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from greenhouse_vision.datasets.crops import collate_crops
+from greenhouse_vision.datasets.crops import collate_crops, load_crops
 from greenhouse_vision.datasets.synthetic.sets import SyntheticSpec, generate_crop, thesis_sets, write_synthetic_set
 from greenhouse_vision.models import build_model
 from greenhouse_vision.models.ellipsoid import check_positive
 from greenhouse_vision.models.ops import ellipsoid_iou
 from greenhouse_vision.models.ransac import RansacEllipsoid
 from greenhouse_vision.trainers.config import save_config, to_dict
-from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops, load_crops, markdown_table, summarize
+from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops, markdown_table, summarize
 
 __all__ = ["FitStudyConfig", "run_fit_study"]
 

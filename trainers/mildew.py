@@ -35,13 +35,14 @@ from greenhouse_vision.datasets.leaves import (
 )
 from greenhouse_vision.datasets.synthetic.leaves import SyntheticLeafSpec, write_synthetic_leaves
 from greenhouse_vision.models import build_model, list_models
-from greenhouse_vision.models.classifiers import load_weights
-from greenhouse_vision.trainers.checkpoints import checkpoint_task, model_state_dict, read_checkpoint
+from greenhouse_vision.models.checkpoint import load_weights
+from greenhouse_vision.trainers.checkpoints import model_state_dict
 from greenhouse_vision.trainers.common import CheckpointConfig, OptimConfig, RunConfig, build_optimizer, make_loader
 from greenhouse_vision.trainers.config import to_dict
 from greenhouse_vision.trainers.metrics import Collector, best_threshold, binary_at
+from greenhouse_vision.trainers.tasks import TrainedModel
 
-__all__ = ["MildewConfig", "MildewDataModule", "MildewTask", "load_classifier", "CONFIG", "build"]
+__all__ = ["MildewConfig", "MildewDataModule", "MildewTask", "CONFIG", "build", "load", "untrained"]
 
 log = logging.getLogger(__name__)
 
@@ -120,18 +121,40 @@ def build_classifier(model: dict) -> nn.Module:
     return network
 
 
-def load_classifier(path: str | Path) -> tuple[nn.Module, dict]:
-    """A trained classifier and its hyper-parameters (image size, class names, normalisation, decision threshold)."""
-    checkpoint = read_checkpoint(path)
-    if checkpoint_task(checkpoint) != "mildew":
-        raise ValueError(f"{path} holds a {checkpoint_task(checkpoint)!r} model, not a mildew classifier")
+def load(checkpoint: dict, path: str | Path) -> TrainedModel:
+    """The task table's loader: a trained classifier and its hyper-parameters (image size, class names,
+    normalisation and the validation-chosen ``decision_threshold``)."""
     hparams = dict(checkpoint["hyper_parameters"])
     network = build_classifier({**hparams["model"], "checkpoint_path": None})
     network.load_state_dict(model_state_dict(checkpoint))
-    # The validation-chosen decision threshold (a buffer of the task module; 0.5 in older checkpoints).
-    threshold = checkpoint["state_dict"].get("decision_threshold")
-    hparams["decision_threshold"] = 0.5 if threshold is None else float(threshold)
-    return network.eval(), hparams
+    # checkpoints before the threshold moved to the hyper-parameters kept it as a buffer of the task module
+    if "decision_threshold" not in hparams:
+        threshold = checkpoint["state_dict"].get("decision_threshold")
+        hparams["decision_threshold"] = 0.5 if threshold is None else float(threshold)
+    return _trained(network.eval(), hparams, str(path), trained=True)
+
+
+def untrained(config: MildewConfig) -> TrainedModel:
+    """The classifier a config builds (random weights unless ``model.checkpoint_path``), for export and timing."""
+    hparams = {
+        "model": asdict(config.model),
+        "image_size": config.data.image_size,
+        "class_names": config.data.class_names,
+        "mean": IMAGENET_MEAN,
+        "std": IMAGENET_STD,
+        "decision_threshold": 0.5,
+        "config": to_dict(config),
+    }
+    network = build_classifier(asdict(config.model)).eval()
+    return _trained(network, hparams, "config", trained=bool(config.model.checkpoint_path))
+
+
+def _trained(network: nn.Module, hparams: dict, source: str, trained: bool) -> TrainedModel:
+    @torch.inference_mode()
+    def run_feeds(feeds: dict) -> dict:
+        return {"probabilities": network(torch.from_numpy(feeds["image"])).softmax(1).numpy()}
+
+    return TrainedModel("mildew", network, hparams, source, trained, run_feeds)
 
 
 class MildewDataModule(L.LightningDataModule):
@@ -229,6 +252,7 @@ class MildewTask(L.LightningModule):
         mean: tuple = IMAGENET_MEAN,
         std: tuple = IMAGENET_STD,
         config: dict | None = None,
+        decision_threshold: float = 0.5,
     ):
         super().__init__()
         self.save_hyperparameters()
@@ -236,9 +260,6 @@ class MildewTask(L.LightningModule):
         self.loss = nn.CrossEntropyLoss()
         self.val_metrics = _binary_metrics()
         self.test_metrics = nn.ModuleList(_binary_metrics() for _ in test_sets)
-        # P(mildew) threshold with the best validation accuracy, saved with the checkpoint; a model trained on
-        # a balanced list meets unbalanced fields, so test metrics are reported at 0.5 and at this threshold.
-        self.register_buffer("decision_threshold", torch.tensor(0.5))
         self.val_scores = Collector()
         self.test_scores = nn.ModuleList(Collector() for _ in test_sets)
         self._wrong: list[tuple[torch.Tensor, int, float]] = []
@@ -258,14 +279,44 @@ class MildewTask(L.LightningModule):
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         return self.model(images)
 
-    def training_step(self, batch, batch_idx: int) -> torch.Tensor:
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        # testing the best checkpoint (or resuming) uses the threshold chosen with those weights
+        hparams = checkpoint.get("hyper_parameters") or {}
+        if "decision_threshold" in hparams:
+            self.hparams.decision_threshold = float(hparams["decision_threshold"])
+        checkpoint["state_dict"].pop("decision_threshold", None)  # the buffer of older checkpoints
+
+    def _step(self, batch, split: str, dataloader_idx: int = 0) -> torch.Tensor | None:
+        """The one step of every split: logits, the loss (train, val) and the split's metrics and scores."""
         images, labels = batch
         logits = self(images)
-        loss = self.loss(logits, labels)
-        accuracy = (logits.argmax(1) == labels).float().mean()
-        self.log("train/loss", loss, prog_bar=True, batch_size=len(labels))
-        self.log("train/accuracy", accuracy, batch_size=len(labels))
-        return loss
+        if split == "train":
+            loss = self.loss(logits, labels)
+            accuracy = (logits.argmax(1) == labels).float().mean()
+            self.log("train/loss", loss, prog_bar=True, batch_size=len(labels))
+            self.log("train/accuracy", accuracy, batch_size=len(labels))
+            return loss
+        probability = logits.softmax(1)[:, 1]
+        if split == "test":
+            self._update(self.test_metrics[dataloader_idx], logits, labels)
+            self.test_scores[dataloader_idx].update(probability, labels)
+            return None
+        self.log("val/loss", self.loss(logits, labels), batch_size=len(labels), sync_dist=True)
+        self._update(self.val_metrics, logits, labels)
+        self.val_scores.update(probability, labels)
+        wrong = (logits.argmax(1) != labels).nonzero().flatten()
+        for i in wrong[: max(0, 16 - len(self._wrong))].tolist():
+            self._wrong.append((images[i].detach().cpu(), int(labels[i]), float(probability[i])))
+        return None
+
+    def training_step(self, batch, batch_idx: int) -> torch.Tensor:
+        return self._step(batch, "train")
+
+    def validation_step(self, batch, batch_idx: int) -> None:
+        self._step(batch, "val")
+
+    def test_step(self, batch, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._step(batch, "test", dataloader_idx)
 
     def _update(self, metrics: nn.ModuleDict, logits: torch.Tensor, labels: torch.Tensor) -> None:
         probability = logits.softmax(1)[:, 1]
@@ -281,16 +332,6 @@ class MildewTask(L.LightningModule):
             metric.reset()
         return out | {"_confusion": confusion}
 
-    def validation_step(self, batch, batch_idx: int) -> None:
-        images, labels = batch
-        logits = self(images)
-        self.log("val/loss", self.loss(logits, labels), batch_size=len(labels), sync_dist=True)
-        self._update(self.val_metrics, logits, labels)
-        self.val_scores.update(logits.softmax(1)[:, 1], labels)
-        wrong = (logits.argmax(1) != labels).nonzero().flatten()
-        for i in wrong[: max(0, 16 - len(self._wrong))].tolist():
-            self._wrong.append((images[i].detach().cpu(), int(labels[i]), float(logits.softmax(1)[i, 1])))
-
     def on_validation_epoch_end(self) -> None:
         values = self._compute(self.val_metrics)
         confusion = values.pop("_confusion")
@@ -298,17 +339,13 @@ class MildewTask(L.LightningModule):
             self.log(f"val/{key}", value, prog_bar=key == "accuracy")
         threshold, accuracy = best_threshold(*self.val_scores.compute())
         self.val_scores.reset()
-        self.decision_threshold.fill_(threshold)
+        # P(mildew) threshold with the best validation accuracy, a hyper-parameter the checkpoint carries: a model
+        # trained on a balanced list meets unbalanced fields, so test metrics are reported at 0.5 and at this one.
+        self.hparams.decision_threshold = float(threshold)
         self.log("val/threshold", threshold)
         self.log("val/accuracy_at_threshold", accuracy)
         self._figures("val", confusion)
         self._wrong = []
-
-    def test_step(self, batch, batch_idx: int, dataloader_idx: int = 0) -> None:
-        images, labels = batch
-        logits = self(images)
-        self._update(self.test_metrics[dataloader_idx], logits, labels)
-        self.test_scores[dataloader_idx].update(logits.softmax(1)[:, 1], labels)
 
     def on_test_epoch_end(self) -> None:
         for name, metrics in zip(self.hparams.test_sets, self.test_metrics):
@@ -318,7 +355,7 @@ class MildewTask(L.LightningModule):
             confusion = values.pop("_confusion")
             for key, value in values.items():
                 self.log(f"test/{name}/{key}", value, add_dataloader_idx=False)
-            threshold = float(self.decision_threshold)
+            threshold = float(self.hparams.decision_threshold)
             at = binary_at(*self.test_scores[self.hparams.test_sets.index(name)].compute(), threshold)
             for key, value in at.items():
                 self.log(f"test/{name}/{key}_at_val_threshold", value, add_dataloader_idx=False)
@@ -360,7 +397,10 @@ def classify_images(checkpoint: str | Path, source: str | Path, batch_size: int 
     """Run a trained classifier on an image folder or ``labels.csv``; metrics and per-image probabilities."""
     from tqdm import tqdm
 
-    model, hparams = load_classifier(checkpoint)
+    from greenhouse_vision.trainers.tasks import load_model
+
+    trained = load_model(checkpoint, task="mildew")
+    model, hparams = trained.network, trained.hparams
     data = hparams["config"]["data"]
     records = index_images(source, data["classes"], verify=True)
     dataset = LeafImages(records, hparams["image_size"], mean=hparams["mean"], std=hparams["std"])

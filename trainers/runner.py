@@ -6,7 +6,6 @@ A run folder ``<output_dir>/<task>/<name>/<timestamp>/`` holds ``config.yaml`` (
 
 from __future__ import annotations
 
-import importlib
 import json
 import os
 import time
@@ -20,33 +19,25 @@ from lightning.pytorch.loggers import TensorBoardLogger
 
 from greenhouse_vision.resources import find_config
 from greenhouse_vision.trainers.config import (
-    ConfigError,
     apply_overrides,
     config_digest,
     from_dict,
     save_config,
     to_dict,
 )
+from greenhouse_vision.trainers.tasks import TASKS, task_module
 
 __all__ = ["TASKS", "load_run_config", "train", "RUN_DIR_ENV"]
 
-# task name → module defining ``CONFIG`` (its schema) and ``build(config) -> (LightningModule, DataModule)``
-TASKS = {"volume": "trainers.volume", "mildew": "trainers.mildew"}
 # DDP child processes re-run train.py; they find their parent's run folder here.
 RUN_DIR_ENV = "GREENHOUSE_RUN_DIR"
-
-
-def _task_module(task: str):
-    if task not in TASKS:
-        raise ConfigError(f"unknown task {task!r}; valid tasks: {sorted(TASKS)}")
-    return importlib.import_module(TASKS[task])
 
 
 def load_run_config(path: str | Path, overrides: Sequence[str] = ()):
     """Read a training config, apply ``--set`` overrides and validate it against its task's schema."""
     path = find_config(path)
     data = apply_overrides(yaml.safe_load(path.read_text()) or {}, list(overrides))
-    module = _task_module(data.get("task", "volume"))
+    module = task_module(data.get("task", "volume"))
     return from_dict(module.CONFIG, data, where=path.name)
 
 
@@ -92,7 +83,7 @@ def train(
     if config_path is None:
         raise ValueError("give a config file (or a run folder to resume)")
     config = load_run_config(config_path, overrides)
-    module = _task_module(config.task)
+    module = task_module(config.task)
 
     inherited = os.environ.get(RUN_DIR_ENV)
     run_dir = Path(run_dir or inherited or _new_run_dir(config))

@@ -13,15 +13,16 @@ from lightning.pytorch.loggers import TensorBoardLogger
 from torch import nn
 from tqdm import tqdm
 
-from greenhouse_vision.datasets.crops import Crop
+from greenhouse_vision.datasets.crops import Crop, load_crops
 from greenhouse_vision.datasets.synthetic import DomainRandomisation, generate_crop, named_set, randomised_crop
 from greenhouse_vision.datasets.volume import Augment, PointCloudSet, check_crops, split_crops
 from greenhouse_vision.models import build_model, list_models
-from greenhouse_vision.trainers.checkpoints import check_same_model, checkpoint_task, model_state_dict, read_checkpoint
+from greenhouse_vision.models.losses import VolumeLoss
+from greenhouse_vision.trainers.checkpoints import check_same_model, model_state_dict, read_checkpoint
 from greenhouse_vision.trainers.common import OptimConfig, RunConfig, build_optimizer, make_loader
 from greenhouse_vision.trainers.config import to_dict
-from greenhouse_vision.trainers.evaluation import load_crops
 from greenhouse_vision.trainers.metrics import VolumeMetrics, volume_figure
+from greenhouse_vision.trainers.tasks import TrainedModel
 from greenhouse_vision.trainers.teacher import TeacherConfig, pseudo_label
 
 __all__ = [
@@ -29,7 +30,8 @@ __all__ = [
     "VolumeDataModule",
     "VolumeTask",
     "build_volume_model",
-    "load_volume_model",
+    "load",
+    "untrained",
 ]
 
 log = logging.getLogger(__name__)
@@ -134,15 +136,12 @@ def build_volume_model(model: dict, num_points: int) -> nn.Module:
     return network
 
 
-def load_volume_model(path: str | Path, test_rotations: int | None = None) -> nn.Module:
-    """A trained regressor from a checkpoint, in eval mode; clear errors for other kinds of checkpoint.
+def load(checkpoint: dict, path: str | Path, test_rotations: int | None = None) -> TrainedModel:
+    """The task table's loader: a trained regressor from a read checkpoint, in eval mode.
 
     ``test_rotations`` overrides the PointNet++ regressor's test-time rolls (`PointNet2Volume`): an inference
     setting, so any checkpoint can be evaluated or exported with more or fewer views than it was trained with.
     """
-    checkpoint = read_checkpoint(path)
-    if checkpoint_task(checkpoint) != "volume":
-        raise ValueError(f"{path} holds a {checkpoint_task(checkpoint)!r} model, not a volume regressor")
     hparams = checkpoint["hyper_parameters"]
     network = build_volume_model({**hparams["model"], "checkpoint_path": None}, hparams["num_points"])
     try:
@@ -155,7 +154,23 @@ def load_volume_model(path: str | Path, test_rotations: int | None = None) -> nn
         if test_rotations < 1:
             raise ValueError(f"test_rotations must be ≥ 1, got {test_rotations}")
         network.test_rotations = int(test_rotations)
-    return network.eval()
+    return _trained(network.eval(), dict(hparams), str(path), trained=True)
+
+
+def untrained(config: VolumeConfig) -> TrainedModel:
+    """The regressor a config builds (random weights unless ``model.checkpoint_path``), for export and timing."""
+    network = build_volume_model(asdict(config.model), config.data.num_points).eval()
+    hparams = {"model": asdict(config.model), "num_points": config.data.num_points, "config": to_dict(config)}
+    return _trained(network, hparams, "config", trained=bool(config.model.checkpoint_path))
+
+
+def _trained(network: nn.Module, hparams: dict, source: str, trained: bool) -> TrainedModel:
+    @torch.inference_mode()
+    def run_feeds(feeds: dict) -> dict:
+        out = network(torch.from_numpy(feeds["points"]), torch.from_numpy(feeds["mask"]))
+        return {k: out[k].numpy() for k in ("volume", "semiaxes") if k in out}
+
+    return TrainedModel("volume", network, hparams, source, trained, run_feeds)
 
 
 class VolumeDataModule(L.LightningDataModule):
@@ -272,6 +287,8 @@ class VolumeTask(L.LightningModule):
         super().__init__()
         self.save_hyperparameters()
         self.model = build_volume_model(model, num_points)
+        # checkpoints from before the auxiliary term have no aux_weight: it was off for them
+        self.loss = VolumeLoss(loss["semiaxes_weight"], loss.get("aux_weight", 0.0))
         self.val_metrics = VolumeMetrics()
         self.test_metrics = nn.ModuleList(VolumeMetrics() for _ in test_sets)
 
@@ -289,30 +306,19 @@ class VolumeTask(L.LightningModule):
     def forward(self, batch: dict) -> dict:
         return self.model(batch["points"], batch["mask"], batch.get("colors"))
 
-    def _loss(self, out: dict, batch: dict) -> torch.Tensor:
-        # per-crop label weights: 1 for ground truth, the teacher's confidence for pseudo-labels, 0 without a label
-        labelled = torch.isfinite(batch["volume"]) & (batch["volume"] > 0)
-        weight = torch.where(labelled, batch.get("weight", torch.ones_like(batch["volume"])), 0.0)
-        target = torch.log(torch.where(labelled, batch["volume"], 1.0) * 1e6)
-        total = weight.sum().clamp_min(1e-6)
-        loss = (weight * (out["log_volume"] - target).abs()).sum() / total
-        if "aux_log_volume" in out and self.hparams.loss.get("aux_weight", 0) > 0:
-            aux = (weight * (out["aux_log_volume"] - target).abs()).sum() / total
-            loss = loss + self.hparams.loss["aux_weight"] * aux
-        axes_weight = self.hparams.loss["semiaxes_weight"]
-        if axes_weight > 0 and "log_semiaxes" in out:
-            known = torch.isfinite(batch["semiaxes"]).all(-1) & (weight > 0)
-            if bool(known.any()):
-                target = torch.log(batch["semiaxes"][known] * 100)
-                per_crop = (out["log_semiaxes"][known] - target).abs().mean(-1)
-                loss = loss + axes_weight * (weight[known] * per_crop).sum() / weight[known].sum()
-        return loss
-
-    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+    def _step(self, batch: dict, split: str, dataloader_idx: int = 0) -> torch.Tensor | None:
+        """The one step of every split: predict, then the loss (train, val) and the split's metrics."""
         out = self(batch)
-        loss = self._loss(out, batch)
-        mrve = ((out["volume"] - batch["volume"]).abs() / batch["volume"]).mean()
         size = len(batch["volume"])
+        if split == "test":
+            self.test_metrics[dataloader_idx].update(out["volume"], batch["volume"])
+            return None
+        loss = self.loss(out, batch)
+        if split == "val":
+            self.log("val/loss", loss, batch_size=size, sync_dist=True)
+            self.val_metrics.update(out["volume"], batch["volume"])
+            return loss
+        mrve = ((out["volume"] - batch["volume"]).abs() / batch["volume"]).mean()
         self.log("train/loss", loss, prog_bar=True, batch_size=size)
         self.log("train/mrve", mrve, batch_size=size)
         if "threshold" in out:  # the hybrid's diagnostics: predicted inlier threshold, fit rate, point weights
@@ -321,10 +327,14 @@ class VolumeTask(L.LightningModule):
             self.log("train/point_weight", out["point_weights"][batch["mask"]].mean(), batch_size=size)
         return loss
 
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        return self._step(batch, "train")
+
     def validation_step(self, batch: dict, batch_idx: int) -> None:
-        out = self(batch)
-        self.log("val/loss", self._loss(out, batch), batch_size=len(batch["volume"]), sync_dist=True)
-        self.val_metrics.update(out["volume"], batch["volume"])
+        self._step(batch, "val")
+
+    def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._step(batch, "test", dataloader_idx)
 
     def on_validation_epoch_end(self) -> None:
         metrics = self.val_metrics.compute()
@@ -332,10 +342,6 @@ class VolumeTask(L.LightningModule):
             self.log(f"val/{key}", metrics[key], prog_bar=key == "mrve")
         self._figure("val/predictions", self.val_metrics)
         self.val_metrics.reset()
-
-    def test_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> None:
-        out = self(batch)
-        self.test_metrics[dataloader_idx].update(out["volume"], batch["volume"])
 
     def on_test_epoch_end(self) -> None:
         for name, metric in zip(self.hparams.test_sets, self.test_metrics):

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from greenhouse_vision import evaluate
-from greenhouse_vision.datasets.crops import load_crop
+from greenhouse_vision.datasets.crops import load_crop, load_crops
 from greenhouse_vision.datasets.rgbd import (
     Box,
     ColourMask,
@@ -26,7 +26,6 @@ from greenhouse_vision.datasets.rgbd import (
 )
 from greenhouse_vision.datasets.synthetic.scene import SceneSpec, render_scene
 from greenhouse_vision.models import build_model
-from greenhouse_vision.trainers.evaluation import load_crops
 
 SMALL = Intrinsics(40, 30, 50.0, 50.0, 19.5, 14.5)
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures"

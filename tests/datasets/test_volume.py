@@ -7,7 +7,7 @@ import torch
 from greenhouse_vision.datasets.crops import Crop
 from greenhouse_vision.datasets.synthetic import DomainRandomisation, randomised_crop
 from greenhouse_vision.datasets.volume import Augment, PointCloudSet, check_crops, resample_indices, split_crops
-from greenhouse_vision.export.preprocess import resample_points
+from greenhouse_vision.preprocess import resample_points
 
 
 def _crop(count=50, volume=1e-4, name="a", seed=0):

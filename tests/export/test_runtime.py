@@ -12,11 +12,11 @@ import torch
 from greenhouse_vision.datasets.crops import Crop, save_crop
 from greenhouse_vision.export.metadata import MetadataError
 from greenhouse_vision.export.onnx_export import _example_clouds
-from greenhouse_vision.export.preprocess import PADDINGS, pad_crops
 from greenhouse_vision.export.runtime import MildewClassifier, VolumeEstimator, create_session, load
+from greenhouse_vision.preprocess import PADDINGS, pad_crops
 from greenhouse_vision.trainers.evaluation import RegressorMethod, _resample
 from greenhouse_vision.trainers.mildew import classify_images
-from greenhouse_vision.trainers.volume import load_volume_model
+from greenhouse_vision.trainers.tasks import load_model
 
 from .conftest import ROOT
 
@@ -33,7 +33,7 @@ def test_volume_runtime_matches_torch(volume_onnx, volume_checkpoint, tmp_path):
     crops = _ragged_crops()
     estimator = VolumeEstimator(result.path, providers=["cpu"], threads=2)
     assert estimator.provider == "CPUExecutionProvider" and estimator.num_points == 64
-    model = load_volume_model(volume_checkpoint)
+    model = load_model(volume_checkpoint).network
     # every crop is resampled to num_points (64), as in training: the 830-point one to a random subset, the
     # 9-point one to each of its points 7 or 8 times; feed torch the same points
     feeds = estimator.prepare(crops)

@@ -57,9 +57,9 @@ def test_loss_ignores_zero_weight_crops():
     out = {"log_volume": torch.log(torch.tensor([100.0, 50.0, 80.0]))}
     batch = {"volume": torch.tensor([100e-6, float("nan"), 40e-6]), "weight": torch.tensor([1.0, 0.0, 0.0])}
     batch["semiaxes"] = torch.full((3, 3), float("nan"))
-    assert float(task._loss(out, batch)) == pytest.approx(0.0, abs=1e-6)
+    assert float(task.loss(out, batch)) == pytest.approx(0.0, abs=1e-6)
     batch["weight"] = torch.tensor([1.0, 0.0, 1.0])
-    assert float(task._loss(out, batch)) == pytest.approx(float(np.log(2)) / 2, rel=1e-5)
+    assert float(task.loss(out, batch)) == pytest.approx(float(np.log(2)) / 2, rel=1e-5)
 
 
 def test_bad_teacher_settings():

@@ -13,7 +13,7 @@ from greenhouse_vision import evaluate, train
 from greenhouse_vision.trainers.checkpoints import read_checkpoint
 from greenhouse_vision.trainers.runner import load_run_config
 from greenhouse_vision.trainers.runner import train as run_training
-from greenhouse_vision.trainers.volume import load_volume_model
+from greenhouse_vision.trainers.tasks import load_model
 
 ROOT = Path(__file__).resolve().parents[2]
 VOLUME_CONFIGS = sorted((ROOT / "configs" / "volume").glob("*.yaml"))
@@ -89,7 +89,7 @@ def test_checkpoint_loads_and_rejects_other_models(tmp_path):
     config = ROOT / "configs" / "volume" / "pointnet2.yaml"
     metrics = run_training(config, _tiny(tmp_path, "trainer.max_epochs=1"))
     best = metrics["best_checkpoint"]
-    model = load_volume_model(best)
+    model = load_model(best).network
     with torch.no_grad():
         assert model(torch.rand(2, 30, 3) * 0.05 + torch.tensor([0, 0, 1.0]))["volume"].shape == (2,)
     with pytest.raises(ValueError, match="different model.*preset"):
@@ -116,15 +116,15 @@ def test_checkpoint_loads_and_rejects_other_models(tmp_path):
     # --test-rotations overrides the checkpoint's test-time rolls (an inference setting)
     assert evaluate.main([*args, "--json", str(out), "--no-progress", "--test-rotations", "3"]) == 0
     assert json.loads(out.read_text())["methods"]["pointnet2"]["count"] == 6
-    assert load_volume_model(best, test_rotations=3).test_rotations == 3
+    assert load_model(best, test_rotations=3).network.test_rotations == 3
     with pytest.raises(ValueError, match="test_rotations must be ≥ 1"):
-        load_volume_model(best, test_rotations=0)
+        load_model(best, test_rotations=0)
     junk = tmp_path / "junk.ckpt"
     junk.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="not a readable PyTorch checkpoint"):
-        load_volume_model(junk)
+        load_model(junk)
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        load_volume_model(tmp_path / "missing.ckpt")
+        load_model(tmp_path / "missing.ckpt")
 
 
 def test_bad_configs_and_resume(tmp_path, capsys):

@@ -6,7 +6,7 @@ or a crop is prepared the same way on the workstation and on the robot.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +17,7 @@ __all__ = [
     "square_resize",
     "normalise_images",
     "check_points",
+    "crop_indices",
     "resample_points",
     "PADDINGS",
     "pad_crops",
@@ -84,20 +85,31 @@ def check_points(points, name: str = "points") -> np.ndarray:
     return array
 
 
-def resample_points(points: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
-    """Exactly ``num_points`` rows of ``points``: a random subset of a larger crop; every point of a smaller one,
-    each repeated ⌊num_points / N⌋ or ⌈num_points / N⌉ times, spread evenly over the crop's order.
-
-    The regressors train on crops resampled to ``num_points`` with repeats (`datasets.volume.PointCloudSet`);
-    a crop fed padded and masked instead reads as a sparser cloud than any they saw (the `make train`
-    checkpoint, one view, 500 noisy_segment crops: MRVE 0.0905 masked, 0.0876 resampled).
-    """
-    if len(points) > num_points:
-        return points[rng.permutation(len(points))[:num_points]]
-    return points[np.arange(num_points) * len(points) // num_points]
-
-
 PADDINGS = ("repeat", "mask")
+
+
+def crop_indices(count: int, num_points: int | None, padding: str, permutation: Callable[[int], Sequence[int]]):
+    """Which of a crop's ``count`` points a model is fed, in order: the one rule of inference-time crop
+    preparation, shared by the runtime (numpy), `evaluate.py` and the validation/test sets (torch).
+
+    A crop with more than ``num_points`` points (the count the network was trained at) gives the first
+    ``num_points`` of ``permutation(count)`` (a random subset from the caller's RNG); with ``padding="repeat"`` a
+    smaller one gives every point repeated ⌊num_points / N⌋ or ⌈num_points / N⌉ times, spread evenly over the
+    crop's order (the regressors train on crops resampled with repeats: fed padded and masked instead, a crop
+    reads as a sparser cloud than any they saw); otherwise every point once (then padded and masked).
+    """
+    if padding not in PADDINGS:
+        raise ValueError(f"unknown padding {padding!r}; valid: {list(PADDINGS)}")
+    if num_points and count > num_points:
+        return np.asarray(permutation(count))[:num_points]
+    if num_points and padding == "repeat":
+        return np.arange(num_points) * count // num_points
+    return np.arange(count)
+
+
+def resample_points(points: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:
+    """Exactly ``num_points`` rows of ``points`` by `crop_indices` (a random subset, or even repeats)."""
+    return points[crop_indices(len(points), num_points, "repeat", rng.permutation)]
 
 
 def pad_crops(
@@ -111,15 +123,7 @@ def pad_crops(
     mask; with ``"mask"`` (the hybrid, whose fitter would draw repeated points into its minimal samples), padded
     with zeros to the longest crop and masked.
     """
-    if padding not in PADDINGS:
-        raise ValueError(f"unknown padding {padding!r}; valid: {list(PADDINGS)}")
-    if num_points and padding == "repeat":
-        points = np.stack([resample_points(crop, num_points, rng) for crop in crops]).astype(np.float32, copy=False)
-        return points, np.ones(points.shape[:2], bool)
-    kept = [
-        crop[rng.permutation(len(crop))[:num_points]] if num_points and len(crop) > num_points else crop
-        for crop in crops
-    ]
+    kept = [crop[crop_indices(len(crop), num_points, padding, rng.permutation)] for crop in crops]
     width = max(len(c) for c in kept)
     points = np.zeros((len(kept), width, 3), np.float32)
     mask = np.zeros((len(kept), width), bool)
