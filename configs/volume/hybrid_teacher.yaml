@@ -1,6 +1,6 @@
 # The hybrid as a student: trained on hard-RANSAC pseudo-labels only (no ground-truth volume in training or
-# validation; the test sets keep their true volumes), on the thesis's noisy_segment-like crops. Measured: test
-# MRVE 0.0152 against its teacher's 0.0255 (README, "Differentiable RANSAC").
+# validation; the test sets keep their true volumes), on the thesis's noisy_segment-like crops (figures:
+# docs/results.md, "Differentiable RANSAC").
 name: hybrid_teacher
 task: volume
 seed: 0

@@ -1,5 +1,5 @@
 # The longer schedule: the same network and data recipe as pointnet2.yaml with 1.5× the crops and 3× the steps
-# (12 000 optimiser steps; about 40 minutes on 2 CPU cores).
+# (12 000 optimiser steps).
 name: pointnet2_long
 task: volume
 seed: 0
@@ -7,10 +7,10 @@ model:
   name: pointnet2_volume
   preset: paper
   args:
-    dropout: 0.0   # 1 000-step runs: noisy_segment MRVE 0.082 without, 0.090 with the default 0.3
-    # evaluation and export average 4 rolls of each crop about the optical axis (the make-train checkpoint:
-    # noisy_segment MRVE 0.0876 with one view, 0.0785 with 4; 8.4 → 15.4 ms per crop at batch 1). Override
-    # at inference with `evaluate.py --test-rotations K` or `python -m greenhouse_vision.export onnx --test-rotations K`.
+    dropout: 0.0   # no head dropout (the class default is 0.3; docs/history.md says why)
+    # evaluation and export average 4 rolls of each crop about the optical axis (accuracy against latency:
+    # docs/results.md). Override at inference with `gv-evaluate --test-rotations K` or `gv-export onnx
+    # --test-rotations K`.
     test_rotations: 4
 data:
   num_points: 512

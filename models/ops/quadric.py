@@ -322,3 +322,62 @@ def quadric_distance(points: Tensor, coefficients: Tensor, residual: str = "samp
     if residual == "algebraic":
         return algebraic_distance(points, coefficients)
     raise ValueError(f"residual must be one of ['algebraic', 'sampson'], got {residual!r}")
+
+
+# ---- naive twins: the same quantities from matrices, determinants, eigen-decompositions and autograd ----
+
+
+def shape_invariants_naive(coefficients: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """`shape_invariants` from ``torch.linalg.det`` / ``trace`` of the matrix form and the adjugate from
+    cofactors, one quadric at a time."""
+    dim = dim_from_coefficients(coefficients)
+    out = [[] for _ in range(5)]
+    for theta in coefficients.reshape(-1, coefficients.shape[-1]):
+        matrix = coefficients_to_matrix(theta)
+        shape, half_b = matrix[:dim, :dim], matrix[:dim, dim]
+        adjugate = torch.stack(
+            [torch.stack([(-1) ** (r + c) * _minor(shape, c, r) for c in range(dim)]) for r in range(dim)]
+        )
+        minors = sum(_minor(shape, k, k) for k in range(dim)) if dim == 3 else torch.linalg.det(shape)
+        values = (torch.trace(shape), minors, torch.linalg.det(shape), torch.linalg.det(matrix), adjugate @ half_b)
+        for slot, value in enumerate(values):
+            out[slot].append(value)
+    shapes = [coefficients.shape[:-1]] * 4 + [coefficients.shape[:-1] + (dim,)]
+    return tuple(torch.stack(values).reshape(shape) for values, shape in zip(out, shapes))
+
+
+def _minor(matrix: Tensor, row: int, column: int) -> Tensor:
+    """The determinant of ``matrix`` without ``row`` and ``column``."""
+    rows = [r for r in range(len(matrix)) if r != row]
+    columns = [c for c in range(len(matrix)) if c != column]
+    return torch.linalg.det(matrix[rows][:, columns])
+
+
+def shape_eigenvalue_range_naive(coefficients: Tensor) -> tuple[Tensor, Tensor]:
+    """`shape_eigenvalue_range` from ``torch.linalg.eigvalsh`` of A."""
+    dim = dim_from_coefficients(coefficients)
+    eigenvalues = torch.linalg.eigvalsh(coefficients_to_matrix(coefficients)[..., :dim, :dim])
+    return eigenvalues[..., 0], eigenvalues[..., -1]
+
+
+def quadric_volume_naive(coefficients: Tensor) -> Tensor:
+    """`quadric_volume` from the semi-axes: centre by a solve, ``r² = -f(centre)``, axes ``√(r² / λᵢ)``."""
+    dim = dim_from_coefficients(coefficients)
+    matrix = coefficients_to_matrix(_oriented(coefficients))
+    shape, half_b = matrix[..., :dim, :dim], matrix[..., :dim, dim]
+    center = -torch.linalg.solve(shape, half_b.unsqueeze(-1)).squeeze(-1)
+    radius_sq = -(matrix[..., dim, dim] + (half_b * center).sum(-1))
+    eigenvalues = torch.linalg.eigvalsh(shape)
+    valid = (radius_sq > 0) & (eigenvalues[..., 0] > 0)
+    semiaxes = (radius_sq.unsqueeze(-1) / eigenvalues).sqrt()
+    volume = unit_ball_volume(dim) * semiaxes.prod(-1)
+    return torch.where(valid, volume, torch.full_like(volume, float("nan")))
+
+
+def gradient_norm_quadric_naive(coefficients: Tensor, points: Tensor) -> Tensor:
+    """``‖∇f(x)‖²`` at ``points (N, d)`` for one quadric ``(P,)``, ∇f by autograd: what `gradient_norm_quadric`'s
+    coefficients must evaluate to."""
+    x = points.detach().clone().requires_grad_()
+    value = (monomials(x) @ coefficients.detach()).sum()
+    (gradient,) = torch.autograd.grad(value, x)
+    return gradient.square().sum(-1)

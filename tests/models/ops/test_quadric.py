@@ -139,3 +139,30 @@ def test_invariants_are_rotation_invariant(generator):
     turned = ellipsoid_to_quadric(center, semiaxes, rotation)
     for a, b in zip(quadric_invariants(base), quadric_invariants(turned)):
         torch.testing.assert_close(a, b, rtol=1e-8, atol=1e-8)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_closed_forms_match_their_naive_twins(dim, generator):
+    from greenhouse_vision.models.ops.quadric import (
+        gradient_norm_quadric_naive,
+        quadric_volume_naive,
+        shape_eigenvalue_range,
+        shape_eigenvalue_range_naive,
+        shape_invariants,
+        shape_invariants_naive,
+    )
+
+    center, semiaxes, rotation = random_ellipsoids(6, dim, generator)
+    ellipsoids = ellipsoid_to_quadric(center, semiaxes, rotation)
+    others = torch.randn(6, ellipsoids.shape[-1], generator=generator, dtype=torch.float64)  # mostly not ellipsoids
+    coefficients = torch.cat([ellipsoids, others])
+    for fast, naive in zip(shape_invariants(coefficients), shape_invariants_naive(coefficients)):
+        torch.testing.assert_close(fast, naive, rtol=1e-9, atol=1e-12)
+    for fast, naive in zip(shape_eigenvalue_range(coefficients), shape_eigenvalue_range_naive(coefficients)):
+        torch.testing.assert_close(fast, naive, rtol=1e-7, atol=1e-9)
+    torch.testing.assert_close(quadric_volume(coefficients), quadric_volume_naive(coefficients), equal_nan=True)
+    assert torch.isfinite(quadric_volume(coefficients[:6])).all() and torch.isnan(quadric_volume(coefficients)).any()
+    points = torch.randn(40, dim, generator=generator, dtype=torch.float64)
+    gradient = gradient_norm_quadric(coefficients)
+    for theta, g in zip(coefficients, gradient):
+        torch.testing.assert_close(monomials(points) @ g, gradient_norm_quadric_naive(theta, points))
