@@ -14,6 +14,7 @@ import argparse
 import csv
 import json
 import sys
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass
 from itertools import combinations
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Agreement", "read_annotations", "agreement", "cohen_kappa", "main"]
+__all__ = ["Agreement", "normalise_label", "read_annotations", "agreement", "cohen_kappa", "main"]
 
 
 @dataclass
@@ -47,19 +48,41 @@ class Agreement:
         }
 
 
+def normalise_label(label: str) -> str:
+    """Labels that differ only in case or surrounding white space are one label (``" Mildew"`` = ``"mildew"``)."""
+    return " ".join(str(label).split()).casefold()
+
+
 def read_annotations(path: str | Path) -> dict[str, dict[str, str]]:
-    """``{annotator: {image: label}}`` from a CSV ``image,annotator,label``."""
+    """``{annotator: {image: label}}`` from a CSV ``image,annotator,label``; labels normalised by
+    `normalise_label`. A row repeating an (image, annotator) pair with the same label is ignored with a warning;
+    with a different label it is an error naming both rows (which one is right cannot be guessed)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"annotation file {path} does not exist")
     labels: dict[str, dict[str, str]] = defaultdict(dict)
+    seen: dict[tuple[str, str], int] = {}
+    repeated = 0
     with path.open(newline="") as handle:
         reader = csv.DictReader(handle)
         missing = {"image", "annotator", "label"} - set(reader.fieldnames or [])
         if missing:
             raise ValueError(f"{path}: missing columns {sorted(missing)}; expected 'image,annotator,label'")
-        for row in reader:
-            labels[row["annotator"]][row["image"]] = row["label"]
+        for line, row in enumerate(reader, start=2):
+            annotator, image = row["annotator"].strip(), row["image"].strip()
+            label = normalise_label(row["label"])
+            if (image, annotator) in seen:
+                if labels[annotator][image] != label:
+                    raise ValueError(
+                        f"{path}: annotator {annotator!r} labelled {image!r} twice, differently: "
+                        f"{labels[annotator][image]!r} (row {seen[image, annotator]}) and {label!r} (row {line})"
+                    )
+                repeated += 1
+                continue
+            seen[image, annotator] = line
+            labels[annotator][image] = label
+    if repeated:
+        warnings.warn(f"{path}: {repeated} repeated rows (same image, annotator and label) ignored", stacklevel=2)
     if len(labels) < 2:
         raise ValueError(f"{path}: agreement needs at least two annotators, found {len(labels)}")
     return dict(labels)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -93,6 +94,8 @@ def load_crop(path: str | Path, labels: dict[str, float] | None = None) -> Crop:
     points = crop.points
     if points.ndim != 2 or points.shape[1] != 3:
         raise CropError(f"{path}: 'points' must have shape (N, 3), got {points.shape}")
+    if crop.volume is not None and not math.isnan(crop.volume) and not (math.isfinite(crop.volume) and crop.volume > 0):
+        raise CropError(f"{path}: 'volume' must be a positive volume in m³, got {crop.volume!r}")
     crop.path = str(path)
     return crop
 
@@ -136,7 +139,13 @@ def _read_labels(directory: Path) -> dict[str, float]:
         missing = {"file", "volume_cm3"} - set(reader.fieldnames or [])
         if missing:
             raise CropError(f"{labels_path}: missing columns {sorted(missing)}; expected 'file,volume_cm3'")
-        return {row["file"]: float(row["volume_cm3"]) for row in reader}
+        labels = {}
+        for line, row in enumerate(reader, start=2):
+            volume = float(row["volume_cm3"])
+            if not (math.isfinite(volume) and volume > 0):
+                raise CropError(f"{labels_path} row {line} ({row['file']}): volume_cm3 must be positive, got {volume}")
+            labels[row["file"]] = volume
+        return labels
 
 
 def find_crops(root: str | Path) -> list[Path]:

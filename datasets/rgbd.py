@@ -317,7 +317,12 @@ def read_truth(path: str | Path) -> dict[str, dict]:
         for line, row in enumerate(csv.DictReader(handle), start=2):
             if "object_id" not in row or "volume_cm3" not in row:
                 raise ValueError(f"{path} row {line}: columns must be object_id,volume_cm3[,axes_mm]")
-            entry = {"volume": float(row["volume_cm3"]) * 1e-6}
+            volume = float(row["volume_cm3"])
+            if not (np.isfinite(volume) and volume > 0):
+                raise ValueError(
+                    f"{path} row {line} (object {row['object_id']}): volume_cm3 must be positive, got {volume}"
+                )
+            entry = {"volume": volume * 1e-6}
             if row.get("axes_mm"):
                 axes = [float(a) for a in row["axes_mm"].replace(";", " ").split()]
                 if len(axes) != 3:

@@ -13,7 +13,7 @@ import torch
 from torch import Tensor
 
 from greenhouse_vision.datasets.crops import Crop
-from greenhouse_vision.preprocess import MIN_POINTS, crop_indices
+from greenhouse_vision.preprocess import MIN_POINTS, crop_indices, units_problem
 
 __all__ = ["MIN_POINTS", "Augment", "crop_problem", "check_crops", "resample_indices", "PointCloudSet", "split_crops"]
 
@@ -37,12 +37,15 @@ class Augment:
 
 
 def crop_problem(crop: Crop, require_volume: bool = False) -> str | None:
-    """Why ``crop`` cannot be used (too few points, NaN/inf, missing volume), or None."""
+    """Why ``crop`` cannot be used (too few points, NaN/inf, not in metres, missing volume), or None."""
     points = np.asarray(crop.points)
     if len(points) < MIN_POINTS:
         return f"{crop.path or crop.object_id}: {len(points)} points, fewer than {MIN_POINTS}"
     if not np.isfinite(points).all():
         return f"{crop.path or crop.object_id}: points hold NaN or inf"
+    units = units_problem(points)
+    if units is not None:
+        return f"{crop.path or crop.object_id}: {units}"
     if require_volume and (crop.volume is None or not math.isfinite(crop.volume) or crop.volume <= 0):
         return f"{crop.path or crop.object_id}: no ground-truth 'volume' (training and validation need it)"
     return None

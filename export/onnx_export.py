@@ -40,6 +40,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 MAX_POINTS = 4096
+MIN_OPSET = 13  # the oldest opset whose operators (e.g. Unsqueeze with axes as input) our graphs use
 EXPORTERS = ("auto", "dynamo", "torchscript")
 
 
@@ -370,6 +371,9 @@ def export_onnx(exportable: Exportable, out: str | Path, opset: int = 18, export
 
     if exporter not in EXPORTERS:
         raise ValueError(f"unknown exporter {exporter!r}; valid exporters: {list(EXPORTERS)}")
+    newest = onnx.defs.onnx_opset_version()
+    if not isinstance(opset, int) or not MIN_OPSET <= opset <= newest:
+        raise ValueError(f"opset must be an integer from {MIN_OPSET} to {newest} (this onnx's newest), got {opset!r}")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -387,8 +391,12 @@ def export_onnx(exportable: Exportable, out: str | Path, opset: int = 18, export
     if used == "torchscript":
         _export_torchscript(exportable, out, opset)
     proto = onnx.load(str(out))
+    # the opset the graph really uses (an exporter may write a newer one than asked), never just the request
+    written = max((o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")), default=opset)
+    if written != opset:
+        warnings.warn(f"asked for opset {opset}; the {used} exporter wrote opset {written}", stacklevel=2)
     del proto.metadata_props[:]
-    for key, value in meta.encode(exportable.metadata | {"exporter": used, "opset": opset}).items():
+    for key, value in meta.encode(exportable.metadata | {"exporter": used, "opset": written}).items():
         proto.metadata_props.add(key=key, value=value)
     onnx.save(proto, str(out))
     onnx.checker.check_model(str(out), full_check=True)

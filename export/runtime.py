@@ -32,9 +32,10 @@ from greenhouse_vision.preprocess import (
     pad_crops,
     read_image,
     square_resize,
+    units_problem,
 )
 
-__all__ = ["PROVIDERS", "OnnxModel", "VolumeEstimator", "MildewClassifier", "load", "create_session"]
+__all__ = ["PROVIDERS", "OnnxModel", "VolumeEstimator", "MildewClassifier", "UnitsWarning", "load", "create_session"]
 
 PROVIDERS = {"cuda": "CUDAExecutionProvider", "cpu": "CPUExecutionProvider"}
 
@@ -271,11 +272,39 @@ def load(path: str | Path, **kwargs) -> VolumeEstimator | MildewClassifier:
     return _CLASSES[task](path, **kwargs)
 
 
+class UnitsWarning(UserWarning):
+    """A crop does not look like metres (e.g. millimetres): its volume would be off by orders of magnitude.
+    ``warnings.simplefilter("error", UnitsWarning)`` makes it an error."""
+
+
 def _as_crops(points, mask=None) -> list[np.ndarray]:
-    """Any accepted crop input → a list of checked ``(N_i, 3)`` float32 arrays."""
+    """Any accepted crop input → a list of checked ``(N_i, 3)`` float32 arrays (a `UnitsWarning` for each crop
+    that does not look like metres)."""
+    crops = _gather_crops(points, mask)
+    for i, crop in enumerate(crops):
+        problem = units_problem(crop)
+        if problem is not None:
+            name = points if isinstance(points, (str, os.PathLike)) else _name_of(points, i)
+            warnings.warn(f"{name}: {problem}", UnitsWarning, stacklevel=3)
+    return crops
+
+
+def _name_of(points, index: int) -> str:
+    if isinstance(points, Sequence) and not isinstance(points, str) and index < len(points):
+        item = points[index]
+        if isinstance(item, (str, os.PathLike)):
+            return str(item)
+    return f"crop {index}"
+
+
+def _is_number(value) -> bool:
+    return np.isscalar(value) and not isinstance(value, (str, bytes))
+
+
+def _gather_crops(points, mask=None) -> list[np.ndarray]:
     if isinstance(points, (str, os.PathLike)):
         points = [points]
-    if isinstance(points, np.ndarray) or (isinstance(points, Sequence) and points and np.isscalar(_first(points))):
+    if isinstance(points, np.ndarray) or (isinstance(points, Sequence) and points and _is_number(_first(points))):
         array = np.asarray(points, dtype=np.float32)
         if array.ndim == 2:
             return [check_points(array, "points")]
@@ -291,11 +320,12 @@ def _as_crops(points, mask=None) -> list[np.ndarray]:
         raise ValueError("mask applies to a padded (B, N, 3) array, not to a list of crops")
     crops = []
     for i, item in enumerate(points):
+        name = f"crop {i}"
         if isinstance(item, (str, os.PathLike)):
-            item = _read_crop(item)
+            name, item = str(item), _read_crop(item)
         elif isinstance(item, dict):
             item = item["points"]
-        crops.append(check_points(item, f"crop {i}"))
+        crops.append(check_points(item, name))
     if not crops:
         raise ValueError("no crops given")
     return crops
@@ -312,10 +342,12 @@ def _read_crop(path) -> np.ndarray:
     if not path.is_file():
         raise FileNotFoundError(f"crop {path} does not exist")
     try:
-        with np.load(path) as data:
-            return data["points"]
-    except (OSError, ValueError, KeyError) as error:
-        raise ValueError(f"{path} is not a crop .npz with 'points' ({error})") from error
+        with np.load(path, allow_pickle=False) as data:
+            return np.asarray(data["points"])
+    except Exception as error:  # noqa: BLE001 - truncated or empty files raise BadZipFile, EOFError, ...
+        raise ValueError(
+            f"{path} is not a readable crop .npz with 'points' ({type(error).__name__}: {error})"
+        ) from error
 
 
 def _as_list(images) -> list:

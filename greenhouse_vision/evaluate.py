@@ -17,6 +17,7 @@ from pathlib import Path
 
 from greenhouse_vision.datasets.crops import load_crops
 from greenhouse_vision.datasets.synthetic import NAMED_SETS, generate_crop, named_set
+from greenhouse_vision.preprocess import units_problem
 from greenhouse_vision.trainers.config import load_config
 from greenhouse_vision.trainers.evaluation import (
     build_methods,
@@ -81,17 +82,22 @@ def main(argv=None) -> int:
         run_fit_study(load_config(args.config, FitStudyConfig, args.set), progress=not args.no_progress)
         return 0
     try:
+        _check_outputs(args)  # before the work: a bad output path must not throw a finished evaluation away
         methods = build_methods(args.methods, args.iterations, args.threshold, args.test_rotations)
         spec = named_set(args.synthetic) if args.synthetic else None
+        if spec is not None:
+            crops = [generate_crop(spec, args.data_seed, i) for i in range(args.count)]
+            skipped, source = [], f"synthetic {args.synthetic} (seed {args.data_seed})"
+        else:
+            crops, skipped = load_crops(args.data)
+            source = args.data
     except (FileNotFoundError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    if spec is not None:
-        crops = [generate_crop(spec, args.data_seed, i) for i in range(args.count)]
-        skipped, source = [], f"synthetic {args.synthetic} (seed {args.data_seed})"
-    else:
-        crops, skipped = load_crops(args.data)
-        source = args.data
+    for crop in crops:
+        problem = units_problem(crop.points)
+        if problem is not None:
+            logging.warning("%s: %s", crop.path or crop.object_id, problem)
     if not crops:
         print(f"no readable crops under {args.data} ({len(skipped)} unreadable)", file=sys.stderr)
         return 1
@@ -108,6 +114,15 @@ def main(argv=None) -> int:
         paths = write_yield(report, rows, args.yield_report)
         print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0
+
+
+def _check_outputs(args) -> None:
+    """Output paths that cannot be written are refused before any work is done."""
+    for flag, value in (("--json", args.json), ("--csv", args.csv)):
+        if value and Path(value).is_dir():
+            raise ValueError(f"{flag} {value} is a folder; give a file name, e.g. {Path(value) / ('out.' + flag[2:])}")
+    if args.yield_report and Path(args.yield_report).is_file():
+        raise ValueError(f"--yield-report {args.yield_report} is a file; give a folder for the report")
 
 
 def _classify(args) -> int:

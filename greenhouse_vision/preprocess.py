@@ -18,12 +18,16 @@ __all__ = [
     "normalise_images",
     "check_points",
     "crop_indices",
+    "units_problem",
+    "PLAUSIBLE_EXTENT_M",
     "resample_points",
     "PADDINGS",
     "pad_crops",
 ]
 
 MIN_POINTS = 9  # a quadric needs nine points; fewer carry too little shape for any method
+# A fruit crop's median side (over x, y, z) lies within these bounds in metres: outside them it is in other units.
+PLAUSIBLE_EXTENT_M = (0.005, 0.5)
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -105,6 +109,24 @@ def crop_indices(count: int, num_points: int | None, padding: str, permutation: 
     if num_points and padding == "repeat":
         return np.arange(num_points) * count // num_points
     return np.arange(count)
+
+
+def units_problem(points: np.ndarray) -> str | None:
+    """Why a crop does not look like metres (its median side outside `PLAUSIBLE_EXTENT_M`, with the likely unit),
+    or None. A crop in millimetres is 1000× too large and would give a volume 10⁹× too large."""
+    array = np.asarray(points, dtype=np.float64)
+    array = array[np.isfinite(array).all(axis=1)] if array.ndim == 2 else array
+    if array.ndim != 2 or len(array) < 2:
+        return None
+    extent = float(np.median(array.max(0) - array.min(0)))
+    low, high = PLAUSIBLE_EXTENT_M
+    if extent > high:
+        unit = "millimetres" if extent < 500 * 1000 else "micrometres or worse"
+        return f"median extent {extent:.4g} m is larger than any fruit crop: the points look like {unit}, not metres"
+    if 0 < extent < low:
+        unit = "kilometres or a wrong depth scale" if extent < 5e-6 else "a wrong scale (decimetres? a depth scale?)"
+        return f"median extent {extent * 1000:.3g} mm is smaller than any fruit crop: {unit}"
+    return None
 
 
 def resample_points(points: np.ndarray, num_points: int, rng: np.random.Generator) -> np.ndarray:

@@ -47,6 +47,16 @@ class TrainerConfig:
     fast_dev_run: Any = False
     enable_progress_bar: bool = True
 
+    def __post_init__(self):
+        bounded = self.max_epochs >= 1 or self.max_steps >= 1 or bool(self.fast_dev_run)
+        if not bounded:
+            raise ValueError(
+                f"trainer.max_epochs={self.max_epochs} with trainer.max_steps={self.max_steps} would train forever; "
+                "give max_epochs ≥ 1 or max_steps ≥ 1"
+            )
+        if self.max_epochs == 0 or self.max_epochs < -1:
+            raise ValueError(f"trainer.max_epochs must be ≥ 1 (or -1 with max_steps), got {self.max_epochs}")
+
     def kwargs(self) -> dict:
         """Keyword arguments for `lightning.Trainer` (whole-epoch limits left out: Lightning's default)."""
         defaults = ("limit_train_batches", "limit_val_batches", "limit_test_batches", "val_check_interval")

@@ -151,5 +151,7 @@ def save_config(config, folder: str | Path, name: str = "config.yaml") -> Path:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / name
-    path.write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
+    partial = folder / f".{name}.partial"  # written whole, then renamed: a crash never leaves half a config
+    partial.write_text(yaml.safe_dump(to_dict(config), sort_keys=False))
+    partial.replace(path)
     return path

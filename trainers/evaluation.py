@@ -142,6 +142,15 @@ def evaluate_crops(
         raise ValueError(f"batch_size must be ≥ 1, got {batch_size}")
     rows = []
     bar = tqdm(total=len(crops) * len(methods), desc="evaluating", unit="fit", disable=not progress)
+    # a crop without a single finite point cannot be batched with anything (a batch of such crops has no width):
+    # it is a failed fit for every method, and never ends the run
+    empty = [c for c in crops if not np.isfinite(np.asarray(c.points, dtype=np.float64)).all(-1).any()]
+    if empty:
+        log.warning("%d crops have no finite point (e.g. %s): counted as not found", len(empty), empty[0].path)
+        for crop in empty:
+            rows += [_empty_row(crop, name) for name in methods]
+        bar.update(len(empty) * len(methods))
+        crops = [c for c in crops if all(c is not e for e in empty)]
     for start in range(0, len(crops), batch_size):
         chunk = list(crops[start : start + batch_size])
         batch = collate_crops(chunk)
@@ -177,6 +186,28 @@ def _iou(fit, batch, seed: int) -> torch.Tensor:
     # Regressors give a volume but no ellipsoid: no IoU.
     iou = torch.where(torch.isfinite(fit.center).all(-1) | ~fit.found, iou, torch.full_like(iou, float("nan")))
     return torch.where(truth, iou, torch.full_like(iou, float("nan")))
+
+
+def _empty_row(crop: Crop, name: str) -> dict:
+    true = crop.volume
+    return {
+        "file": crop.path,
+        "method": name,
+        "fruit": crop.fruit,
+        "object_id": crop.object_id,
+        "frame_id": crop.frame_id,
+        "distance_m": float("nan"),
+        "num_points": len(crop.points),
+        "found": False,
+        "volume_cm3": float("nan"),
+        "true_volume_cm3": true * 1e6 if true else float("nan"),
+        "rve": 1.0 if true else float("nan"),
+        "iou": 0.0 if crop.center is not None else float("nan"),
+        "num_inliers": 0,
+        "inlier_precision": float("nan"),
+        "inlier_recall": float("nan"),
+        "seconds": 0.0,
+    }
 
 
 def _row(crop: Crop, name: str, fit, i: int, iou, batch, has_labels: bool, seconds: float) -> dict:

@@ -18,12 +18,20 @@ from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import TensorBoardLogger
 
 from greenhouse_vision.resources import find_config
+from greenhouse_vision.trainers.checkpoints import read_checkpoint
 from greenhouse_vision.trainers.config import (
     apply_overrides,
     config_digest,
     from_dict,
     save_config,
     to_dict,
+)
+from greenhouse_vision.trainers.run_folder import (
+    AtomicCheckpointIO,
+    RngState,
+    RunLock,
+    is_primary_process,
+    resume_checkpoint,
 )
 from greenhouse_vision.trainers.tasks import TASKS, task_module
 
@@ -42,12 +50,17 @@ def load_run_config(path: str | Path, overrides: Sequence[str] = ()):
 
 
 def _new_run_dir(config) -> Path:
+    """A fresh ``<output_dir>/<task>/<name>/<timestamp>`` folder, created here (two runs started in the same second
+    get two folders: ``mkdir`` is atomic)."""
     base = Path(config.output_dir) / config.task / config.name
     stamp = time.strftime("%Y%m%d-%H%M%S")
     candidate, suffix = base / stamp, 1
-    while candidate.exists():
-        candidate, suffix = base / f"{stamp}-{suffix}", suffix + 1
-    return candidate
+    while True:
+        try:
+            candidate.mkdir(parents=True, exist_ok=False)
+            return candidate
+        except FileExistsError:
+            candidate, suffix = base / f"{stamp}-{suffix}", suffix + 1
 
 
 def _metrics(trainer: L.Trainer, prefix: str) -> dict[str, float]:
@@ -73,23 +86,23 @@ def train(
     """
     checkpoint = None
     if resume is not None:
-        run_dir = Path(resume)
-        checkpoint = run_dir / "checkpoints" / "last.ckpt"
+        run_dir = Path(resume).resolve()  # `latest` is a link: resolve it, or the run would re-point it at itself
         if not (run_dir / "config.yaml").is_file():
-            raise FileNotFoundError(f"--resume {run_dir}: no config.yaml there (not a run folder)")
-        if not checkpoint.is_file():
-            raise FileNotFoundError(f"--resume {run_dir}: no checkpoints/last.ckpt to resume from")
+            raise FileNotFoundError(f"--resume {resume}: no config.yaml there (not a run folder)")
+        checkpoint = resume_checkpoint(run_dir)
         config_path = run_dir / "config.yaml"
     if config_path is None:
         raise ValueError("give a config file (or a run folder to resume)")
-    config = load_run_config(config_path, overrides)
+    config = load_run_config(config_path, overrides)  # the whole config is validated before anything is written
     module = task_module(config.task)
 
     inherited = os.environ.get(RUN_DIR_ENV)
+    primary = is_primary_process(inherited is not None)
     run_dir = Path(run_dir or inherited or _new_run_dir(config))
     os.environ[RUN_DIR_ENV] = str(run_dir)
     try:
-        return _train(config, module, run_dir, checkpoint, callbacks)
+        with RunLock(run_dir, resuming=resume is not None, primary=primary):
+            return _train(config, module, run_dir, checkpoint, callbacks)
     finally:
         if inherited is None:
             os.environ.pop(RUN_DIR_ENV, None)
@@ -98,6 +111,8 @@ def train(
 def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) -> dict:
     L.seed_everything(config.seed, workers=True)
     task, datamodule = module.build(config)
+    if checkpoint is not None:
+        _check_resumable(task, checkpoint, run_dir)  # before anything in the folder is rewritten
     logger = TensorBoardLogger(save_dir=str(run_dir), name="", version="", default_hp_metric=False)
     best = ModelCheckpoint(
         dirpath=run_dir / "checkpoints",
@@ -113,7 +128,8 @@ def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) ->
         **config.trainer.kwargs(),
         default_root_dir=str(run_dir),
         logger=logger,
-        callbacks=[best, LearningRateMonitor(logging_interval="step"), *callbacks],
+        callbacks=[best, LearningRateMonitor(logging_interval="step"), RngState(), *callbacks],
+        plugins=[AtomicCheckpointIO()],
     )
     if trainer.is_global_zero:
         save_config(config, run_dir)
@@ -122,16 +138,19 @@ def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) ->
     trainer.fit(task, datamodule=datamodule, ckpt_path=checkpoint)
     train_seconds = time.perf_counter() - began
     validation = _metrics(trainer, "val/")
-    tested_with = best.best_model_path if best.best_model_path else None
+    # this run's own best, also when the folder was copied or moved (the restored callback may name the original)
+    own_best = run_dir / "checkpoints" / "best.ckpt"
+    tested_with = own_best if own_best.is_file() else None
     trainer.test(task, datamodule=datamodule, ckpt_path=tested_with, verbose=False)
+    last = run_dir / "checkpoints" / "last.ckpt"
     metrics = {
         "run_dir": str(run_dir),
         "task": config.task,
         "config_digest": config_digest(config),
-        "best_checkpoint": tested_with,
-        "best_score": None if best.best_model_score is None else float(best.best_model_score),
+        "best_checkpoint": _relative(tested_with, run_dir),
+        "best_score": _best_score(best, tested_with),
         "monitor": config.checkpoint.monitor,
-        "last_checkpoint": str(run_dir / "checkpoints" / "last.ckpt") if config.checkpoint.save_last else None,
+        "last_checkpoint": _relative(last, run_dir) if config.checkpoint.save_last and last.is_file() else None,
         "epochs": trainer.current_epoch,
         "global_step": trainer.global_step,
         "train_seconds": train_seconds,
@@ -140,11 +159,52 @@ def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) ->
         "config": to_dict(config),
     }
     if trainer.is_global_zero:
-        (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+        _write_atomically(run_dir / "metrics.json", json.dumps(metrics, indent=2))
         _link_latest(run_dir)
         print(_test_table(metrics["test"]))
         print(f"metrics: {run_dir / 'metrics.json'}")
-    return metrics
+    # paths in metrics.json are relative to the run folder (it can be copied or moved); the caller gets them whole
+    return {
+        **metrics,
+        "best_checkpoint": None if tested_with is None else str(tested_with),
+        "last_checkpoint": None if metrics["last_checkpoint"] is None else str(last),
+    }
+
+
+def _check_resumable(task, checkpoint: Path, run_dir: Path) -> None:
+    """The checkpoint's weights must fit the (possibly overridden) config's model."""
+    state = read_checkpoint(checkpoint)
+    task.on_load_checkpoint(state)
+    try:
+        task.load_state_dict(state["state_dict"])
+    except RuntimeError as error:
+        first = str(error).strip().splitlines()
+        raise ValueError(
+            f"cannot resume {run_dir} with these settings: its checkpoint {checkpoint.name} holds another model "
+            f"({first[1].strip() if len(first) > 1 else first[0]}); the run folder was left as it was"
+        ) from error
+
+
+def _relative(path: Path | None, run_dir: Path) -> str | None:
+    return None if path is None else str(Path(path).relative_to(run_dir))
+
+
+def _best_score(callback: ModelCheckpoint, best_path: Path | None) -> float | None:
+    """The monitored value of the best checkpoint: the callback's, else the one stored in that checkpoint."""
+    if callback.best_model_score is not None and Path(callback.best_model_path or "") == best_path:
+        return float(callback.best_model_score)
+    if best_path is None:
+        return None
+    for key, state in (read_checkpoint(best_path).get("callbacks") or {}).items():
+        if key.startswith("ModelCheckpoint") and state.get("best_model_score") is not None:
+            return float(state["best_model_score"])
+    return None
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    partial = path.with_name(f".{path.name}.partial")
+    partial.write_text(text)
+    os.replace(partial, path)
 
 
 def _link_latest(run_dir: Path) -> None:

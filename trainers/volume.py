@@ -68,8 +68,9 @@ class SyntheticSplits:
     train_set: str | None = None
 
     def __post_init__(self):
-        if self.train_set is not None:
-            named_set(self.train_set)  # unknown names raise, listing the valid ones
+        # unknown names raise, listing the valid ones: before training, not after it
+        for name in ([self.train_set] if self.train_set is not None else []) + list(self.test_sets):
+            named_set(name)
 
 
 @dataclass

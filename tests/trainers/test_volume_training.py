@@ -82,6 +82,13 @@ def test_run_folder_checkpoints_and_resume(tmp_path):
     # The schedule continued: the final learning rate equals the uninterrupted run's.
     lr = lambda path: read_checkpoint(path)["lr_schedulers"][0]["_last_lr"]
     assert lr(killed / "checkpoints" / "last.ckpt") == pytest.approx(lr(run / "checkpoints" / "last.ckpt"))
+    # ... and so did the data order, augmentation and dropout (RNG states travel in the checkpoint): the resumed
+    # run is the uninterrupted one, weights and metrics alike
+    weights = lambda path: read_checkpoint(path)["state_dict"]
+    for key, value in weights(run / "checkpoints" / "last.ckpt").items():
+        torch.testing.assert_close(weights(killed / "checkpoints" / "last.ckpt")[key], value, rtol=0, atol=0)
+    assert resumed["val"] == whole["val"] and resumed["best_score"] == whole["best_score"]
+    assert resumed["test"] == whole["test"]
 
 
 @pytest.mark.slow
@@ -151,8 +158,8 @@ def test_real_crops_without_volume_name_the_file(tmp_path):
 
     crops = tmp_path / "crops"
     for i in range(4):
-        save_crop(crops / f"c{i}.npz", Crop(points=torch.rand(40, 3).numpy(), volume=1e-4))
-    save_crop(crops / "unlabelled.npz", Crop(points=torch.rand(40, 3).numpy()))
+        save_crop(crops / f"c{i}.npz", Crop(points=0.05 * torch.rand(40, 3).numpy() + [0, 0, 1.0], volume=1e-4))
+    save_crop(crops / "unlabelled.npz", Crop(points=0.05 * torch.rand(40, 3).numpy() + [0, 0, 1.0]))
     config = ROOT / "configs" / "volume" / "pointnet2.yaml"
     with pytest.raises(ValueError, match="unlabelled.npz.*volume"):
         run_training(config, _tiny(tmp_path, f"data.crops.train=[{crops}]", "trainer.fast_dev_run=true"))
