@@ -100,6 +100,11 @@ def index_images(source: str | Path, classes: Mapping[str, Sequence[str]], verif
         raise FileNotFoundError(f"image source {source} does not exist")
     rows: list[tuple[Path, str, str]] = []
     if source.is_file():
+        if source.suffix.lower() != ".csv":
+            raise ValueError(
+                f"{source} is a {source.suffix or 'suffix-less'} file, not a labels .csv: give a folder with one "
+                "sub-folder per class, or a labels.csv (path,label[,group]); for unlabelled photos use gv-predict"
+            )
         with source.open(newline="") as handle:
             reader = csv.DictReader(handle)
             missing = {"path", "label"} - set(reader.fieldnames or [])

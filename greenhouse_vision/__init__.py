@@ -17,4 +17,12 @@ try:
 except _metadata.PackageNotFoundError:  # a source tree that was never installed
     __version__ = "0+unknown"
 
-__all__ = ["__version__"]
+__all__ = ["__version__", "load"]
+
+
+def load(model, **kwargs):
+    """A model to ``predict`` with: a ``.ckpt`` (torch), an ``.onnx`` (torch-free) or a registered fitter's name;
+    see `greenhouse_vision.api`."""
+    from greenhouse_vision.api import load as _load
+
+    return _load(model, **kwargs)

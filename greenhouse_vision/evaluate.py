@@ -15,19 +15,6 @@ import logging
 import sys
 from pathlib import Path
 
-from greenhouse_vision.datasets.crops import load_crops
-from greenhouse_vision.datasets.synthetic import NAMED_SETS, generate_crop, named_set
-from greenhouse_vision.preprocess import units_problem
-from greenhouse_vision.trainers.config import load_config
-from greenhouse_vision.trainers.evaluation import (
-    build_methods,
-    evaluate_crops,
-    markdown_table,
-    summarize,
-    write_outputs,
-)
-from greenhouse_vision.trainers.fit_study import FitStudyConfig, run_fit_study
-
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
@@ -38,7 +25,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     source.add_argument("--config", help="a study config, e.g. configs/fit/thesis_tables.yaml")
     source.add_argument("--classifier", metavar="CKPT", help="a mildew classifier checkpoint (with --images)")
     parser.add_argument("--images", help="image folder or labels.csv for --classifier")
-    source.add_argument("--synthetic", metavar="SET", help=f"a named synthetic set: {', '.join(sorted(NAMED_SETS))}")
+    source.add_argument(
+        "--synthetic",
+        metavar="SET",
+        help="a named synthetic set: noisy_segment, realsense_segment, realsense_clutter, ... (a wrong name lists all)",
+    )
     parser.add_argument("--count", type=int, default=500, help="crops of the --synthetic set (default 500)")
     parser.add_argument("--data-seed", type=int, default=0, help="seed of the --synthetic set (training's test seed)")
     parser.add_argument(
@@ -76,10 +67,29 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     args = parse_args(argv)
+    # imported after parsing, so that --help answers at once (torch and Lightning take seconds to import)
+    from greenhouse_vision.datasets.crops import load_crops
+    from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+    from greenhouse_vision.preprocess import units_problem
+    from greenhouse_vision.trainers.config import load_config
+    from greenhouse_vision.trainers.evaluation import (
+        build_methods,
+        evaluate_crops,
+        markdown_table,
+        summarize,
+        write_outputs,
+    )
+    from greenhouse_vision.trainers.fit_study import FitStudyConfig, run_fit_study
+
     if args.classifier:
         return _classify(args)
     if args.config:
-        run_fit_study(load_config(args.config, FitStudyConfig, args.set), progress=not args.no_progress)
+        try:
+            study = load_config(args.config, FitStudyConfig, args.set)
+        except (FileNotFoundError, ValueError) as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+        run_fit_study(study, progress=not args.no_progress)
         return 0
     try:
         _check_outputs(args)  # before the work: a bad output path must not throw a finished evaluation away

@@ -110,4 +110,5 @@ def test_unknown_config_key_is_a_clear_error(tmp_path):
         text=True,
         cwd=tmp_path,
     )
-    assert result.returncode != 0 and "unknown key(s) ['cuont']" in result.stderr and "valid keys" in result.stderr
+    assert result.returncode == 2 and "unknown key(s) ['cuont']" in result.stderr and "valid keys" in result.stderr
+    assert "did you mean 'count'" in result.stderr and "Traceback" not in result.stderr

@@ -14,6 +14,8 @@ LAYERS = {
     "greenhouse_vision.datasets": 3,
     "greenhouse_vision.trainers": 4,
     "greenhouse_vision.export": 5,
+    "greenhouse_vision.api": 6,
+    "greenhouse_vision.predict": 6,
     "greenhouse_vision.train": 6,
     "greenhouse_vision.evaluate": 6,
 }

@@ -56,7 +56,7 @@ def test_wheel_holds_one_top_level_name_and_the_configs(wheel):
         assert needed in names, needed
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     scripts = zipfile.ZipFile(wheel).read(entry_points).decode()
-    assert all(f"{s} = " in scripts for s in ("gv-train", "gv-evaluate", "gv-export"))
+    assert all(f"{s} = " in scripts for s in ("gv-train", "gv-evaluate", "gv-export", "gv-predict"))
 
 
 @pytest.mark.slow
@@ -96,7 +96,13 @@ def test_wheel_install_works_beside_foreign_top_level_packages(wheel, tmp_path):
         "import json, datasets, models, greenhouse_vision.export.runtime as runtime\n"
         "from greenhouse_vision.resources import find_config\n"
         "import greenhouse_vision.models as gv_models\n"
+        "import numpy as np\n"
+        "from greenhouse_vision import load\n"
+        "u = np.random.default_rng(0).normal(size=(300, 3))\n"
+        "crop = 0.03 * u / np.linalg.norm(u, axis=1, keepdims=True) + [0, 0, 1.0]\n"
+        "result = load('ransac').predict(crop)[0]\n"
         "print(json.dumps({'datasets': datasets.NAME, 'models': models.NAME, 'runtime': runtime.__file__,\n"
+        "    'volume_cm3': result.volume_cm3,\n"
         "    'config': str(find_config('volume/pointnet2')), 'gv_models': gv_models.__file__,\n"
         "    'fitters': gv_models.list_models('fitter')}))\n"
     )
@@ -107,3 +113,4 @@ def test_wheel_install_works_beside_foreign_top_level_packages(wheel, tmp_path):
     for key in ("runtime", "config", "gv_models"):
         assert found[key].startswith(venv_site), (key, found[key])
     assert "ransac" in found["fitters"]
+    assert found["volume_cm3"] == pytest.approx(4 / 3 * 3.141592653589793 * 3.0**3, rel=1e-6)  # the three-line API

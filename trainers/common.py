@@ -92,6 +92,28 @@ class CheckpointConfig:
 
 
 @dataclass
+class EarlyStoppingConfig:
+    """Stop when ``monitor`` (default: the checkpoint's monitored metric) has not improved by ``min_delta`` for
+    ``patience`` validations (`lightning.pytorch.callbacks.EarlyStopping`); off unless ``enabled``."""
+
+    enabled: bool = False
+    monitor: str | None = None
+    patience: int = 3
+    min_delta: float = 0.0
+
+    def __post_init__(self):
+        if self.patience < 1:
+            raise ValueError(f"early_stopping.patience must be ≥ 1, got {self.patience}")
+
+
+@dataclass
+class LoggingConfig:
+    """TensorBoard events always; ``csv: true`` adds ``csv/metrics.csv`` (`CSVLogger`) in the run folder too."""
+
+    csv: bool = False
+
+
+@dataclass
 class RunConfig:
     """Top level shared by every task; tasks subclass it and add ``model``, ``data`` and ``loss``."""
 
@@ -102,6 +124,8 @@ class RunConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    early_stopping: EarlyStoppingConfig = field(default_factory=EarlyStoppingConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
 
 
 OPTIMIZERS = ("adamw", "sgd")

@@ -8,6 +8,7 @@ lists become tuples). The resolved config is written beside every run.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import hashlib
 import json
 import types
@@ -92,7 +93,12 @@ def from_dict(schema: type[T], data: dict, where: str = "config") -> T:
     names = [f.name for f in dataclasses.fields(schema)]
     unknown = sorted(set(data) - set(names))
     if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {unknown}; valid keys: {names}")
+        hints_text = "".join(
+            f" (did you mean {', '.join(repr(c) for c in close)} for {key!r}?)"
+            for key in unknown
+            if (close := difflib.get_close_matches(str(key), names, n=2, cutoff=0.6))
+        )
+        raise ConfigError(f"{where}: unknown key(s) {unknown}{hints_text}; valid keys: {names}")
     kwargs = {name: _convert(data[name], hints[name], f"{where}.{name}") for name in names if name in data}
     try:
         return schema(**kwargs)

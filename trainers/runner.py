@@ -14,8 +14,8 @@ from pathlib import Path
 
 import lightning as L
 import yaml
-from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
-from lightning.pytorch.loggers import TensorBoardLogger
+from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
 from greenhouse_vision.resources import find_config
 from greenhouse_vision.trainers.checkpoints import read_checkpoint
@@ -124,11 +124,19 @@ def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) ->
         enable_version_counter=False,
         auto_insert_metric_name=False,
     )
+    extra = []
+    if config.early_stopping.enabled:
+        stop = config.early_stopping
+        monitor = stop.monitor or config.checkpoint.monitor
+        extra.append(
+            EarlyStopping(monitor, min_delta=stop.min_delta, patience=stop.patience, mode=config.checkpoint.mode)
+        )
+    loggers = [logger] + ([CSVLogger(save_dir=str(run_dir), name="csv", version="")] if config.logging.csv else [])
     trainer = L.Trainer(
         **config.trainer.kwargs(),
         default_root_dir=str(run_dir),
-        logger=logger,
-        callbacks=[best, LearningRateMonitor(logging_interval="step"), RngState(), *callbacks],
+        logger=loggers,
+        callbacks=[best, LearningRateMonitor(logging_interval="step"), RngState(), *extra, *callbacks],
         plugins=[AtomicCheckpointIO()],
     )
     if trainer.is_global_zero:

@@ -28,7 +28,9 @@ class Outer:
 def test_from_dict_validates_and_converts():
     config = from_dict(Outer, {"steps": 5, "inner": {"rate": 1, "sizes": [4, 5]}})
     assert config.steps == 5 and config.inner.rate == 1.0 and config.inner.sizes == (4, 5)
-    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['stepz'\]; valid keys: \['steps', 'enabled', 'inner'\]"):
+    expected = r"unknown key\(s\) \['stepz'\] \(did you mean 'steps' for 'stepz'\?\); "
+    expected += r"valid keys: \['steps', 'enabled', 'inner'\]"
+    with pytest.raises(ConfigError, match=expected):
         from_dict(Outer, {"stepz": 1})
     with pytest.raises(ConfigError, match=r"config.inner: unknown key\(s\) \['lr'\]"):
         from_dict(Outer, {"inner": {"lr": 1}})

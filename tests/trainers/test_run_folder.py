@@ -260,3 +260,15 @@ def test_runtime_names_unreadable_crop_files_and_warns_about_units(tmp_path):
     in_mm = save_crop(tmp_path / "in_mm.npz", Crop(points=_fruit(scale=1000)))
     with pytest.warns(UnitsWarning, match="in_mm.npz.*millimetres"):
         _as_crops([good, in_mm])
+
+
+@pytest.mark.slow
+def test_early_stopping_and_a_csv_log_from_the_config(tmp_path):
+    # min_delta far above any change: never an improvement, so patience 1 stops after the second validation
+    extra = ["trainer.max_epochs=5", "early_stopping.enabled=true", "early_stopping.patience=1"]
+    extra += ["early_stopping.min_delta=1000", "logging.csv=true"]
+    metrics = run_training(CONFIG, [f"output_dir={tmp_path}", *TINY, *extra])
+    assert metrics["epochs"] == 2 and metrics["global_step"] == 6
+    assert (Path(metrics["run_dir"]) / "csv" / "metrics.csv").is_file()
+    with pytest.raises(ValueError, match="patience must be ≥ 1"):
+        load_run_config(CONFIG, ["early_stopping.patience=0"])

@@ -1,0 +1,202 @@
+"""Predict on new data: volumes of crops, P(mildew) of photos, or a per-fruit yield table of an RGB-D capture.
+
+    gv-predict --model best.ckpt|model.onnx|ransac SOURCE [SOURCE ...] [--out DIR]
+    gv-predict --model ransac capture/ --boxes detections.csv [--truth truth.csv]   # an RGB-D capture
+
+SOURCE is a photo, a folder of photos, a crop (.npz, .ply, .pcd), a folder of crops, or an RGB-D capture (a
+folder with color/ and depth/ PNGs and intrinsic.json, or a RealSense .bag) cut into crops by --boxes (a
+detector's boxes) or --colour (an HSV mask). Writes DIR/predictions.csv and .json (one row per item: volume in
+cm³ and semi-axes in mm, or P(mildew) and the class at the model's threshold; found and a reason when there is
+no estimate) and, for captures, DIR/yield.md and .json: each fruit's median volume over the frames it is in.
+A .onnx model runs on the torch-free runtime; a .ckpt or a fitter's name needs the training install.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["main", "predict_sources"]
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="gv-predict", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--model", required=True, help="a .ckpt (gv-train), an .onnx (gv-export) or a fitter's name")
+    parser.add_argument("sources", nargs="+", metavar="SOURCE", help="photos, crops, folders of them, or a capture")
+    parser.add_argument("--out", help="folder for predictions.csv/.json (default runs/predict/<timestamp>)")
+    crop = parser.add_mutually_exclusive_group()
+    crop.add_argument("--boxes", help="for an RGB-D capture: CSV/JSON boxes frame,x1,y1,x2,y2,object_id[,class]")
+    crop.add_argument("--colour", nargs="?", const="default", help="for an RGB-D capture: an HSV mask YAML")
+    parser.add_argument("--truth", help="for an RGB-D capture: CSV object_id,volume_cm3 (adds errors to the table)")
+    parser.add_argument("--depth-scale", type=float, help="for a PNG capture: depth units per metre (RealSense: 1000)")
+    parser.add_argument("--threshold", type=float, help="a fitter's inlier threshold in metres")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return parser.parse_args(argv)
+
+
+def _is_capture(path: Path) -> bool:
+    return path.suffix.lower() == ".bag" or (path.is_dir() and (path / "color").is_dir() and (path / "depth").is_dir())
+
+
+def _capture_crops(source: Path, args, folder: Path) -> Path:
+    """Cut an RGB-D capture into crop files under ``folder`` (the same steps as ``datasets.rgbd``)."""
+    import yaml
+
+    from greenhouse_vision.datasets import rgbd
+
+    if not (args.boxes or args.colour):
+        raise ValueError(f"{source} is an RGB-D capture: give --boxes (a detector's output) or --colour (an HSV mask)")
+    frames = rgbd.read_bag(source, args.depth_scale) if source.suffix.lower() == ".bag" else None
+    if frames is None:
+        frames = rgbd.read_frame_folder(source, None, args.depth_scale)
+    colour = None
+    if args.colour:
+        colour = rgbd.ColourMask()
+        if args.colour != "default":
+            data = yaml.safe_load(Path(args.colour).read_text()) or {}
+            ranges = tuple(tuple(tuple(bound) for bound in pair) for pair in data.pop("ranges", colour.ranges))
+            colour = rgbd.ColourMask(ranges=ranges, **data)
+    boxes = rgbd.read_boxes(args.boxes) if args.boxes else None
+    truth = rgbd.read_truth(args.truth) if args.truth else None
+    report = rgbd.ingest(frames, folder, boxes, colour, truth, progress=not args.no_progress)
+    print(f"{source}: {report.frames} frames → {report.crops} crops in {folder}")
+    return folder
+
+
+def predict_sources(model, sources: list[Path], progress: bool = True) -> list:
+    """``model.predict`` over every item of ``sources``, with a progress bar over items."""
+    from greenhouse_vision.api import _image_items, _volume_items
+
+    items_of = _volume_items if model.task == "volume" else _image_items
+    items = [item for source in sources for item in items_of(source)]
+    if not items:
+        raise ValueError(f"no {'crops' if model.task == 'volume' else 'images'} in {', '.join(map(str, sources))}")
+    try:
+        from tqdm import tqdm
+    except ImportError:  # the runtime install may lack it
+        tqdm = None
+    bar = tqdm(total=len(items), desc="predicting", unit="item", disable=not progress) if tqdm else None
+    results, step = [], 64
+    predict = model._predict_volumes if model.task == "volume" else model._predict_images
+    for start in range(0, len(items), step):
+        results += predict(items[start : start + step])
+        if bar is not None:
+            bar.update(len(items[start : start + step]))
+    if bar is not None:
+        bar.close()
+    return results
+
+
+def _crop_ids(path: str) -> dict:
+    """``object_id``, ``frame_id`` and the true volume a crop file carries (for the yield table)."""
+    import numpy as np
+
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            ids = {key: str(data[key]) for key in ("object_id", "frame_id") if key in data}
+            if "volume" in data:
+                ids["true_volume_cm3"] = float(data["volume"]) * 1e6
+            points = np.asarray(data["points"])
+            ids["distance_m"] = float(np.median(points[:, 2])) if len(points) else float("nan")
+            return ids
+    except Exception:  # noqa: BLE001 - the prediction row already says why a file is unreadable
+        return {}
+
+
+def _yield_rows(results, name: str) -> list[dict]:
+    rows = []
+    for result in results:
+        ids = _crop_ids(result.source)
+        rows.append(
+            {
+                "method": name,
+                "file": result.source,
+                "object_id": ids.get("object_id"),
+                "frame_id": ids.get("frame_id"),
+                "found": result.found,
+                "volume_cm3": result.volume_cm3 if result.found else float("nan"),
+                "true_volume_cm3": ids.get("true_volume_cm3", float("nan")),
+                "distance_m": ids.get("distance_m", float("nan")),
+            }
+        )
+    return rows
+
+
+def _table(results, task: str, limit: int = 20) -> str:
+    if task == "volume":
+        lines = ["| item | found | volume cm³ | semi-axes mm | reason |", "|---|---|---|---|---|"]
+        for r in results[:limit]:
+            volume = "–" if r.volume_cm3 is None else f"{r.volume_cm3:.1f}"
+            axes = "–" if r.semiaxes_mm is None else " ".join(f"{a:.1f}" for a in r.semiaxes_mm)
+            reason = "; ".join(filter(None, [r.reason, *r.warnings]))
+            lines.append(f"| {Path(r.source).name} | {'yes' if r.found else 'no'} | {volume} | {axes} | {reason} |")
+    else:
+        lines = ["| item | P(mildew) | class | reason |", "|---|---|---|---|"]
+        for r in results[:limit]:
+            p = "–" if r.p_mildew is None else f"{r.p_mildew:.3f}"
+            lines.append(f"| {Path(r.source).name} | {p} | {r.label or '–'} | {r.reason or ''} |")
+    if len(results) > limit:
+        lines.append(f"| … {len(results) - limit} more in the CSV | | | |")
+    return "\n".join(lines)
+
+
+def _write(results, out: Path) -> tuple[Path, Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [r.to_dict() for r in results]
+    with (out / "predictions.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    (out / "predictions.json").write_text(json.dumps(rows, indent=2))
+    return out / "predictions.csv", out / "predictions.json"
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    out = Path(args.out or Path("runs") / "predict" / time.strftime("%Y%m%d-%H%M%S"))
+    try:
+        if out.is_file():
+            raise ValueError(f"--out {out} is a file; give a folder")
+        from greenhouse_vision.api import load
+
+        kwargs = {"threshold": args.threshold} if args.threshold is not None else {}
+        model = load(args.model, **kwargs)
+        sources, captures = [], []
+        for source in map(Path, args.sources):
+            if not source.exists():
+                raise FileNotFoundError(f"{source} does not exist")
+            if _is_capture(source):
+                if model.task != "volume":
+                    raise ValueError(f"{source} is an RGB-D capture; {args.model} is a {model.task} model")
+                source = _capture_crops(source, args, out / "crops" / source.stem)
+                captures.append(source)
+            sources.append(source)
+        results = predict_sources(model, sources, progress=not args.no_progress)
+    except (FileNotFoundError, ValueError, ImportError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(_table(results, model.task))
+    written = _write(results, out)
+    if model.task == "volume":
+        found = sum(r.found for r in results)
+        print(f"\n{found} of {len(results)} crops with a volume")
+    if captures:
+        from greenhouse_vision.trainers.yield_report import write_yield, yield_markdown, yield_report
+
+        captured = [r for r in results if any(Path(r.source).is_relative_to(c) for c in captures)]
+        rows = _yield_rows(captured, Path(args.model).stem)
+        report = yield_report(rows)
+        print(yield_markdown(report))
+        written += tuple(write_yield(report, rows, out).values())
+    print(f"wrote {', '.join(str(p) for p in written)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

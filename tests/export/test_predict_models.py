@@ -1,0 +1,95 @@
+"""``load(...).predict`` and ``gv-predict`` on trained models: a .ckpt (torch) and its .onnx (runtime) agree on
+every input form, and the .onnx path never imports torch."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from greenhouse_vision import load
+from greenhouse_vision import predict as predict_cli
+from greenhouse_vision.datasets import Crop, save_crop
+from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+from greenhouse_vision.datasets.synthetic.scene import SceneSpec, render_scene
+
+pytestmark = pytest.mark.slow  # trains and exports models (session fixtures)
+
+
+@pytest.fixture(scope="module")
+def crop_folder(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("predict_crops")
+    for i in range(5):
+        save_crop(folder / f"c{i}.npz", generate_crop(named_set("realsense_segment"), 0, i))
+    save_crop(folder / "tiny.npz", Crop(points=np.zeros((5, 3))))
+    return folder
+
+
+def test_checkpoint_and_onnx_regressors_agree_on_crops(volume_checkpoint, volume_onnx, crop_folder):
+    torch_model, onnx_model = load(volume_checkpoint), load(volume_onnx[1].path)
+    assert torch_model.task == onnx_model.task == "volume"
+    for source in (crop_folder, str(crop_folder / "c0.npz"), [np.load(crop_folder / "c1.npz")["points"]]):
+        a, b = torch_model.predict(source), onnx_model.predict(source)
+        assert [r.found for r in a] == [r.found for r in b] and len(a) >= 1
+        for x, y in zip(a, b):
+            if x.found:
+                assert x.volume_cm3 == pytest.approx(y.volume_cm3, rel=1e-4)
+                assert x.semiaxes_mm == pytest.approx(y.semiaxes_mm, rel=1e-4)
+    tiny = [r for r in torch_model.predict(crop_folder) if r.source.endswith("tiny.npz")][0]
+    assert not tiny.found and "fewer than 9" in tiny.reason
+
+
+@pytest.fixture(scope="module")
+def photos(leaf_folder):
+    """The synthetic leaves' folder (the fixture gives its labels.csv) and its photos."""
+    folder = leaf_folder.parent if leaf_folder.is_file() else leaf_folder
+    return folder, sorted(p for p in folder.rglob("*") if p.suffix in (".jpg", ".png"))
+
+
+def test_checkpoint_and_onnx_classifiers_agree_on_photos(mildew_checkpoint, mildew_onnx, photos):
+    torch_model, onnx_model = load(mildew_checkpoint), load(mildew_onnx[1].path)
+    leaf_folder, photos = photos
+    from greenhouse_vision.preprocess import read_image
+
+    for source in (leaf_folder, str(photos[0]), [photos[1], read_image(photos[2])]):
+        a, b = torch_model.predict(source), onnx_model.predict(source)
+        assert len(a) == len(b) >= 1
+        for x, y in zip(a, b):
+            assert x.p_mildew == pytest.approx(y.p_mildew, abs=1e-4)
+            assert x.mildew == (x.p_mildew >= x.threshold) and x.label in ("healthy", "powdery_mildew")
+    assert torch_model.threshold == onnx_model.threshold
+
+
+def test_cli_on_photos_and_on_a_capture_with_trained_models(mildew_onnx, volume_checkpoint, leaf_folder, tmp_path):
+    out = tmp_path / "photos"
+    assert (
+        predict_cli.main(["--model", str(mildew_onnx[1].path), str(leaf_folder), "--out", str(out), "--no-progress"])
+        == 0
+    )
+    rows = json.loads((out / "predictions.json").read_text())
+    assert len(rows) == 24 and all(0 <= r["p_mildew"] <= 1 for r in rows)
+    scene = render_scene(tmp_path / "scene", SceneSpec(count=3, frames=2, seed=5))
+    out = tmp_path / "capture"
+    argv = ["--model", str(volume_checkpoint), str(scene), "--boxes", str(scene / "boxes.csv"), "--out", str(out)]
+    assert predict_cli.main([*argv, "--no-progress"]) == 0
+    assert len(json.loads((out / "predictions.json").read_text())) == 6
+    assert (out / "yield.json").is_file()
+
+
+def test_onnx_models_predict_without_torch(volume_onnx, mildew_onnx, crop_folder, photos, tmp_path):
+    photo = photos[1][0]
+    probe = f"""
+import json, sys
+sys.modules["torch"] = None  # any torch import now fails
+from greenhouse_vision import load
+volume = load({str(volume_onnx[1].path)!r}).predict({str(crop_folder / "c0.npz")!r})
+mildew = load({str(mildew_onnx[1].path)!r}).predict({str(photo)!r})
+loaded = sys.modules.get("torch") is not None
+print(json.dumps({{"volume": volume[0].volume_cm3, "p": mildew[0].p_mildew, "torch": loaded}}))
+"""
+    run = dict(capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    result = subprocess.run([sys.executable, "-c", probe], **run)
+    assert result.returncode == 0, result.stderr
+    got = json.loads(result.stdout.strip().splitlines()[-1])
+    assert got["volume"] > 0 and 0 <= got["p"] <= 1 and got["torch"] is False

@@ -1,0 +1,141 @@
+"""``load(...).predict(x)`` and ``gv-predict`` on every documented input form (fitters here; trained models in
+tests/export/test_predict_models.py)."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from greenhouse_vision import load
+from greenhouse_vision import predict as predict_cli
+from greenhouse_vision.api import MildewResult, VolumeResult
+from greenhouse_vision.datasets import Crop, save_crop
+from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+from greenhouse_vision.datasets.synthetic.scene import SceneSpec, render_scene
+
+
+@pytest.fixture(scope="module")
+def crops():
+    return [generate_crop(named_set("noisy_segment"), 0, i) for i in range(3)]
+
+
+@pytest.fixture
+def crop_folder(tmp_path, crops):
+    folder = tmp_path / "crops"
+    for i, crop in enumerate(crops):
+        save_crop(folder / f"c{i}.npz", crop)
+    save_crop(folder / "sub" / "tiny.npz", Crop(points=np.zeros((4, 3))))
+    (folder / "sub" / "broken.npz").write_bytes(b"not a zip")
+    return folder
+
+
+def test_every_input_form_gives_one_result_per_item(crop_folder, crops):
+    model = load("ransac", threshold=0.0005)
+    assert model.task == "volume"
+    by_folder = {Path(r.source).name: r for r in model.predict(crop_folder)}
+    assert sorted(by_folder) == ["broken.npz", "c0.npz", "c1.npz", "c2.npz", "tiny.npz"]
+    assert by_folder["tiny.npz"].found is False and "fewer than 9" in by_folder["tiny.npz"].reason
+    assert by_folder["broken.npz"].found is False and "unreadable" in by_folder["broken.npz"].reason
+    for i, crop in enumerate(crops):
+        result = by_folder[f"c{i}.npz"]
+        assert isinstance(result, VolumeResult) and result.found
+        assert abs(result.volume_cm3 - crop.volume * 1e6) / (crop.volume * 1e6) < 0.1
+        assert len(result.semiaxes_mm) == 3 and result.semiaxes_mm[0] >= result.semiaxes_mm[-1]
+    one_path = model.predict(str(crop_folder / "c0.npz"))  # a path given as str is a path, not a number
+    as_paths = model.predict([crop_folder / "c0.npz", str(crop_folder / "c1.npz")])
+    one_array = model.predict(np.load(crop_folder / "c0.npz")["points"])
+    arrays = model.predict([np.asarray(c.points) for c in crops])
+    assert len(one_path) == len(one_array) == 1 and len(as_paths) == 2 and len(arrays) == 3
+    # (not compared with the folder's result: the fitter's randomness is still drawn per batch, see issue 16)
+    assert one_array[0].volume_cm3 == pytest.approx(one_path[0].volume_cm3, rel=1e-9)
+    width = max(len(c.points) for c in crops)
+    batch = np.stack([np.resize(np.asarray(c.points), (width, 3)) for c in crops])
+    assert len(model.predict(batch)) == 3
+    row = one_path[0].to_dict()
+    assert set(row) >= {"source", "found", "volume_cm3", "semiaxes_mm", "reason"} and isinstance(
+        row["semiaxes_mm"], str
+    )
+
+
+def test_units_and_bad_arrays_are_reported_per_item(crops):
+    model = load("llsq")
+    in_mm = np.asarray(crops[0].points) * 1000
+    flat = np.zeros((20, 2))
+    results = model.predict([in_mm, flat])
+    assert any("millimetres" in w for w in results[0].warnings)
+    assert results[1].found is False and "shape (N, 3)" in results[1].reason
+
+
+def test_load_refuses_unknown_models_with_the_closest_name(tmp_path):
+    with pytest.raises(ValueError, match="did you mean 'ransac'"):
+        load("ransca")
+    (tmp_path / "weights.txt").write_text("x")
+    with pytest.raises(ValueError, match="not a model file"):
+        load(tmp_path / "weights.txt")
+
+
+def test_cli_writes_rows_and_prints_a_table(crop_folder, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert predict_cli.main(["--model", "ransac", str(crop_folder), "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "| c0.npz | yes |" in printed and "3 of 5 crops with a volume" in printed
+    rows = list(csv.DictReader((out / "predictions.csv").open()))
+    assert len(rows) == 5 and {r["found"] for r in rows} == {"True", "False"}
+    assert len(json.loads((out / "predictions.json").read_text())) == 5
+
+
+def test_cli_on_an_rgbd_capture_gives_a_yield_table(tmp_path, capsys):
+    scene = render_scene(tmp_path / "scene", SceneSpec(count=4, frames=2, seed=3))
+    out = tmp_path / "out"
+    args = ["--model", "ransac", str(scene), "--boxes", str(scene / "boxes.csv"), "--truth", str(scene / "truth.csv")]
+    assert predict_cli.main([*args, "--threshold", "0.0015", "--out", str(out), "--no-progress"]) == 0
+    rows = json.loads((out / "predictions.json").read_text())
+    assert len(rows) == 8 and sum(r["found"] for r in rows) >= 6  # 4 fruit × 2 frames
+    report = json.loads((out / "yield.json").read_text())
+    objects = next(iter(report.values()))["objects"]
+    assert len(objects) == 4 and all(o["frames"] == 2 for o in objects.values())
+    assert "total" in capsys.readouterr().out.lower()
+
+
+def test_cli_user_errors_are_one_line_and_exit_2(crop_folder, tmp_path, capsys):
+    cases = [
+        (["--model", "ransca", str(crop_folder)], "did you mean 'ransac'"),
+        (["--model", "ransac", str(tmp_path / "nowhere")], "does not exist"),
+        (["--model", "ransac", str(crop_folder), "--out", str(crop_folder / "c0.npz")], "is a file"),
+    ]
+    scene = render_scene(tmp_path / "scene", SceneSpec(count=2, frames=1, seed=4))
+    cases.append((["--model", "ransac", str(scene)], "give --boxes"))
+    for argv, message in cases:
+        assert predict_cli.main([*argv, "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("module", ["train", "evaluate", "predict", "export.__main__"])
+def test_help_imports_neither_torch_nor_lightning(module):
+    probe = (
+        "import sys\n"
+        f"from greenhouse_vision.{module} import main\n"
+        "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+        "heavy = sorted({'torch', 'lightning'} & set(sys.modules))\n"
+        "print('HEAVY', heavy)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "usage:" in result.stdout and "HEAVY []" in result.stdout
+
+
+def test_image_results_are_typed():
+    result = MildewResult("leaf.jpg", 0.8, True, "powdery_mildew", 0.6)
+    assert result.to_dict() == {
+        "source": "leaf.jpg",
+        "p_mildew": 0.8,
+        "mildew": True,
+        "label": "powdery_mildew",
+        "threshold": 0.6,
+        "reason": None,
+    }
