@@ -82,6 +82,16 @@ def _readable(path: Path) -> bool:
         return False
 
 
+def check_image_source(source: str | Path) -> None:
+    """A labelled image source is a folder or a labels .csv; anything else (a photo) raises a clear ValueError."""
+    source = Path(source)
+    if source.is_file() and source.suffix.lower() != ".csv":
+        raise ValueError(
+            f"{source} is a {source.suffix or 'suffix-less'} file, not a labels .csv: give a folder with one "
+            "sub-folder per class, or a labels.csv (path,label[,group]); for unlabelled photos use gv-predict"
+        )
+
+
 def index_images(source: str | Path, classes: Mapping[str, Sequence[str]], verify: bool = True) -> list[LeafRecord]:
     """Index an image folder or a ``labels.csv``.
 
@@ -100,11 +110,7 @@ def index_images(source: str | Path, classes: Mapping[str, Sequence[str]], verif
         raise FileNotFoundError(f"image source {source} does not exist")
     rows: list[tuple[Path, str, str]] = []
     if source.is_file():
-        if source.suffix.lower() != ".csv":
-            raise ValueError(
-                f"{source} is a {source.suffix or 'suffix-less'} file, not a labels .csv: give a folder with one "
-                "sub-folder per class, or a labels.csv (path,label[,group]); for unlabelled photos use gv-predict"
-            )
+        check_image_source(source)
         with source.open(newline="") as handle:
             reader = csv.DictReader(handle)
             missing = {"path", "label"} - set(reader.fieldnames or [])

@@ -136,12 +136,14 @@ def _check_outputs(args) -> None:
 
 
 def _classify(args) -> int:
+    from greenhouse_vision.datasets.leaves import check_image_source
     from greenhouse_vision.trainers.mildew import classify_images
 
     if not args.images:
         print("error: --classifier needs --images DIR_OR_CSV", file=sys.stderr)
         return 2
     try:
+        check_image_source(args.images)  # before the model loads: a photo is not a labelled set
         result = classify_images(args.classifier, args.images, args.batch_size, progress=not args.no_progress)
     except (FileNotFoundError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)

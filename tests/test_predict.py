@@ -139,3 +139,36 @@ def test_image_results_are_typed():
         "threshold": 0.6,
         "reason": None,
     }
+
+
+def test_point_cloud_crops_and_a_bag_recording(tmp_path, crops):
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(crops[0].points)))
+    o3d.io.write_point_cloud(str(tmp_path / "fruit.ply"), cloud)
+    (result,) = load("ransac", threshold=0.0005).predict(tmp_path / "fruit.ply")
+    assert result.found and abs(result.volume_cm3 / (crops[0].volume * 1e6) - 1) < 0.1
+    red = tmp_path / "red.yaml"
+    red.write_text("ranges: [[[0, 120, 80], [10, 255, 255]]]\nmin_area: 20\nfruit: tomato\n")
+    bag = Path(__file__).parent / "fixtures" / "tiny.bag"
+    out = tmp_path / "bag"
+    assert (
+        predict_cli.main(["--model", "ransac", str(bag), "--colour", str(red), "--out", str(out), "--no-progress"]) == 0
+    )
+    rows = json.loads((out / "predictions.json").read_text())
+    assert rows and rows[0]["num_points"] == 256  # the red square: a flat patch, so no ellipsoid, with a reason
+    assert rows[0]["found"] is False and "no valid ellipsoid" in rows[0]["reason"]
+
+
+def test_a_photo_given_as_labels_is_a_clear_error(tmp_path, capsys):
+    from greenhouse_vision import evaluate
+
+    photo = tmp_path / "leaf.jpg"
+    photo.write_bytes(b"\xff\xd8\xff\xe0 not utf-8 \xff")
+    ckpt = tmp_path / "model.ckpt"
+    import torch
+
+    torch.save({"state_dict": {}, "hyper_parameters": {"task": "mildew", "model": {"name": "yolov8n_cls"}}}, ckpt)
+    assert evaluate.main(["--classifier", str(ckpt), "--images", str(photo)]) == 2
+    err = capsys.readouterr().err
+    assert "not a labels .csv" in err and "gv-predict" in err and "Traceback" not in err

@@ -61,7 +61,9 @@ def test_checkpoint_and_onnx_classifiers_agree_on_photos(mildew_checkpoint, mild
     assert torch_model.threshold == onnx_model.threshold
 
 
-def test_cli_on_photos_and_on_a_capture_with_trained_models(mildew_onnx, volume_checkpoint, leaf_folder, tmp_path):
+def test_cli_on_photos_and_on_a_capture_with_trained_models(
+    mildew_onnx, volume_checkpoint, volume_onnx, leaf_folder, tmp_path
+):
     out = tmp_path / "photos"
     assert (
         predict_cli.main(["--model", str(mildew_onnx[1].path), str(leaf_folder), "--out", str(out), "--no-progress"])
@@ -73,8 +75,12 @@ def test_cli_on_photos_and_on_a_capture_with_trained_models(mildew_onnx, volume_
     out = tmp_path / "capture"
     argv = ["--model", str(volume_checkpoint), str(scene), "--boxes", str(scene / "boxes.csv"), "--out", str(out)]
     assert predict_cli.main([*argv, "--no-progress"]) == 0
-    assert len(json.loads((out / "predictions.json").read_text())) == 6
-    assert (out / "yield.json").is_file()
+    by_torch = json.loads((out / "predictions.json").read_text())
+    assert len(by_torch) == 6 and (out / "yield.json").is_file()
+    argv[1], out = str(volume_onnx[1].path), tmp_path / "capture_onnx"
+    assert predict_cli.main([*argv[:-1], str(out), "--no-progress"]) == 0
+    by_onnx = json.loads((out / "predictions.json").read_text())
+    assert [r["volume_cm3"] for r in by_onnx] == pytest.approx([r["volume_cm3"] for r in by_torch], rel=1e-4)
 
 
 def test_onnx_models_predict_without_torch(volume_onnx, mildew_onnx, crop_folder, photos, tmp_path):
