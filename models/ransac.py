@@ -121,13 +121,22 @@ class RansacEllipsoid(nn.Module):
         )
 
     @torch.no_grad()
-    def forward(self, points: Tensor, mask: Tensor | None = None, generator: torch.Generator | None = None):
+    def forward(
+        self,
+        points: Tensor,
+        mask: Tensor | None = None,
+        generator: torch.Generator | None = None,
+        seeds: Tensor | None = None,
+    ):
         """Fit one ellipsoid per cloud.
 
         Args:
             points: ``(B, N, d)`` metres; NaN/inf points are dropped and counted.
             mask: ``(B, N)`` bool, True for real points (padding is False).
             generator: seeded torch.Generator on the points' device; same seed, same fit.
+            seeds: ``(B,)`` int64, one seed per cloud instead of ``generator``: then a cloud's fit depends on its
+                own seed and points only, never on the rest of the batch (its samples, its adaptive stop and its
+                refinement are its own).
 
         Returns:
             `EllipsoidFit`; clouds with fewer than K valid points or no valid hypothesis have ``found=False``.
@@ -137,33 +146,50 @@ class RansacEllipsoid(nn.Module):
         batch, num_points, num_coeffs = design.shape
         threshold_sq = (self.threshold / prepared.scale).square().to(design.dtype)  # (B,)
         spread = cloud_spread(prepared.normalized, prepared.mask)
-        subsets = sample_subsets(prepared.mask, self.num_hypotheses, self.sample_size, generator)  # (B, H, K)
+        subsets = sample_subsets(prepared.mask, self.num_hypotheses, self.sample_size, generator, seeds)  # (B, H, K)
 
         best_key = design.new_full((batch, self.lo_candidates), -torch.inf, dtype=torch.float64)
         best_coeffs = design.new_zeros((batch, self.lo_candidates, num_coeffs))
         num_valid = torch.zeros(batch, dtype=torch.long, device=design.device)
+        used = torch.zeros(batch, dtype=torch.long, device=design.device)  # hypotheses each cloud drew
+        running = torch.full((batch,), -torch.inf, dtype=torch.float64, device=design.device)  # its best key
+        done = torch.zeros(batch, dtype=torch.bool, device=design.device)  # its adaptive stop was reached
         chunk = max(1, min(self.num_hypotheses, self.chunk_elements // max(1, batch * num_points)))
         # One scratch buffer for every chunk's (B, 2·Hc, N) product: fresh allocations cost more than the math.
         buffer = design.new_empty(batch * 2 * chunk * num_points)
         drawn = 0
-        while drawn < self.num_hypotheses:
+        while drawn < self.num_hypotheses and not bool(done.all()):
             index = subsets[:, drawn : drawn + chunk]  # (B, Hc, K)
-            drawn += index.shape[1]
+            width_chunk = index.shape[1]
             rows = design.gather(1, index.reshape(batch, -1, 1).expand(-1, -1, num_coeffs))
-            coeffs, ok = solve_minimal(rows.view(batch, index.shape[1], self.sample_size, num_coeffs))
+            coeffs, ok = solve_minimal(rows.view(batch, width_chunk, self.sample_size, num_coeffs))
             valid = ok & self._filter(coeffs, spread, prepared) & prepared.enough.unsqueeze(-1)  # (B, Hc)
-            num_valid += valid.sum(1)
+            key = torch.full(valid.shape, -torch.inf, dtype=torch.float64, device=design.device)
             width = int(valid.sum(1).max())
             if width:
                 # Score only the surviving hypotheses: gather the valid ones of every cloud to the front.
                 order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :width]
-                coeffs = coeffs.gather(1, order.unsqueeze(-1).expand(-1, -1, num_coeffs))
-                key, _ = score_hypotheses(design, coeffs, threshold_sq, self.residual, buffer)
-                key = torch.where(valid.gather(1, order), key, torch.full_like(key, -torch.inf))
-                best_key, best_coeffs = _merge_top(best_key, best_coeffs, key, coeffs, self.lo_candidates)
-            if self.confidence is not None and drawn < self.num_hypotheses:
-                if drawn >= self._required(best_key[:, 0], prepared.num_valid):
-                    break
+                gathered = coeffs.gather(1, order.unsqueeze(-1).expand(-1, -1, num_coeffs))
+                scored, _ = score_hypotheses(design, gathered, threshold_sq, self.residual, buffer)
+                scored = torch.where(valid.gather(1, order), scored, torch.full_like(scored, -torch.inf))
+                key.scatter_(1, order, scored)  # back in drawing order (invalid ones stay −inf)
+            use = ~done.unsqueeze(1).expand_as(valid)  # (B, Hc): the hypotheses each cloud takes
+            if self.confidence is not None:
+                # each cloud stops at the first hypothesis after which its own best needs no more: the same
+                # hypothesis whatever the batch or the chunking
+                best_so_far = torch.maximum(running.unsqueeze(1), key.cummax(1).values)  # (B, Hc)
+                needed = self._required(best_so_far, prepared.num_valid.unsqueeze(1))
+                position = drawn + 1 + torch.arange(width_chunk, device=design.device)
+                meets = position.unsqueeze(0) >= needed
+                first = torch.where(meets.any(1), meets.to(torch.int8).argmax(1), width_chunk)
+                use = use & (torch.arange(width_chunk, device=design.device).unsqueeze(0) <= first.unsqueeze(1))
+                done = done | meets.any(1)
+            key = torch.where(use, key, torch.full_like(key, -torch.inf))
+            running = torch.maximum(running, key.amax(1))
+            num_valid += (valid & use).sum(1)
+            used += use.sum(1)
+            best_key, best_coeffs = _merge_top(best_key, best_coeffs, key, coeffs, self.lo_candidates)
+            drawn += width_chunk
         del buffer
 
         key, coeffs = best_key, best_coeffs.double()
@@ -176,16 +202,15 @@ class RansacEllipsoid(nn.Module):
             key, coeffs = self._optimize(design, prepared, spread, threshold_sq, key, coeffs, 1)
         inliers = inlier_mask(design, coeffs, threshold_sq, self.residual)[:, 0] & prepared.mask
         found = torch.isfinite(key[:, 0]) & prepared.enough & (inliers.sum(-1) >= self.sample_size)
-        num_drawn = torch.full((batch,), drawn, dtype=torch.long, device=design.device)
-        return fit_from_normalized(coeffs[:, 0].to(design.dtype), prepared, inliers, found, num_drawn, num_valid)
+        return fit_from_normalized(coeffs[:, 0].to(design.dtype), prepared, inliers, found, used, num_valid)
 
-    def _required(self, best_key: Tensor, num_points: Tensor) -> float:
-        """Hypotheses needed for ``confidence`` given the best inlier ratio so far (max over the batch)."""
+    def _required(self, best_key: Tensor, num_points: Tensor) -> Tensor:
+        """Hypotheses needed for ``confidence`` given the best inlier count so far (per cloud, per position):
+        ``m = ln(1 − P) / ln(1 − w^K)`` with ``w`` the inlier ratio; infinite while no hypothesis is valid."""
         ratio = (best_key.ceil().clamp_min(0) / num_points.clamp_min(1)).clamp(0, 1)
         clean = ratio.double() ** self.sample_size
         required = math.log(1 - self.confidence) / torch.log1p(-clean.clamp(max=1 - 1e-12))
-        required = torch.where(clean > 0, required, torch.full_like(required, math.inf))
-        return float(required.max())
+        return torch.where(clean > 0, required, torch.full_like(required, math.inf))
 
     def _optimize(self, design, prepared, spread, threshold_sq, key, coeffs, iterations):
         """LO step: Sampson-weighted refits on each candidate's inliers, kept where the score improves."""

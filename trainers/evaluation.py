@@ -12,6 +12,7 @@ import json
 import logging
 import math
 import time
+import zlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -155,11 +156,15 @@ def evaluate_crops(
         chunk = list(crops[start : start + batch_size])
         batch = collate_crops(chunk)
         has_labels = [c.inlier is not None and len(c.inlier) == len(c.points) for c in chunk]
+        # each crop's randomness from (seed, the crop's own points): a fitter that takes per-cloud seeds gives a crop
+        # the same fit at every batch size and position
+        seeds = torch.tensor([crop_seed(c, seed) for c in chunk], dtype=torch.long)
         for name, method in methods.items():
             generator = torch.Generator().manual_seed(seed + start)
+            extra = {"seeds": seeds} if _takes_seeds(method) else {}
             began = time.perf_counter()
             with torch.no_grad():  # the differentiable fitter would otherwise build a graph nobody uses
-                fit = method(batch["points"], batch["mask"], generator=generator)
+                fit = method(batch["points"], batch["mask"], generator=generator, **extra)
             seconds = (time.perf_counter() - began) / len(chunk)
             iou = _iou(fit, batch, seed + start)
             for i, crop in enumerate(chunk):
@@ -167,6 +172,20 @@ def evaluate_crops(
             bar.update(len(chunk))
     bar.close()
     return rows
+
+
+def crop_seed(crop: Crop, seed: int = 0) -> int:
+    """A crop's own seed: ``seed`` mixed with a checksum of its points (the same crop, the same seed, anywhere)."""
+    points = np.ascontiguousarray(np.asarray(crop.points, dtype=np.float32))
+    return (zlib.crc32(points.tobytes()) + 1_000_003 * int(seed)) % (2**63 - 1)
+
+
+def _takes_seeds(method) -> bool:
+    forward = getattr(method, "forward", method)
+    try:
+        return "seeds" in inspect.signature(forward).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def _iou(fit, batch, seed: int) -> torch.Tensor:

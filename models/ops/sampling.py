@@ -9,7 +9,11 @@ __all__ = ["sample_subsets", "sample_subsets_naive", "sample_in_unit_ball", "sam
 
 
 def sample_subsets(
-    mask: Tensor, num_subsets: int, subset_size: int, generator: torch.Generator | None = None
+    mask: Tensor,
+    num_subsets: int,
+    subset_size: int,
+    generator: torch.Generator | None = None,
+    seeds: Tensor | None = None,
 ) -> Tensor:
     """Draw ``num_subsets`` subsets of ``subset_size`` distinct valid points per cloud.
 
@@ -21,6 +25,8 @@ def sample_subsets(
         num_subsets: H.
         subset_size: K.
         generator: source of randomness; same generator state, same subsets.
+        seeds: ``(B,)`` int64, one seed per cloud instead of ``generator``: each cloud's subsets then depend on
+            its own seed and points only, whatever else is in the batch and wherever it stands in it.
 
     Returns:
         ``(B, H, K)`` int64 indices into N.
@@ -29,10 +35,29 @@ def sample_subsets(
     device = mask.device
     order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)  # valid indices first, original order
     count = mask.sum(1).clamp_min(subset_size)  # (B,)
+    if seeds is not None:
+        if seeds.shape != (batch,):
+            raise ValueError(f"seeds must have shape ({batch},), one per cloud, got {tuple(seeds.shape)}")
+        uniforms = torch.stack(
+            [
+                torch.rand(
+                    subset_size,
+                    num_subsets,
+                    generator=torch.Generator(device).manual_seed(int(seed)),
+                    device=device,
+                    dtype=torch.float64,
+                )
+                for seed in seeds.tolist()
+            ],
+            dim=1,
+        )  # (K, B, H)
     positions = torch.empty(batch, num_subsets, subset_size, dtype=torch.long, device=device)
     for j in range(subset_size):
         upper = (count - subset_size + j).view(batch, 1)  # (B, 1): draw from [0, upper]
-        uniform = torch.rand(batch, num_subsets, generator=generator, device=device, dtype=torch.float64)
+        if seeds is None:
+            uniform = torch.rand(batch, num_subsets, generator=generator, device=device, dtype=torch.float64)
+        else:
+            uniform = uniforms[j]
         draw = (uniform * (upper + 1)).long().minimum(upper)
         if j:
             seen = (positions[..., :j] == draw.unsqueeze(-1)).any(-1)

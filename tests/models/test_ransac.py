@@ -198,3 +198,34 @@ def test_ellipse_with_fewer_than_five_points_is_not_found(generator):
     mask[1, 4:] = False  # four valid points
     fit = RansacEllipse(num_hypotheses=50, threshold=1e-5)(points, mask, generator=generator)
     assert fit.found.tolist() == [True, False] and torch.isnan(fit.volume[1])
+
+
+def test_a_crop_gets_the_same_fit_at_every_batch_size_and_position():
+    from greenhouse_vision.datasets import collate_crops
+    from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+    from greenhouse_vision.trainers.evaluation import crop_seed
+
+    crops = [
+        generate_crop(named_set(name), 0, i) for name in ("realsense_segment", "realsense_clutter") for i in range(16)
+    ]
+    fitter = RansacEllipsoid(threshold=0.002)
+
+    def volumes(batch_size, reverse=False):
+        order = list(range(len(crops)))[:: -1 if reverse else 1]
+        out = {}
+        for start in range(0, len(order), batch_size):
+            chunk = [crops[i] for i in order[start : start + batch_size]]
+            batch = collate_crops(chunk, dtype=torch.float64)
+            seeds = torch.tensor([crop_seed(c) for c in chunk])
+            fit = fitter(batch["points"], batch["mask"], seeds=seeds)
+            for i, volume, drawn in zip(order[start : start + batch_size], fit.volume.tolist(), fit.num_hypotheses):
+                out[i] = (volume, int(drawn))
+        return out
+
+    reference = volumes(1)
+    assert len({drawn for _, drawn in reference.values()}) > 1  # the adaptive stop is each cloud's own
+    for batch_size, reverse in ((7, False), (32, False), (32, True)):
+        got = volumes(batch_size, reverse)
+        for i, (volume, drawn) in reference.items():
+            assert got[i][1] == drawn
+            assert got[i][0] == pytest.approx(volume, rel=1e-9, nan_ok=True), (i, batch_size)
