@@ -3,9 +3,8 @@
 The classical method of the reference thesis, vectorised: every cloud of a padded batch draws H minimal samples,
 solves all of them as one batched linear solve, keeps the real ellipsoids (invariant test) that pass the
 semi-axis filters, and scores all surviving hypotheses against all points as one matrix product per chunk.
-Local optimisation (LO-RANSAC) refits the best few hypotheses on their inliers. The pieces are the pure ops of
-`models.ops.minimal` and `models.ops.hypotheses`; `ransac_naive` is the literal one-hypothesis-at-a-time loop
-the tests and the benchmark hold the module to. The differentiable mode is `models.soft_ransac`.
+Local optimisation (LO-RANSAC) refits the best few hypotheses on their inliers. The pieces are the ops of
+`models.ops.minimal` and `models.ops.hypotheses`; `ransac_naive` is the literal loop the tests hold it to.
 """
 
 from __future__ import annotations
@@ -17,7 +16,12 @@ import torch
 from torch import Tensor, nn
 
 from greenhouse_vision.models.ellipsoid import PreparedPoints, check_positive, fit_from_normalized, prepare_points
-from greenhouse_vision.models.ops import coefficients_to_matrix, monomials, num_coefficients, sample_subsets
+from greenhouse_vision.models.ops import (
+    coefficients_to_matrix,
+    monomials,
+    num_coefficients,
+    sample_subsets,
+)
 from greenhouse_vision.models.ops.hypotheses import (
     axis_filter,
     cloud_spread,
@@ -148,6 +152,26 @@ class RansacEllipsoid(nn.Module):
         spread = cloud_spread(prepared.normalized, prepared.mask)
         subsets = sample_subsets(prepared.mask, self.num_hypotheses, self.sample_size, generator, seeds)  # (B, H, K)
 
+        best_key, best_coeffs, num_valid, used = self._search(design, prepared, spread, threshold_sq, subsets)
+
+        key, coeffs = best_key, best_coeffs.double()
+        if self.local_optimization:
+            key, coeffs = self._optimize(design, prepared, spread, threshold_sq, key, coeffs, self.lo_iterations)
+        top = key.argmax(1)
+        key = key.gather(1, top.view(-1, 1))
+        coeffs = coeffs.gather(1, top.view(-1, 1, 1).expand(-1, 1, num_coeffs))  # (B, 1, P)
+        if self.refit:
+            key, coeffs = self._optimize(design, prepared, spread, threshold_sq, key, coeffs, 1)
+        inliers = inlier_mask(design, coeffs, threshold_sq, self.residual)[:, 0] & prepared.mask
+        found = torch.isfinite(key[:, 0]) & prepared.enough & (inliers.sum(-1) >= self.sample_size)
+        return fit_from_normalized(coeffs[:, 0].to(design.dtype), prepared, inliers, found, used, num_valid)
+
+    def _search(self, design, prepared, spread, threshold_sq, subsets):
+        """The hypothesis loop: solve, filter and score chunk by chunk with each cloud's own adaptive stop.
+
+        Returns the ``lo_candidates`` best keys and coefficients per cloud, and per cloud the valid and the used
+        hypothesis counts."""
+        batch, num_points, num_coeffs = design.shape
         best_key = design.new_full((batch, self.lo_candidates), -torch.inf, dtype=torch.float64)
         best_coeffs = design.new_zeros((batch, self.lo_candidates, num_coeffs))
         num_valid = torch.zeros(batch, dtype=torch.long, device=design.device)
@@ -158,7 +182,7 @@ class RansacEllipsoid(nn.Module):
         # One scratch buffer for every chunk's (B, 2·Hc, N) product: fresh allocations cost more than the math.
         buffer = design.new_empty(batch * 2 * chunk * num_points)
         drawn = 0
-        while drawn < self.num_hypotheses and not bool(done.all()):
+        while drawn < subsets.shape[1] and not bool(done.all()):
             index = subsets[:, drawn : drawn + chunk]  # (B, Hc, K)
             width_chunk = index.shape[1]
             rows = design.gather(1, index.reshape(batch, -1, 1).expand(-1, -1, num_coeffs))
@@ -191,18 +215,7 @@ class RansacEllipsoid(nn.Module):
             best_key, best_coeffs = _merge_top(best_key, best_coeffs, key, coeffs, self.lo_candidates)
             drawn += width_chunk
         del buffer
-
-        key, coeffs = best_key, best_coeffs.double()
-        if self.local_optimization:
-            key, coeffs = self._optimize(design, prepared, spread, threshold_sq, key, coeffs, self.lo_iterations)
-        top = key.argmax(1)
-        key = key.gather(1, top.view(-1, 1))
-        coeffs = coeffs.gather(1, top.view(-1, 1, 1).expand(-1, 1, num_coeffs))  # (B, 1, P)
-        if self.refit:
-            key, coeffs = self._optimize(design, prepared, spread, threshold_sq, key, coeffs, 1)
-        inliers = inlier_mask(design, coeffs, threshold_sq, self.residual)[:, 0] & prepared.mask
-        found = torch.isfinite(key[:, 0]) & prepared.enough & (inliers.sum(-1) >= self.sample_size)
-        return fit_from_normalized(coeffs[:, 0].to(design.dtype), prepared, inliers, found, used, num_valid)
+        return best_key, best_coeffs, num_valid, used
 
     def _required(self, best_key: Tensor, num_points: Tensor) -> Tensor:
         """Hypotheses needed for ``confidence`` given the best inlier count so far (per cloud, per position):
