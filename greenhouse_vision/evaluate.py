@@ -51,6 +51,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="PointNet++ regressors average K rolls of each crop (default: the checkpoint's setting)",
     )
     parser.add_argument("--threshold", type=float, help="RANSAC inlier threshold in metres (default 0.002)")
+    parser.add_argument(
+        "--segment",
+        action="store_true",
+        help="ransac fits each crop's largest connected component near its centre (crops from detector boxes)",
+    )
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", help="write per-method metrics here")
@@ -93,7 +98,7 @@ def main(argv=None) -> int:
         return 0
     try:
         _check_outputs(args)  # before the work: a bad output path must not throw a finished evaluation away
-        methods = build_methods(args.methods, args.iterations, args.threshold, args.test_rotations)
+        methods = build_methods(args.methods, args.iterations, args.threshold, args.test_rotations, args.segment)
         spec = named_set(args.synthetic) if args.synthetic else None
         if spec is not None:
             crops = [generate_crop(spec, args.data_seed, i) for i in range(args.count)]

@@ -32,6 +32,7 @@ from greenhouse_vision.models.ops.hypotheses import (
     weighted_refit,
 )
 from greenhouse_vision.models.ops.minimal import solve_minimal
+from greenhouse_vision.models.ops.segment import central_component
 from greenhouse_vision.models.registry import register_model
 
 __all__ = ["RESIDUALS", "RansacEllipse", "RansacEllipsoid", "ransac_naive"]
@@ -55,6 +56,8 @@ class RansacEllipsoid(nn.Module):
         local_optimization: refit the best ``lo_candidates`` hypotheses on their inliers ``lo_iterations`` times.
         refit: a final Sampson-weighted least-squares refit on the winner's inliers, kept if it scores no worse.
         chunk_elements: hypotheses × points evaluated at once, bounding memory (≈ 12 bytes each).
+        segment: fit only each crop's largest connected component near its centre (`models.ops.segment`), for
+            crops straight from a detector box (board, leaves or a neighbour in it).
         dim: 3 for ellipsoids, 2 for ellipses.
     """
 
@@ -74,6 +77,7 @@ class RansacEllipsoid(nn.Module):
         refit: bool = True,
         chunk_elements: int = 1 << 23,
         dim: int = 3,
+        segment: bool = False,
     ):
         super().__init__()
         if not isinstance(num_hypotheses, int) or num_hypotheses < 1:
@@ -106,6 +110,7 @@ class RansacEllipsoid(nn.Module):
         self.lo_iterations = lo_iterations
         self.refit = refit
         self.chunk_elements = chunk_elements
+        self.segment = bool(segment)
 
     def extra_repr(self) -> str:
         return (
@@ -145,6 +150,8 @@ class RansacEllipsoid(nn.Module):
         Returns:
             `EllipsoidFit`; clouds with fewer than K valid points or no valid hypothesis have ``found=False``.
         """
+        if self.segment and self.dim == 3:
+            mask = central_component(points, mask)  # the fruit's own points of a crop cut from a detector box
         prepared = prepare_points(points, mask, self.dim, self.sample_size)
         design = far_design(prepared.normalized, prepared.mask)  # (B, N, P)
         batch, num_points, num_coeffs = design.shape

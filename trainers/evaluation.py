@@ -46,10 +46,12 @@ def build_methods(
     iterations: int | None = None,
     threshold: float | None = None,
     test_rotations: int | None = None,
+    segment: bool = False,
 ) -> dict:
     """``"ransac,llsq,direct"`` → ``{name: fitter}``; unknown names raise ValueError listing the choices.
 
-    ``iterations`` and ``threshold`` apply to the RANSAC fitter, ``test_rotations`` to PointNet++ regressors.
+    ``iterations`` and ``threshold`` apply to the RANSAC fitters, ``segment`` (fit each crop's central connected
+    component only) to the hard one, ``test_rotations`` to PointNet++ regressors.
     """
     if isinstance(names, str):
         names = [n.strip() for n in names.split(",") if n.strip()]
@@ -71,6 +73,8 @@ def build_methods(
                 kwargs["num_hypotheses"] = iterations
             if threshold is not None:
                 kwargs["threshold"] = threshold
+        if segment and name == "ransac":
+            kwargs["segment"] = True
         methods[name] = build_model(name, **kwargs)
     return methods
 

@@ -1,0 +1,135 @@
+"""The fruit's own points in a crop cut from a detector box: the largest connected component near the centre.
+
+A box holds the fruit and whatever else the camera saw through it: the board behind (centimetres deeper), a leaf
+in front, part of a neighbour. Points closer than ``radius_factor`` × the crop's median nearest-neighbour spacing
+are linked; the components of that graph are the surfaces, and the fruit is the biggest one among those that
+come near the crop's lateral centre (the box is centred on the fruit).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["central_component", "central_component_naive"]
+
+
+def _link_radius_sq(points: Tensor, valid: Tensor, radius_factor: float) -> tuple[Tensor, Tensor]:
+    """Squared distances ``(B, N, N)`` (inf to and from invalid points) and each cloud's link radius², ``(B,)``."""
+    d2 = torch.cdist(points, points, compute_mode="use_mm_for_euclid_dist").square()  # (B, N, N), one product
+    pair = valid.unsqueeze(2) & valid.unsqueeze(1)
+    d2 = torch.where(pair, d2, torch.full_like(d2, torch.inf))
+    eye = torch.eye(points.shape[1], dtype=torch.bool, device=points.device)
+    nearest = torch.where(eye, torch.full_like(d2, torch.inf), d2).amin(-1)  # (B, N)
+    spacing = torch.where(valid & torch.isfinite(nearest), nearest, torch.nan).nanmedian(1).values  # (B,) squared
+    return d2, spacing.nan_to_num(0.0) * radius_factor**2
+
+
+def _pick(labels: Tensor, valid: Tensor, points: Tensor, central_fraction: float) -> Tensor:
+    """Per cloud, the biggest component with a point within ``central_fraction`` of the crop's lateral half-size
+    of its centre (the biggest overall when none is), as a mask."""
+    batch, count = labels.shape
+    sizes = torch.zeros(batch, count, dtype=torch.long, device=labels.device)
+    sizes.scatter_add_(1, labels, valid.long())  # (B, N): points per component label
+    xy = points[..., :2]
+    low = torch.where(valid.unsqueeze(-1), xy, torch.full_like(xy, torch.inf)).amin(1)
+    high = torch.where(valid.unsqueeze(-1), xy, torch.full_like(xy, -torch.inf)).amax(1)
+    center, half = (low + high) / 2, (high - low) / 2
+    near = valid & ((xy - center.unsqueeze(1)).abs() <= central_fraction * half.unsqueeze(1)).all(-1)  # (B, N)
+    central = torch.zeros(batch, count, dtype=torch.long, device=labels.device)
+    central = central.scatter_reduce(1, labels, near.long(), reduce="amax") > 0  # (B, N): label has a central point
+    score = torch.where(central, sizes, torch.zeros_like(sizes))
+    score = torch.where(score.amax(1, keepdim=True) > 0, score, sizes)
+    chosen = score.argmax(1, keepdim=True)  # (B, 1): the winning label
+    return valid & (labels == chosen)
+
+
+def _edges(points: Tensor, valid: Tensor, radius_factor: float, neighbours: int) -> tuple[Tensor, Tensor]:
+    """Each valid point's up to ``neighbours`` nearest valid points within the link radius: indices ``(B, N, k)``
+    and a bool ``(B, N, k)`` saying which are links (edges are used both ways)."""
+    d2, radius_sq = _link_radius_sq(points, valid, radius_factor)
+    k = min(neighbours + 1, points.shape[1])  # + 1: a point is its own nearest
+    nearest, index = d2.topk(k, dim=-1, largest=False)  # (B, N, k)
+    linked = (nearest <= radius_sq.view(-1, 1, 1)) & valid.unsqueeze(-1)
+    return index, linked
+
+
+def central_component(
+    points: Tensor,
+    mask: Tensor | None = None,
+    radius_factor: float = 3.0,
+    central_fraction: float = 0.5,
+    neighbours: int = 12,
+    max_rounds: int = 200,
+) -> Tensor:
+    """Mask ``(B, N)`` of each crop's fruit: its largest connected component near the lateral centre.
+
+    The graph links each point to those of its ``neighbours`` nearest that lie within ``radius_factor`` × the
+    crop's median nearest-neighbour distance (both ways); components come from min-label propagation with
+    pointer jumping.
+
+    Args:
+        points: ``(B, N, 3)`` metres (memory O(B·N²) for the one distance matrix: fine for crops of a few
+            thousand points).
+        mask: ``(B, N)`` valid points (default all).
+        radius_factor: the link radius in median nearest-neighbour distances.
+        central_fraction: a component counts as central when one of its points lies within this fraction of the
+            crop's lateral half-extent of its lateral centre.
+        neighbours: links per point considered (k of the kNN graph).
+        max_rounds: propagation rounds at most (it stops as soon as no label changes).
+
+    Returns:
+        ``(B, N)`` bool, a subset of ``mask``.
+    """
+    valid = torch.ones(points.shape[:2], dtype=torch.bool, device=points.device) if mask is None else mask
+    valid = valid & torch.isfinite(points).all(-1)
+    batch, count = valid.shape
+    index, linked = _edges(points, valid, radius_factor, neighbours)
+    flat = index.reshape(batch, -1)
+    labels = torch.arange(count, device=points.device).expand(batch, -1).clone()  # (B, N)
+    big = torch.full_like(index, count)
+    for _ in range(max_rounds):
+        pulled = torch.where(linked, labels.gather(1, flat).view_as(index), big).amin(-1)  # from out-neighbours
+        own = torch.where(linked, labels.unsqueeze(-1).expand_as(index), big).reshape(batch, -1)
+        pushed = torch.full_like(labels, count).scatter_reduce(1, flat, own, reduce="amin")  # to them
+        updated = torch.minimum(labels, torch.minimum(pulled, pushed))
+        updated = updated.gather(1, updated)  # pointer jumping
+        if torch.equal(updated, labels):
+            break
+        labels = updated
+    return _pick(labels, valid, points, central_fraction)
+
+
+def central_component_naive(
+    points: Tensor,
+    mask: Tensor | None = None,
+    radius_factor: float = 3.0,
+    central_fraction: float = 0.5,
+    neighbours: int = 12,
+) -> Tensor:
+    """`central_component` by breadth-first search over the same links, one crop at a time (for tests)."""
+    valid = torch.ones(points.shape[:2], dtype=torch.bool) if mask is None else mask
+    valid = valid & torch.isfinite(points).all(-1)
+    index, linked = _edges(points, valid, radius_factor, neighbours)
+    labels = torch.arange(points.shape[1]).expand(points.shape[0], -1).clone()
+    for b in range(points.shape[0]):
+        adjacency = {i: set() for i in range(points.shape[1])}
+        for i in range(points.shape[1]):
+            for j, link in zip(index[b, i].tolist(), linked[b, i].tolist()):
+                if link:
+                    adjacency[i].add(j)
+                    adjacency[j].add(i)
+        seen = set()
+        for start in range(points.shape[1]):
+            if start in seen or not bool(valid[b, start]):
+                continue
+            queue, members = [start], []
+            seen.add(start)
+            while queue:
+                node = queue.pop()
+                members.append(node)
+                for other in adjacency[node] - seen:
+                    seen.add(other)
+                    queue.append(other)
+            labels[b, members] = min(members)
+    return _pick(labels, valid, points, central_fraction)

@@ -1,0 +1,57 @@
+"""The crop segmentation op: the batched label propagation equals a breadth-first search, and on cluttered crops
+it keeps the fruit and drops the board, leaves and neighbours."""
+
+import pytest
+import torch
+
+from greenhouse_vision.datasets import collate_crops
+from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+from greenhouse_vision.models.ops.segment import central_component, central_component_naive
+from greenhouse_vision.models.ransac import RansacEllipsoid
+
+
+@pytest.fixture(scope="module")
+def clutter():
+    crops = [generate_crop(named_set("realsense_clutter"), 0, i) for i in range(8)]
+    return crops, collate_crops(crops, dtype=torch.float64)
+
+
+def test_matches_breadth_first_search(clutter):
+    _, batch = clutter
+    fast = central_component(batch["points"], batch["mask"])
+    assert torch.equal(fast, central_component_naive(batch["points"], batch["mask"]))
+    assert (fast <= batch["mask"]).all() and (fast.sum(1) > 0).all()
+
+
+def test_keeps_the_fruit_and_drops_the_clutter(clutter):
+    crops, batch = clutter
+    kept = central_component(batch["points"], batch["mask"])
+    fruit_kept, foreign = [], []
+    for crop, mask in zip(crops, kept):
+        fruit = torch.as_tensor(crop.inlier, dtype=torch.bool)
+        mask = mask[: len(fruit)]
+        fruit_kept.append(float((mask & fruit).sum() / fruit.sum()))
+        foreign.append(float((mask & ~fruit).sum() / mask.sum()))
+    # a leaf or a neighbour touching the fruit joins its component (one of these eight crops): medians, not all
+    assert torch.tensor(fruit_kept).median() > 0.95 and torch.tensor(foreign).median() < 0.05
+    assert sum(f < 0.1 for f in foreign) >= 6
+
+
+def test_the_central_blob_wins_over_bigger_ones_at_the_sides():
+    generator = torch.Generator().manual_seed(0)
+    blob = lambda count, x: (
+        torch.randn(1, count, 3, generator=generator, dtype=torch.float64) * 0.01 + torch.tensor([x, 0.0, 1.0])
+    )
+    points = torch.cat([blob(200, 0.0), blob(300, 0.1), blob(300, -0.1)], dim=1)  # the box is centred on the fruit
+    kept = central_component(points)
+    assert kept[0, :200].float().mean() > 0.95 and not kept[0, 200:].any()
+
+
+def test_segmented_ransac_fits_the_fruit_not_the_clutter(clutter):
+    crops, batch = clutter
+    seeds = torch.arange(len(crops))
+    true = torch.tensor([c.volume for c in crops], dtype=torch.float64)
+    plain = RansacEllipsoid()(batch["points"], batch["mask"], seeds=seeds)
+    segmented = RansacEllipsoid(segment=True)(batch["points"], batch["mask"], seeds=seeds)
+    error = lambda fit: torch.where(fit.found, (fit.volume - true).abs() / true, torch.ones_like(true)).median()
+    assert error(segmented) < 0.5 * error(plain)
