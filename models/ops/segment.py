@@ -15,14 +15,24 @@ __all__ = ["central_component", "central_component_naive"]
 
 
 def _link_radius_sq(points: Tensor, valid: Tensor, radius_factor: float) -> tuple[Tensor, Tensor]:
-    """Squared distances ``(B, N, N)`` (inf to and from invalid points) and each cloud's link radius², ``(B,)``."""
-    d2 = torch.cdist(points, points, compute_mode="use_mm_for_euclid_dist").square()  # (B, N, N), one product
-    pair = valid.unsqueeze(2) & valid.unsqueeze(1)
-    d2 = torch.where(pair, d2, torch.full_like(d2, torch.inf))
-    eye = torch.eye(points.shape[1], dtype=torch.bool, device=points.device)
-    nearest = torch.where(eye, torch.full_like(d2, torch.inf), d2).amin(-1)  # (B, N)
-    spacing = torch.where(valid & torch.isfinite(nearest), nearest, torch.nan).nanmedian(1).values  # (B,) squared
+    """Squared distances ``(B, N, N)`` in float32 (a point to itself and to or from padding: effectively
+    infinite) and each cloud's link radius², ``(B,)``."""
+    far = 1e3 * (1 + torch.arange(points.shape[1], device=points.device, dtype=torch.float32))  # distinct, far
+    spots = torch.where(valid.unsqueeze(-1), points.float(), far.view(1, -1, 1))
+    d2 = torch.cdist(spots, spots, compute_mode="use_mm_for_euclid_dist").square_()  # (B, N, N): one product
+    d2.diagonal(dim1=1, dim2=2).fill_(torch.inf)
+    nearest = d2.amin(-1)  # (B, N)
+    spacing = torch.where(valid, nearest, torch.nan).nanmedian(1).values  # (B,) squared
     return d2, spacing.nan_to_num(0.0) * radius_factor**2
+
+
+def _thin(valid: Tensor, max_points: int) -> Tensor:
+    """At most ``max_points`` of each cloud's valid points, evenly spread over their order (deterministic, so a
+    crop's segmentation is its own), as a mask."""
+    count = valid.sum(1, keepdim=True)  # (B, 1)
+    rank = valid.long().cumsum(1) - 1  # (B, N): index among the valid points
+    step = (count + max_points - 1) // max_points  # (B, 1)
+    return valid & (rank % step == 0)
 
 
 def _pick(labels: Tensor, valid: Tensor, points: Tensor, central_fraction: float) -> Tensor:
@@ -48,7 +58,7 @@ def _edges(points: Tensor, valid: Tensor, radius_factor: float, neighbours: int)
     """Each valid point's up to ``neighbours`` nearest valid points within the link radius: indices ``(B, N, k)``
     and a bool ``(B, N, k)`` saying which are links (edges are used both ways)."""
     d2, radius_sq = _link_radius_sq(points, valid, radius_factor)
-    k = min(neighbours + 1, points.shape[1])  # + 1: a point is its own nearest
+    k = min(neighbours, points.shape[1] - 1) if points.shape[1] > 1 else 1
     nearest, index = d2.topk(k, dim=-1, largest=False)  # (B, N, k)
     linked = (nearest <= radius_sq.view(-1, 1, 1)) & valid.unsqueeze(-1)
     return index, linked
@@ -61,6 +71,7 @@ def central_component(
     central_fraction: float = 0.5,
     neighbours: int = 12,
     max_rounds: int = 200,
+    max_points: int = 512,
 ) -> Tensor:
     """Mask ``(B, N)`` of each crop's fruit: its largest connected component near the lateral centre.
 
@@ -77,12 +88,25 @@ def central_component(
             crop's lateral half-extent of its lateral centre.
         neighbours: links per point considered (k of the kNN graph).
         max_rounds: propagation rounds at most (it stops as soon as no label changes).
+        max_points: larger crops are segmented on an even subset of this many points, every other point joining
+            its nearest subset point when it lies within the link radius of it (memory and time stay bounded).
 
     Returns:
         ``(B, N)`` bool, a subset of ``mask``.
     """
     valid = torch.ones(points.shape[:2], dtype=torch.bool, device=points.device) if mask is None else mask
     valid = valid & torch.isfinite(points).all(-1)
+    if points.shape[1] > max_points:  # large crops: components of an even subset, then each point joins its nearest
+        thin = _thin(valid, max_points)
+        order = torch.argsort((~thin).to(torch.int8), dim=1, stable=True)[:, :max_points]  # (B, M)
+        subset = points.gather(1, order.unsqueeze(-1).expand(-1, -1, 3))
+        kept = central_component(subset, thin.gather(1, order), radius_factor, central_fraction, neighbours)
+        d2 = torch.cdist(points.float(), subset.float()).square_()  # (B, N, M)
+        d2 = torch.where(thin.gather(1, order).unsqueeze(1), d2, torch.full_like(d2, torch.inf))
+        nearest = d2.argmin(-1)  # (B, N)
+        _, radius_sq = _link_radius_sq(subset, thin.gather(1, order), radius_factor)
+        close = d2.gather(2, nearest.unsqueeze(-1)).squeeze(-1) <= radius_sq.unsqueeze(1)
+        return valid & close & kept.gather(1, nearest)
     batch, count = valid.shape
     index, linked = _edges(points, valid, radius_factor, neighbours)
     flat = index.reshape(batch, -1)
