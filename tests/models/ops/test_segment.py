@@ -55,3 +55,14 @@ def test_segmented_ransac_fits_the_fruit_not_the_clutter(clutter):
     segmented = RansacEllipsoid(segment=True)(batch["points"], batch["mask"], seeds=seeds)
     error = lambda fit: torch.where(fit.found, (fit.volume - true).abs() / true, torch.ones_like(true)).median()
     assert error(segmented) < 0.5 * error(plain)
+
+
+def test_large_crops_are_segmented_on_a_subset_with_the_same_answer():
+    generator = torch.Generator().manual_seed(1)
+    blob = lambda count, x: (
+        torch.randn(1, count, 3, generator=generator, dtype=torch.float64) * 0.01 + torch.tensor([x, 0.0, 1.0])
+    )
+    points = torch.cat([blob(1500, 0.0), blob(1200, 0.1), blob(1200, -0.1)], dim=1)
+    kept = central_component(points, max_points=512)
+    assert kept[0, :1500].float().mean() > 0.95 and kept[0, 1500:].float().mean() < 0.01
+    assert torch.equal(central_component(points[:, :400]), central_component(points[:, :400], max_points=512))
