@@ -119,15 +119,8 @@ class RansacEllipsoid(nn.Module):
         )
 
     def _filter(self, coefficients: Tensor, spread: Tensor, prepared: PreparedPoints) -> Tensor:
-        return axis_filter(
-            coefficients,
-            spread,
-            prepared.scale,
-            self.max_axis_ratio,
-            self.max_axis_factor,
-            self.min_semiaxis,
-            self.max_semiaxis,
-        )
+        bounds = (self.max_axis_ratio, self.max_axis_factor, self.min_semiaxis, self.max_semiaxis)
+        return axis_filter(coefficients, spread, prepared.scale, *bounds)
 
     @torch.no_grad()
     def forward(

@@ -21,23 +21,11 @@ from greenhouse_vision.preprocess import units_problem
 from greenhouse_vision.trainers.run_folder import AtomicCheckpointIO, RunFolderError, RunLock, resume_checkpoint
 from greenhouse_vision.trainers.runner import load_run_config
 from greenhouse_vision.trainers.runner import train as run_training
+from tests.trainers.tiny import TINY as BASE
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "configs" / "volume" / "pointnet2.yaml"
-TINY = [
-    "data.synthetic.train_count=48",
-    "data.synthetic.val_count=16",
-    "data.synthetic.test_count=16",
-    "data.num_points=64",
-    "data.batch_size=16",
-    "trainer.enable_progress_bar=false",
-    "trainer.num_sanity_val_steps=0",
-    "trainer.accelerator=cpu",
-    "trainer.devices=1",
-    "trainer.max_epochs=2",
-    "optim.warmup_steps=2",
-    "model.args.test_rotations=1",
-]
+TINY = [*BASE, "trainer.max_epochs=2", "model.args.test_rotations=1"]
 
 
 def _fruit(seed=0, scale=1.0, count=60) -> np.ndarray:

@@ -14,22 +14,10 @@ from greenhouse_vision.trainers.checkpoints import read_checkpoint
 from greenhouse_vision.trainers.runner import load_run_config
 from greenhouse_vision.trainers.runner import train as run_training
 from greenhouse_vision.trainers.tasks import load_model
+from tests.trainers.tiny import TINY
 
 ROOT = Path(__file__).resolve().parents[2]
 VOLUME_CONFIGS = sorted((ROOT / "configs" / "volume").glob("*.yaml"))
-# Small enough for CI: tiny synthetic splits, short clouds, a narrow network.
-TINY = [
-    "data.synthetic.train_count=48",
-    "data.synthetic.val_count=16",
-    "data.synthetic.test_count=16",
-    "data.num_points=64",
-    "data.batch_size=16",
-    "trainer.enable_progress_bar=false",
-    "trainer.num_sanity_val_steps=0",
-    "trainer.accelerator=cpu",
-    "trainer.devices=1",
-    "optim.warmup_steps=2",
-]
 
 
 def _tiny(tmp_path, *extra):
