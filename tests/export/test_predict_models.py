@@ -4,6 +4,7 @@ every input form, and the .onnx path never imports torch."""
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -29,7 +30,16 @@ def crop_folder(tmp_path_factory):
 def test_checkpoint_and_onnx_regressors_agree_on_crops(volume_checkpoint, volume_onnx, crop_folder):
     torch_model, onnx_model = load(volume_checkpoint), load(volume_onnx[1].path)
     assert torch_model.task == onnx_model.task == "volume"
-    for source in (crop_folder, str(crop_folder / "c0.npz"), [np.load(crop_folder / "c1.npz")["points"]]):
+    import open3d as o3d
+
+    ply = crop_folder.parent / "c2.ply"
+    o3d.io.write_point_cloud(
+        str(ply),
+        o3d.geometry.PointCloud(
+            o3d.utility.Vector3dVector(np.load(crop_folder / "c2.npz")["points"].astype(np.float64))
+        ),
+    )
+    for source in (crop_folder, str(crop_folder / "c0.npz"), [np.load(crop_folder / "c1.npz")["points"]], ply):
         a, b = torch_model.predict(source), onnx_model.predict(source)
         assert [r.found for r in a] == [r.found for r in b] and len(a) >= 1
         for x, y in zip(a, b):
@@ -81,6 +91,16 @@ def test_cli_on_photos_and_on_a_capture_with_trained_models(
     assert predict_cli.main([*argv[:-1], str(out), "--no-progress"]) == 0
     by_onnx = json.loads((out / "predictions.json").read_text())
     assert [r["volume_cm3"] for r in by_onnx] == pytest.approx([r["volume_cm3"] for r in by_torch], rel=1e-4)
+    red = tmp_path / "red.yaml"
+    red.write_text("ranges: [[[0, 120, 80], [10, 255, 255]]]\nmin_area: 20\nfruit: tomato\n")
+    bag = Path(__file__).parents[1] / "fixtures" / "tiny.bag"
+    volumes = []
+    for model in (volume_checkpoint, volume_onnx[1].path):  # a RealSense .bag, through torch and the runtime
+        out = tmp_path / f"bag_{Path(model).suffix[1:]}"
+        argv = ["--model", str(model), str(bag), "--colour", str(red), "--out", str(out), "--no-progress"]
+        assert predict_cli.main(argv) == 0
+        volumes.append([r["volume_cm3"] for r in json.loads((out / "predictions.json").read_text())])
+    assert volumes[0] and volumes[0] == pytest.approx(volumes[1], rel=1e-4)
 
 
 def test_onnx_models_predict_without_torch(volume_onnx, mildew_onnx, crop_folder, photos, tmp_path):
