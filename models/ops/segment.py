@@ -71,7 +71,7 @@ def central_component(
     central_fraction: float = 0.5,
     neighbours: int = 12,
     max_rounds: int = 200,
-    max_points: int = 512,
+    max_points: int = 256,
 ) -> Tensor:
     """Mask ``(B, N)`` of each crop's fruit: its largest connected component near the lateral centre.
 
@@ -109,19 +109,18 @@ def central_component(
         return valid & close & kept.gather(1, nearest)
     batch, count = valid.shape
     index, linked = _edges(points, valid, radius_factor, neighbours)
-    flat = index.reshape(batch, -1)
-    labels = torch.arange(count, device=points.device).expand(batch, -1).clone()  # (B, N)
-    big = torch.full_like(index, count)
+    own_index = torch.arange(count, device=points.device).view(1, -1, 1).expand_as(index)
+    flat = torch.where(linked, index, own_index).reshape(batch, -1)  # a non-link points back at the point itself
+    labels = torch.arange(count, device=points.device, dtype=torch.int32).expand(batch, -1).clone()  # (B, N)
     for _ in range(max_rounds):
-        pulled = torch.where(linked, labels.gather(1, flat).view_as(index), big).amin(-1)  # from out-neighbours
-        own = torch.where(linked, labels.unsqueeze(-1).expand_as(index), big).reshape(batch, -1)
-        pushed = torch.full_like(labels, count).scatter_reduce(1, flat, own, reduce="amin")  # to them
-        updated = torch.minimum(labels, torch.minimum(pulled, pushed))
-        updated = updated.gather(1, updated)  # pointer jumping
+        pulled = labels.gather(1, flat).view(batch, count, -1).amin(-1)  # the smallest label among its links
+        pushed = labels.scatter_reduce(1, flat, labels.repeat_interleave(flat.shape[1] // count, 1), reduce="amin")
+        updated = torch.minimum(pulled, pushed)  # both include the point's own label
+        updated = updated.gather(1, updated.long())  # pointer jumping
         if torch.equal(updated, labels):
             break
         labels = updated
-    return _pick(labels, valid, points, central_fraction)
+    return _pick(labels.long(), valid, points, central_fraction)
 
 
 def central_component_naive(

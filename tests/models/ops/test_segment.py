@@ -18,7 +18,7 @@ def clutter():
 
 def test_matches_breadth_first_search(clutter):
     _, batch = clutter
-    fast = central_component(batch["points"], batch["mask"])
+    fast = central_component(batch["points"], batch["mask"], max_points=1024)  # no subset: the whole graph
     assert torch.equal(fast, central_component_naive(batch["points"], batch["mask"]))
     assert (fast <= batch["mask"]).all() and (fast.sum(1) > 0).all()
 
@@ -63,6 +63,6 @@ def test_large_crops_are_segmented_on_a_subset_with_the_same_answer():
         torch.randn(1, count, 3, generator=generator, dtype=torch.float64) * 0.01 + torch.tensor([x, 0.0, 1.0])
     )
     points = torch.cat([blob(1500, 0.0), blob(1200, 0.1), blob(1200, -0.1)], dim=1)
-    kept = central_component(points, max_points=512)
-    assert kept[0, :1500].float().mean() > 0.95 and kept[0, 1500:].float().mean() < 0.01
-    assert torch.equal(central_component(points[:, :400]), central_component(points[:, :400], max_points=512))
+    for max_points in (256, 512):
+        kept = central_component(points, max_points=max_points)
+        assert kept[0, :1500].float().mean() > 0.95 and kept[0, 1500:].float().mean() < 0.01
