@@ -2,7 +2,10 @@
 
     python benchmarks/ransac_speed.py [--repeats 3] [--naive-clouds 2] [--json out.json]
 
-3D: H ∈ {1 000, 10 000}, N = 300, batches of 1 and 14 noisy-segment crops (20 % outliers). 2D: our ellipse
+3D: H ∈ {1 000, 10 000}, N = 300, batches of 1 and 14 noisy-segment crops (20 % outliers). Then crops as they
+are used: noisy_segment, realsense_segment and realsense_clutter at N ∈ {300, 1 000, 3 000, 10 000} (a cap for the
+ray-cast sets, whose crops hold what the camera sees), batch 1 and 14, default settings (1 000 hypotheses,
+adaptive stop, 2 mm) with and without ``segment=True``: ms/cloud (after a warm-up) and MRVE. 2D: our ellipse
 RANSAC vs scikit-image's ``ransac(EllipseModel)`` at equal iterations, with IoU. Then peak memory of one
 20 000-point cloud with 10 000 hypotheses, measured in a fresh subprocess.
 """
@@ -79,6 +82,45 @@ def bench_3d(repeats: int, naive_clouds: int) -> list[dict]:
                 f"(fitter = {row['fitter_over_floor']:.1f}× floor)",
                 flush=True,
             )
+    return rows
+
+
+def bench_realistic(repeats: int, sizes=(300, 1000, 3000, 10000), count: int = 14) -> list[dict]:
+    from greenhouse_vision.datasets.synthetic import named_set
+    from greenhouse_vision.trainers.evaluation import crop_seed
+
+    rows = []
+    for name in ("noisy_segment", "realsense_segment", "realsense_clutter"):
+        for size in sizes:
+            crops = [generate_crop(replace(named_set(name), num_points=size), 3, i) for i in range(count)]
+            true = torch.tensor([c.volume for c in crops], dtype=torch.float64)
+            points_used = int(np.median([len(c.points) for c in crops]))
+            for segment in (False, True):
+                fitter = RansacEllipsoid(segment=segment)
+                for batch_size in (1, count):
+                    batches = [crops[i : i + batch_size] for i in range(0, count, batch_size)][
+                        : max(1, 4 // batch_size)
+                    ]
+                    inputs = []
+                    for chunk in batches:
+                        batch = collate_crops(chunk)
+                        inputs.append((batch["points"], batch["mask"], torch.tensor([crop_seed(c) for c in chunk])))
+                    run = lambda: [fitter(p, m, seeds=s) for p, m, s in inputs]
+                    run()  # warm-up
+                    seconds = _best_time(run, repeats) / sum(len(c) for c in batches)
+                    fits = [fitter(p, m, seeds=s) for p, m, s in inputs]
+                    volume = torch.cat([f.volume for f in fits])
+                    found = torch.cat([f.found for f in fits])
+                    truth = true[: len(volume)]
+                    rve = torch.where(found, (volume - truth).abs() / truth, torch.ones_like(truth))
+                    row = {"set": name, "num_points": points_used, "segment": segment, "batch": batch_size}
+                    row |= {"ms_per_cloud": seconds * 1e3, "mrve": float(rve.mean()), "clouds": len(volume)}
+                    rows.append(row)
+                    print(
+                        f"{name:18s} N≈{points_used:5d} segment={str(segment):5s} B={batch_size:2d}: "
+                        f"{seconds * 1e3:7.2f} ms/cloud, MRVE {row['mrve']:.3f} ({len(volume)} crops)",
+                        flush=True,
+                    )
     return rows
 
 
@@ -169,7 +211,9 @@ def main() -> None:
         _memory_child()
         return
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads", flush=True)
-    results = {"3d": bench_3d(args.repeats, args.naive_clouds), "2d": bench_2d(), "memory": bench_memory()}
+    results = {"3d": bench_3d(args.repeats, args.naive_clouds)}
+    results["realistic"] = bench_realistic(args.repeats)
+    results |= {"2d": bench_2d(), "memory": bench_memory()}
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from greenhouse_vision.models.ops.sampling import even_subset
+
 __all__ = ["central_component", "central_component_naive"]
 
 
@@ -24,15 +26,6 @@ def _link_radius_sq(points: Tensor, valid: Tensor, radius_factor: float) -> tupl
     nearest = d2.amin(-1)  # (B, N)
     spacing = torch.where(valid, nearest, torch.nan).nanmedian(1).values  # (B,) squared
     return d2, spacing.nan_to_num(0.0) * radius_factor**2
-
-
-def _thin(valid: Tensor, max_points: int) -> Tensor:
-    """At most ``max_points`` of each cloud's valid points, evenly spread over their order (deterministic, so a
-    crop's segmentation is its own), as a mask."""
-    count = valid.sum(1, keepdim=True)  # (B, 1)
-    rank = valid.long().cumsum(1) - 1  # (B, N): index among the valid points
-    step = (count + max_points - 1) // max_points  # (B, 1)
-    return valid & (rank % step == 0)
 
 
 def _pick(labels: Tensor, valid: Tensor, points: Tensor, central_fraction: float) -> Tensor:
@@ -97,7 +90,7 @@ def central_component(
     valid = torch.ones(points.shape[:2], dtype=torch.bool, device=points.device) if mask is None else mask
     valid = valid & torch.isfinite(points).all(-1)
     if points.shape[1] > max_points:  # large crops: components of an even subset, then each point joins its nearest
-        thin = _thin(valid, max_points)
+        thin = even_subset(valid, max_points)
         order = torch.argsort((~thin).to(torch.int8), dim=1, stable=True)[:, :max_points]  # (B, M)
         subset = points.gather(1, order.unsqueeze(-1).expand(-1, -1, 3))
         kept = central_component(subset, thin.gather(1, order), radius_factor, central_fraction, neighbours)

@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from greenhouse_vision.models.ops import sample_in_ellipsoid, sample_subsets, sample_subsets_naive
@@ -35,3 +36,16 @@ def test_samples_inside_ellipsoid(generator):
     assert (radius <= 1 + 1e-9).all()
     # Uniform in volume: the fraction inside half the radius is 1/8.
     assert abs(float((radius < 0.5).double().mean()) - 0.125) < 0.02
+
+
+@pytest.mark.parametrize("max_points", [1, 7, 64, 1000])
+def test_even_subset_matches_its_naive_twin(max_points):
+    from greenhouse_vision.models.ops import even_subset, even_subset_naive
+
+    mask = torch.rand(4, 300, generator=torch.Generator().manual_seed(2)) < 0.7
+    mask[3] = False
+    got = even_subset(mask, max_points)
+    assert torch.equal(got, even_subset_naive(mask, max_points))
+    assert (got <= mask).all() and (got.sum(1) <= max_points).all() and got[3].sum() == 0
+    if max_points >= 300:
+        assert torch.equal(got, mask)  # nothing to thin
