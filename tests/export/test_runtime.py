@@ -193,3 +193,19 @@ def test_cuda_asked_for_but_absent_warns_and_runs_on_cpu(volume_onnx):
     assert any("CUDA was asked for" in str(w.message) for w in caught)
     assert estimator.provider == "CPUExecutionProvider"
     assert estimator.predict(_ragged_crops()[:1]).shape == (1,)
+
+
+def test_classifier_runtime_normalises_known_pixels_as_training_did(mildew_onnx):
+    from greenhouse_vision.datasets.leaves import IMAGENET_MEAN, IMAGENET_STD
+
+    _, result = mildew_onnx
+    classifier = MildewClassifier(result.path)
+    assert list(classifier.preprocessing["mean"]) == pytest.approx(IMAGENET_MEAN)
+    assert list(classifier.preprocessing["std"]) == pytest.approx(IMAGENET_STD)
+    size = classifier.image_size
+    image = np.zeros((size, size, 3), np.uint8)
+    image[..., 0], image[..., 2] = 255, 128  # red full, blue half: RGB order and mean/std order both show
+    got = classifier.prepare(image)[0, :, 0, 0]
+    expected = [(1.0 - IMAGENET_MEAN[0]) / IMAGENET_STD[0], -IMAGENET_MEAN[1] / IMAGENET_STD[1]]
+    expected.append((128 / 255 - IMAGENET_MEAN[2]) / IMAGENET_STD[2])
+    np.testing.assert_allclose(got, expected, rtol=1e-6)
