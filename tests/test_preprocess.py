@@ -1,0 +1,86 @@
+"""The torch-free preprocessing shared by training and the robot: known answers for every function."""
+
+import numpy as np
+import pytest
+
+from greenhouse_vision.preprocess import (
+    MIN_POINTS,
+    PLAUSIBLE_EXTENT_M,
+    check_points,
+    crop_indices,
+    normalise_images,
+    pad_crops,
+    read_image,
+    resample_points,
+    square_resize,
+    units_problem,
+)
+
+
+def test_crop_indices_known_answers():
+    permutation = lambda n: np.arange(n)[::-1]  # a fixed "random" order
+    assert crop_indices(10, 4, "repeat", permutation).tolist() == [9, 8, 7, 6]  # larger: the permutation's head
+    assert crop_indices(10, 4, "mask", permutation).tolist() == [9, 8, 7, 6]
+    assert crop_indices(3, 7, "repeat", permutation).tolist() == [0, 0, 0, 1, 1, 2, 2]  # ⌊7/3⌋ or ⌈7/3⌉ each
+    assert crop_indices(3, 7, "mask", permutation).tolist() == [0, 1, 2]  # padded later, masked
+    assert crop_indices(5, 5, "repeat", permutation).tolist() == [0, 1, 2, 3, 4]
+    assert crop_indices(5, None, "repeat", permutation).tolist() == [0, 1, 2, 3, 4]
+    with pytest.raises(ValueError, match="unknown padding 'zeros'"):
+        crop_indices(5, 4, "zeros", permutation)
+
+
+def test_pad_crops_known_answers():
+    small = np.arange(9 * 3, dtype=np.float32).reshape(9, 3)
+    large = np.arange(20 * 3, dtype=np.float32).reshape(20, 3) + 100
+    points, mask = pad_crops([small, large], 12, np.random.default_rng(0), "mask")
+    assert points.shape == (2, 12, 3) and mask.sum(1).tolist() == [9, 12]
+    np.testing.assert_array_equal(points[0, :9], small)
+    assert (points[0, 9:] == 0).all() and not mask[0, 9:].any()
+    assert set(map(tuple, points[1].tolist())) <= set(map(tuple, large.tolist()))
+    repeated, all_true = pad_crops([small], 18, np.random.default_rng(0), "repeat")
+    assert all_true.all() and repeated.shape == (1, 18, 3)
+    np.testing.assert_array_equal(repeated[0], np.repeat(small, 2, axis=0))
+    np.testing.assert_array_equal(resample_points(small, 18, np.random.default_rng(0)), np.repeat(small, 2, axis=0))
+
+
+def test_check_points_known_failures():
+    good = np.zeros((MIN_POINTS, 3))
+    assert check_points(good).dtype == np.float32
+    with pytest.raises(ValueError, match=r"crop 3 must have shape \(N, 3\)"):
+        check_points(np.zeros((10, 2)), "crop 3")
+    with pytest.raises(ValueError, match="has 8 points; at least 9"):
+        check_points(np.zeros((8, 3)))
+    bad = good.copy()
+    bad[2, 1] = np.nan
+    with pytest.raises(ValueError, match="1 points with NaN"):
+        check_points(bad)
+
+
+def test_units_problem_bounds():
+    low, high = PLAUSIBLE_EXTENT_M
+    cube = lambda side: np.array([[0, 0, 1.0], [side, side, 1.0 + side]])
+    assert units_problem(cube(0.06)) is None
+    assert units_problem(cube(high * 0.99)) is None and units_problem(cube(low * 1.01)) is None
+    assert "millimetres" in units_problem(cube(60.0))
+    assert "smaller than any fruit" in units_problem(cube(low * 0.5))
+    assert units_problem(np.zeros((1, 3))) is None  # too few points to judge
+
+
+def test_square_resize_and_normalise_known_pixels(tmp_path):
+    import cv2
+
+    image = np.zeros((4, 8, 3), np.uint8)
+    image[:, 2:6] = (10, 20, 30)  # the central square
+    square = square_resize(image, 4)
+    assert square.shape == (4, 4, 3) and (square == (10, 20, 30)).all()  # centre-cropped, no resize needed
+    assert square_resize(image, 2).shape == (2, 2, 3)
+    with pytest.raises(ValueError, match=r"expected an \(H, W, 3\) RGB image"):
+        square_resize(np.zeros((4, 4)), 2)
+    out = normalise_images([square], (0.1, 0.2, 0.3), (0.5, 0.25, 0.125))
+    expected = [(10 / 255 - 0.1) / 0.5, (20 / 255 - 0.2) / 0.25, (30 / 255 - 0.3) / 0.125]
+    np.testing.assert_allclose(out[0, :, 0, 0], expected, rtol=1e-6)  # float32 arithmetic
+    path = tmp_path / "x.png"
+    cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    np.testing.assert_array_equal(read_image(path), image)  # RGB back, not BGR
+    with pytest.raises(ValueError, match="cannot read image"):
+        read_image(tmp_path / "missing.png")
