@@ -8,7 +8,7 @@ RUN ?= runs/volume/pointnet2/latest
 PYTEST_ARGS ?=
 
 .PHONY: all train train-mildew compare compare-all test test-all bench bench-deploy tensorboard study system-deps \
-	check-system-deps clean
+	check-system-deps mutation clean
 
 all: test
 
@@ -58,6 +58,10 @@ study: $(STAMP)
 test: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+
+# Mutation testing of the core (slow: tens of minutes per module; MODULES=preprocess for one); a benchmark, not CI.
+mutation: $(STAMP)
+	bash scripts/mutation.sh
 
 test-all: $(STAMP)
 	$(PY) -m ruff check .
