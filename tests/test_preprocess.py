@@ -84,3 +84,28 @@ def test_square_resize_and_normalise_known_pixels(tmp_path):
     np.testing.assert_array_equal(read_image(path), image)  # RGB back, not BGR
     with pytest.raises(ValueError, match="cannot read image"):
         read_image(tmp_path / "missing.png")
+
+
+def test_edges_a_mutation_probe_found():
+    # square_resize: portrait images are cropped top and bottom, and only 3 channels are accepted
+    portrait = np.zeros((8, 4, 3), np.uint8)
+    portrait[2:6] = 200
+    assert (square_resize(portrait, 4) == 200).all()
+    with pytest.raises(ValueError, match="RGB image"):
+        square_resize(np.zeros((4, 4, 4), np.uint8), 2)
+    # normalise keeps a non-square image's height and width
+    assert normalise_images([np.zeros((2, 5, 3), np.uint8)], (0, 0, 0), (1, 1, 1)).shape == (1, 3, 2, 5)
+    # check_points: more than the minimum is fine, a fourth coordinate is not
+    assert check_points(np.zeros((MIN_POINTS + 1, 3))).shape == (MIN_POINTS + 1, 3)
+    with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
+        check_points(np.zeros((20, 4)))
+    # units: a crop away from the origin, the bound itself, and each message
+    low, high = PLAUSIBLE_EXTENT_M
+    crop = lambda side: np.array([[0.2, 0.1, 0.9], [0.2 + side, 0.1 + side, 0.9 + side], [0.2, 0.1 + side, 0.9]])
+    assert units_problem(crop(0.05)) is None and units_problem(crop(high)) is None and units_problem(crop(low)) is None
+    assert "look like millimetres" in units_problem(crop(60.0))
+    assert "micrometres or worse" in units_problem(crop(600_000.0))
+    assert "kilometres" in units_problem(crop(1e-6))
+    message = units_problem(crop(0.001))
+    assert "1 mm" in message and "wrong scale" in message
+    assert units_problem(np.zeros(3)) is None  # not a point array: nothing to say
