@@ -142,7 +142,9 @@ class Model:
             chunk = usable[start : start + _BATCH]
             probabilities = self._p_mildew([items[i].value for i in chunk])
             for index, p in zip(chunk, probabilities):
-                mildew = bool(p >= self.threshold)
+                # in float32, as training chose the threshold (it is one of the validation scores, so p equal to it
+                # counts as mildew here exactly as it did there)
+                mildew = bool(np.float32(p) >= np.float32(self.threshold))
                 label = self.class_names[int(mildew)] if len(self.class_names) == 2 else None
                 results[index] = MildewResult(items[index].source, float(p), mildew, label, self.threshold)
         return results

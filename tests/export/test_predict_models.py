@@ -67,7 +67,8 @@ def test_checkpoint_and_onnx_classifiers_agree_on_photos(mildew_checkpoint, mild
         assert len(a) == len(b) >= 1
         for x, y in zip(a, b):
             assert x.p_mildew == pytest.approx(y.p_mildew, abs=1e-4)
-            assert x.mildew == (x.p_mildew >= x.threshold) and x.label in ("healthy", "powdery_mildew")
+            assert x.mildew == (np.float32(x.p_mildew) >= np.float32(x.threshold))
+            assert x.label in ("healthy", "powdery_mildew")  # (torch and onnxruntime may round a p at the threshold apart)
     assert torch_model.threshold == onnx_model.threshold
 
 
@@ -99,8 +100,12 @@ def test_cli_on_photos_and_on_a_capture_with_trained_models(
         out = tmp_path / f"bag_{Path(model).suffix[1:]}"
         argv = ["--model", str(model), str(bag), "--colour", str(red), "--out", str(out), "--no-progress"]
         assert predict_cli.main(argv) == 0
-        volumes.append([r["volume_cm3"] for r in json.loads((out / "predictions.json").read_text())])
-    assert volumes[0] and volumes[0] == pytest.approx(volumes[1], rel=1e-4)
+        rows = json.loads((out / "predictions.json").read_text())
+        volumes.append({Path(r["source"]).name: r["volume_cm3"] for r in rows})
+    # Open3D's bag reader hands out a varying number of frames per open (its playback is threaded): compare the
+    # crops both runs got
+    shared = sorted(set(volumes[0]) & set(volumes[1]))
+    assert shared and [volumes[0][k] for k in shared] == pytest.approx([volumes[1][k] for k in shared], rel=1e-4)
 
 
 def test_onnx_models_predict_without_torch(volume_onnx, mildew_onnx, crop_folder, photos, tmp_path):
