@@ -68,7 +68,7 @@ def test_checkpoint_and_onnx_classifiers_agree_on_photos(mildew_checkpoint, mild
         for x, y in zip(a, b):
             assert x.p_mildew == pytest.approx(y.p_mildew, abs=1e-4)
             assert x.mildew == (np.float32(x.p_mildew) >= np.float32(x.threshold))
-            assert x.label in ("healthy", "powdery_mildew")  # (torch and onnxruntime may round a p at the threshold apart)
+            assert x.label in ("healthy", "powdery_mildew")  # (torch and onnxruntime may round p apart)
     assert torch_model.threshold == onnx_model.threshold
 
 
