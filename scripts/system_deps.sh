@@ -2,7 +2,10 @@
 # open3d needs Debian's libusb-1.0-0. Without --install: exit 0 when it is there, else print the command and exit 1.
 # With --install (make system-deps): install it with apt-get (as root) when it is missing.
 set -euo pipefail
-if ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+# the library list is read whole first: `ldconfig -p | grep -q` under pipefail fails at random (grep -q exits at
+# the first match, ldconfig then dies of SIGPIPE and the pipeline reports that)
+libraries=$(ldconfig -p 2>/dev/null || true)
+if grep -q 'libusb-1.0.so.0' <<<"$libraries"; then
   exit 0
 fi
 if [ "${1:-}" = "--install" ]; then
