@@ -226,13 +226,16 @@ class _FitterModel(Model):
     def _volumes(self, crops):
         import torch
 
-        width = max(len(c) for c in crops)
-        points = torch.zeros(len(crops), width, 3, dtype=torch.float64)
-        mask = torch.zeros(len(crops), width, dtype=torch.bool)
-        for i, crop in enumerate(crops):
-            points[i, : len(crop)], mask[i, : len(crop)] = torch.from_numpy(crop.astype(np.float64)), True
+        from greenhouse_vision.datasets import Crop, collate_crops
+        from greenhouse_vision.trainers.evaluation import _takes_seeds, crop_seed
+
+        items = [Crop(points=crop.astype(np.float64)) for crop in crops]
+        batch = collate_crops(items, dtype=torch.float64)
+        # each crop's own seed, as gv-evaluate gives it: the same fit whatever else is predicted with it
+        extra = {"seeds": torch.tensor([crop_seed(c, self.seed) for c in items])} if _takes_seeds(self.fitter) else {}
         with torch.no_grad():
-            fit = self.fitter(points, mask, generator=torch.Generator().manual_seed(self.seed))
+            generator = torch.Generator().manual_seed(self.seed)
+            fit = self.fitter(batch["points"], batch["mask"], generator=generator, **extra)
         return fit.volume.numpy(), fit.semiaxes.numpy(), fit.found.numpy()
 
 

@@ -50,7 +50,8 @@ def test_every_input_form_gives_one_result_per_item(crop_folder, crops):
     one_array = model.predict(np.load(crop_folder / "c0.npz")["points"])
     arrays = model.predict([np.asarray(c.points) for c in crops])
     assert len(one_path) == len(one_array) == 1 and len(as_paths) == 2 and len(arrays) == 3
-    # (not compared with the folder's result: the fitter's randomness is still drawn per batch, see issue 16)
+    # each crop's randomness is its own: alone or with the folder, the same fit
+    assert one_path[0].volume_cm3 == pytest.approx(by_folder["c0.npz"].volume_cm3, rel=1e-9)
     assert one_array[0].volume_cm3 == pytest.approx(one_path[0].volume_cm3, rel=1e-9)
     width = max(len(c.points) for c in crops)
     batch = np.stack([np.resize(np.asarray(c.points), (width, 3)) for c in crops])
