@@ -6,7 +6,7 @@ estimates every view; the per-object estimate is the median over its views with 
 ``gv-predict``'s capture table fuse them). Prints single-frame MRVE, fused MRVE and both biases per method.
 
     .venv/bin/python benchmarks/volume_fusion.py --methods ransac,pointnet2=RUN/checkpoints/best.ckpt \\
-        [--objects 100] [--views 5] [--segment] [--json out.json]
+        [--objects 100] [--views 5] [--no-segment] [--json out.json]
 """
 
 from __future__ import annotations
@@ -45,12 +45,18 @@ def main(argv=None) -> None:
     parser.add_argument("--methods", required=True, help="e.g. ransac,pointnet2=RUN/checkpoints/best.ckpt")
     parser.add_argument("--objects", type=int, default=100)
     parser.add_argument("--views", type=int, default=5)
-    parser.add_argument("--segment", action="store_true", help="ransac fits each crop's central component")
+    parser.add_argument(
+        "--no-segment",
+        dest="segment",
+        action="store_false",
+        help="ransac fits every point (default: the central component)",
+    )
+    parser.add_argument("--segment", action="store_true", default=True, help=argparse.SUPPRESS)  # the default
     parser.add_argument("--threshold", type=float, help="RANSAC inlier threshold, metres")
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--json", help="write the figures here")
     args = parser.parse_args(argv)
-    methods = build_methods(args.methods, threshold=args.threshold, segment=args.segment)
+    methods = build_methods(args.methods, threshold=args.threshold, ransac={"segment": args.segment})
     groups = generate_many(partial(object_views, args.views, args.seed), args.objects, progress=False)
     crops = [crop for group in groups for crop in group]
     rows = evaluate_crops(crops, methods, seed=args.seed, progress=False)  # rows carry object_id and frame_id

@@ -8,7 +8,7 @@ against the factor, one panel per artefact. ``--sweep outliers`` is the older st
 in a thesis set.
 
     .venv/bin/python benchmarks/volume_robustness.py --methods ransac,pointnet2=RUN/checkpoints/best.ckpt \\
-        [--count 100] [--factors 0,1,2] [--artefacts depth_noise,flying_pixels] [--segment] \\
+        [--count 100] [--factors 0,1,2] [--artefacts depth_noise,flying_pixels] [--no-segment] \\
         [--json out.json] [--plot out.png]
     .venv/bin/python benchmarks/volume_robustness.py --sweep outliers --methods ransac [--set noisy_segment] \\
         [--fractions 0,0.05,0.1,0.2,0.3] [--threshold 0.0005]
@@ -147,12 +147,18 @@ def main(argv=None) -> None:
     parser.add_argument("--fractions", default="0,0.05,0.1,0.2,0.3", help="outlier sweep's fractions")
     parser.add_argument("--count", type=int, default=100, help="crops per step")
     parser.add_argument("--threshold", type=float, help="RANSAC inlier threshold, metres (default: the fitter's)")
-    parser.add_argument("--segment", action="store_true", help="ransac fits each crop's central component")
+    parser.add_argument(
+        "--no-segment",
+        dest="segment",
+        action="store_false",
+        help="ransac fits every point (default: the central component)",
+    )
+    parser.add_argument("--segment", action="store_true", default=True, help=argparse.SUPPRESS)  # the default
     parser.add_argument("--seed", type=int, default=0, help="data seed (0: the realistic test set's crops)")
     parser.add_argument("--json", help="write the results here")
     parser.add_argument("--plot", help="save the curves here (PNG)")
     args = parser.parse_args(argv)
-    methods = build_methods(args.methods, threshold=args.threshold, segment=args.segment)
+    methods = build_methods(args.methods, threshold=args.threshold, ransac={"segment": args.segment})
     report = sweep_artefacts(args, methods) if args.sweep == "artefacts" else sweep_outliers(args, methods)
     report["methods"] = list(methods)
     if args.json:

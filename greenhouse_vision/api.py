@@ -111,8 +111,9 @@ class Model:
             usable.append((index, points.astype(np.float32), notes + ([problem] if problem else [])))
         for start in range(0, len(usable), _BATCH):
             chunk = usable[start : start + _BATCH]
-            volumes, semiaxes, found = self._volumes([points for _, points, _ in chunk])
-            for (index, points, notes), volume, axes, ok in zip(chunk, volumes, semiaxes, found):
+            volumes, semiaxes, found, *why = self._volumes([points for _, points, _ in chunk])
+            reasons = why[0] if why else [None] * len(chunk)
+            for (index, points, notes), volume, axes, ok, reason in zip(chunk, volumes, semiaxes, found, reasons):
                 ok = bool(ok) and bool(np.isfinite(volume))
                 results[index] = VolumeResult(
                     items[index].source,
@@ -120,13 +121,14 @@ class Model:
                     float(volume) * 1e6 if ok else None,
                     [float(a) * 1e3 for a in axes] if ok and axes is not None and np.isfinite(axes).all() else None,
                     len(points),
-                    None if ok else "no valid ellipsoid in this crop",
+                    None if ok else (reason or "no valid ellipsoid in this crop"),
                     notes,
                 )
         return results
 
     def _volumes(self, crops: list[np.ndarray]):
-        """``(volume m³ (B,), semiaxes m (B, 3) or Nones, found (B,))`` for checked crops."""
+        """``(volume m³ (B,), semiaxes m (B, 3) or Nones, found (B,)[, reasons])`` for checked crops; the
+        optional fourth is a list of why nothing was found (None where found or unknown)."""
         raise NotImplementedError
 
     # -- mildew ----------------------------------------------------------------------------------------------
@@ -236,7 +238,7 @@ class _FitterModel(Model):
         with torch.no_grad():
             generator = torch.Generator().manual_seed(self.seed)
             fit = self.fitter(batch["points"], batch["mask"], generator=generator, **extra)
-        return fit.volume.numpy(), fit.semiaxes.numpy(), fit.found.numpy()
+        return fit.volume.numpy(), fit.semiaxes.numpy(), fit.found.numpy(), fit.reasons()
 
 
 def load(model: str | Path, **kwargs) -> Model:

@@ -50,11 +50,30 @@ def parse_args(argv=None) -> argparse.Namespace:
         metavar="K",
         help="PointNet++ regressors average K rolls of each crop (default: the checkpoint's setting)",
     )
-    parser.add_argument("--threshold", type=float, help="RANSAC inlier threshold in metres (default 0.002)")
     parser.add_argument(
-        "--segment",
-        action="store_true",
-        help="ransac fits each crop's largest connected component near its centre (crops from detector boxes)",
+        "--threshold",
+        type=float,
+        help="RANSAC threshold in metres: the largest noise scale of ransac's marginal score (default 0.003) or, "
+        "with --scoring count, the inlier threshold",
+    )
+    parser.add_argument(
+        "--scoring",
+        choices=("marginal", "count"),
+        help="ransac's hypothesis score: marginal over noise scales up to --threshold (default) or the thesis's "
+        "inlier count at --threshold",
+    )
+    parser.add_argument(
+        "--no-segment",
+        dest="segment",
+        action="store_false",
+        help="ransac fits every point of the crop (default: its largest connected component near the centre, "
+        "for crops from detector boxes)",
+    )
+    parser.add_argument("--segment", action="store_true", default=True, help=argparse.SUPPRESS)  # the default
+    parser.add_argument(
+        "--fruit",
+        choices=("any", "tomato", "tangerine", "apple", "none"),
+        help="ransac's semi-axis bounds from this fruit's plausible sizes (default any; none: no bounds)",
     )
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
@@ -98,7 +117,12 @@ def main(argv=None) -> int:
         return 0
     try:
         _check_outputs(args)  # before the work: a bad output path must not throw a finished evaluation away
-        methods = build_methods(args.methods, args.iterations, args.threshold, args.test_rotations, args.segment)
+        ransac = {"segment": args.segment}
+        if args.scoring:
+            ransac["scoring"] = args.scoring
+        if args.fruit:
+            ransac["fruit"] = None if args.fruit == "none" else args.fruit
+        methods = build_methods(args.methods, args.iterations, args.threshold, args.test_rotations, ransac=ransac)
         spec = named_set(args.synthetic) if args.synthetic else None
         if spec is not None:
             crops = [generate_crop(spec, args.data_seed, i) for i in range(args.count)]

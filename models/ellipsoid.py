@@ -10,7 +10,15 @@ from torch import Tensor
 
 from greenhouse_vision.models.ops import ellipsoid_to_quadric, is_ellipsoid, quadric_to_ellipsoid, quadric_volume
 
-__all__ = ["EllipsoidFit", "PreparedPoints", "check_positive", "prepare_points", "fit_from_normalized"]
+__all__ = [
+    "FIT_STATUS",
+    "EllipsoidFit",
+    "PreparedPoints",
+    "check_points",
+    "check_positive",
+    "fit_from_normalized",
+    "prepare_points",
+]
 
 
 @dataclass
@@ -36,14 +44,32 @@ class EllipsoidFit:
     num_valid_hypotheses: Tensor
     num_dropped_points: Tensor
     found: Tensor
+    status: Tensor | None = None  # (B,) int64 index into FIT_STATUS, where the fitter says why it found nothing
 
     def __getitem__(self, index) -> EllipsoidFit:
-        return EllipsoidFit(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+        item = lambda t: None if t is None else t[index]
+        return EllipsoidFit(**{f.name: item(getattr(self, f.name)) for f in fields(self)})
 
     def to(self, dtype: torch.dtype) -> EllipsoidFit:
         """The same fit with its floating-point fields cast to ``dtype``."""
-        cast = lambda t: t.to(dtype) if t.is_floating_point() else t
+        cast = lambda t: t.to(dtype) if t is not None and t.is_floating_point() else t
         return EllipsoidFit(**{f.name: cast(getattr(self, f.name)) for f in fields(self)})
+
+    def reasons(self) -> list[str | None]:
+        """Per cloud, why nothing was found (None where a fit was)."""
+        if self.status is None:
+            return [None if ok else "no valid ellipsoid in this crop" for ok in self.found.tolist()]
+        return [None if ok else FIT_STATUS[code] for ok, code in zip(self.found.tolist(), self.status.tolist())]
+
+
+# Why a fitter found nothing, by `EllipsoidFit.status`.
+FIT_STATUS = (
+    "found",
+    "too few valid points",
+    "no ellipsoid passes the shape and size filters",
+    "the best ellipsoid explains too little of the fruit's points",
+)
+STATUS_FOUND, STATUS_TOO_FEW, STATUS_NO_ELLIPSOID, STATUS_UNEXPLAINED = range(len(FIT_STATUS))
 
 
 @dataclass
@@ -62,6 +88,23 @@ class PreparedPoints:
     enough: Tensor  # (B,) at least min_points valid points
 
 
+def check_points(points: Tensor, mask: Tensor | None, dim: int) -> Tensor:
+    """Raise ValueError unless ``points`` is a floating ``(B, N, dim)`` tensor and ``mask`` None or a bool
+    ``(B, N)``; returns the mask (all True for None)."""
+    if not isinstance(points, Tensor):
+        raise ValueError(f"points must be a torch.Tensor of shape (B, N, {dim}), got {type(points).__name__}")
+    if points.dim() != 3 or points.shape[-1] != dim:
+        raise ValueError(f"points must have shape (B, N, {dim}), got {tuple(points.shape)}")
+    if not points.is_floating_point():
+        raise ValueError(f"points must be a floating-point tensor, got dtype {points.dtype}")
+    if mask is None:
+        return torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
+    if not isinstance(mask, Tensor) or mask.shape != points.shape[:2] or mask.dtype != torch.bool:
+        got = (tuple(mask.shape), mask.dtype) if isinstance(mask, Tensor) else type(mask).__name__
+        raise ValueError(f"mask must be a bool tensor of shape {tuple(points.shape[:2])}, got {got}")
+    return mask
+
+
 def prepare_points(points: Tensor, mask: Tensor | None, dim: int, min_points: int) -> PreparedPoints:
     """Check shapes and dtypes, drop non-finite points and normalise each cloud.
 
@@ -71,17 +114,7 @@ def prepare_points(points: Tensor, mask: Tensor | None, dim: int, min_points: in
         dim: expected last dimension.
         min_points: clouds with fewer valid points are flagged in ``enough``.
     """
-    if not isinstance(points, Tensor):
-        raise ValueError(f"points must be a torch.Tensor of shape (B, N, {dim}), got {type(points).__name__}")
-    if points.dim() != 3 or points.shape[-1] != dim:
-        raise ValueError(f"points must have shape (B, N, {dim}), got {tuple(points.shape)}")
-    if not points.is_floating_point():
-        raise ValueError(f"points must be a floating-point tensor, got dtype {points.dtype}")
-    if mask is None:
-        mask = torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
-    elif not isinstance(mask, Tensor) or mask.shape != points.shape[:2] or mask.dtype != torch.bool:
-        got = (tuple(mask.shape), mask.dtype) if isinstance(mask, Tensor) else type(mask).__name__
-        raise ValueError(f"mask must be a bool tensor of shape {tuple(points.shape[:2])}, got {got}")
+    mask = check_points(points, mask, dim)
     finite = torch.isfinite(points).all(-1)
     num_dropped = (mask & ~finite).sum(1)
     mask = mask & finite

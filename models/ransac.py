@@ -10,12 +10,24 @@ Local optimisation (LO-RANSAC) refits the best few hypotheses on their inliers. 
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from greenhouse_vision.models.ellipsoid import PreparedPoints, check_positive, fit_from_normalized, prepare_points
+from greenhouse_vision.models.ellipsoid import (
+    STATUS_FOUND,
+    STATUS_NO_ELLIPSOID,
+    STATUS_TOO_FEW,
+    STATUS_UNEXPLAINED,
+    EllipsoidFit,
+    PreparedPoints,
+    check_points,
+    check_positive,
+    fit_from_normalized,
+    prepare_points,
+)
 from greenhouse_vision.models.ops import (
     coefficients_to_matrix,
     monomials,
@@ -27,17 +39,34 @@ from greenhouse_vision.models.ops.hypotheses import (
     cloud_spread,
     far_design,
     inlier_mask,
-    sampson_weights,
+    refit_weights,
     score_hypotheses,
+    squared_residuals,
     weighted_refit,
 )
 from greenhouse_vision.models.ops.minimal import solve_minimal
-from greenhouse_vision.models.ops.segment import central_component
+from greenhouse_vision.models.ops.sampling import even_subset
+from greenhouse_vision.models.ops.segment import central_components
 from greenhouse_vision.models.registry import register_model
 
-__all__ = ["RESIDUALS", "RansacEllipse", "RansacEllipsoid", "ransac_naive"]
+__all__ = ["CLASSIC", "FRUIT_SEMIAXES", "RESIDUALS", "SCORINGS", "RansacEllipse", "RansacEllipsoid", "ransac_naive"]
 
 RESIDUALS = ("algebraic", "sampson")
+SCORINGS = ("count", "marginal")
+
+# The thesis's fitter as written: count scoring at a fixed threshold on every point of the crop, no size prior
+# (what `ransac_naive` and the soft fitter's hard limit are tested against; `RansacEllipsoid(**CLASSIC)`).
+CLASSIC = {"scoring": "count", "segment": False, "fruit": None, "score_points": None, "min_explained": 0.0}
+
+# Semi-axis bounds (metres) of the fruit a fitter may return: generous ranges of what is grown, so that a fit never
+# reports a 5-litre tomato (cherry tomatoes from ~1 cm radius to beefsteak ~5.5 cm; tangerines 2.5–4 cm radius with a
+# flatter polar axis; apples 3–4.5 cm); "any" spans them all.
+FRUIT_SEMIAXES = {
+    "any": (0.006, 0.08),
+    "tomato": (0.006, 0.07),
+    "tangerine": (0.012, 0.05),
+    "apple": (0.015, 0.06),
+}
 
 
 @register_model("ransac", kind="fitter")
@@ -64,7 +93,7 @@ class RansacEllipsoid(nn.Module):
     def __init__(
         self,
         num_hypotheses: int = 1000,
-        threshold: float = 0.002,
+        threshold: float = 0.003,
         residual: str = "sampson",
         max_axis_ratio: float = 2.0,
         max_axis_factor: float = 5.0,
@@ -77,7 +106,13 @@ class RansacEllipsoid(nn.Module):
         refit: bool = True,
         chunk_elements: int = 1 << 23,
         dim: int = 3,
-        segment: bool = False,
+        segment: bool = True,
+        scoring: str = "marginal",
+        depth_noise: float = 0.0,
+        fruit: str | None = "any",
+        min_explained: float = 0.3,
+        segment_candidates: int = 2,
+        score_points: int | None = 512,
     ):
         super().__init__()
         if not isinstance(num_hypotheses, int) or num_hypotheses < 1:
@@ -111,6 +146,30 @@ class RansacEllipsoid(nn.Module):
         self.refit = refit
         self.chunk_elements = chunk_elements
         self.segment = bool(segment)
+        if scoring not in SCORINGS:
+            raise ValueError(f"scoring must be one of {list(SCORINGS)}, got {scoring!r}")
+        self.scoring = scoring
+        self.depth_noise = float(depth_noise)
+        if fruit is not None and fruit not in FRUIT_SEMIAXES:
+            raise ValueError(f"fruit must be one of {sorted(FRUIT_SEMIAXES)} or None, got {fruit!r}")
+        self.fruit = fruit if dim == 3 else None
+        if self.fruit is not None:  # the fruit's plausible sizes, unless bounds are given
+            low, high = FRUIT_SEMIAXES[self.fruit]
+            self.min_semiaxis = low if min_semiaxis is None else min_semiaxis
+            self.max_semiaxis = high if max_semiaxis is None else max_semiaxis
+        if not 0 <= min_explained < 1:
+            raise ValueError(f"min_explained must be in [0, 1), got {min_explained!r}")
+        self.min_explained = float(min_explained)
+        if not isinstance(segment_candidates, int) or segment_candidates < 1:
+            raise ValueError(f"segment_candidates must be a positive integer, got {segment_candidates!r}")
+        self.segment_candidates = segment_candidates
+        if score_points is not None and (not isinstance(score_points, int) or score_points < 1):
+            raise ValueError(f"score_points must be a positive integer or None, got {score_points!r}")
+        self.score_points = score_points
+
+    @property
+    def marginal(self) -> bool:
+        return self.scoring == "marginal"
 
     def extra_repr(self) -> str:
         return (
@@ -141,37 +200,94 @@ class RansacEllipsoid(nn.Module):
                 refinement are its own).
 
         Returns:
-            `EllipsoidFit`; clouds with fewer than K valid points or no valid hypothesis have ``found=False``.
+            `EllipsoidFit` with ``status`` (`FIT_STATUS`): ``found=False`` for clouds with fewer than K valid
+            points, no ellipsoid that passes the filters, or (segmenting) no fit that explains ``min_explained``
+            of its component.
         """
-        if self.segment and self.dim == 3:
-            mask = central_component(points, mask)  # the fruit's own points of a crop cut from a detector box
+        if not (self.segment and self.dim == 3):
+            return self._fit(points, mask, generator, seeds)
+        mask = check_points(points, mask, self.dim)
+        dropped = (mask & ~torch.isfinite(points).all(-1)).sum(1)
+        # the fruit's own points of a crop cut from a detector box; the next central component where the biggest
+        # is a leaf or the board and gives no plausible fruit
+        components = central_components(points, mask, candidates=self.segment_candidates)  # (B, k, N)
+        fit = self._fit(points, components[:, 0], generator, seeds)
+        for candidate in range(1, components.shape[1]):
+            retry = ~fit.found & components[:, candidate].any(1) & (fit.status != STATUS_TOO_FEW)
+            if not bool(retry.any()):
+                break
+            rows = retry.nonzero().flatten()
+            other = self._fit(
+                points[rows], components[rows, candidate], generator, None if seeds is None else seeds[rows]
+            )
+            fit = _replace_rows(fit, rows, other, other.found)
+        fit.num_dropped_points = dropped
+        # inliers among all the crop's points, not only the component the fit was made on
+        valid = mask & torch.isfinite(points).all(-1)
+        design = monomials(torch.where(valid.unsqueeze(-1), points, torch.zeros_like(points)).double())
+        residual_sq = squared_residuals(design, fit.coefficients.double().nan_to_num(0.0).unsqueeze(1), self.residual)
+        tau = self._thresholds(points, prepare_points(points, components[:, 0], self.dim, self.sample_size))
+        fit.inliers = valid & fit.found.unsqueeze(-1) & (residual_sq[:, 0] < tau.square().unsqueeze(-1))
+        fit.num_inliers = fit.inliers.sum(-1)
+        return fit
+
+    def _fit(self, points, mask, generator, seeds) -> EllipsoidFit:
+        """One fit per cloud of the points in ``mask``."""
         prepared = prepare_points(points, mask, self.dim, self.sample_size)
         design = far_design(prepared.normalized, prepared.mask)  # (B, N, P)
         batch, num_points, num_coeffs = design.shape
-        threshold_sq = (self.threshold / prepared.scale).square().to(design.dtype)  # (B,)
+        threshold_sq = (self._thresholds(points, prepared) / prepared.scale).square().to(design.dtype)  # (B,)
         spread = cloud_spread(prepared.normalized, prepared.mask)
         subsets = sample_subsets(prepared.mask, self.num_hypotheses, self.sample_size, generator, seeds)  # (B, H, K)
 
-        best_key, best_coeffs, num_valid, used = self._search(design, prepared, spread, threshold_sq, subsets)
-
+        scored, scored_valid = design, prepared.num_valid
+        if self.score_points and int(prepared.num_valid.max()) > self.score_points:
+            # large clouds score their hypotheses on an even subset; the best few are re-scored on every point
+            thin = even_subset(prepared.mask, self.score_points)
+            order = torch.argsort((~thin).to(torch.int8), dim=1, stable=True)[:, : self.score_points]
+            picked = prepared.normalized.gather(1, order.unsqueeze(-1).expand(-1, -1, self.dim))
+            scored, scored_valid = far_design(picked, thin.gather(1, order)), thin.sum(1)
+        best_key, best_coeffs, num_valid, used = self._search(
+            design, prepared, spread, threshold_sq, subsets, scored, scored_valid
+        )
         key, coeffs = best_key, best_coeffs.double()
-        if self.local_optimization:
-            key, coeffs = self._optimize(design, prepared, spread, threshold_sq, key, coeffs, self.lo_iterations)
+        if self.local_optimization:  # on the scoring subset too; the final refit below sees every point
+            key, coeffs = self._optimize(scored, prepared, spread, threshold_sq, key, coeffs, self.lo_iterations)
         top = key.argmax(1)
         key = key.gather(1, top.view(-1, 1))
         coeffs = coeffs.gather(1, top.view(-1, 1, 1).expand(-1, 1, num_coeffs))  # (B, 1, P)
+        if scored is not design:  # the winner's score on every point, for the refit to beat
+            rescored, _ = score_hypotheses(design, coeffs, threshold_sq, self.residual, marginal=self.marginal)
+            key = torch.where(torch.isfinite(key), rescored, key)
         if self.refit:
             key, coeffs = self._optimize(design, prepared, spread, threshold_sq, key, coeffs, 1)
         inliers = inlier_mask(design, coeffs, threshold_sq, self.residual)[:, 0] & prepared.mask
         found = torch.isfinite(key[:, 0]) & prepared.enough & (inliers.sum(-1) >= self.sample_size)
-        return fit_from_normalized(coeffs[:, 0].to(design.dtype), prepared, inliers, found, used, num_valid)
+        status = torch.where(prepared.enough, STATUS_NO_ELLIPSOID, STATUS_TOO_FEW)
+        explained = inliers.sum(-1) >= self.min_explained * prepared.num_valid
+        if self.segment and self.min_explained > 0:
+            status = torch.where(found & ~explained, STATUS_UNEXPLAINED, status)
+            found = found & explained
+        fit = fit_from_normalized(coeffs[:, 0].to(design.dtype), prepared, inliers, found, used, num_valid)
+        fit.status = torch.where(fit.found, STATUS_FOUND, status).long()
+        return fit
 
-    def _search(self, design, prepared, spread, threshold_sq, subsets):
+    def _thresholds(self, points: Tensor, prepared: PreparedPoints) -> Tensor:
+        """Each cloud's threshold in metres ``(B,)``: ``threshold + depth_noise · z²`` at its median depth z."""
+        tau = torch.full_like(prepared.scale, self.threshold)
+        if not self.depth_noise:
+            return tau
+        z = torch.where(prepared.mask, points[..., 2].to(tau.dtype), torch.nan).nanmedian(1).values
+        return tau + self.depth_noise * z.nan_to_num(0.0).square()
+
+    def _search(self, design, prepared, spread, threshold_sq, subsets, scored, scored_valid):
         """The hypothesis loop: solve, filter and score chunk by chunk with each cloud's own adaptive stop.
 
-        Returns the ``lo_candidates`` best keys and coefficients per cloud, and per cloud the valid and the used
-        hypothesis counts."""
-        batch, num_points, num_coeffs = design.shape
+        Minimal samples come from ``design``; hypotheses are scored against ``scored`` (the same, or the monomials
+        of an even subset of each cloud, ``scored_valid (B,)`` points). Returns the ``lo_candidates`` best keys and
+        coefficients per cloud, and per cloud the valid and the used hypothesis counts."""
+        batch, _, num_coeffs = design.shape
+        num_points = scored.shape[1]
         best_key = design.new_full((batch, self.lo_candidates), -torch.inf, dtype=torch.float64)
         best_coeffs = design.new_zeros((batch, self.lo_candidates, num_coeffs))
         num_valid = torch.zeros(batch, dtype=torch.long, device=design.device)
@@ -189,27 +305,32 @@ class RansacEllipsoid(nn.Module):
             coeffs, ok = solve_minimal(rows.view(batch, width_chunk, self.sample_size, num_coeffs))
             valid = ok & self._filter(coeffs, spread, prepared) & prepared.enough.unsqueeze(-1)  # (B, Hc)
             key = torch.full(valid.shape, -torch.inf, dtype=torch.float64, device=design.device)
+            support = key.clone() if self.marginal else key  # what the adaptive stop counts
             width = int(valid.sum(1).max())
             if width:
                 # Score only the surviving hypotheses: gather the valid ones of every cloud to the front.
                 order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :width]
                 gathered = coeffs.gather(1, order.unsqueeze(-1).expand(-1, -1, num_coeffs))
-                scored, _ = score_hypotheses(design, gathered, threshold_sq, self.residual, buffer)
-                scored = torch.where(valid.gather(1, order), scored, torch.full_like(scored, -torch.inf))
-                key.scatter_(1, order, scored)  # back in drawing order (invalid ones stay −inf)
+                value, count = score_hypotheses(scored, gathered, threshold_sq, self.residual, buffer, self.marginal)
+                kept = valid.gather(1, order)
+                value = torch.where(kept, value, torch.full_like(value, -torch.inf))
+                key.scatter_(1, order, value)  # back in drawing order (invalid ones stay −inf)
+                if self.marginal:  # the stop needs an inlier count, not the marginal score
+                    count = torch.where(kept, count.double(), torch.full_like(value, -torch.inf))
+                    support.scatter_(1, order, count)
             use = ~done.unsqueeze(1).expand_as(valid)  # (B, Hc): the hypotheses each cloud takes
             if self.confidence is not None:
                 # each cloud stops at the first hypothesis after which its own best needs no more: the same
                 # hypothesis whatever the batch or the chunking
-                best_so_far = torch.maximum(running.unsqueeze(1), key.cummax(1).values)  # (B, Hc)
-                needed = self._required(best_so_far, prepared.num_valid.unsqueeze(1))
+                best_so_far = torch.maximum(running.unsqueeze(1), support.cummax(1).values)  # (B, Hc)
+                needed = self._required(best_so_far, scored_valid.unsqueeze(1))
                 position = drawn + 1 + torch.arange(width_chunk, device=design.device)
                 meets = position.unsqueeze(0) >= needed
                 first = torch.where(meets.any(1), meets.to(torch.int8).argmax(1), width_chunk)
                 use = use & (torch.arange(width_chunk, device=design.device).unsqueeze(0) <= first.unsqueeze(1))
                 done = done | meets.any(1)
             key = torch.where(use, key, torch.full_like(key, -torch.inf))
-            running = torch.maximum(running, key.amax(1))
+            running = torch.maximum(running, torch.where(use, support, torch.full_like(key, -torch.inf)).amax(1))
             num_valid += (valid & use).sum(1)
             used += use.sum(1)
             best_key, best_coeffs = _merge_top(best_key, best_coeffs, key, coeffs, self.lo_candidates)
@@ -228,14 +349,29 @@ class RansacEllipsoid(nn.Module):
     def _optimize(self, design, prepared, spread, threshold_sq, key, coeffs, iterations):
         """LO step: Sampson-weighted refits on each candidate's inliers, kept where the score improves."""
         for _ in range(iterations):
-            inliers = inlier_mask(design, coeffs, threshold_sq, self.residual)
-            refit, ok = weighted_refit(design, sampson_weights(design, coeffs, inliers))
+            weights = refit_weights(design, coeffs, threshold_sq, self.residual, self.marginal)
+            refit, ok = weighted_refit(design, weights)
             ok = ok & self._filter(refit, spread, prepared) & torch.isfinite(key)
-            new_key, _ = score_hypotheses(design, refit, threshold_sq, self.residual)
+            new_key, _ = score_hypotheses(design, refit, threshold_sq, self.residual, marginal=self.marginal)
             better = ok & (new_key >= key)
             key = torch.where(better, new_key, key)
             coeffs = torch.where(better.unsqueeze(-1), refit, coeffs)
         return key, coeffs
+
+
+def _replace_rows(fit: EllipsoidFit, rows: Tensor, other: EllipsoidFit, take: Tensor) -> EllipsoidFit:
+    """``fit`` with its ``rows`` replaced by ``other``'s where ``take`` (``other`` holds just those rows)."""
+    values = {}
+    for field in fields(EllipsoidFit):
+        mine, theirs = getattr(fit, field.name), getattr(other, field.name)
+        if mine is None or theirs is None:
+            values[field.name] = mine
+            continue
+        merged = mine.clone()
+        keep = take.view(-1, *[1] * (theirs.dim() - 1))
+        merged[rows] = torch.where(keep, theirs.to(mine.dtype), mine[rows])
+        values[field.name] = merged
+    return EllipsoidFit(**values)
 
 
 def _merge_top(best_key, best_coeffs, key, coeffs, keep):

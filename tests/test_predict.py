@@ -158,7 +158,7 @@ def test_point_cloud_crops_and_a_bag_recording(tmp_path, crops):
     )
     rows = json.loads((out / "predictions.json").read_text())
     assert rows and rows[0]["num_points"] == 256  # the red square: a flat patch, so no ellipsoid, with a reason
-    assert rows[0]["found"] is False and "no valid ellipsoid" in rows[0]["reason"]
+    assert rows[0]["found"] is False and "no ellipsoid passes the shape and size filters" in rows[0]["reason"]
 
 
 def test_a_photo_given_as_labels_is_a_clear_error(tmp_path, capsys):

@@ -23,6 +23,7 @@ from tqdm import tqdm
 from greenhouse_vision.datasets.crops import Crop, collate_crops
 from greenhouse_vision.datasets.volume import torch_permutation
 from greenhouse_vision.models import EllipsoidFit, build_model, list_models
+from greenhouse_vision.models.ellipsoid import FIT_STATUS
 from greenhouse_vision.models.ops import ellipsoid_iou
 from greenhouse_vision.preprocess import crop_indices
 from greenhouse_vision.trainers.tasks import load_model
@@ -46,12 +47,12 @@ def build_methods(
     iterations: int | None = None,
     threshold: float | None = None,
     test_rotations: int | None = None,
-    segment: bool = False,
+    ransac: dict | None = None,
 ) -> dict:
     """``"ransac,llsq,direct"`` → ``{name: fitter}``; unknown names raise ValueError listing the choices.
 
-    ``iterations`` and ``threshold`` apply to the RANSAC fitters, ``segment`` (fit each crop's central connected
-    component only) to the hard one, ``test_rotations`` to PointNet++ regressors.
+    ``iterations`` and ``threshold`` apply to the RANSAC fitters, ``ransac`` (keyword arguments such as
+    ``segment``, ``scoring``, ``fruit``) to the hard one, ``test_rotations`` to PointNet++ regressors.
     """
     if isinstance(names, str):
         names = [n.strip() for n in names.split(",") if n.strip()]
@@ -73,8 +74,8 @@ def build_methods(
                 kwargs["num_hypotheses"] = iterations
             if threshold is not None:
                 kwargs["threshold"] = threshold
-        if segment and name == "ransac":
-            kwargs["segment"] = True
+        if name == "ransac":
+            kwargs.update(ransac or {})
         methods[name] = build_model(name, **kwargs)
     return methods
 
@@ -141,7 +142,7 @@ def evaluate_crops(
     """Run every method on every crop; one row per crop and method.
 
     Row keys: file, method, fruit, num_points, found, volume_cm3, true_volume_cm3, rve, iou, num_inliers,
-    inlier_precision, inlier_recall, seconds (the batch's time shared per crop).
+    inlier_precision, inlier_recall, seconds (the batch's time shared per crop), reason (why nothing was found).
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be ≥ 1, got {batch_size}")
@@ -230,7 +231,14 @@ def _empty_row(crop: Crop, name: str) -> dict:
         "inlier_precision": float("nan"),
         "inlier_recall": float("nan"),
         "seconds": 0.0,
+        "reason": "no finite point",
     }
+
+
+def _reason(fit, i: int) -> str:
+    """Why ``fit`` found nothing for cloud ``i`` (the fitter's own status where it gives one)."""
+    status = getattr(fit, "status", None)
+    return FIT_STATUS[int(status[i])] if status is not None else "no valid ellipsoid in this crop"
 
 
 def _row(crop: Crop, name: str, fit, i: int, iou, batch, has_labels: bool, seconds: float) -> dict:
@@ -255,6 +263,7 @@ def _row(crop: Crop, name: str, fit, i: int, iou, batch, has_labels: bool, secon
         "inlier_precision": float("nan"),
         "inlier_recall": float("nan"),
         "seconds": seconds,
+        "reason": None if found else _reason(fit, i),
     }
     if has_labels and found and bool(fit.inliers[i].any()):
         n = len(crop.points)

@@ -28,6 +28,7 @@ __all__ = [
     "cloud_spread",
     "far_design",
     "inlier_mask",
+    "refit_weights",
     "sampson_weights",
     "score_hypotheses",
     "score_hypotheses_naive",
@@ -96,7 +97,12 @@ def squared_residuals(design: Tensor, coefficients: Tensor, residual: str, min_g
 
 
 def score_hypotheses(
-    design: Tensor, coefficients: Tensor, threshold_sq: Tensor, residual: str, buffer: Tensor | None = None
+    design: Tensor,
+    coefficients: Tensor,
+    threshold_sq: Tensor,
+    residual: str,
+    buffer: Tensor | None = None,
+    marginal: bool = False,
 ) -> tuple[Tensor, Tensor]:
     """Inlier count of every hypothesis and the score that breaks its ties by residual sum.
 
@@ -109,10 +115,14 @@ def score_hypotheses(
         coefficients: ``(B, H, P)``.
         threshold_sq: ``(B,)`` squared threshold in normalised units.
         buffer: optional flat scratch tensor with at least ``B·2H·N`` elements, reused across calls.
+        marginal: score without a hand-set threshold: ``τ`` is then the largest noise scale considered, and the
+            key is MSAC's score averaged over a uniform prior on the threshold in ``(0, τ]`` (σ-consensus in the
+            spirit of MAGSAC, in closed form): a point at ``u = |r|/τ < 1`` adds ``(1 − u)²``, so points near the
+            surface count most whatever the noise, and no point beyond ``τ`` counts.
 
     Returns:
         ``key (B, H)`` float64 = count − Σ_inliers (r²/τ²) / N, so ordering by key is ordering by count, then
-        by the smaller residual sum; ``count (B, H)``.
+        by the smaller residual sum (``marginal``: ``Σ (1 − u)²₊``); ``count (B, H)``, points with ``|r| < τ``.
     """
     batch, num_points, _ = design.shape
     num_hypotheses = coefficients.shape[1]
@@ -135,6 +145,11 @@ def score_hypotheses(
     if residual == "sampson":
         scaled.div_(values[:, num_hypotheses:])
     scaled.clamp_max_(1.0)  # s = min(r²/τ², 1)
+    if marginal:
+        # ∫₀^τ min(r²/t², 1) dt/τ = 2u − u² for u = |r|/τ < 1 (1 beyond): the key is Σ 1 − that = Σ (1 − u)²
+        outliers = (scaled == 1.0).sum(-1).double()
+        key = scaled.sqrt_().sub_(1.0).square_().sum(-1).double()
+        return key, (num_points - outliers).long()
     total = scaled.sum(-1).double()
     outliers = scaled.floor_().sum(-1).double()
     count = num_points - outliers
@@ -146,6 +161,24 @@ def inlier_mask(design: Tensor, coefficients: Tensor, threshold_sq: Tensor, resi
     """``(B, H, N)`` bool: residual below the threshold (padding, placed far away, never is)."""
     residual_sq = squared_residuals(design, coefficients.to(design.dtype), residual)
     return residual_sq < threshold_sq.view(-1, 1, 1).to(design.dtype)
+
+
+def refit_weights(design: Tensor, coefficients: Tensor, threshold_sq: Tensor, residual: str, marginal: bool) -> Tensor:
+    """`sampson_weights` of each candidate's inliers ``(B, L, N)`` from one product: inliers are the points with
+    ``r² < τ²``, or (``marginal``) every point weighted by its share ``(1 − |r|/τ)₊`` of the marginal score."""
+    coefficients = coefficients.to(design.dtype)
+    num = coefficients.shape[1]
+    values = torch.cat([coefficients, gradient_norm_quadric(coefficients)], dim=1) @ design.transpose(1, 2)
+    value, grad_sq = values[:, :num], values[:, num:]
+    tiny = torch.finfo(design.dtype).tiny
+    if residual == "sampson":
+        residual_sq = value.square() / grad_sq.clamp_min(tiny)
+    else:
+        residual_sq = (value / coefficients.norm(dim=-1, keepdim=True).clamp_min(tiny)).square()
+    ratio = residual_sq / threshold_sq.view(-1, 1, 1).to(design.dtype)
+    weight = (1.0 - ratio.clamp_max(1.0).sqrt()) if marginal else (ratio < 1).to(design.dtype)
+    typical = (grad_sq * weight).sum(-1, keepdim=True) / weight.sum(-1, keepdim=True).clamp_min(1)
+    return weight / torch.maximum(grad_sq, 1e-3 * typical.clamp_min(1e-12))
 
 
 def far_design(normalized: Tensor, mask: Tensor) -> Tensor:
@@ -238,9 +271,10 @@ def squared_residuals_naive(design: Tensor, coefficients: Tensor, residual: str)
 
 
 def score_hypotheses_naive(
-    design: Tensor, coefficients: Tensor, threshold_sq: Tensor, residual: str
+    design: Tensor, coefficients: Tensor, threshold_sq: Tensor, residual: str, marginal: bool = False
 ) -> tuple[Tensor, Tensor]:
-    """`score_hypotheses` as written in the thesis: count the inliers, break ties by their residual sum."""
+    """`score_hypotheses` as written in the thesis: count the inliers, break ties by their residual sum
+    (``marginal``: Σ over the inliers of (1 − |r|/τ)²)."""
     residual_sq = squared_residuals_naive(design, coefficients, residual)
     keys = torch.empty(coefficients.shape[:2], dtype=torch.float64)
     counts = torch.empty(coefficients.shape[:2], dtype=torch.long)
@@ -251,6 +285,8 @@ def score_hypotheses_naive(
             inliers = ratio < 1
             counts[b, h] = int(inliers.sum())
             keys[b, h] = float(inliers.sum()) - float(ratio[inliers].sum()) / num_points
+            if marginal:
+                keys[b, h] = float(((1 - ratio[inliers].sqrt()) ** 2).sum())
     return keys, counts
 
 

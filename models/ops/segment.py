@@ -13,7 +13,7 @@ from torch import Tensor
 
 from greenhouse_vision.models.ops.sampling import even_subset
 
-__all__ = ["central_component", "central_component_naive"]
+__all__ = ["central_component", "central_component_naive", "central_components"]
 
 
 def _link_radius_sq(points: Tensor, valid: Tensor, radius_factor: float) -> tuple[Tensor, Tensor]:
@@ -28,23 +28,35 @@ def _link_radius_sq(points: Tensor, valid: Tensor, radius_factor: float) -> tupl
     return d2, spacing.nan_to_num(0.0) * radius_factor**2
 
 
-def _pick(labels: Tensor, valid: Tensor, points: Tensor, central_fraction: float) -> Tensor:
-    """Per cloud, the biggest component with a point within ``central_fraction`` of the crop's lateral half-size
-    of its centre (the biggest overall when none is), as a mask."""
+def _pick(labels: Tensor, valid: Tensor, points: Tensor, central_fraction: float, candidates: int = 1) -> Tensor:
+    """Per cloud, the ``candidates`` biggest components with a point within ``central_fraction`` of the crop's
+    lateral half-size of its centre (the biggest overall when none is), biggest first, as masks ``(B, k, N)`` (an
+    all-False mask where a cloud has fewer components)."""
     batch, count = labels.shape
     sizes = torch.zeros(batch, count, dtype=torch.long, device=labels.device)
     sizes.scatter_add_(1, labels, valid.long())  # (B, N): points per component label
+    center, half = _lateral_window(points[..., :2], valid)
     xy = points[..., :2]
-    low = torch.where(valid.unsqueeze(-1), xy, torch.full_like(xy, torch.inf)).amin(1)
-    high = torch.where(valid.unsqueeze(-1), xy, torch.full_like(xy, -torch.inf)).amax(1)
-    center, half = (low + high) / 2, (high - low) / 2
     near = valid & ((xy - center.unsqueeze(1)).abs() <= central_fraction * half.unsqueeze(1)).all(-1)  # (B, N)
     central = torch.zeros(batch, count, dtype=torch.long, device=labels.device)
     central = central.scatter_reduce(1, labels, near.long(), reduce="amax") > 0  # (B, N): label has a central point
     score = torch.where(central, sizes, torch.zeros_like(sizes))
     score = torch.where(score.amax(1, keepdim=True) > 0, score, sizes)
-    chosen = score.argmax(1, keepdim=True)  # (B, 1): the winning label
-    return valid & (labels == chosen)
+    top, chosen = score.topk(min(candidates, count), dim=1)  # (B, k): the winning labels, biggest first
+    masks = valid.unsqueeze(1) & (labels.unsqueeze(1) == chosen.unsqueeze(-1)) & (top > 0).unsqueeze(-1)
+    if masks.shape[1] < candidates:
+        masks = torch.cat([masks, masks.new_zeros(batch, candidates - masks.shape[1], count)], dim=1)
+    return masks
+
+
+def _lateral_window(xy: Tensor, valid: Tensor, tail: float = 0.05) -> tuple[Tensor, Tensor]:
+    """Each crop's lateral centre ``(B, 2)`` (the median of its points) and half-extent ``(B, 2)`` (half its 5–95 %
+    range): robust to the few flying pixels and speckles far off the box that would move a bounding box's centre
+    off the fruit."""
+    spots = torch.where(valid.unsqueeze(-1), xy, torch.full_like(xy, torch.nan)).transpose(1, 2)  # (B, 2, N)
+    levels = torch.tensor([tail, 0.5, 1 - tail], dtype=spots.dtype, device=spots.device)
+    low, center, high = spots.nanquantile(levels, dim=-1).nan_to_num(0.0)  # each (B, 2)
+    return center, (high - low) / 2
 
 
 def _edges(points: Tensor, valid: Tensor, radius_factor: float, neighbours: int) -> tuple[Tensor, Tensor]:
@@ -66,7 +78,23 @@ def central_component(
     max_rounds: int = 200,
     max_points: int = 256,
 ) -> Tensor:
-    """Mask ``(B, N)`` of each crop's fruit: its largest connected component near the lateral centre.
+    """Mask ``(B, N)`` of each crop's fruit: its largest connected component near the lateral centre (the first
+    of `central_components`; the arguments are theirs)."""
+    return central_components(points, mask, radius_factor, central_fraction, neighbours, max_rounds, max_points)[:, 0]
+
+
+def central_components(
+    points: Tensor,
+    mask: Tensor | None = None,
+    radius_factor: float = 3.0,
+    central_fraction: float = 0.5,
+    neighbours: int = 12,
+    max_rounds: int = 200,
+    max_points: int = 256,
+    candidates: int = 1,
+) -> Tensor:
+    """Masks ``(B, k, N)`` of each crop's ``candidates`` largest connected components near the lateral centre,
+    biggest first: the fruit, and what to try when the biggest is a leaf or the board.
 
     The graph links each point to those of its ``neighbours`` nearest that lie within ``radius_factor`` × the
     crop's median nearest-neighbour distance (both ways); components come from min-label propagation with
@@ -84,8 +112,10 @@ def central_component(
         max_points: larger crops are segmented on an even subset of this many points, every other point joining
             its nearest subset point when it lies within the link radius of it (memory and time stay bounded).
 
+        candidates: components returned per crop (all-False masks where a crop has fewer).
+
     Returns:
-        ``(B, N)`` bool, a subset of ``mask``.
+        ``(B, candidates, N)`` bool, each a subset of ``mask``.
     """
     valid = torch.ones(points.shape[:2], dtype=torch.bool, device=points.device) if mask is None else mask
     valid = valid & torch.isfinite(points).all(-1)
@@ -93,13 +123,22 @@ def central_component(
         thin = even_subset(valid, max_points)
         order = torch.argsort((~thin).to(torch.int8), dim=1, stable=True)[:, :max_points]  # (B, M)
         subset = points.gather(1, order.unsqueeze(-1).expand(-1, -1, 3))
-        kept = central_component(subset, thin.gather(1, order), radius_factor, central_fraction, neighbours)
-        d2 = torch.cdist(points.float(), subset.float()).square_()  # (B, N, M)
-        d2 = torch.where(thin.gather(1, order).unsqueeze(1), d2, torch.full_like(d2, torch.inf))
-        nearest = d2.argmin(-1)  # (B, N)
-        _, radius_sq = _link_radius_sq(subset, thin.gather(1, order), radius_factor)
-        close = d2.gather(2, nearest.unsqueeze(-1)).squeeze(-1) <= radius_sq.unsqueeze(1)
-        return valid & close & kept.gather(1, nearest)
+        kept = central_components(
+            subset,
+            thin.gather(1, order),
+            radius_factor,
+            central_fraction,
+            neighbours,
+            max_rounds,
+            candidates=candidates,
+        )  # (B, k, M)
+        in_subset = thin.gather(1, order)  # (B, M): padding of the subset moved far away instead of masked
+        spots = torch.where(in_subset.unsqueeze(-1), subset.float(), torch.full_like(subset, 1e6, dtype=torch.float32))
+        distance, nearest = torch.cdist(points.float(), spots).min(-1)  # (B, N): each point's nearest subset point
+        _, radius_sq = _link_radius_sq(subset, in_subset, radius_factor)
+        close = distance.square() <= radius_sq.unsqueeze(1)
+        joined = kept.gather(2, nearest.unsqueeze(1).expand(-1, kept.shape[1], -1))  # (B, k, N)
+        return (valid & close).unsqueeze(1) & joined
     batch, count = valid.shape
     index, linked = _edges(points, valid, radius_factor, neighbours)
     own_index = torch.arange(count, device=points.device).view(1, -1, 1).expand_as(index)
@@ -113,7 +152,7 @@ def central_component(
         if torch.equal(updated, labels):
             break
         labels = updated
-    return _pick(labels.long(), valid, points, central_fraction)
+    return _pick(labels.long(), valid, points, central_fraction, candidates)
 
 
 def central_component_naive(
@@ -148,4 +187,4 @@ def central_component_naive(
                     seen.add(other)
                     queue.append(other)
             labels[b, members] = min(members)
-    return _pick(labels, valid, points, central_fraction)
+    return _pick(labels, valid, points, central_fraction)[:, 0]

@@ -6,7 +6,8 @@ import torch
 
 from greenhouse_vision.models import build_model
 from greenhouse_vision.models.ops import sample_subsets
-from greenhouse_vision.models.ransac import RansacEllipse, RansacEllipsoid, ransac_naive
+from greenhouse_vision.models.ops.segment import central_components
+from greenhouse_vision.models.ransac import CLASSIC, RansacEllipse, RansacEllipsoid, ransac_naive
 from greenhouse_vision.trainers.fit_study import search_threshold
 from tests.conftest import random_ellipsoids, surface_points
 
@@ -56,6 +57,7 @@ def test_naive_and_fast_agree(residual, dim):
     points = torch.cat([points, outliers], dim=1)
     threshold = 5e-4
     fitter = RansacEllipsoid(
+        **CLASSIC,
         num_hypotheses=300,
         threshold=threshold,
         residual=residual,
@@ -182,9 +184,10 @@ def test_threshold_search_prefers_noise_sized_threshold(generator):
         "volume": 4 / 3 * math.pi * semiaxes.prod(-1),
     }
     fitter = RansacEllipsoid(num_hypotheses=500)
+    default = fitter.threshold
     best, scores = search_threshold(fitter, [(points, None, truth)], [1e-5, 8e-4, 0.02], metric="iou")
     assert best == 8e-4 and scores[8e-4] > scores[1e-5] and scores[8e-4] > scores[0.02]
-    assert fitter.threshold == 0.002  # restored
+    assert fitter.threshold == default  # restored
     best_rve, _ = search_threshold(fitter, [(points, None, truth)], [1e-5, 8e-4, 0.02], metric="rve")
     assert best_rve == 8e-4
     with pytest.raises(ValueError, match="metric must be one of"):
@@ -229,3 +232,79 @@ def test_a_crop_gets_the_same_fit_at_every_batch_size_and_position():
         for i, (volume, drawn) in reference.items():
             assert got[i][1] == drawn
             assert got[i][0] == pytest.approx(volume, rel=1e-9, nan_ok=True), (i, batch_size)
+
+
+def _board(count: int, center: torch.Tensor, half: float, generator, noise: float = 5e-4) -> torch.Tensor:
+    """A flat board ``(1, count, 3)`` facing the camera at ``center`` (metres), ``2·half`` wide."""
+    xy = (2 * torch.rand(1, count, 2, generator=generator, dtype=torch.float64) - 1) * half
+    z = noise * torch.randn(1, count, 1, generator=generator, dtype=torch.float64)
+    return center + torch.cat([xy, z], dim=-1)
+
+
+def test_no_five_litre_tomato_the_size_bounds_say_why():
+    generator = torch.Generator().manual_seed(4)
+    center, _, rotation = random_ellipsoids(1, 3, generator)
+    semiaxes = torch.tensor([[0.15, 0.12, 0.1]], dtype=torch.float64)  # 7.5 litres: no fruit the presets know
+    points = surface_points(center, semiaxes, rotation, 400, generator, cap=0.3)
+    fit = RansacEllipsoid()(points, generator=torch.Generator().manual_seed(0))
+    assert not fit.found.item() and fit.reasons() == ["no ellipsoid passes the shape and size filters"]
+    unbounded = RansacEllipsoid(fruit=None)(points, generator=torch.Generator().manual_seed(0))
+    assert unbounded.found.item() and _relative(unbounded.semiaxes, semiaxes) < 1e-3
+    assert RansacEllipsoid(fruit="tangerine").max_semiaxis < RansacEllipsoid(fruit="apple").max_semiaxis
+    assert RansacEllipsoid(fruit="tomato", max_semiaxis=0.2).max_semiaxis == 0.2  # explicit bounds win
+    with pytest.raises(ValueError, match="fruit must be one of"):
+        RansacEllipsoid(fruit="melon")
+
+
+def test_a_board_bigger_than_the_fruit_gives_way_to_the_fruit():
+    """The biggest central component is a board behind the fruit (no ellipsoid fits it): the next one is fitted."""
+    generator = torch.Generator().manual_seed(5)
+    center = torch.tensor([[0.0, 0.0, 0.8]], dtype=torch.float64)
+    semiaxes = torch.tensor([[0.03, 0.028, 0.025]], dtype=torch.float64)
+    fruit = surface_points(center, semiaxes, torch.eye(3, dtype=torch.float64).unsqueeze(0), 250, generator, cap=0.0)
+    fruit = fruit + 3e-4 * torch.randn(fruit.shape, generator=generator, dtype=torch.float64)
+    board = _board(600, torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64), 0.06, generator)
+    points = torch.cat([board, fruit], dim=1)
+    components = central_components(points, candidates=2)
+    assert components[0, 0, :600].float().mean() > 0.9 and components[0, 1, 600:].float().mean() > 0.9  # biggest first
+    fit = RansacEllipsoid()(points, generator=torch.Generator().manual_seed(0))
+    assert fit.found.item() and _relative(fit.volume, 4 / 3 * math.pi * semiaxes.prod(-1)) < 0.03
+    assert fit.inliers[0, 600:].float().mean() > 0.9 and not fit.inliers[0, :600].any()
+    alone = RansacEllipsoid(segment_candidates=1)(points, generator=torch.Generator().manual_seed(0))
+    assert not alone.found.item()  # only the board was tried
+
+
+def test_a_fit_that_explains_little_of_the_fruit_is_rejected():
+    """A surface patch inside a dense blob of scattered points, all one component: the ellipsoid explains < 30 %."""
+    generator = torch.Generator().manual_seed(6)
+    center, semiaxes, rotation = random_ellipsoids(1, 3, generator)
+    surface = surface_points(center, semiaxes, rotation, 120, generator, cap=0.2)
+    blob = center.unsqueeze(1) + 0.8 * semiaxes.max() * torch.randn(1, 500, 3, generator=generator, dtype=torch.float64)
+    points = torch.cat([surface, blob], dim=1)
+    fit = RansacEllipsoid(segment_candidates=1)(points, generator=torch.Generator().manual_seed(0))
+    assert not fit.found.item() and fit.reasons() == ["the best ellipsoid explains too little of the fruit's points"]
+    kept = RansacEllipsoid(segment_candidates=1, min_explained=0.0)(points, generator=torch.Generator().manual_seed(0))
+    assert kept.found.item() and int(kept.num_inliers) < 0.3 * 620
+
+
+def test_large_clouds_scored_on_a_subset_agree_with_scoring_every_point():
+    generator = torch.Generator().manual_seed(7)
+    center, semiaxes, rotation = random_ellipsoids(3, 3, generator)
+    points = surface_points(center, semiaxes, rotation, 4000, generator, cap=0.1)
+    points = points + 5e-4 * torch.randn(points.shape, generator=generator, dtype=torch.float64)
+    seeds = torch.arange(3)
+    subset = RansacEllipsoid(score_points=512)(points, seeds=seeds)
+    full = RansacEllipsoid(score_points=None)(points, seeds=seeds)
+    true = 4 / 3 * math.pi * semiaxes.prod(-1)
+    assert subset.found.all() and full.found.all()
+    assert _relative(subset.volume, true) < 0.02 and _relative(full.volume, true) < 0.02
+    assert (subset.num_inliers > 0.9 * 4000).all()  # inliers are counted over every point
+
+
+def test_nan_points_are_counted_when_segmenting():
+    generator = torch.Generator().manual_seed(8)
+    center, semiaxes, rotation = random_ellipsoids(1, 3, generator)
+    points = surface_points(center, semiaxes, rotation, 300, generator, cap=0.2)
+    points[0, :7] = torch.nan
+    fit = RansacEllipsoid()(points, generator=torch.Generator().manual_seed(0))
+    assert fit.found.item() and int(fit.num_dropped_points) == 7 and not fit.inliers[0, :7].any()

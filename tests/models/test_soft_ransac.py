@@ -5,7 +5,7 @@ from greenhouse_vision.datasets import collate_crops
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
 from greenhouse_vision.models import build_model
 from greenhouse_vision.models.ops.soft_score import soft_inlier_scores
-from greenhouse_vision.models.ransac import RansacEllipsoid
+from greenhouse_vision.models.ransac import CLASSIC, RansacEllipsoid
 from greenhouse_vision.models.soft_ransac import SoftRansacEllipsoid
 from tests.conftest import random_ellipsoids, surface_points
 
@@ -19,7 +19,9 @@ def noisy():
 
 def test_high_alpha_picks_what_the_hard_fitter_picks(noisy):
     batch, _ = noisy
-    hard = RansacEllipsoid(num_hypotheses=128, threshold=5e-4, local_optimization=False, refit=False, confidence=None)
+    hard = RansacEllipsoid(
+        **CLASSIC, num_hypotheses=128, threshold=5e-4, local_optimization=False, refit=False, confidence=None
+    )
     soft = SoftRansacEllipsoid(num_hypotheses=128, threshold=5e-4, alpha=1e4, beta=5e5, refit_top=0)
     expected = hard(batch["points"], batch["mask"], generator=torch.Generator().manual_seed(3))
     got = soft(batch["points"], batch["mask"], generator=torch.Generator().manual_seed(3))

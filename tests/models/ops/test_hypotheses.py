@@ -11,6 +11,8 @@ from greenhouse_vision.models.ops.hypotheses import (
     cloud_spread,
     far_design,
     inlier_mask,
+    refit_weights,
+    sampson_weights,
     score_hypotheses,
     score_hypotheses_naive,
     squared_residuals,
@@ -75,6 +77,48 @@ def test_residuals_and_scores_match_the_plain_formulas(hypotheses, residual):
     torch.testing.assert_close(key, expected_key, rtol=0, atol=1e-9)
     inliers = inlier_mask(design, coefficients, threshold_sq, residual)
     assert torch.equal(inliers.sum(-1), count) and not inliers[1, :, 100:].any()  # padding is never an inlier
+
+
+@pytest.mark.parametrize("residual", ["sampson", "algebraic"])
+def test_marginal_score_matches_the_plain_formula(hypotheses, residual):
+    prepared, design, _, coefficients, _ = hypotheses
+    plain = monomials(prepared.normalized)
+    threshold_sq = torch.full((2,), 0.02**2, dtype=torch.float64)
+    key, count = score_hypotheses(design, coefficients, threshold_sq, residual, marginal=True)
+    masked = torch.where(prepared.mask.unsqueeze(-1), plain, far_design(prepared.normalized, prepared.mask))
+    expected_key, expected_count = score_hypotheses_naive(masked, coefficients, threshold_sq, residual, marginal=True)
+    assert torch.equal(count, expected_count)  # the inlier count at τ, for the adaptive stop
+    torch.testing.assert_close(key, expected_key, rtol=1e-9, atol=1e-9)
+    classic, _ = score_hypotheses(design, coefficients, threshold_sq, residual)
+    assert (key <= classic + 1e-9).all() and not torch.equal(key.argsort(), classic.argsort())
+
+
+def test_marginal_score_known_answer():
+    """Points of the unit sphere x² + y² + z² = 1 moved off it radially: Sampson distance ≈ |r| for small r."""
+    raw = torch.randn(1, 6, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    directions = torch.nn.functional.normalize(raw, dim=-1)
+    offsets = torch.tensor([0.0, 0.0, 0.005, 0.01, 0.05, 0.3], dtype=torch.float64).view(1, -1, 1)  # 2 beyond τ
+    design = monomials(directions * (1 + offsets))
+    sphere = torch.tensor([[[1.0, 1, 1, 0, 0, 0, 0, 0, 0, -1]]], dtype=torch.float64)
+    tau_sq = torch.tensor([0.02**2], dtype=torch.float64)
+    key, count = score_hypotheses(design, sphere, tau_sq, "sampson", marginal=True)
+    # Sampson distance of the sphere at radius ρ: (ρ² − 1) / (2ρ)
+    rho = 1 + offsets.flatten()[:4]
+    u = ((rho**2 - 1) / (2 * rho)) / 0.02
+    assert count.item() == 4 and key.item() == pytest.approx(float(((1 - u) ** 2).sum()), rel=1e-9)
+
+
+@pytest.mark.parametrize("residual", ["sampson", "algebraic"])
+def test_refit_weights_are_sampson_weights_of_the_inliers(hypotheses, residual):
+    prepared, design, _, coefficients, _ = hypotheses
+    threshold_sq = torch.full((2,), 0.02**2, dtype=torch.float64)
+    hard = refit_weights(design, coefficients[:, :4], threshold_sq, residual, marginal=False)
+    inliers = inlier_mask(design, coefficients[:, :4], threshold_sq, residual)
+    torch.testing.assert_close(hard, sampson_weights(design, coefficients[:, :4], inliers), rtol=1e-12, atol=0)
+    soft = refit_weights(design, coefficients[:, :4], threshold_sq, residual, marginal=True)
+    share = 1 - (squared_residuals(design, coefficients[:, :4], residual) / 0.02**2).clamp_max(1).sqrt()
+    torch.testing.assert_close(soft, sampson_weights(design, coefficients[:, :4], share), rtol=1e-12, atol=0)
+    assert torch.equal(soft > 0, inliers)
 
 
 def test_weighted_refit_matches_least_squares(hypotheses):

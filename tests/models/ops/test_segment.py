@@ -6,7 +6,7 @@ import torch
 
 from greenhouse_vision.datasets import collate_crops
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
-from greenhouse_vision.models.ops.segment import central_component, central_component_naive
+from greenhouse_vision.models.ops.segment import central_component, central_component_naive, central_components
 from greenhouse_vision.models.ransac import RansacEllipsoid
 
 
@@ -51,8 +51,8 @@ def test_segmented_ransac_fits_the_fruit_not_the_clutter(clutter):
     crops, batch = clutter
     seeds = torch.arange(len(crops))
     true = torch.tensor([c.volume for c in crops], dtype=torch.float64)
-    plain = RansacEllipsoid()(batch["points"], batch["mask"], seeds=seeds)
-    segmented = RansacEllipsoid(segment=True)(batch["points"], batch["mask"], seeds=seeds)
+    plain = RansacEllipsoid(segment=False, fruit=None)(batch["points"], batch["mask"], seeds=seeds)
+    segmented = RansacEllipsoid()(batch["points"], batch["mask"], seeds=seeds)  # the default segments
     error = lambda fit: torch.where(fit.found, (fit.volume - true).abs() / true, torch.ones_like(true)).median()
     assert error(segmented) < 0.5 * error(plain)
 
@@ -66,3 +66,30 @@ def test_large_crops_are_segmented_on_a_subset_with_the_same_answer():
     for max_points in (256, 512):
         kept = central_component(points, max_points=max_points)
         assert kept[0, :1500].float().mean() > 0.95 and kept[0, 1500:].float().mean() < 0.01
+
+
+def test_a_few_far_speckles_do_not_move_the_centre_off_the_fruit():
+    """Stray points 20–43 cm to one side (D435 speckles, flying pixels) stretch the crop's bounding box so far that
+    its middle misses the fruit and holds two of them; the window is the points' median and 5–95 % range, so the
+    fruit stays the central component."""
+    generator = torch.Generator().manual_seed(2)
+    fruit = torch.randn(1, 300, 3, generator=generator, dtype=torch.float64) * 0.01 + torch.tensor([-0.77, 0.06, 0.96])
+    far = [[-1.2, 0.06, 0.96], [-1.21, 0.07, 0.97], [-1.19, 0.05, 0.95], [-0.98, 0.06, 0.96], [-0.981, 0.06, 0.96]]
+    far = torch.tensor([far], dtype=torch.float64)  # the last two sit in the middle of the bounding box
+    points = torch.cat([fruit, far], dim=1)
+    kept = central_component(points)
+    assert kept[0, :300].float().mean() > 0.95 and not kept[0, 300:].any()
+
+
+def test_candidates_come_biggest_first_and_empty_when_there_are_none():
+    generator = torch.Generator().manual_seed(3)
+    blob = lambda count, z: (
+        torch.randn(1, count, 3, generator=generator, dtype=torch.float64) * 0.005 + torch.tensor([0.0, 0.0, z])
+    )
+    points = torch.cat([blob(120, 1.0), blob(80, 1.06)], dim=1)  # one behind the other: both central
+    masks = central_components(points, candidates=3)
+    assert masks.shape == (1, 3, 200)
+    assert masks[0, 0, :120].float().mean() > 0.9 and not masks[0, 0, 120:].any()
+    assert masks[0, 1, 120:].float().mean() > 0.9 and not masks[0, 1, :120].any()
+    assert not (masks[0, 0] & masks[0, 1]).any()
+    assert torch.equal(masks[:, 0], central_component(points))
