@@ -54,9 +54,21 @@ __all__ = ["CLASSIC", "FRUIT_SEMIAXES", "RESIDUALS", "SCORINGS", "RansacEllipse"
 RESIDUALS = ("algebraic", "sampson")
 SCORINGS = ("count", "marginal")
 
+# A fit explains the points within this many thresholds of it (the `min_explained` test), and a rescaled threshold
+# is never below RESCALE_FLOOR metres.
+EXPLAINED_WITHIN = 2.0
+RESCALE_FLOOR = 0.0005
+
 # The thesis's fitter as written: count scoring at a fixed threshold on every point of the crop, no size prior
 # (what `ransac_naive` and the soft fitter's hard limit are tested against; `RansacEllipsoid(**CLASSIC)`).
-CLASSIC = {"scoring": "count", "segment": False, "fruit": None, "score_points": None, "min_explained": 0.0}
+CLASSIC = {
+    "scoring": "count",
+    "segment": False,
+    "fruit": None,
+    "score_points": None,
+    "min_explained": 0.0,
+    "rescale": None,
+}
 
 # Semi-axis bounds (metres) of the fruit a fitter may return: generous ranges of what is grown, so that a fit never
 # reports a 5-litre tomato (cherry tomatoes from ~1 cm radius to beefsteak ~5.5 cm; tangerines 2.5–4 cm radius with a
@@ -111,8 +123,9 @@ class RansacEllipsoid(nn.Module):
         depth_noise: float = 0.0,
         fruit: str | None = "any",
         min_explained: float = 0.3,
-        segment_candidates: int = 2,
+        segment_candidates: int = 3,
         score_points: int | None = 512,
+        rescale: float | None = 3.0,
     ):
         super().__init__()
         if not isinstance(num_hypotheses, int) or num_hypotheses < 1:
@@ -166,6 +179,8 @@ class RansacEllipsoid(nn.Module):
         if score_points is not None and (not isinstance(score_points, int) or score_points < 1):
             raise ValueError(f"score_points must be a positive integer or None, got {score_points!r}")
         self.score_points = score_points
+        check_positive("rescale", rescale, allow_none=True)
+        self.rescale = rescale
 
     @property
     def marginal(self) -> bool:
@@ -261,16 +276,31 @@ class RansacEllipsoid(nn.Module):
             key = torch.where(torch.isfinite(key), rescored, key)
         if self.refit:
             key, coeffs = self._optimize(design, prepared, spread, threshold_sq, key, coeffs, 1)
+        if self.rescale:  # LO again at the noise scale the winner's own residuals show
+            scale_sq = self._rescaled(design, coeffs, threshold_sq, prepared)
+            key, _ = score_hypotheses(design, coeffs, scale_sq, self.residual, marginal=self.marginal)
+            key, coeffs = self._optimize(design, prepared, spread, scale_sq, key, coeffs, self.lo_iterations)
         inliers = inlier_mask(design, coeffs, threshold_sq, self.residual)[:, 0] & prepared.mask
         found = torch.isfinite(key[:, 0]) & prepared.enough & (inliers.sum(-1) >= self.sample_size)
         status = torch.where(prepared.enough, STATUS_NO_ELLIPSOID, STATUS_TOO_FEW)
-        explained = inliers.sum(-1) >= self.min_explained * prepared.num_valid
+        near = inlier_mask(design, coeffs, EXPLAINED_WITHIN**2 * threshold_sq, self.residual)[:, 0] & prepared.mask
+        explained = near.sum(-1) >= self.min_explained * prepared.num_valid
         if self.segment and self.min_explained > 0:
             status = torch.where(found & ~explained, STATUS_UNEXPLAINED, status)
             found = found & explained
         fit = fit_from_normalized(coeffs[:, 0].to(design.dtype), prepared, inliers, found, used, num_valid)
         fit.status = torch.where(fit.found, STATUS_FOUND, status).long()
         return fit
+
+    def _rescaled(self, design: Tensor, coeffs: Tensor, threshold_sq: Tensor, prepared: PreparedPoints) -> Tensor:
+        """``(k·σ̂)²`` per cloud, within ``[RESCALE_FLOOR, τ]``: σ̂ = 1.4826 × the median |r| of the winner's points
+        within τ (a robust standard deviation of the noise about it), k = ``rescale``."""
+        residual = squared_residuals(design, coeffs.to(design.dtype), self.residual)[:, 0]  # (B, N)
+        near = prepared.mask & (residual < threshold_sq.unsqueeze(-1).to(residual.dtype))
+        sigma = 1.4826 * torch.where(near, residual.sqrt(), torch.nan).nanmedian(1).values.nan_to_num(0.0)
+        low = (RESCALE_FLOOR / prepared.scale).to(sigma.dtype)
+        tau = torch.minimum(torch.maximum(self.rescale * sigma, low), threshold_sq.sqrt().to(sigma.dtype))
+        return tau.square().to(threshold_sq.dtype)
 
     def _thresholds(self, points: Tensor, prepared: PreparedPoints) -> Tensor:
         """Each cloud's threshold in metres ``(B,)``: ``threshold + depth_noise · z²`` at its median depth z."""

@@ -76,6 +76,10 @@ def test_study_config_runs_end_to_end(tmp_path):
         "noise_levels=[0.01]",
         "methods=[ransac, llsq]",
         "threshold_search.candidates=[0.0005, 0.002]",
+        "hindsight.enabled=true",
+        "hindsight.sets=[realsense_clutter]",
+        "hindsight.count=4",
+        "hindsight.thresholds=[0.001, 0.004]",
     ]
     args = ["--config", str(ROOT / "configs/fit/quick.yaml"), "--no-progress"] + sum(
         (["--set", o] for o in overrides), []
@@ -94,6 +98,12 @@ def test_study_config_runs_end_to_end(tmp_path):
     study = json.loads((out / "study.json").read_text())
     assert set(study["comparison"]) == {"clean_full", "clean_segment", "noisy_full", "noisy_segment"}
     assert study["comparison"]["clean_full"]["summary"]["ransac"]["mean_iou"] > 0.99
+    hindsight = study["hindsight"]["realsense_clutter"]
+    assert set(hindsight) == {"default"} | {f"{f}@{t}mm" for f in ("marginal", "count", "thesis") for t in (1, 4)}
+    lines = (out / "study.md").read_text().splitlines()
+    line = next(line for line in lines if line.startswith("| realsense_clutter |"))
+    best = min(v["mrve"] for k, v in hindsight.items() if k != "default")
+    assert line.endswith(f"| {hindsight['default']['mrve'] / best:.2f} |")
 
 
 def test_unknown_config_key_is_a_clear_error(tmp_path):
@@ -137,3 +147,15 @@ def test_median_ratio_is_predicted_over_true_on_found_labelled_crops():
     assert summarize([row(200, 100)])["m"]["median_ratio"] == pytest.approx(
         2.0
     )  # predicted / true, not true / predicted
+
+
+def test_ransac_flags_reach_the_fitter():
+    from greenhouse_vision.trainers.evaluation import build_methods
+
+    args = evaluate.parse_args(["--synthetic", "realistic", "--no-segment", "--scoring", "count", "--fruit", "none"])
+    assert args.segment is False and args.scoring == "count" and args.fruit == "none"
+    assert evaluate.parse_args(["--synthetic", "realistic"]).segment is True  # segmenting is the default
+    fitter = build_methods("ransac,llsq", threshold=0.001, ransac={"segment": False, "scoring": "count", "fruit": None})
+    ransac = fitter["ransac"]
+    assert (ransac.segment, ransac.scoring, ransac.threshold, ransac.max_semiaxis) == (False, "count", 0.001, None)
+    assert build_methods("ransac")["ransac"].segment and build_methods("ransac")["ransac"].scoring == "marginal"

@@ -31,8 +31,9 @@ def test_local_optimisation_raises_the_inlier_count_on_noisy_clouds():
 
     batch = collate_crops(crops, dtype=torch.float64)
     seeds = torch.arange(24)
-    plain = RansacEllipsoid(threshold=0.0005, local_optimization=False, refit=False)
-    refined = RansacEllipsoid(threshold=0.0005)
+    count = {"scoring": "count", "rescale": None}  # LO's objective is then the inlier count itself
+    plain = RansacEllipsoid(threshold=0.0005, local_optimization=False, refit=False, **count)
+    refined = RansacEllipsoid(threshold=0.0005, **count)
     a = plain(batch["points"], batch["mask"], seeds=seeds).num_inliers
     b = refined(batch["points"], batch["mask"], seeds=seeds).num_inliers
     assert (b >= a).all() and (b > a).float().mean() > 0.5  # LO keeps only improvements, and most crops improve

@@ -20,11 +20,11 @@ from greenhouse_vision.datasets.synthetic.sets import SyntheticSpec, generate_cr
 from greenhouse_vision.models import build_model
 from greenhouse_vision.models.ellipsoid import check_positive
 from greenhouse_vision.models.ops import ellipsoid_iou
-from greenhouse_vision.models.ransac import RansacEllipsoid
+from greenhouse_vision.models.ransac import CLASSIC, RansacEllipsoid
 from greenhouse_vision.trainers.config import save_config, to_dict
 from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops, markdown_table, summarize
 
-__all__ = ["FitStudyConfig", "run_fit_study"]
+__all__ = ["FitStudyConfig", "hindsight_study", "hindsight_table", "run_fit_study"]
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +41,9 @@ class RansacSettings:
     confidence: float | None = None
     local_optimization: bool = True
     refit: bool = True
+    scoring: str = "marginal"
+    segment: bool = True
+    fruit: str | None = "any"
 
 
 @dataclass
@@ -61,6 +64,27 @@ class ThresholdSearch:
 
 
 @dataclass
+class Hindsight:
+    """The fitter at its defaults against every fixed threshold of three scorings, on the crops reported (the best
+    threshold "in hindsight": what no user can pick in advance)."""
+
+    enabled: bool = False
+    sets: tuple[str, ...] = ("noisy_segment", "realsense_segment", "realsense_clutter", "realistic", "realistic_masked")
+    count: int = 200
+    thresholds: tuple[float, ...] = (0.0005, 0.001, 0.002, 0.003, 0.004, 0.006)
+
+
+# The families of fixed-threshold fitters the defaults are held against: the default fitter at another threshold,
+# the same with the thesis's inlier count instead of the marginal score, and the thesis's fitter (every point,
+# no size prior).
+HINDSIGHT_FAMILIES = {
+    "marginal": {},
+    "count": {"scoring": "count"},
+    "thesis": CLASSIC,
+}
+
+
+@dataclass
 class FitStudyConfig:
     """``configs/fit/*.yaml``: what `python evaluate.py --config` runs."""
 
@@ -75,6 +99,7 @@ class FitStudyConfig:
     data: StudyData = field(default_factory=StudyData)
     ransac: RansacSettings = field(default_factory=RansacSettings)
     threshold_search: ThresholdSearch = field(default_factory=ThresholdSearch)
+    hindsight: Hindsight = field(default_factory=Hindsight)
 
 
 def _batches(spec: SyntheticSpec, count: int, seed: int, batch_size: int):
@@ -135,12 +160,66 @@ def run_fit_study(config: FitStudyConfig, progress: bool = True) -> dict:
             results["iterations"][f"{view}/{noise:g}"] = {"threshold": threshold, "summary": summary}
     sections += _iteration_tables(results["iterations"], config)
 
+    # 3. The defaults against the best fixed threshold in hindsight, on the realistic sets too.
+    if config.hindsight.enabled:
+        results["hindsight"] = hindsight_study(config.hindsight, config.batch_size, config.seed, progress)
+        sections += hindsight_table(results["hindsight"])
+
     (out / "study.json").write_text(json.dumps(results, indent=2))
     (out / "study.md").write_text("\n".join(sections) + "\n")
     _plots(results, config, out)
     print("\n".join(sections))
     print(f"\nwrote {out}/study.md, study.json and plots")
     return results
+
+
+def hindsight_study(settings: Hindsight, batch_size: int = 50, seed: int = 0, progress: bool = True) -> dict:
+    """Per set: the default fitter's summary and, per family of `HINDSIGHT_FAMILIES` and threshold, the summary of
+    that fixed-threshold fitter on the same crops."""
+    from greenhouse_vision.datasets.synthetic import named_set
+
+    out = {}
+    for name in settings.sets:
+        crops = [generate_crop(named_set(name), seed, i) for i in range(settings.count)]
+        methods = {"default": build_model("ransac")}
+        for family, kwargs in HINDSIGHT_FAMILIES.items():
+            for threshold in settings.thresholds:
+                methods[f"{family}@{threshold * 1e3:g}mm"] = build_model("ransac", **kwargs, threshold=threshold)
+        rows = evaluate_crops(crops, methods, batch_size, seed, progress)
+        summary = summarize(rows)
+        for method, metrics in summary.items():
+            ratios = [r["volume_cm3"] / r["true_volume_cm3"] for r in rows if r["method"] == method and r["found"]]
+            metrics["max_ratio"] = max(ratios) if ratios else None
+            metrics["over_3x"] = sum(ratio > 3 for ratio in ratios)
+        out[name] = summary
+    return out
+
+
+def hindsight_table(results: dict) -> list[str]:
+    """Markdown: per set, the defaults' MRVE / found / worst ratio and the best fixed threshold of each family."""
+    lines = ["**RANSAC at its defaults against the best fixed threshold in hindsight** (MRVE; found rate)", ""]
+    families = list(HINDSIGHT_FAMILIES)
+    header = "| set | defaults | found | max predicted/true | crops > 3× | " + " | ".join(
+        f"best {family} (τ)" for family in families
+    )
+    lines += [header + " | defaults / best |", "|---|" + "---|" * (5 + len(families))]
+    for name, summary in results.items():
+        default = summary["default"]
+        cells, best = [], float("inf")
+        for family in families:
+            label, metrics = min(
+                ((k, v) for k, v in summary.items() if k.startswith(family + "@")), key=lambda item: item[1]["mrve"]
+            )
+            best = min(best, metrics["mrve"])
+            cells.append(f"{metrics['mrve']:.4f} ({label.split('@')[1]}; found {metrics['found_rate']:.2f})")
+        worst = default["max_ratio"]
+        lines.append(
+            f"| {name} | {default['mrve']:.4f} | {default['found_rate']:.2f} | "
+            f"{'–' if worst is None else f'{worst:.2f}'} | {default['over_3x']} | "
+            + " | ".join(cells)
+            + f" | {default['mrve'] / best:.2f} |"
+        )
+    return lines + [""]
 
 
 def _ratios(rows: list[dict]) -> dict[str, list[float]]:

@@ -24,7 +24,16 @@ ransac:
   confidence: null          # fixed iteration counts for the tables
   local_optimization: true
   refit: true
+  scoring: count            # the thesis's fitter: inlier count at the searched threshold, every point, no size prior
+  segment: false
+  fruit: null
 threshold_search:
   enabled: true
   candidates: [0.0002, 0.0005, 0.001, 0.002, 0.004]
   metric: iou
+# The fitter's defaults against the best fixed threshold in hindsight (three scorings), realistic sets included.
+hindsight:
+  enabled: true
+  sets: [noisy_segment, realsense_segment, realsense_clutter, realistic, realistic_masked]
+  count: 200
+  thresholds: [0.0005, 0.001, 0.002, 0.003, 0.004, 0.006]

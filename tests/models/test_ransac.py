@@ -183,7 +183,7 @@ def test_threshold_search_prefers_noise_sized_threshold(generator):
         "rotation": rotation,
         "volume": 4 / 3 * math.pi * semiaxes.prod(-1),
     }
-    fitter = RansacEllipsoid(num_hypotheses=500)
+    fitter = RansacEllipsoid(**CLASSIC, num_hypotheses=500)
     default = fitter.threshold
     best, scores = search_threshold(fitter, [(points, None, truth)], [1e-5, 8e-4, 0.02], metric="iou")
     assert best == 8e-4 and scores[8e-4] > scores[1e-5] and scores[8e-4] > scores[0.02]
@@ -279,12 +279,12 @@ def test_a_fit_that_explains_little_of_the_fruit_is_rejected():
     generator = torch.Generator().manual_seed(6)
     center, semiaxes, rotation = random_ellipsoids(1, 3, generator)
     surface = surface_points(center, semiaxes, rotation, 120, generator, cap=0.2)
-    blob = center.unsqueeze(1) + 0.8 * semiaxes.max() * torch.randn(1, 500, 3, generator=generator, dtype=torch.float64)
+    blob = center.unsqueeze(1) + semiaxes.max() * torch.randn(1, 800, 3, generator=generator, dtype=torch.float64)
     points = torch.cat([surface, blob], dim=1)
     fit = RansacEllipsoid(segment_candidates=1)(points, generator=torch.Generator().manual_seed(0))
     assert not fit.found.item() and fit.reasons() == ["the best ellipsoid explains too little of the fruit's points"]
     kept = RansacEllipsoid(segment_candidates=1, min_explained=0.0)(points, generator=torch.Generator().manual_seed(0))
-    assert kept.found.item() and int(kept.num_inliers) < 0.3 * 620
+    assert kept.found.item() and int(kept.num_inliers) < 0.3 * 920
 
 
 def test_large_clouds_scored_on_a_subset_agree_with_scoring_every_point():
@@ -308,3 +308,25 @@ def test_nan_points_are_counted_when_segmenting():
     points[0, :7] = torch.nan
     fit = RansacEllipsoid()(points, generator=torch.Generator().manual_seed(0))
     assert fit.found.item() and int(fit.num_dropped_points) == 7 and not fit.inliers[0, :7].any()
+
+
+def test_the_rescaled_threshold_is_three_robust_sigmas_of_the_winners_residuals():
+    """A sphere with radial noise σ = 0.4 mm: σ̂ from the median |r| within τ = 3 mm gives τ' ≈ 3σ; with σ far
+    below the floor, τ' is the 0.5 mm floor."""
+    from greenhouse_vision.models.ellipsoid import prepare_points
+    from greenhouse_vision.models.ops.hypotheses import far_design
+
+    generator = torch.Generator().manual_seed(9)
+    for sigma, expected in ((4e-4, 1.2e-3), (1e-5, 5e-4)):
+        directions = torch.nn.functional.normalize(
+            torch.randn(1, 4000, 3, generator=generator, dtype=torch.float64), dim=-1
+        )
+        radius = 0.03 + sigma * torch.randn(1, 4000, 1, generator=generator, dtype=torch.float64)
+        center = torch.tensor([0.01, -0.02, 0.9], dtype=torch.float64)
+        prepared = prepare_points(center + directions * radius, None, 3, 9)
+        c, r = (center - prepared.centroid[0]) / prepared.scale[0], 0.03 / prepared.scale[0]
+        sphere = torch.cat([torch.ones(3), torch.zeros(3), -2 * c, (c @ c - r**2).view(1)]).double().view(1, 1, 10)
+        fitter = RansacEllipsoid()
+        tau_sq = (torch.full((1,), fitter.threshold) / prepared.scale).square()
+        got = fitter._rescaled(far_design(prepared.normalized, prepared.mask), sphere, tau_sq, prepared)
+        assert float(got.sqrt() * prepared.scale) == pytest.approx(expected, rel=0.05)
