@@ -85,21 +85,38 @@ FRUIT_SEMIAXES = {
 class RansacEllipsoid(nn.Module):
     """Batched RANSAC ellipsoid fitter (LO-RANSAC with adaptive stopping, memory-bounded chunks).
 
+    The defaults need no threshold tuned to the sensor (docs/methods/ransac.md): the marginal score, the crop's
+    central component, the fruit's plausible sizes, and a reason (``EllipsoidFit.status``) where nothing fits.
+    ``RansacEllipsoid(**CLASSIC)`` is the thesis's fitter.
+
     Args:
         num_hypotheses: maximum number of minimal samples per cloud (the thesis's "iterations").
-        threshold: inlier threshold in metres (Sampson distance) or, for ``residual="algebraic"``, on the
-            algebraic distance of unit-norm coefficients in the normalised frame, scaled back to metres.
+        threshold: metres (Sampson distance; for ``residual="algebraic"`` the algebraic distance of unit-norm
+            coefficients in the normalised frame, scaled back to metres): with ``scoring="marginal"`` the largest
+            noise scale considered, with ``scoring="count"`` the inlier threshold.
         residual: ``"sampson"`` (default) or ``"algebraic"``.
         max_axis_ratio: largest / smallest semi-axis allowed (thesis: 2).
         max_axis_factor: largest semi-axis ≤ factor × the cloud's largest bounding-box side (thesis: 5).
-        min_semiaxis, max_semiaxis: optional metric bounds on the semi-axes, metres.
+        min_semiaxis, max_semiaxis: metric bounds on the semi-axes, metres (default: the fruit's, see ``fruit``).
         confidence: adaptive stopping probability P in ``m = ln(1-P)/ln(1-w^K)``; None draws all hypotheses.
         local_optimization: refit the best ``lo_candidates`` hypotheses on their inliers ``lo_iterations`` times.
         refit: a final Sampson-weighted least-squares refit on the winner's inliers, kept if it scores no worse.
         chunk_elements: hypotheses × points evaluated at once, bounding memory (≈ 12 bytes each).
-        segment: fit only each crop's largest connected component near its centre (`models.ops.segment`), for
-            crops straight from a detector box (board, leaves or a neighbour in it).
         dim: 3 for ellipsoids, 2 for ellipses.
+        segment: fit each crop's largest connected component near its centre (`models.ops.segment`), for crops
+            straight from a detector box (board, leaves or a neighbour in it); ellipsoids only.
+        scoring: ``"marginal"`` (MSAC averaged over a uniform prior on the threshold up to ``threshold``: no
+            threshold to tune) or ``"count"`` (the thesis's inlier count at ``threshold``).
+        depth_noise: k in m⁻¹: each cloud's threshold becomes ``threshold + k·z²`` at its median depth z.
+        fruit: ``"any"``, ``"tomato"``, ``"tangerine"``, ``"apple"`` (semi-axis bounds of `FRUIT_SEMIAXES` where
+            ``min_semiaxis`` / ``max_semiaxis`` are not given) or None (no size prior); ellipsoids only.
+        min_explained: when segmenting, a fit with fewer than this fraction of its component's points within
+            ``EXPLAINED_WITHIN`` thresholds of it is rejected (``status``: explains too little).
+        segment_candidates: central components tried per crop, biggest first, until one gives a plausible fit.
+        score_points: clouds with more valid points score hypotheses and run LO on an even subset of this many
+            (the refit and the inliers use every point); None scores every point.
+        rescale: after the search, LO again with the threshold at ``rescale`` × the winner's robust residual
+            standard deviation (1.4826 × median |r|, within ``[RESCALE_FLOOR, threshold]``); None skips it.
     """
 
     def __init__(
@@ -125,7 +142,7 @@ class RansacEllipsoid(nn.Module):
         min_explained: float = 0.3,
         segment_candidates: int = 3,
         score_points: int | None = 512,
-        rescale: float | None = 3.0,
+        rescale: float | None = 2.0,
     ):
         super().__init__()
         if not isinstance(num_hypotheses, int) or num_hypotheses < 1:
@@ -277,7 +294,7 @@ class RansacEllipsoid(nn.Module):
         if self.refit:
             key, coeffs = self._optimize(design, prepared, spread, threshold_sq, key, coeffs, 1)
         if self.rescale:  # LO again at the noise scale the winner's own residuals show
-            scale_sq = self._rescaled(design, coeffs, threshold_sq, prepared)
+            scale_sq = self._rescaled(design, coeffs, threshold_sq, prepared)  # (k·σ̂)², k = rescale
             key, _ = score_hypotheses(design, coeffs, scale_sq, self.residual, marginal=self.marginal)
             key, coeffs = self._optimize(design, prepared, spread, scale_sq, key, coeffs, self.lo_iterations)
         inliers = inlier_mask(design, coeffs, threshold_sq, self.residual)[:, 0] & prepared.mask

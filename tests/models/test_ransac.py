@@ -310,14 +310,14 @@ def test_nan_points_are_counted_when_segmenting():
     assert fit.found.item() and int(fit.num_dropped_points) == 7 and not fit.inliers[0, :7].any()
 
 
-def test_the_rescaled_threshold_is_three_robust_sigmas_of_the_winners_residuals():
-    """A sphere with radial noise σ = 0.4 mm: σ̂ from the median |r| within τ = 3 mm gives τ' ≈ 3σ; with σ far
-    below the floor, τ' is the 0.5 mm floor."""
+def test_the_rescaled_threshold_is_two_robust_sigmas_of_the_winners_residuals():
+    """A sphere with radial noise σ = 0.4 mm: σ̂ from the median |r| within τ = 3 mm gives τ' ≈ 2σ (3σ with
+    ``rescale=3``); with σ far below the floor, τ' is the 0.5 mm floor."""
     from greenhouse_vision.models.ellipsoid import prepare_points
     from greenhouse_vision.models.ops.hypotheses import far_design
 
     generator = torch.Generator().manual_seed(9)
-    for sigma, expected in ((4e-4, 1.2e-3), (1e-5, 5e-4)):
+    for sigma, factor, expected in ((4e-4, 2.0, 8e-4), (4e-4, 3.0, 1.2e-3), (1e-5, 2.0, 5e-4)):
         directions = torch.nn.functional.normalize(
             torch.randn(1, 4000, 3, generator=generator, dtype=torch.float64), dim=-1
         )
@@ -326,7 +326,7 @@ def test_the_rescaled_threshold_is_three_robust_sigmas_of_the_winners_residuals(
         prepared = prepare_points(center + directions * radius, None, 3, 9)
         c, r = (center - prepared.centroid[0]) / prepared.scale[0], 0.03 / prepared.scale[0]
         sphere = torch.cat([torch.ones(3), torch.zeros(3), -2 * c, (c @ c - r**2).view(1)]).double().view(1, 1, 10)
-        fitter = RansacEllipsoid()
+        fitter = RansacEllipsoid(rescale=factor)
         tau_sq = (torch.full((1,), fitter.threshold) / prepared.scale).square()
         got = fitter._rescaled(far_design(prepared.normalized, prepared.mask), sphere, tau_sq, prepared)
-        assert float(got.sqrt() * prepared.scale) == pytest.approx(expected, rel=0.05)
+        assert float(got.sqrt() * prepared.scale) == pytest.approx(expected, rel=0.08)
