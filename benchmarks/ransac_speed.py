@@ -5,7 +5,8 @@
 3D: H ∈ {1 000, 10 000}, N = 300, batches of 1 and 14 noisy-segment crops (20 % outliers). Then crops as they
 are used: noisy_segment, realsense_segment and realsense_clutter at N ∈ {300, 1 000, 3 000, 10 000} (a cap for the
 ray-cast sets, whose crops hold what the camera sees), batch 1 and 14, default settings (1 000 hypotheses,
-adaptive stop, 2 mm) with and without ``segment=True``: ms/cloud (after a warm-up) and MRVE. 2D: our ellipse
+adaptive stop) for the thesis's fitter (``CLASSIC``: count score at 2 mm, every point) and the defaults (marginal
+score, segmentation, size bounds): ms/cloud (after a warm-up) and MRVE. 2D: our ellipse
 RANSAC vs scikit-image's ``ransac(EllipseModel)`` at equal iterations, with IoU. Then peak memory of one
 20 000-point cloud with 10 000 hypotheses, measured in a fresh subprocess.
 """
@@ -31,7 +32,7 @@ from greenhouse_vision.datasets.crops import collate_crops  # noqa: E402
 from greenhouse_vision.datasets.synthetic import THESIS_SETS, generate_crop  # noqa: E402
 from greenhouse_vision.models.ellipsoid import prepare_points  # noqa: E402
 from greenhouse_vision.models.ops import ellipsoid_iou, monomials, sample_subsets  # noqa: E402
-from greenhouse_vision.models.ransac import RansacEllipse, RansacEllipsoid, ransac_naive  # noqa: E402
+from greenhouse_vision.models.ransac import CLASSIC, RansacEllipse, RansacEllipsoid, ransac_naive  # noqa: E402
 
 THRESHOLD = 0.0005
 
@@ -50,7 +51,7 @@ def bench_3d(repeats: int, naive_clouds: int) -> list[dict]:
     crops = [generate_crop(spec, 7, i) for i in range(14)]
     rows = []
     for hypotheses in (1000, 10000):
-        fitter = RansacEllipsoid(num_hypotheses=hypotheses, threshold=THRESHOLD, confidence=None)
+        fitter = RansacEllipsoid(**CLASSIC, num_hypotheses=hypotheses, threshold=THRESHOLD, confidence=None)
         for batch_size in (1, 14):
             batch = collate_crops(crops[:batch_size])
             points, mask = batch["points"], batch["mask"]
@@ -95,8 +96,8 @@ def bench_realistic(repeats: int, sizes=(300, 1000, 3000, 10000), count: int = 1
             crops = [generate_crop(replace(named_set(name), num_points=size), 3, i) for i in range(count)]
             true = torch.tensor([c.volume for c in crops], dtype=torch.float64)
             points_used = int(np.median([len(c.points) for c in crops]))
-            for segment in (False, True):
-                fitter = RansacEllipsoid(segment=segment)
+            for label, kwargs in (("thesis", CLASSIC), ("defaults", {})):
+                fitter = RansacEllipsoid(**kwargs)
                 for batch_size in (1, count):
                     batches = [crops[i : i + batch_size] for i in range(0, count, batch_size)][
                         : max(1, 4 // batch_size)
@@ -113,11 +114,11 @@ def bench_realistic(repeats: int, sizes=(300, 1000, 3000, 10000), count: int = 1
                     found = torch.cat([f.found for f in fits])
                     truth = true[: len(volume)]
                     rve = torch.where(found, (volume - truth).abs() / truth, torch.ones_like(truth))
-                    row = {"set": name, "num_points": points_used, "segment": segment, "batch": batch_size}
+                    row = {"set": name, "num_points": points_used, "fitter": label, "batch": batch_size}
                     row |= {"ms_per_cloud": seconds * 1e3, "mrve": float(rve.mean()), "clouds": len(volume)}
                     rows.append(row)
                     print(
-                        f"{name:18s} N≈{points_used:5d} segment={str(segment):5s} B={batch_size:2d}: "
+                        f"{name:18s} N≈{points_used:5d} {label:8s} B={batch_size:2d}: "
                         f"{seconds * 1e3:7.2f} ms/cloud, MRVE {row['mrve']:.3f} ({len(volume)} crops)",
                         flush=True,
                     )
@@ -144,7 +145,7 @@ def bench_2d(iterations: int = 1000, count: int = 14) -> dict:
     from skimage.measure import EllipseModel, ransac
 
     points, center, semiaxes, rotation = _ellipse_points(count, 300, torch.Generator().manual_seed(3))
-    fitter = RansacEllipse(num_hypotheses=iterations, threshold=THRESHOLD, confidence=None)
+    fitter = RansacEllipse(**CLASSIC, num_hypotheses=iterations, threshold=THRESHOLD, confidence=None)
     began = time.perf_counter()
     fit = fitter(points, generator=torch.Generator().manual_seed(0))
     ours = (time.perf_counter() - began) / count
@@ -184,7 +185,9 @@ def _memory_child() -> None:
     u = torch.randn(1, 20000, 3, generator=generator)
     points = u / u.norm(dim=-1, keepdim=True) * torch.tensor([0.04, 0.035, 0.03]) + torch.tensor([0.0, 0.0, 1.0])
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    fit = RansacEllipsoid(num_hypotheses=10000, threshold=THRESHOLD, confidence=None)(points, generator=generator)
+    fit = RansacEllipsoid(**CLASSIC, num_hypotheses=10000, threshold=THRESHOLD, confidence=None)(
+        points, generator=generator
+    )
     after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     print(json.dumps({"peak_rss_mb": after / 1024, "baseline_rss_mb": before / 1024, "found": bool(fit.found[0])}))
 
