@@ -32,10 +32,10 @@ train: $(STAMP)
 	$(PY) train.py --config $(CONFIG)
 	@if [ "$(CONFIG)" = "configs/volume/pointnet2.yaml" ]; then $(MAKE) --no-print-directory compare; fi
 
-# RANSAC at the inlier threshold the fitter study calibrated for noisy_segment (0.5 mm).
+# RANSAC at its defaults (no threshold to calibrate) beside the regressor.
 compare: $(STAMP)
 	$(PY) evaluate.py --synthetic noisy_segment --count 500 --no-progress \
-		--methods ransac,pointnet2=$(RUN)/checkpoints/best.ckpt --threshold 0.0005 --json $(RUN)/compare_noisy_segment.json
+		--methods ransac,pointnet2=$(RUN)/checkpoints/best.ckpt --json $(RUN)/compare_noisy_segment.json
 
 # Issue 6's comparison on the same 500 noisy_segment crops: hard and soft RANSAC, least squares, the regressor
 # trained on ground truth, the one trained on RANSAC pseudo-labels, and the hybrid (train the three first:

@@ -10,7 +10,7 @@ Local optimisation (LO-RANSAC) refits the best few hypotheses on their inliers. 
 from __future__ import annotations
 
 import math
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import numpy as np
 import torch
@@ -305,9 +305,25 @@ class RansacEllipsoid(nn.Module):
         if self.segment and self.min_explained > 0:
             status = torch.where(found & ~explained, STATUS_UNEXPLAINED, status)
             found = found & explained
-        fit = fit_from_normalized(coeffs[:, 0].to(design.dtype), prepared, inliers, found, used, num_valid)
+        # the ellipsoid in float64 whatever the input (a float32 cast of a refit quadric can turn 27 mm into 48 m),
+        # then held to the filters once more in metres
+        exact = replace(prepared, centroid=prepared.centroid.double(), scale=prepared.scale.double())
+        fit = fit_from_normalized(coeffs[:, 0].double(), exact, inliers, found, used, num_valid)
+        fit.found = fit.found & self._plausible(fit.semiaxes)
+        fit = fit_from_normalized(coeffs[:, 0].double(), exact, inliers, fit.found, used, num_valid)
         fit.status = torch.where(fit.found, STATUS_FOUND, status).long()
-        return fit
+        return fit.to(points.dtype)
+
+    def _plausible(self, semiaxes: Tensor) -> Tensor:
+        """``(B,)``: metric semi-axes (descending) within the ratio and size bounds, 1 % slack for the difference
+        between the filters' closed forms and the eigen-decomposition."""
+        largest, smallest = semiaxes[:, 0], semiaxes[:, -1]
+        ok = torch.isfinite(semiaxes).all(-1) & (largest <= 1.01 * self.max_axis_ratio * smallest)
+        if self.min_semiaxis is not None:
+            ok = ok & (smallest >= 0.99 * self.min_semiaxis)
+        if self.max_semiaxis is not None:
+            ok = ok & (largest <= 1.01 * self.max_semiaxis)
+        return ok
 
     def _rescaled(self, design: Tensor, coeffs: Tensor, threshold_sq: Tensor, prepared: PreparedPoints) -> Tensor:
         """``(k·σ̂)²`` per cloud, within ``[RESCALE_FLOOR, τ]``: σ̂ = 1.4826 × the median |r| of the winner's points

@@ -330,3 +330,27 @@ def test_the_rescaled_threshold_is_two_robust_sigmas_of_the_winners_residuals():
         tau_sq = (torch.full((1,), fitter.threshold) / prepared.scale).square()
         got = fitter._rescaled(far_design(prepared.normalized, prepared.mask), sphere, tau_sq, prepared)
         assert float(got.sqrt() * prepared.scale) == pytest.approx(expected, rel=0.08)
+
+
+def test_float32_crops_get_the_float64_fit():
+    """A noiseless D435 crop (1 mm depth steps only) whose refit quadric, cast to float32, was a 48 m ellipsoid:
+    the ellipsoid is now computed in float64 and held to the size bounds in metres."""
+    from greenhouse_vision.datasets import collate_crops
+    from greenhouse_vision.datasets.synthetic import D435, SceneConfig, render_realistic
+    from greenhouse_vision.datasets.synthetic.realistic import D435_DEPTH
+    from greenhouse_vision.datasets.synthetic.sets import rendered_to_crop
+    from greenhouse_vision.trainers.evaluation import crop_seed
+
+    generator = torch.Generator().manual_seed(19)  # the robustness sweep's crop 19 at depth_noise × 0
+    fruit = ("tomato", "tangerine")[int(torch.randint(2, (), generator=generator))]
+    scene = SceneConfig(fruit=fruit, distance=(0.3, 1.3))
+    crop = rendered_to_crop(render_realistic(scene, D435().scaled(depth_noise=0.0), D435_DEPTH, generator), "c")
+    seeds = torch.tensor([crop_seed(crop)])
+    fits = {}
+    for dtype in (torch.float32, torch.float64):
+        batch = collate_crops([crop], dtype=dtype)
+        fits[dtype] = RansacEllipsoid()(batch["points"], batch["mask"], seeds=seeds)
+    single, double = fits[torch.float32], fits[torch.float64]
+    assert single.found.item() and double.found.item() and single.volume.dtype == torch.float32
+    assert float(single.semiaxes.max()) <= 0.08
+    assert single.volume.item() == pytest.approx(double.volume.item(), rel=1e-3)
