@@ -22,6 +22,7 @@ from greenhouse_vision.datasets.synthetic import SceneConfig, named_set
 from greenhouse_vision.datasets.synthetic.parallel import generate_many
 from greenhouse_vision.datasets.synthetic.realistic import render_views
 from greenhouse_vision.datasets.synthetic.sets import rendered_to_crop
+from greenhouse_vision.evaluate import add_ransac_arguments, ransac_options
 from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops, summarize
 from greenhouse_vision.trainers.yield_report import yield_report
 
@@ -45,18 +46,12 @@ def main(argv=None) -> None:
     parser.add_argument("--methods", required=True, help="e.g. ransac,pointnet2=RUN/checkpoints/best.ckpt")
     parser.add_argument("--objects", type=int, default=100)
     parser.add_argument("--views", type=int, default=5)
-    parser.add_argument(
-        "--no-segment",
-        dest="segment",
-        action="store_false",
-        help="ransac fits every point (default: the central component)",
-    )
-    parser.add_argument("--segment", action="store_true", default=True, help=argparse.SUPPRESS)  # the default
+    add_ransac_arguments(parser)
     parser.add_argument("--threshold", type=float, help="RANSAC inlier threshold, metres")
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--json", help="write the figures here")
     args = parser.parse_args(argv)
-    methods = build_methods(args.methods, threshold=args.threshold, ransac={"segment": args.segment})
+    methods = build_methods(args.methods, threshold=args.threshold, ransac=ransac_options(args))
     groups = generate_many(partial(object_views, args.views, args.seed), args.objects, progress=False)
     crops = [crop for group in groups for crop in group]
     rows = evaluate_crops(crops, methods, seed=args.seed, progress=False)  # rows carry object_id and frame_id

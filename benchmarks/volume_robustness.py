@@ -37,6 +37,7 @@ from greenhouse_vision.datasets.synthetic import (
 from greenhouse_vision.datasets.synthetic.parallel import generate_many
 from greenhouse_vision.datasets.synthetic.realistic import D435_DEPTH, SCENE_ARTEFACTS
 from greenhouse_vision.datasets.synthetic.sets import rendered_to_crop
+from greenhouse_vision.evaluate import add_ransac_arguments, ransac_options
 from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops, summarize
 
 ALL_ARTEFACTS = (*ARTEFACTS, *SCENE_ARTEFACTS)
@@ -147,18 +148,12 @@ def main(argv=None) -> None:
     parser.add_argument("--fractions", default="0,0.05,0.1,0.2,0.3", help="outlier sweep's fractions")
     parser.add_argument("--count", type=int, default=100, help="crops per step")
     parser.add_argument("--threshold", type=float, help="RANSAC inlier threshold, metres (default: the fitter's)")
-    parser.add_argument(
-        "--no-segment",
-        dest="segment",
-        action="store_false",
-        help="ransac fits every point (default: the central component)",
-    )
-    parser.add_argument("--segment", action="store_true", default=True, help=argparse.SUPPRESS)  # the default
+    add_ransac_arguments(parser)
     parser.add_argument("--seed", type=int, default=0, help="data seed (0: the realistic test set's crops)")
     parser.add_argument("--json", help="write the results here")
     parser.add_argument("--plot", help="save the curves here (PNG)")
     args = parser.parse_args(argv)
-    methods = build_methods(args.methods, threshold=args.threshold, ransac={"segment": args.segment})
+    methods = build_methods(args.methods, threshold=args.threshold, ransac=ransac_options(args))
     report = sweep_artefacts(args, methods) if args.sweep == "artefacts" else sweep_outliers(args, methods)
     report["methods"] = list(methods)
     if args.json:

@@ -56,6 +56,22 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="RANSAC threshold in metres: the largest noise scale of ransac's marginal score (default 0.003) or, "
         "with --scoring count, the inlier threshold",
     )
+    add_ransac_arguments(parser)
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", help="write per-method metrics here")
+    parser.add_argument("--csv", help="write one row per crop and method here")
+    parser.add_argument(
+        "--yield-report",
+        metavar="OUT_DIR",
+        help="per-object volumes over frames, per-frame totals, total relative error and a plot (needs object ids)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    return parser.parse_args(argv)
+
+
+def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--scoring``, ``--no-segment`` and ``--fruit``: the hard fitter's options (read back by `ransac_options`)."""
     parser.add_argument(
         "--scoring",
         choices=("marginal", "count"),
@@ -75,17 +91,16 @@ def parse_args(argv=None) -> argparse.Namespace:
         choices=("any", "tomato", "tangerine", "apple", "none"),
         help="ransac's semi-axis bounds from this fruit's plausible sizes (default any; none: no bounds)",
     )
-    parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--json", help="write per-method metrics here")
-    parser.add_argument("--csv", help="write one row per crop and method here")
-    parser.add_argument(
-        "--yield-report",
-        metavar="OUT_DIR",
-        help="per-object volumes over frames, per-frame totals, total relative error and a plot (needs object ids)",
-    )
-    parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
-    return parser.parse_args(argv)
+
+
+def ransac_options(args: argparse.Namespace) -> dict:
+    """`RansacEllipsoid` keyword arguments from the flags of `add_ransac_arguments`."""
+    options = {"segment": args.segment}
+    if args.scoring:
+        options["scoring"] = args.scoring
+    if args.fruit:
+        options["fruit"] = None if args.fruit == "none" else args.fruit
+    return options
 
 
 def main(argv=None) -> int:
@@ -117,11 +132,7 @@ def main(argv=None) -> int:
         return 0
     try:
         _check_outputs(args)  # before the work: a bad output path must not throw a finished evaluation away
-        ransac = {"segment": args.segment}
-        if args.scoring:
-            ransac["scoring"] = args.scoring
-        if args.fruit:
-            ransac["fruit"] = None if args.fruit == "none" else args.fruit
+        ransac = ransac_options(args)
         methods = build_methods(args.methods, args.iterations, args.threshold, args.test_rotations, ransac=ransac)
         spec = named_set(args.synthetic) if args.synthetic else None
         if spec is not None:

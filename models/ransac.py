@@ -258,7 +258,7 @@ class RansacEllipsoid(nn.Module):
         valid = mask & torch.isfinite(points).all(-1)
         design = monomials(torch.where(valid.unsqueeze(-1), points, torch.zeros_like(points)).double())
         residual_sq = squared_residuals(design, fit.coefficients.double().nan_to_num(0.0).unsqueeze(1), self.residual)
-        tau = self._thresholds(points, prepare_points(points, components[:, 0], self.dim, self.sample_size))
+        tau = self._thresholds(points, components[:, 0] & valid)
         fit.inliers = valid & fit.found.unsqueeze(-1) & (residual_sq[:, 0] < tau.square().unsqueeze(-1))
         fit.num_inliers = fit.inliers.sum(-1)
         return fit
@@ -268,7 +268,7 @@ class RansacEllipsoid(nn.Module):
         prepared = prepare_points(points, mask, self.dim, self.sample_size)
         design = far_design(prepared.normalized, prepared.mask)  # (B, N, P)
         batch, num_points, num_coeffs = design.shape
-        threshold_sq = (self._thresholds(points, prepared) / prepared.scale).square().to(design.dtype)  # (B,)
+        threshold_sq = (self._thresholds(points, prepared.mask) / prepared.scale).square().to(design.dtype)  # (B,)
         spread = cloud_spread(prepared.normalized, prepared.mask)
         subsets = sample_subsets(prepared.mask, self.num_hypotheses, self.sample_size, generator, seeds)  # (B, H, K)
 
@@ -335,12 +335,13 @@ class RansacEllipsoid(nn.Module):
         tau = torch.minimum(torch.maximum(self.rescale * sigma, low), threshold_sq.sqrt().to(sigma.dtype))
         return tau.square().to(threshold_sq.dtype)
 
-    def _thresholds(self, points: Tensor, prepared: PreparedPoints) -> Tensor:
-        """Each cloud's threshold in metres ``(B,)``: ``threshold + depth_noise · z²`` at its median depth z."""
-        tau = torch.full_like(prepared.scale, self.threshold)
+    def _thresholds(self, points: Tensor, mask: Tensor) -> Tensor:
+        """Each cloud's threshold in metres ``(B,)``: ``threshold + depth_noise · z²`` at the median depth z of its
+        points in ``mask``."""
+        tau = torch.full(mask.shape[:1], self.threshold, dtype=torch.float64, device=points.device)
         if not self.depth_noise:
             return tau
-        z = torch.where(prepared.mask, points[..., 2].to(tau.dtype), torch.nan).nanmedian(1).values
+        z = torch.where(mask, points[..., 2].to(tau.dtype), torch.nan).nanmedian(1).values
         return tau + self.depth_noise * z.nan_to_num(0.0).square()
 
     def _search(self, design, prepared, spread, threshold_sq, subsets, scored, scored_valid):
