@@ -309,8 +309,9 @@ class RansacEllipsoid(nn.Module):
         # then held to the filters once more in metres
         exact = replace(prepared, centroid=prepared.centroid.double(), scale=prepared.scale.double())
         fit = fit_from_normalized(coeffs[:, 0].double(), exact, inliers, found, used, num_valid)
-        fit.found = fit.found & self._plausible(fit.semiaxes)
-        fit = fit_from_normalized(coeffs[:, 0].double(), exact, inliers, fit.found, used, num_valid)
+        implausible = fit.found & ~self._plausible(fit.semiaxes)
+        if bool(implausible.any()):  # rare: those rows become not found (NaN fields), the rest stay
+            fit = fit_from_normalized(coeffs[:, 0].double(), exact, inliers, fit.found & ~implausible, used, num_valid)
         fit.status = torch.where(fit.found, STATUS_FOUND, status).long()
         return fit.to(points.dtype)
 
