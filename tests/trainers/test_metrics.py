@@ -104,3 +104,19 @@ def test_figures_show_what_they_say():
     grid = image_grid_figure(torch.rand(5, 3, 8, 8), [f"img {i}" for i in range(5)], columns=2)
     assert len(grid.axes) == 6 and [a.get_title() for a in grid.axes[:5]] == [f"img {i}" for i in range(5)]
     assert grid.axes[0].get_images()[0].get_array().shape == (8, 8, 3) and not grid.axes[5].get_images()
+
+
+def test_best_threshold_breaks_ties_towards_one_half_not_away_from_it():
+    # 0.45 and 0.5 both separate perfectly; 0.5 is nearer one half (a tie-break towards −0.5 would give 0.45)
+    assert best_threshold(torch.tensor([0.1, 0.2, 0.7, 0.9]), torch.tensor([0, 0, 1, 1])) == (0.5, 1.0)
+
+
+def test_the_error_histogram_keeps_the_sign_and_clips_at_one():
+    from greenhouse_vision.trainers.metrics import volume_figure
+
+    figure = volume_figure(torch.tensor([0.8, 1.1, 5.0]), torch.tensor([1.0, 1.0, 1.0]))
+    patches = figure.axes[1].patches
+    left = min(p.get_x() for p in patches)
+    right = max(p.get_x() + p.get_width() for p in patches)
+    assert left == pytest.approx(-0.2) and right == pytest.approx(1.0)  # −20 %, +10 %, +400 % clipped to +100 %
+    assert sum(p.get_height() for p in patches) == 3
