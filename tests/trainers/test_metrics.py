@@ -120,3 +120,22 @@ def test_the_error_histogram_keeps_the_sign_and_clips_at_one():
     right = max(p.get_x() + p.get_width() for p in patches)
     assert left == pytest.approx(-0.2) and right == pytest.approx(1.0)  # −20 %, +10 %, +400 % clipped to +100 %
     assert sum(p.get_height() for p in patches) == 3
+
+
+def test_metric_edges_the_mutants_asked_for():
+    from greenhouse_vision.trainers.metrics import image_grid_figure, volume_figure
+
+    f64 = lambda *values: torch.tensor(values, dtype=torch.float64)
+    errors = volume_errors(f64(3.0e-6), f64(1.0e-6))  # 3 cm³ for 1: the sum triples
+    assert errors["total_rve"] == pytest.approx(2.0, rel=1e-12)  # not 3 mod 1
+    assert errors["mae_cm3"] == pytest.approx(2.0, rel=1e-12)  # m³ → cm³ is exactly 1e6
+    one = binary_at(torch.tensor([0.9, 0.1, 0.2]), torch.tensor([1, 0, 0]), 0.5)  # one called, one positive
+    assert one["precision"] == 1.0 and one["recall"] == 1.0
+    threshold, accuracy = best_threshold(torch.tensor([0.2, 0.3], dtype=torch.float64), torch.tensor([1, 1]))
+    assert accuracy == 1.0 and threshold == pytest.approx(0.2 - 1e-9, abs=1e-12)  # just below the lowest
+    figure = volume_figure(f64(2e-6, 3e-6), f64(2e-6, 2e-6))
+    offsets = figure.axes[0].collections[0].get_offsets()
+    assert offsets[:, 1].tolist() == pytest.approx([2.0, 3.0], rel=1e-12)  # exactly cm³
+    assert offsets[:, 0].tolist() == pytest.approx([2.0, 2.0], rel=1e-12)
+    assert len(image_grid_figure(torch.rand(4, 3, 4, 4), list("abcd"), columns=2).axes) == 4  # 2 × 2, not 3 × 2
+    assert len(image_grid_figure(torch.rand(0, 3, 4, 4), [], columns=3).axes) == 3  # an empty grid keeps one row
