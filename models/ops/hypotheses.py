@@ -223,7 +223,8 @@ def weighted_refit(design: Tensor, weights: Tensor, ridge: float = 0.0) -> tuple
 
 
 def sampson_weights(design: Tensor, coefficients: Tensor, inliers: Tensor) -> Tensor:
-    """``inlier / ‖∇f(x)‖²``: weights that make the algebraic refit approximate a geometric fit."""
+    """``inlier / ‖∇f(x)‖²``: weights that make the algebraic refit approximate a geometric fit (the fitters use
+    `refit_weights`, which fuses this with the residuals in one product; this stays as its reference)."""
     grad_sq = gradient_norm_quadric(coefficients.to(design.dtype)) @ design.transpose(1, 2)  # (B, L, N)
     weight = inliers.to(design.dtype)
     typical = (grad_sq * weight).sum(-1, keepdim=True) / weight.sum(-1, keepdim=True).clamp_min(1)
