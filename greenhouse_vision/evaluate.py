@@ -15,6 +15,9 @@ import logging
 import sys
 from pathlib import Path
 
+ENSEMBLE = "ensemble"  # trainers.calibration.ENSEMBLE, named here so that parsing needs no torch import
+UNCERTAINTY_KEYS = ("coverage", "sharpness", "mrve_calibrated", "flagged_rate", "widest10_error_share")
+
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
@@ -66,6 +69,26 @@ def parse_args(argv=None) -> argparse.Namespace:
         metavar="OUT_DIR",
         help="per-object volumes over frames, per-frame totals, total relative error and a plot (needs object ids)",
     )
+    uncertainty = parser.add_argument_group("uncertainty (docs/methods/uncertainty.md)")
+    uncertainty.add_argument(
+        "--calibrate",
+        metavar="OUT.json",
+        help="learn each method's error model (and, with two or more methods, the ensemble's) on these crops, "
+        "which need known volumes, and write it here",
+    )
+    uncertainty.add_argument(
+        "--calibration",
+        metavar="FILE.json",
+        help="a --calibrate file: every calibrated method's rows get a 90 %% interval, std and coverage; "
+        "the method 'ensemble' becomes available",
+    )
+    uncertainty.add_argument(
+        "--flag-width",
+        type=float,
+        default=1.0,
+        help="flag crops whose 90 %% interval is wider than this fraction of their volume (default 1.0)",
+    )
+    uncertainty.add_argument("--reliability-plot", metavar="PNG", help="write a reliability diagram of the intervals")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
     return parser.parse_args(argv)
 
@@ -109,7 +132,15 @@ def main(argv=None) -> int:
     # imported after parsing, so that --help answers at once (torch and Lightning take seconds to import)
     from greenhouse_vision.datasets.crops import load_crops
     from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+    from greenhouse_vision.models import list_models
     from greenhouse_vision.preprocess import units_problem
+    from greenhouse_vision.trainers.calibration import (
+        apply_calibrations,
+        distance_table,
+        ensemble_rows,
+        reliability_figure,
+        uncertainty_summary,
+    )
     from greenhouse_vision.trainers.config import load_config
     from greenhouse_vision.trainers.evaluation import (
         build_methods,
@@ -133,7 +164,18 @@ def main(argv=None) -> int:
     try:
         _check_outputs(args)  # before the work: a bad output path must not throw a finished evaluation away
         ransac = ransac_options(args)
-        methods = build_methods(args.methods, args.iterations, args.threshold, args.test_rotations, ransac=ransac)
+        names = [n.strip() for n in args.methods.split(",") if n.strip()]
+        calibrations = _read_calibration(args, names)
+        wants_ensemble = ENSEMBLE in names
+        if wants_ensemble:  # the ensemble is made from its members' rows: evaluate those
+            names = [n for n in names if n != ENSEMBLE]
+            absent = [m for m in calibrations[ENSEMBLE].report["members"] if m not in _labels(names)]
+            fitters = [m for m in absent if m in list_models("fitter")]
+            if len(fitters) < len(absent):
+                wanted = [m for m in absent if m not in fitters]
+                raise ValueError(f"the ensemble's members {wanted} are regressors: add {wanted[0]}=CKPT to --methods")
+            names += fitters
+        methods = build_methods(names, args.iterations, args.threshold, args.test_rotations, ransac=ransac)
         spec = named_set(args.synthetic) if args.synthetic else None
         if spec is not None:
             crops = [generate_crop(spec, args.data_seed, i) for i in range(args.count)]
@@ -152,9 +194,32 @@ def main(argv=None) -> int:
         print(f"no readable crops under {args.data} ({len(skipped)} unreadable)", file=sys.stderr)
         return 1
     rows = evaluate_crops(crops, methods, args.batch_size, args.seed, progress=not args.no_progress)
+    extra = {"data": source, "num_crops": len(crops), "skipped_files": skipped}
+    if args.calibrate:
+        try:
+            calibrations = _write_calibration(rows, args, extra)
+        except ValueError as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+    if calibrations:
+        apply_calibrations(rows, calibrations, args.flag_width)
+        if wants_ensemble or (args.calibrate and ENSEMBLE in calibrations):
+            rows += ensemble_rows(rows, calibrations, args.flag_width)
     summary = summarize(rows)
     print(markdown_table(summary, title=f"{len(crops)} crops from {source} ({len(skipped)} unreadable, skipped)"))
-    extra = {"data": source, "num_crops": len(crops), "skipped_files": skipped}
+    if calibrations:
+        intervals = uncertainty_summary(rows)
+        for method, metrics in intervals.items():
+            summary[method].update(metrics)
+        print()
+        print(markdown_table(intervals, UNCERTAINTY_KEYS, title="90 % intervals"))
+        print()
+        print(distance_table(rows))
+        if args.reliability_plot:
+            figure = reliability_figure(rows)
+            Path(args.reliability_plot).parent.mkdir(parents=True, exist_ok=True)
+            figure.savefig(args.reliability_plot, dpi=120)
+            print(f"wrote {args.reliability_plot}")
     write_outputs(rows, summary, args.json, args.csv, extra)
     if args.yield_report:
         from greenhouse_vision.trainers.yield_report import write_yield, yield_markdown, yield_report
@@ -164,6 +229,42 @@ def main(argv=None) -> int:
         paths = write_yield(report, rows, args.yield_report)
         print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0
+
+
+def _labels(names: list[str]) -> list[str]:
+    return [n.split("=", 1)[0].strip() for n in names]
+
+
+def _read_calibration(args, names: list[str]) -> dict:
+    """The --calibration file's calibrations (empty without one); refuses an ensemble without one."""
+    from greenhouse_vision.uncertainty import load_calibrations
+
+    if args.calibrate and args.calibration:
+        raise ValueError("give --calibrate (learn a calibration) or --calibration (use one), not both")
+    if not args.calibration:
+        if ENSEMBLE in names:
+            raise ValueError("the ensemble weighs its members by calibrated errors: give --calibration FILE.json")
+        return {}
+    calibrations, _ = load_calibrations(args.calibration)
+    if ENSEMBLE in names and ENSEMBLE not in calibrations:
+        raise ValueError(f"{args.calibration} has no ensemble: calibrate two or more methods together")
+    return calibrations
+
+
+def _write_calibration(rows, args, extra) -> dict:
+    from greenhouse_vision.trainers.calibration import calibrate
+    from greenhouse_vision.uncertainty import save_calibrations
+
+    calibrations = calibrate(rows)
+    save_calibrations(calibrations, args.calibrate, {**extra, "methods": args.methods})
+    for name, calibration in calibrations.items():
+        report = calibration.report
+        print(
+            f"calibrated {name} on {calibration.count} crops: bias {report['bias']:+.3f} (log), "
+            f"median σ {report['median_sigma']:.3f}, in-sample coverage {report['coverage']:.3f}"
+        )
+    print(f"wrote {args.calibrate}")
+    return calibrations
 
 
 def _check_outputs(args) -> None:

@@ -45,15 +45,23 @@ class EllipsoidFit:
     num_dropped_points: Tensor
     found: Tensor
     status: Tensor | None = None  # (B,) int64 index into FIT_STATUS, where the fitter says why it found nothing
+    # (B,) per-cloud numbers a method knows about its own answer (e.g. a regressor's spread over rolls), read by
+    # `greenhouse_vision.uncertainty.crop_features`
+    extra: dict[str, Tensor] | None = None
 
     def __getitem__(self, index) -> EllipsoidFit:
-        item = lambda t: None if t is None else t[index]
-        return EllipsoidFit(**{f.name: item(getattr(self, f.name)) for f in fields(self)})
+        item = lambda t: None if t is None else {k: v[index] for k, v in t.items()} if isinstance(t, dict) else t[index]
+        return type(self)(**{f.name: item(getattr(self, f.name)) for f in fields(self)})
 
     def to(self, dtype: torch.dtype) -> EllipsoidFit:
         """The same fit with its floating-point fields cast to ``dtype``."""
-        cast = lambda t: t.to(dtype) if t is not None and t.is_floating_point() else t
-        return EllipsoidFit(**{f.name: cast(getattr(self, f.name)) for f in fields(self)})
+
+        def cast(t):
+            if isinstance(t, dict):
+                return {k: cast(v) for k, v in t.items()}
+            return t.to(dtype) if t is not None and t.is_floating_point() else t
+
+        return type(self)(**{f.name: cast(getattr(self, f.name)) for f in fields(self)})
 
     def reasons(self) -> list[str | None]:
         """Per cloud, why nothing was found (None where a fit was)."""

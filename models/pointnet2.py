@@ -195,8 +195,9 @@ class PointNet2Volume(nn.Module):
             colors: ``(B, N, 3)`` in [0, 1], needed when built with ``use_colors``.
 
         Returns:
-            ``volume (B,)`` m³, ``log_volume (B,)`` (natural log of cm³) and, with the semi-axis head,
-            ``semiaxes (B, 3)`` metres and ``log_semiaxes (B, 3)`` (log cm).
+            ``volume (B,)`` m³, ``log_volume (B,)`` (natural log of cm³), with the semi-axis head
+            ``semiaxes (B, 3)`` metres and ``log_semiaxes (B, 3)`` (log cm), and with ``test_rotations`` > 1 in
+            eval mode ``log_volume_spread (B,)``: the std of the views' log-volumes.
         """
         views = 1 if self.training else self.test_rotations
         if views == 1:
@@ -207,8 +208,10 @@ class PointNet2Volume(nn.Module):
         x, y, z = points.unbind(-1)  # (B, N) each; the K views are (K, B, N, 3), flattened to K·B crops
         rolled = torch.stack([c * x - s * y, s * x + c * y, z.expand(views, -1, -1)], dim=-1).flatten(0, 1)
         repeat = lambda t: None if t is None else t.repeat(views, *([1] * (t.dim() - 1)))
-        out = self.head(self.encode(rolled, repeat(mask), repeat(colors)).pooled)
-        return self._outputs(out.unflatten(0, (views, batch)).mean(0))
+        out = self.head(self.encode(rolled, repeat(mask), repeat(colors)).pooled).unflatten(0, (views, batch))
+        result = self._outputs(out.mean(0))
+        result["log_volume_spread"] = out[..., 0].std(0)  # the views' disagreement: an uncertainty feature
+        return result
 
     def encode(self, points: Tensor, mask: Tensor | None = None, colors: Tensor | None = None) -> Encoding:
         """The head's input: the global feature (with the depth feature) and the normalised cloud."""

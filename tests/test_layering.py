@@ -9,6 +9,7 @@ FOLDERS = {"models": "models", "datasets": "datasets", "trainers": "trainers", "
 LAYERS = {
     "greenhouse_vision.preprocess": 0,
     "greenhouse_vision.resources": 0,
+    "greenhouse_vision.uncertainty": 0,
     "greenhouse_vision.models.ops": 1,
     "greenhouse_vision.models": 2,
     "greenhouse_vision.datasets": 3,

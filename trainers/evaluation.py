@@ -27,6 +27,7 @@ from greenhouse_vision.models.ellipsoid import FIT_STATUS
 from greenhouse_vision.models.ops import ellipsoid_iou
 from greenhouse_vision.preprocess import crop_indices
 from greenhouse_vision.trainers.tasks import load_model
+from greenhouse_vision.uncertainty import crop_features
 
 __all__ = [
     "RegressorMethod",
@@ -100,8 +101,17 @@ class RegressorMethod:
         batch, count = mask.shape
         points, mask = _resample(points, mask, self.num_points, self.padding, generator)
         seeded = {"generator": generator} if self.takes_generator else {}  # the hybrid's fitter samples
-        volume = self.model(points.float(), mask, **seeded)["volume"].double()
+        out = self.model(points.float(), mask, **seeded)
+        volume = out["volume"].double()
         nan = lambda *shape: torch.full(shape, float("nan"), dtype=torch.float64)
+        extra = {}
+        if "log_volume_spread" in out:  # a regressor's spread over test-time rolls
+            extra["spread"] = out["log_volume_spread"].double()
+        if "fit_log_volume" in out:  # the hybrid: did its fitter answer, and how far from its own regression
+            fitted = torch.isfinite(out["fit_log_volume"])
+            gap = (out["fit_log_volume"] - out["aux_log_volume"]).abs().double()
+            extra["fit_found"] = fitted.double()
+            extra["disagreement"] = torch.where(fitted, gap, torch.zeros_like(gap))
         return EllipsoidFit(
             center=nan(batch, 3),
             semiaxes=nan(batch, 3),
@@ -114,6 +124,7 @@ class RegressorMethod:
             num_valid_hypotheses=torch.zeros(batch, dtype=torch.long),
             num_dropped_points=torch.zeros(batch, dtype=torch.long),
             found=torch.isfinite(volume),
+            extra=extra,
         )
 
 
@@ -141,12 +152,14 @@ def evaluate_crops(
 ) -> list[dict]:
     """Run every method on every crop; one row per crop and method.
 
-    Row keys: file, method, fruit, num_points, found, volume_cm3, true_volume_cm3, rve, iou, num_inliers,
-    inlier_precision, inlier_recall, seconds (the batch's time shared per crop), reason (why nothing was found).
+    Row keys: index (the crop's position in ``crops``), file, method, fruit, num_points, found, volume_cm3,
+    true_volume_cm3, rve, iou, num_inliers, inlier_precision, inlier_recall, seconds (the batch's time shared per
+    crop), reason (why nothing was found) and, for found crops, ``u_*``: `crop_features` (uncertainty features).
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be ≥ 1, got {batch_size}")
     rows = []
+    position = {id(crop): index for index, crop in enumerate(crops)}  # a row's ``index``: its crop in ``crops``
     bar = tqdm(total=len(crops) * len(methods), desc="evaluating", unit="fit", disable=not progress)
     # a crop without a single finite point cannot be batched with anything (a batch of such crops has no width):
     # it is a failed fit for every method, and never ends the run
@@ -154,7 +167,7 @@ def evaluate_crops(
     if empty:
         log.warning("%d crops have no finite point (e.g. %s): counted as not found", len(empty), empty[0].path)
         for crop in empty:
-            rows += [_empty_row(crop, name) for name in methods]
+            rows += [{"index": position[id(crop)], **_empty_row(crop, name)} for name in methods]
         bar.update(len(empty) * len(methods))
         crops = [c for c in crops if all(c is not e for e in empty)]
     for start in range(0, len(crops), batch_size):
@@ -173,7 +186,8 @@ def evaluate_crops(
             seconds = (time.perf_counter() - began) / len(chunk)
             iou = _iou(fit, batch, seed + start)
             for i, crop in enumerate(chunk):
-                rows.append(_row(crop, name, fit, i, iou[i], batch, has_labels[i], seconds))
+                row = _row(crop, name, fit, i, iou[i], batch, has_labels[i], seconds)
+                rows.append({"index": position[id(crop)], **row})
             bar.update(len(chunk))
     bar.close()
     return rows
@@ -265,6 +279,8 @@ def _row(crop: Crop, name: str, fit, i: int, iou, batch, has_labels: bool, secon
         "seconds": seconds,
         "reason": None if found else _reason(fit, i),
     }
+    if found:
+        row.update({f"u_{k}": v for k, v in _features(crop, fit, i, volume).items()})
     if has_labels and found and bool(fit.inliers[i].any()):
         n = len(crop.points)
         predicted = fit.inliers[i, :n].numpy()
@@ -273,6 +289,19 @@ def _row(crop: Crop, name: str, fit, i: int, iou, batch, has_labels: bool, secon
         row["inlier_precision"] = hits / max(1, predicted.sum())
         row["inlier_recall"] = hits / max(1, truth.sum())
     return row
+
+
+def _features(crop: Crop, fit, i: int, volume: float) -> dict[str, float]:
+    """`crop_features` of fit ``i``: its ellipsoid where it has one, and what the method says of itself."""
+    n = len(crop.points)
+    extra = {k: float(v[i]) for k, v in (fit.extra or {}).items()}
+    volume_std = getattr(fit, "volume_std", None)
+    if volume_std is not None:  # soft RANSAC: the spread of its hypotheses' volumes
+        extra["spread"] = float(volume_std[i]) / max(volume, 1e-12)
+    has_ellipsoid = bool(torch.isfinite(fit.center[i]).all())
+    ellipsoid = (fit.center[i].numpy(), fit.semiaxes[i].numpy(), fit.rotation[i].numpy()) if has_ellipsoid else ()
+    inliers = fit.inliers[i, :n].numpy() if has_ellipsoid and bool(fit.inliers[i].any()) else None
+    return crop_features(crop.points, volume, *ellipsoid, inliers=inliers, extra=extra)
 
 
 def _mean(values) -> float | None:
@@ -341,6 +370,7 @@ def write_outputs(rows, summary, json_path=None, csv_path=None, extra: dict | No
     if csv_path and rows:
         Path(csv_path).parent.mkdir(parents=True, exist_ok=True)
         with open(csv_path, "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+            fields = list(dict.fromkeys(key for row in rows for key in row))  # rows of failed fits have fewer keys
+            writer = csv.DictWriter(handle, fieldnames=fields, restval="")
             writer.writeheader()
             writer.writerows(rows)

@@ -1,0 +1,414 @@
+"""Calibrated error bars for volume estimates, and the ``ensemble`` that weighs methods by them. numpy only.
+
+Every volume method already knows something about how good its answer is: a fitter its inlier ratio, residual
+scale and how much of the fruit's surface it saw, soft RANSAC the spread of its hypotheses, the regressor the
+spread of its answers over rolls of the crop, the hybrid how far its fit and its regression disagree; every
+method the crop's distance and point count. `crop_features` reads those per crop. `fit_calibration` learns, on a
+calibration split with known volumes, what they say about the error ``e = log(predicted / true)``:
+
+1. a *location* model (the method's bias, constant or linear in the features, fitted with Huber weights),
+2. a *scale* model ``log σ = γ · (features, features²)`` (Laplace likelihood of ``e − location``, ridge),
+3. split-conformal quantiles of the standardised residual ``(e − location) / σ`` at 5 % and 95 % (the finite-sample
+   rank) per distance bin, so the 90 % interval covers 90 % of the calibration split's crops in each bin, whatever
+   the error's distribution.
+
+A `Calibration` is a few numbers in JSON: the evaluation CLI writes it (``--calibrate``), the runtime and
+``--calibration`` read it. `combine` is the ensemble: each method's bias-corrected log-volume weighted by the
+inverse of its calibrated variance; the ensemble has its own calibration, learned the same way on its own
+features (the combined σ and the members' disagreement).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "COVERAGE",
+    "DISTANCE_BINS",
+    "Calibration",
+    "crop_features",
+    "fit_calibration",
+    "combine",
+    "ensemble_features",
+    "save_calibrations",
+    "load_calibrations",
+]
+
+COVERAGE = 0.9  # the intervals' nominal coverage
+DISTANCE_BINS = (0.6, 0.9)  # metres: inner edges of the distance bins with their own interval quantiles
+_Z = {0.9: 1.6448536269514722}  # the normal quantile at (1 + coverage) / 2: the std an interval's width implies
+_FLOOR = 1e-4  # |e| below this (0.01 % error) is one: log 0 would dominate the scale fit
+LOCATIONS = ("features", "constant", "none")
+
+
+def _normal_quantile(p: float) -> float:
+    """Φ⁻¹(p) by bisection on erf (numpy has no inverse; scipy is not a runtime dependency)."""
+    low, high = -10.0, 10.0
+    for _ in range(100):
+        mid = 0.5 * (low + high)
+        low, high = (mid, high) if 0.5 * (1 + math.erf(mid / math.sqrt(2))) < p else (low, mid)
+    return 0.5 * (low + high)
+
+
+def crop_features(
+    points: np.ndarray,
+    volume: float,
+    center: np.ndarray | None = None,
+    semiaxes: np.ndarray | None = None,
+    rotation: np.ndarray | None = None,
+    inliers: np.ndarray | None = None,
+    extra: Mapping[str, float] | None = None,
+) -> dict[str, float]:
+    """What one estimate's own numbers say about its error.
+
+    Args:
+        points: ``(N, 3)`` metres, the crop (non-finite rows ignored). volume: the estimate, m³.
+        center, semiaxes, rotation: the fitted ellipsoid (metres; rotation's columns the axes), where there is one.
+        inliers: ``(N,)`` bool, the fit's inliers (all points when None).
+        extra: method-specific numbers passed through (e.g. ``spread``: the regressor's log-volume std over rolls).
+
+    Returns:
+        ``log_distance`` (log of the median depth in m), ``log_points``, ``log_volume`` (log cm³) and, with an
+        ellipsoid, ``inlier_ratio``, ``residual`` (RMS of |x|−1 over the inliers in the ellipsoid's unit-sphere
+        frame), ``coverage`` (1 − the length of the inliers' mean direction from the centre: 0 for one spot, 0.5
+        for a uniformly seen hemisphere, 1 all round), ``depth_fill`` (the inliers' depth range over the
+        ellipsoid's) and ``elongation`` (log of the longest over the shortest semi-axis). NaN where undefined.
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    finite = np.isfinite(points).all(1)
+    if inliers is not None:  # aligned with the valid points
+        inliers = np.asarray(inliers, dtype=bool)[: len(points)] & finite[: len(inliers)]
+        inliers = inliers[finite[: len(inliers)]]
+    points = points[finite]
+    nan = float("nan")
+    distance = float(np.median(points[:, 2])) if len(points) else nan
+    features = {
+        "log_distance": math.log(max(distance, 0.05)) if math.isfinite(distance) else nan,
+        "log_points": math.log(max(len(points), 1)),
+        "log_volume": math.log(volume * 1e6) if volume is not None and np.isfinite(volume) and volume > 0 else nan,
+    }
+    if center is not None and semiaxes is not None and rotation is not None:
+        features.update(_ellipsoid_features(points, center, semiaxes, rotation, inliers))
+    for key, value in (extra or {}).items():
+        features[key] = float(value)
+    return features
+
+
+def _ellipsoid_features(points, center, semiaxes, rotation, inliers) -> dict[str, float]:
+    names = ("inlier_ratio", "residual", "coverage", "depth_fill", "elongation")
+    center, semiaxes, rotation = (np.asarray(a, dtype=np.float64) for a in (center, semiaxes, rotation))
+    if not (np.isfinite(center).all() and np.isfinite(semiaxes).all() and np.isfinite(rotation).all()):
+        return dict.fromkeys(names, float("nan"))
+    if semiaxes.min() <= 0 or not len(points):
+        return dict.fromkeys(names, float("nan"))
+    chosen = points
+    ratio = 1.0
+    if inliers is not None:
+        ratio = float(inliers.sum()) / len(points)
+        chosen = points[: len(inliers)][inliers] if inliers.any() else points
+    local = (chosen - center) @ rotation / semiaxes  # unit-sphere frame
+    radius = np.linalg.norm(local, axis=1)
+    directions = local / np.maximum(radius, 1e-12)[:, None]
+    half_depth = math.sqrt(float(np.sum((rotation[2] * semiaxes) ** 2)))  # the ellipsoid's z half-extent
+    return {
+        "inlier_ratio": ratio,
+        "residual": float(np.sqrt(np.mean((radius - 1) ** 2))),
+        "coverage": 1.0 - float(np.linalg.norm(directions.mean(0))),
+        "depth_fill": float(np.ptp(chosen[:, 2])) / (2 * half_depth),
+        "elongation": math.log(semiaxes.max() / semiaxes.min()),
+    }
+
+
+@dataclass
+class Calibration:
+    """One method's error model (see the module docstring). Apply with `predict`; store with `to_dict`.
+
+    Attributes:
+        method: the method's name. features: the feature names, in the weights' order. mean, scale: their
+        standardisation. location: intercept + weights of the bias of ``log(predicted / true)``. log_scale:
+        intercept + weights of ``log σ`` on the features and then their squares. lower, upper: the standardised
+        residual's conformal quantiles, one per distance bin. bins: the bins' inner edges in metres (the crop's
+        median depth, from ``log_distance``; empty: one bin).
+        count: calibration crops. coverage: the intervals' nominal coverage.
+    """
+
+    method: str
+    features: list[str]
+    mean: list[float]
+    scale: list[float]
+    location: list[float]
+    log_scale: list[float]
+    lower: list[float]
+    upper: list[float]
+    count: int
+    bins: list[float] = field(default_factory=list)
+    coverage: float = COVERAGE
+    report: dict = field(default_factory=dict)
+
+    def _design(self, features: Mapping[str, np.ndarray]) -> np.ndarray:
+        columns = [np.asarray(features[name], dtype=np.float64) for name in self.features]
+        size = len(next(iter(features.values()))) if features else 0
+        x = np.stack(columns, -1) if columns else np.zeros((size, 0))
+        x = (x - np.asarray(self.mean)) / np.asarray(self.scale)
+        return np.concatenate([np.ones((len(x), 1)), x], -1)
+
+    def missing(self, features: Mapping) -> list[str]:
+        """The features this calibration reads that ``features`` lacks."""
+        return [name for name in self.features if name not in features]
+
+    def predict(self, log_volume: np.ndarray, features: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Per estimate (``log_volume``: natural log of the method's volume in any unit): ``log_center`` (the
+        bias-corrected log-volume, same unit), ``sigma`` (the calibrated std of the log-volume) and the interval
+        ``log_lower``, ``log_upper`` for the true log-volume at `coverage`. NaN where a feature is NaN."""
+        missing = self.missing(features)
+        if missing:
+            raise ValueError(f"calibration of {self.method!r} needs features {missing}; given {sorted(features)}")
+        log_volume = np.asarray(log_volume, dtype=np.float64)
+        x = self._design(features)
+        center = log_volume - x @ np.asarray(self.location)
+        sigma = np.exp(_quadratic(x) @ np.asarray(self.log_scale))
+        group = _group(features, self.bins, len(center))
+        lower, upper = np.asarray(self.lower)[group], np.asarray(self.upper)[group]
+        width = (upper - lower) / (2 * _quantile_z(self.coverage))
+        return {
+            "log_center": center,
+            "sigma": sigma * width,
+            "log_lower": center - upper * sigma,
+            "log_upper": center - lower * sigma,
+        }
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> Calibration:
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown calibration keys {unknown}; valid keys: {sorted(known)}")
+        return cls(**data)
+
+
+def _group(features: Mapping[str, np.ndarray], bins: Sequence[float], size: int) -> np.ndarray:
+    """Each row's distance bin (0 … len(bins)); all 0 without bins or a ``log_distance`` feature."""
+    if not len(bins) or "log_distance" not in features:
+        return np.zeros(size, dtype=int)
+    distance = np.exp(np.asarray(features["log_distance"], dtype=np.float64))
+    return np.searchsorted(np.asarray(bins, dtype=np.float64), distance, side="right")
+
+
+def _quantile_z(coverage: float) -> float:
+    if coverage not in _Z:
+        _Z[coverage] = _normal_quantile(0.5 + coverage / 2)
+    return _Z[coverage]
+
+
+def _finite_rows(features: Mapping[str, np.ndarray], names: Sequence[str], size: int) -> np.ndarray:
+    keep = np.ones(size, dtype=bool)
+    for name in names:
+        keep &= np.isfinite(np.asarray(features[name], dtype=np.float64))
+    return keep
+
+
+def fit_calibration(
+    method: str,
+    log_predicted: np.ndarray,
+    log_true: np.ndarray,
+    features: Mapping[str, np.ndarray],
+    coverage: float = COVERAGE,
+    location: str = "features",
+    ridge: float = 1.0,
+    min_count: int = 30,
+    bins: Sequence[float] = DISTANCE_BINS,
+) -> Calibration:
+    """Learn ``method``'s error model from estimates with known truth (rows with a NaN anywhere are left out).
+
+    Args:
+        log_predicted, log_true: ``(M,)`` natural logs of the estimated and the true volumes (one unit).
+        features: name → ``(M,)``, e.g. from `crop_features`; a feature NaN on more than half the rows, or
+            constant, is not used.
+        coverage: the intervals' nominal coverage.
+        location: ``"features"`` (bias linear in the features), ``"constant"`` (one bias) or ``"none"``.
+        ridge: the regularisation of both linear models (on standardised features).
+        min_count: fewer usable rows raise ValueError.
+        bins: inner edges (metres, the crop's median depth) of the distance bins that get their own conformal
+            quantiles ("Mondrian" conformal prediction: the coverage holds in each bin, not only on average);
+            one set for all when any bin has fewer than ``min_count`` crops or ``log_distance`` is not a feature.
+    """
+    if location not in LOCATIONS:
+        raise ValueError(f"unknown location model {location!r}; valid: {list(LOCATIONS)}")
+    if not 0 < coverage < 1:
+        raise ValueError(f"coverage must lie in (0, 1), got {coverage}")
+    log_predicted = np.asarray(log_predicted, dtype=np.float64)
+    log_true = np.asarray(log_true, dtype=np.float64)
+    size = len(log_predicted)
+    base = np.isfinite(log_predicted) & np.isfinite(log_true)
+    names = []
+    for name in sorted(features):
+        values = np.asarray(features[name], dtype=np.float64)
+        finite = np.isfinite(values) & base
+        if finite.sum() > base.sum() / 2 and np.std(values[finite]) > 1e-9:
+            names.append(name)
+    keep = base & _finite_rows(features, names, size)
+    count = int(keep.sum())
+    if count < min_count:
+        raise ValueError(f"{method}: {count} estimates with a known volume and finite features; need ≥ {min_count}")
+    columns = [np.asarray(features[n], dtype=np.float64)[keep] for n in names]
+    x = np.stack(columns, -1) if names else np.zeros((count, 0))
+    mean, scale = x.mean(0), x.std(0)
+    design = np.concatenate([np.ones((count, 1)), (x - mean) / scale], -1)
+    error = log_predicted[keep] - log_true[keep]
+    beta = np.zeros(design.shape[1])
+    if location == "constant":
+        beta[0] = float(np.median(error))
+    elif location == "features":
+        beta = _huber_fit(design, error, ridge)
+    residual = error - design @ beta
+    gamma = _scale_fit(_quadratic(design), np.maximum(np.abs(residual), _FLOOR), ridge)
+    standard = residual / np.exp(_quadratic(design) @ gamma)
+    group = _group({n: x[:, i] for i, n in enumerate(names)}, bins, count)
+    if len(bins) and np.bincount(group, minlength=len(bins) + 1).min() < min_count:
+        bins = []  # too few crops in a distance bin for its own quantiles: one set for all
+        group = np.zeros(count, dtype=int)
+    quantiles = [_conformal(standard[group == g], coverage) for g in range(len(bins) + 1)]
+    lower, upper = [q[0] for q in quantiles], [q[1] for q in quantiles]
+    calibration = Calibration(
+        method=method,
+        features=names,
+        mean=mean.tolist(),
+        scale=scale.tolist(),
+        location=beta.tolist(),
+        log_scale=gamma.tolist(),
+        lower=lower,
+        upper=upper,
+        count=count,
+        bins=list(bins),
+        coverage=coverage,
+    )
+    predicted = calibration.predict(log_predicted[keep], {n: x[:, i] for i, n in enumerate(names)})
+    inside = (predicted["log_lower"] <= log_true[keep]) & (log_true[keep] <= predicted["log_upper"])
+    calibration.report = {
+        "coverage": float(inside.mean()),
+        "median_sigma": float(np.median(predicted["sigma"])),
+        "bias": float(np.median(error)),
+    }
+    return calibration
+
+
+def _quadratic(design: np.ndarray) -> np.ndarray:
+    """The scale model's design: intercept, the standardised features and their squares (an error that grows
+    faster than a power of the distance, or only at the ends of a feature's range, still gets its σ)."""
+    return np.concatenate([design, design[:, 1:] ** 2], -1)
+
+
+def _scale_fit(design: np.ndarray, magnitude: np.ndarray, ridge: float, iterations: int = 25) -> np.ndarray:
+    """``log σ = design @ γ`` by the Laplace likelihood (minimise Σ |e|/σ + log σ, Newton from least squares on
+    log |e|): 2–3× less noisy than the least squares alone, and a few wild errors do not inflate σ everywhere."""
+    gamma = _ridge(design, np.log(magnitude), ridge)
+    penalty = ridge * np.eye(design.shape[1])
+    penalty[0, 0] = 0.0
+    for _ in range(iterations):
+        scaled = magnitude * np.exp(-design @ gamma)  # |e| / σ
+        gradient = design.T @ (1 - scaled) + penalty @ gamma
+        hessian = design.T @ (design * scaled[:, None]) + penalty
+        step = np.linalg.solve(hessian, gradient)
+        gamma = gamma - step
+        if np.abs(step).max() < 1e-8:
+            break
+    return gamma
+
+
+def _ridge(design: np.ndarray, target: np.ndarray, ridge: float, weights: np.ndarray | None = None) -> np.ndarray:
+    """Weighted ridge least squares; the intercept (column 0) is not penalised."""
+    w = np.ones(len(target)) if weights is None else weights
+    penalty = ridge * np.eye(design.shape[1])
+    penalty[0, 0] = 0.0
+    gram = design.T @ (design * w[:, None]) + penalty
+    return np.linalg.solve(gram, design.T @ (w * target))
+
+
+def _huber_fit(design: np.ndarray, target: np.ndarray, ridge: float, iterations: int = 20) -> np.ndarray:
+    """Ridge regression with Huber weights (k = 1.345 robust σ): a few wild estimates do not set the bias."""
+    beta = np.zeros(design.shape[1])
+    beta[0] = float(np.median(target))
+    for _ in range(iterations):
+        residual = target - design @ beta
+        sigma = 1.4826 * float(np.median(np.abs(residual - np.median(residual)))) or 1e-6
+        u = np.abs(residual) / (1.345 * sigma)
+        weights = np.where(u <= 1, 1.0, 1.0 / np.maximum(u, 1e-12))
+        beta = _ridge(design, target, ridge, weights)
+    return beta
+
+
+def _conformal(standard: np.ndarray, coverage: float) -> tuple[float, float]:
+    """Split-conformal quantiles of the standardised residuals: the ⌈(n+1)(1−α/2)⌉-th smallest for the upper end
+    and its mirror for the lower, so each tail holds at most α/2 of exchangeable new crops."""
+    values = np.sort(standard)
+    n = len(values)
+    alpha = 1 - coverage
+    rank = min(n, math.ceil((n + 1) * (1 - alpha / 2)))
+    return float(values[n - rank]), float(values[rank - 1])
+
+
+def combine(centers: np.ndarray, sigmas: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inverse-variance combination per crop over members (NaN members are skipped).
+
+    ``centers``, ``sigmas``: ``(M, K)`` log-volumes and their stds for K members → ``center (M,)``,
+    ``sigma (M,)`` (``1 / sqrt(Σ 1/σ²)``, as if independent) and ``spread (M,)`` (the weighted std of the members
+    around the combination: 0 when they agree). Rows with no member are NaN.
+    """
+    centers = np.asarray(centers, dtype=np.float64)
+    sigmas = np.asarray(sigmas, dtype=np.float64)
+    usable = np.isfinite(centers) & np.isfinite(sigmas) & (sigmas > 0)
+    weights = np.where(usable, 1.0 / np.where(usable, sigmas, 1.0) ** 2, 0.0)
+    total = weights.sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        center = (weights * np.where(usable, centers, 0.0)).sum(1) / total
+        spread = np.sqrt((weights * (np.where(usable, centers, 0.0) - center[:, None]) ** 2).sum(1) / total)
+        sigma = 1.0 / np.sqrt(total)
+    none = total == 0
+    return (np.where(none, np.nan, center), np.where(none, np.nan, sigma), np.where(none, np.nan, spread))
+
+
+def ensemble_features(sigma: np.ndarray, spread: np.ndarray, members: np.ndarray, base: Mapping) -> dict:
+    """The ensemble's own calibration features: log of the combined σ, the members' spread over it, how many
+    members answered, and the crop's distance and point count from ``base``."""
+    sigma = np.asarray(sigma, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return {
+            "log_sigma": np.log(sigma),
+            "disagreement": np.asarray(spread) / sigma,
+            "members": np.asarray(members, dtype=np.float64),
+            "log_distance": np.asarray(base["log_distance"], dtype=np.float64),
+            "log_points": np.asarray(base["log_points"], dtype=np.float64),
+        }
+
+
+def save_calibrations(calibrations: Mapping[str, Calibration], path: str | Path, extra: dict | None = None) -> Path:
+    """Write ``{method: Calibration}`` (and ``extra``, e.g. the ensemble's members and the data) as JSON."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {**(extra or {}), "calibrations": {name: c.to_dict() for name, c in calibrations.items()}}
+    path.write_text(json.dumps(data, indent=2))
+    return path
+
+
+def load_calibrations(path: str | Path) -> tuple[dict[str, Calibration], dict]:
+    """`save_calibrations`' file → ``({method: Calibration}, the other keys)``; a clear error for other files."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no calibration file {path} (write one with gv-evaluate ... --calibrate {path})")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path} is not a calibration file (not JSON: {error})") from error
+    if not isinstance(data, dict) or "calibrations" not in data:
+        raise ValueError(f"{path} is not a calibration file (no 'calibrations' key)")
+    calibrations = {name: Calibration.from_dict(c) for name, c in data["calibrations"].items()}
+    return calibrations, {k: v for k, v in data.items() if k != "calibrations"}

@@ -1,0 +1,140 @@
+"""Calibration on evaluation rows and the ensemble (trainers.calibration), on rows whose errors are known: two
+methods that fail in opposite places, as the fitter (far) and the regressor (near) do."""
+
+import math
+
+import numpy as np
+import pytest
+
+from greenhouse_vision.trainers.calibration import (
+    ENSEMBLE,
+    apply_calibrations,
+    calibrate,
+    distance_table,
+    ensemble_rows,
+    reliability_figure,
+    uncertainty_summary,
+)
+from greenhouse_vision.trainers.evaluation import summarize
+
+
+def _rows(count: int, seed: int, fail_every: int = 0) -> list[dict]:
+    """Method "near" has a log-error σ of 0.03 at 0.3 m growing to 0.5 at 1.3 m and a −10 % bias; "far" has a
+    flat σ of 0.15. Every ``fail_every``-th crop "near" finds nothing."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for index in range(count):
+        distance = rng.uniform(0.3, 1.3)
+        true = rng.uniform(50, 400)
+        points = int(rng.integers(200, 2000))
+        sigmas = {"near": 0.03 * math.exp(2.8 * (distance - 0.3)), "far": 0.15}
+        bias = {"near": -0.1, "far": 0.0}
+        for method, sigma in sigmas.items():
+            failed = method == "near" and fail_every and index % fail_every == 0
+            volume = math.nan if failed else true * math.exp(bias[method] + sigma * rng.normal())
+            row = {
+                "index": index,
+                "file": None,
+                "fruit": "tomato",
+                "object_id": f"T{index}",
+                "frame_id": None,
+                "method": method,
+                "distance_m": distance,
+                "num_points": points,
+                "found": not failed,
+                "volume_cm3": volume,
+                "true_volume_cm3": true,
+                "rve": 1.0 if failed else abs(volume - true) / true,
+                "iou": math.nan,
+                "num_inliers": 0,
+                "inlier_precision": math.nan,
+                "inlier_recall": math.nan,
+                "seconds": 0.001,
+                "reason": "no fit" if failed else None,
+            }
+            if not failed:
+                row.update({"u_log_distance": math.log(distance), "u_log_points": math.log(points)})
+            rows.append(row)
+    return rows
+
+
+@pytest.fixture(scope="module")
+def calibrations():
+    return calibrate(_rows(4000, seed=0, fail_every=10))
+
+
+def test_each_method_and_the_ensemble_cover_ninety_percent(calibrations):
+    assert set(calibrations) == {"near", "far", ENSEMBLE}
+    assert calibrations[ENSEMBLE].report["members"] == ["near", "far"]
+    rows = _rows(2000, seed=1, fail_every=10)
+    apply_calibrations(rows, calibrations)
+    rows += ensemble_rows(rows, calibrations)
+    intervals = uncertainty_summary(rows)
+    for method in ("near", "far", ENSEMBLE):
+        assert intervals[method]["coverage"] == pytest.approx(0.9, abs=0.025), method
+        for low, high in ((0.3, 0.6), (0.6, 1.0), (1.0, 1.3)):
+            inside = [r for r in rows if r["method"] == method and low <= r["distance_m"] < high]
+            covered = [r["covered"] for r in inside if r["covered"] is not None]
+            assert np.mean(covered) == pytest.approx(0.9, abs=0.05), (method, low)  # ~700 crops a bin
+    near = [r for r in rows if r["method"] == "near" and r["found"]]
+    # near's bias (−10 %) is learned: its calibrated volumes are unbiased
+    ratio = np.median([r["calibrated_cm3"] / r["true_volume_cm3"] for r in near])
+    assert ratio == pytest.approx(1.0, abs=0.01)
+    assert np.median([r["volume_cm3"] / r["true_volume_cm3"] for r in near]) == pytest.approx(0.905, abs=0.01)
+
+
+def test_the_ensemble_beats_both_members_and_answers_when_one_fails(calibrations):
+    rows = _rows(2000, seed=2, fail_every=10)
+    apply_calibrations(rows, calibrations)
+    ensemble = ensemble_rows(rows, calibrations)
+    assert len(ensemble) == 2000 and all(r["found"] for r in ensemble)  # "far" answers where "near" failed
+    summary = summarize(rows + ensemble)
+    best = min(summary["near"]["mrve"], summary["far"]["mrve"])
+    assert summary[ENSEMBLE]["mrve"] < 0.8 * best
+    # where "near" failed, the ensemble is "far" bias-corrected (its weight is all there is)
+    failed = {r["index"] for r in rows if r["method"] == "near" and not r["found"]}
+    far = {r["index"]: r for r in rows if r["method"] == "far"}
+    for row in ensemble:
+        if row["index"] in failed:
+            assert row["u_members"] == 1.0
+            assert row["volume_cm3"] == pytest.approx(far[row["index"]]["calibrated_cm3"], rel=0.3)
+
+
+def test_the_widest_intervals_hold_the_largest_errors(calibrations):
+    rows = _rows(1000, seed=3)
+    apply_calibrations(rows, calibrations, flag_width=0.5)
+    intervals = uncertainty_summary(rows)
+    # "near"'s σ grows 17-fold with distance: its widest 10 % of intervals (the farthest crops) hold about a
+    # quarter of its error (the integral of σ over the top tenth of distances); "far"'s flat σ gives no such hint
+    assert intervals["near"]["widest10_error_share"] > 0.18
+    assert intervals["far"]["widest10_error_share"] < 0.16
+    near = [r for r in rows if r["method"] == "near"]
+    flagged = [r for r in near if r["flagged"]]
+    assert flagged and all(r["upper_cm3"] - r["lower_cm3"] > 0.5 * r["volume_cm3"] for r in flagged)
+    assert intervals["near"]["flagged_rate"] == pytest.approx(len(flagged) / len(near))
+    assert intervals["near"]["sharpness"] > intervals["far"]["sharpness"] * 0.5
+
+
+def test_reports(calibrations):
+    rows = _rows(300, seed=4)
+    apply_calibrations(rows, calibrations)
+    rows += ensemble_rows(rows, calibrations)
+    table = distance_table(rows)
+    assert "| near |" in table and "| ensemble |" in table and "0.6–0.9 m" in table
+    figure = reliability_figure(rows)
+    lines = figure.axes[0].get_lines()
+    assert {line.get_label() for line in lines} == {"calibrated", "near", "far", ENSEMBLE}
+    near = next(line for line in lines if line.get_label() == "near")
+    assert np.allclose(near.get_xdata(), [0.5, 0.6, 0.7, 0.8, 0.9, 0.95])
+    assert np.all(np.diff(near.get_ydata()) >= 0)  # wider nominal intervals cover at least as much
+
+
+def test_ensemble_needs_its_calibration_and_members(calibrations):
+    rows = _rows(50, seed=5)
+    alone = {k: v for k, v in calibrations.items() if k != ENSEMBLE}
+    with pytest.raises(ValueError, match="has no ensemble"):
+        ensemble_rows(rows, alone)
+    with pytest.raises(ValueError, match=r"needs its members \['near', 'far'\]; \['far'\] not evaluated"):
+        ensemble_rows([r for r in rows if r["method"] == "near"], calibrations)
+    only_one = calibrate([r for r in _rows(200, seed=6) if r["method"] == "far"])
+    assert set(only_one) == {"far"}  # one method: nothing to combine
