@@ -159,3 +159,56 @@ def test_ransac_flags_reach_the_fitter():
     ransac = fitter["ransac"]
     assert (ransac.segment, ransac.scoring, ransac.threshold, ransac.max_semiaxis) == (False, "count", 0.001, None)
     assert build_methods("ransac")["ransac"].segment and build_methods("ransac")["ransac"].scoring == "marginal"
+
+
+def test_calibrate_then_evaluate_the_ensemble(tmp_path, capsys):
+    calibration = tmp_path / "cal.json"
+    common = ["--synthetic", "noisy_segment", "--count", "60", "--iterations", "200", "--no-progress"]
+    assert evaluate.main([*common, "--methods", "ransac,direct", "--calibrate", str(calibration)]) == 0
+    printed = capsys.readouterr().out
+    assert "calibrated ransac on" in printed and "calibrated ensemble on" in printed
+    saved = json.loads(calibration.read_text())
+    assert set(saved["calibrations"]) == {"ransac", "direct", "ensemble"} and saved["methods"] == "ransac,direct"
+    out_json, out_csv, plot = tmp_path / "out.json", tmp_path / "rows.csv", tmp_path / "reliability.png"
+    code = evaluate.main(
+        [
+            *common,
+            "--data-seed",
+            "5",
+            "--methods",
+            "ensemble",  # its members (fitters) are evaluated without being named
+            "--calibration",
+            str(calibration),
+            "--json",
+            str(out_json),
+            "--csv",
+            str(out_csv),
+            "--reliability-plot",
+            str(plot),
+        ]
+    )
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "90 % intervals" in printed and "| ensemble |" in printed and "interval coverage" in printed
+    methods = json.loads(out_json.read_text())["methods"]
+    assert set(methods) == {"ransac", "direct", "ensemble"}
+    for metrics in methods.values():
+        assert 0 <= metrics["coverage"] <= 1 and metrics["sharpness"] > 0
+    rows = list(csv.DictReader(out_csv.open()))
+    ensemble = [r for r in rows if r["method"] == "ensemble"]
+    assert len(ensemble) == 60 and all(float(r["lower_cm3"]) <= float(r["upper_cm3"]) for r in ensemble)
+    assert plot.stat().st_size > 0
+
+
+def test_uncertainty_flags_refuse_what_cannot_work(tmp_path, capsys):
+    common = ["--synthetic", "noisy_segment", "--count", "5", "--no-progress"]
+    assert evaluate.main([*common, "--methods", "ransac,ensemble"]) == 2
+    assert "give --calibration FILE.json" in capsys.readouterr().err
+    both = ["--calibrate", str(tmp_path / "a.json"), "--calibration", str(tmp_path / "b.json")]
+    assert evaluate.main([*common, "--methods", "ransac", *both]) == 2
+    assert "not both" in capsys.readouterr().err
+    assert evaluate.main([*common, "--methods", "ransac", "--calibration", str(tmp_path / "absent.json")]) == 2
+    assert "no calibration file" in capsys.readouterr().err
+    # five crops cannot calibrate anything: a clear error, not a traceback
+    assert evaluate.main([*common, "--methods", "direct", "--calibrate", str(tmp_path / "c.json")]) == 2
+    assert "no method could be calibrated: direct: 5 estimates" in capsys.readouterr().err

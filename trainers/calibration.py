@@ -9,6 +9,7 @@ adds ``volume_std_cm3``, ``lower_cm3`` / ``upper_cm3`` (the 90 % interval), ``ca
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Sequence
 
@@ -33,6 +34,8 @@ __all__ = [
     "distance_table",
     "reliability_figure",
 ]
+
+log = logging.getLogger(__name__)
 
 ENSEMBLE = "ensemble"
 DISTANCE_BINS = (0.0, *INTERVAL_BINS, math.inf)  # metres: the crop's median depth, as in docs/results.md
@@ -66,17 +69,24 @@ def calibrate(
     folds: int = 5,
 ) -> dict[str, Calibration]:
     """One calibration per method of ``rows`` (found crops with a known volume), plus ``ensemble``'s over the
-    methods calibrated when ``ensemble`` and there are at least two.
+    methods calibrated when ``ensemble`` and there are at least two. A method with too few answers is left out
+    (with a warning); ValueError when none can be calibrated.
 
     The ensemble is calibrated on member intervals from ``folds``-fold cross-fitting (each crop's member intervals
     from calibrations that did not see it), so its own calibration does not learn from members' in-sample
     optimism.
     """
     grouped = {m: r for m, r in _by_method(rows).items() if m != ENSEMBLE}
-    calibrations = {}
+    calibrations, problems = {}, []
     for method, mine in grouped.items():
         log_predicted, log_true = _logs(mine)
-        calibrations[method] = fit_calibration(method, log_predicted, log_true, _features(mine), coverage, location)
+        try:
+            calibrations[method] = fit_calibration(method, log_predicted, log_true, _features(mine), coverage, location)
+        except ValueError as error:  # one method with too few answers does not stop the others
+            problems.append(str(error))
+            log.warning("not calibrated: %s", error)
+    if not calibrations:
+        raise ValueError("no method could be calibrated: " + "; ".join(problems))
     if ensemble and len(calibrations) >= 2:
         members = list(calibrations)
         out_of_fold = {m: _cross_fitted(grouped[m], coverage, location, folds) for m in members}
@@ -224,12 +234,12 @@ def ensemble_rows(rows: list[dict], calibrations: dict[str, Calibration], flag_w
 
 
 def _widest_share(mine: list[dict], fraction: float = 0.1) -> float | None:
-    """The share of the total absolute volume error in the ``fraction`` of crops with the widest relative
-    intervals (flagging them removes this much of the error)."""
+    """The share of the total absolute volume error (cm³) in the ``fraction`` of crops with the widest intervals
+    in cm³: what leaving them out of a yield total would remove."""
     usable = [r for r in mine if r.get("covered") is not None and r["found"]]
     if len(usable) < 10:
         return None
-    width = np.array([(r["upper_cm3"] - r["lower_cm3"]) / r["volume_cm3"] for r in usable])
+    width = np.array([r["upper_cm3"] - r["lower_cm3"] for r in usable])
     error = np.array([abs(r["volume_cm3"] - r["true_volume_cm3"]) for r in usable])
     widest = np.argsort(-width)[: max(1, round(fraction * len(usable)))]
     return float(error[widest].sum() / error.sum()) if error.sum() > 0 else None

@@ -8,6 +8,7 @@ import pytest
 
 from greenhouse_vision.trainers.calibration import (
     ENSEMBLE,
+    _widest_share,
     apply_calibrations,
     calibrate,
     distance_table,
@@ -100,19 +101,25 @@ def test_the_ensemble_beats_both_members_and_answers_when_one_fails(calibrations
             assert row["volume_cm3"] == pytest.approx(far[row["index"]]["calibrated_cm3"], rel=0.3)
 
 
-def test_the_widest_intervals_hold_the_largest_errors(calibrations):
+def test_flags_and_the_error_share_of_the_widest_intervals(calibrations):
     rows = _rows(1000, seed=3)
     apply_calibrations(rows, calibrations, flag_width=0.5)
     intervals = uncertainty_summary(rows)
-    # "near"'s σ grows 17-fold with distance: its widest 10 % of intervals (the farthest crops) hold about a
-    # quarter of its error (the integral of σ over the top tenth of distances); "far"'s flat σ gives no such hint
-    assert intervals["near"]["widest10_error_share"] > 0.18
-    assert intervals["far"]["widest10_error_share"] < 0.16
     near = [r for r in rows if r["method"] == "near"]
     flagged = [r for r in near if r["flagged"]]
     assert flagged and all(r["upper_cm3"] - r["lower_cm3"] > 0.5 * r["volume_cm3"] for r in flagged)
+    assert all(not r["flagged"] for r in near if r["distance_m"] < 0.5)  # σ < 0.05 there: never half as wide
     assert intervals["near"]["flagged_rate"] == pytest.approx(len(flagged) / len(near))
-    assert intervals["near"]["sharpness"] > intervals["far"]["sharpness"] * 0.5
+    # the widest 10 % in cm³ by hand: 20 crops with widths 1 … 20 cm³ and errors 1 cm³, but 5 cm³ for the two
+    # widest: they hold 10 of the 28 cm³ of error
+    hand = []
+    for i in range(20):
+        error = 5.0 if i >= 18 else 1.0
+        hand.append(
+            {"method": "m", "found": True, "covered": True, "lower_cm3": 100.0, "upper_cm3": 101.0 + i}
+            | {"volume_cm3": 100.0 + error, "true_volume_cm3": 100.0, "calibrated_cm3": 100.0, "flagged": False}
+        )
+    assert _widest_share(hand) == pytest.approx(10 / 28)
 
 
 def test_reports(calibrations):
