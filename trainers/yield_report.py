@@ -4,6 +4,10 @@ Input: the per-crop rows of `trainers.evaluation.evaluate_crops` (each crop carr
 ``frame_id``, as `datasets.rgbd` writes them). A fruit seen in several frames gets the median of its
 estimates (failed fits excluded) and their spread; the reference thesis's TotRelVolErr is
 |Σ estimated − Σ true| / Σ true over the objects with ground truth.
+
+Rows with calibrated intervals (`trainers.calibration.apply_calibrations`) add, per object, a fused estimate (views
+weighted by their inverse variance) with a 90 % interval and a flag when every view's interval is too wide; per
+frame and in total, the sum of the unflagged estimates with a 90 % interval and the count left out.
 """
 
 from __future__ import annotations
@@ -45,6 +49,8 @@ def yield_report(rows: list[dict]) -> dict[str, dict]:
                 "relative_error": abs(median - true) / true if found and math.isfinite(true) else float("nan"),
                 "distance_m": float(np.median([r["distance_m"] for r in group])),
             }
+            if _has_intervals(group):
+                objects[key].update(_fused(group, true))
         frames = {
             key: {
                 "crops": len(group),
@@ -56,6 +62,9 @@ def yield_report(rows: list[dict]) -> dict[str, dict]:
             }
             for key, group in sorted(by_frame.items())
         }
+        if _has_intervals(mine):
+            for key, group in by_frame.items():
+                frames[key].update(_frame_interval(group))
         with_truth = [o for o in objects.values() if math.isfinite(o["true_cm3"])]
         estimated = sum(o["median_cm3"] if math.isfinite(o["median_cm3"]) else 0.0 for o in with_truth)
         true_sum = sum(o["true_cm3"] for o in with_truth)
@@ -75,7 +84,82 @@ def yield_report(rows: list[dict]) -> dict[str, dict]:
                 "max_object_error": float(max(errors)) if errors else float("nan"),
             },
         }
+        if _has_intervals(mine):
+            report[method]["total"].update(_total_interval(objects))
     return report
+
+
+def _has_intervals(rows: list[dict]) -> bool:
+    return any(math.isfinite(r.get("lower_cm3", math.nan)) for r in rows)
+
+
+def _log_sigma(row: dict) -> float:
+    """A view's calibrated std of the log-volume (from its lognormal std in cm³)."""
+    return math.sqrt(math.log1p((row["volume_std_cm3"] / row["calibrated_cm3"]) ** 2))
+
+
+def _usable(rows: list[dict]) -> list[dict]:
+    return [r for r in rows if r["found"] and math.isfinite(r.get("lower_cm3", math.nan)) and r["volume_std_cm3"] > 0]
+
+
+def _fused(group: list[dict], true: float) -> dict:
+    """One fruit's views fused by inverse variance in log space, with an interval that assumes the views'
+    errors fully correlated (the same fruit's shape and the same bias in every view): the weighted mean of the
+    views' log-interval bounds, never narrower than a typical view's, so it does not claim precision that
+    repeated views of one fruit cannot give."""
+    views = _usable(group)
+    if not views:
+        nan = float("nan")
+        return {"fused_cm3": nan, "fused_lower_cm3": nan, "fused_upper_cm3": nan, "fused_error": nan, "flagged": True}
+    weights = np.array([1 / _log_sigma(r) ** 2 for r in views])
+    weights /= weights.sum()
+    center = float(np.exp(weights @ np.log([r["calibrated_cm3"] for r in views])))
+    lower = float(np.exp(weights @ np.log([r["lower_cm3"] for r in views])))
+    upper = float(np.exp(weights @ np.log([r["upper_cm3"] for r in views])))
+    return {
+        "fused_cm3": center,
+        "fused_lower_cm3": lower,
+        "fused_upper_cm3": upper,
+        "fused_error": abs(center - true) / true if math.isfinite(true) else float("nan"),
+        "flagged": all(bool(r.get("flagged")) for r in views),
+    }
+
+
+def _sum_interval(centers, sigmas) -> tuple[float, float, float]:
+    """Σ of independent lognormal estimates (cm³) and a 90 % interval from the sum's variance (normal
+    approximation, Fenton–Wilkinson's first two moments)."""
+    centers, sigmas = np.asarray(centers, dtype=np.float64), np.asarray(sigmas, dtype=np.float64)
+    means = centers * np.exp(sigmas**2 / 2)
+    variance = float(np.sum(means**2 * np.expm1(sigmas**2)))
+    total = float(means.sum())
+    half = 1.6448536269514722 * math.sqrt(variance)
+    return total, max(0.0, total - half), total + half
+
+
+def _frame_interval(group: list[dict]) -> dict:
+    """A frame's total over its unflagged crops, with a 90 % interval (fruits' errors independent), and how
+    many crops were flagged and left out."""
+    kept = [r for r in _usable(group) if not r.get("flagged")]
+    total, lower, upper = _sum_interval([r["calibrated_cm3"] for r in kept], [_log_sigma(r) for r in kept])
+    flagged = sum(bool(r.get("flagged")) for r in group if r["found"])
+    return {"calibrated_total_cm3": total, "total_lower_cm3": lower, "total_upper_cm3": upper, "flagged": flagged}
+
+
+def _total_interval(objects: dict[str, dict]) -> dict:
+    """The fused objects' sum (flagged objects left out) with a 90 % interval, and the count left out."""
+    kept = [o for o in objects.values() if not o["flagged"] and math.isfinite(o["fused_cm3"])]
+    # each object's log σ from its (90 %) fused interval
+    sigmas = [math.log(o["fused_upper_cm3"] / o["fused_lower_cm3"]) / (2 * 1.6448536269514722) for o in kept]
+    total, lower, upper = _sum_interval([o["fused_cm3"] for o in kept], sigmas)
+    truth = [o["true_cm3"] for o in kept]
+    true_kept = float(sum(truth)) if kept and all(math.isfinite(t) for t in truth) else float("nan")
+    return {
+        "fused_cm3": total,
+        "fused_lower_cm3": lower,
+        "fused_upper_cm3": upper,
+        "fused_true_cm3": true_kept,
+        "objects_flagged": sum(o["flagged"] for o in objects.values()),
+    }
 
 
 def yield_markdown(report: dict[str, dict]) -> str:
@@ -89,6 +173,16 @@ def yield_markdown(report: dict[str, dict]) -> str:
             f"total relative volume error **{total['total_rve']:.4f}**; per-object error median "
             f"{total['median_object_error']:.4f}, max {total['max_object_error']:.4f}",
             "",
+        ]
+        if "fused_cm3" in total:
+            lines += [
+                f"fused over views (calibrated, inverse-variance): {total['fused_cm3']:.1f} cm³, 90 % interval "
+                f"{total['fused_lower_cm3']:.1f}–{total['fused_upper_cm3']:.1f} cm³ over the unflagged objects "
+                f"(true {total['fused_true_cm3']:.1f} cm³); {total['objects_flagged']} objects flagged "
+                "(every view's interval too wide) and left out",
+                "",
+            ]
+        lines += [
             "| object | frames (fitted) | median cm³ | IQR cm³ | true cm³ | rel. error | distance m |",
             "|---|---|---|---|---|---|---|",
         ]

@@ -145,3 +145,47 @@ def test_ensemble_needs_its_calibration_and_members(calibrations):
         ensemble_rows([r for r in rows if r["method"] == "near"], calibrations)
     only_one = calibrate([r for r in _rows(200, seed=6) if r["method"] == "far"])
     assert set(only_one) == {"far"}  # one method: nothing to combine
+
+
+def _view(frame: str, obj: str, center: float, sigma: float, flagged: bool = False, true: float = 120.0) -> dict:
+    return {
+        "method": "m",
+        "object_id": obj,
+        "frame_id": frame,
+        "file": None,
+        "distance_m": 0.8,
+        "found": True,
+        "volume_cm3": center,
+        "calibrated_cm3": center,
+        "volume_std_cm3": center * math.sqrt(math.expm1(sigma**2)),
+        "lower_cm3": center * math.exp(-1.645 * sigma),
+        "upper_cm3": center * math.exp(1.645 * sigma),
+        "flagged": flagged,
+        "true_volume_cm3": true,
+    }
+
+
+def test_yield_report_fuses_views_by_inverse_variance_and_leaves_flagged_crops_out():
+    from greenhouse_vision.trainers.yield_report import yield_markdown, yield_report
+
+    rows = [
+        _view("0", "T1", 100.0, 0.1),
+        _view("1", "T1", 200.0, 0.2),  # a quarter of the first view's weight
+        _view("0", "T2", 50.0, 0.9, flagged=True, true=60.0),
+        _view("1", "T2", 80.0, 0.8, flagged=True, true=60.0),
+    ]
+    report = yield_report(rows)["m"]
+    t1, t2 = report["objects"]["T1"], report["objects"]["T2"]
+    assert t1["fused_cm3"] == pytest.approx(100 * 2**0.2)  # exp(0.8·ln 100 + 0.2·ln 200)
+    # the views' errors taken as fully correlated: the fused log half-width is the weighted mean of theirs
+    assert math.log(t1["fused_upper_cm3"] / t1["fused_cm3"]) == pytest.approx(1.645 * (0.8 * 0.1 + 0.2 * 0.2))
+    assert t1["median_cm3"] == pytest.approx(150.0) and not t1["flagged"]
+    assert t2["flagged"]  # every view too uncertain: the object is flagged and left out of the fused total
+    total = report["total"]
+    assert total["objects_flagged"] == 1 and total["fused_true_cm3"] == pytest.approx(120.0)
+    assert total["fused_lower_cm3"] < t1["fused_cm3"] < total["fused_upper_cm3"]
+    frame = report["frames"]["0"]
+    assert frame["flagged"] == 1 and frame["total_cm3"] == pytest.approx(150.0)  # the raw total keeps everything
+    # the frame's calibrated total is T1's view alone: its lognormal mean 100·e^(σ²/2)
+    assert frame["calibrated_total_cm3"] == pytest.approx(100 * math.exp(0.005))
+    assert "1 objects flagged" in yield_markdown({"m": report})
