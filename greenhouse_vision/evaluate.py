@@ -83,6 +83,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         "the method 'ensemble' becomes available",
     )
     uncertainty.add_argument(
+        "--bias-model",
+        choices=("distance", "features", "constant", "none"),
+        default="distance",
+        help="--calibrate's model of each method's bias: linear in the log distance (default), in every "
+        "uncertainty feature (tighter on data like the calibration crops, worse off them), one constant, or none",
+    )
+    uncertainty.add_argument(
         "--flag-width",
         type=float,
         default=1.0,
@@ -255,7 +262,7 @@ def _write_calibration(rows, args, extra) -> dict:
     from greenhouse_vision.trainers.calibration import calibrate
     from greenhouse_vision.uncertainty import save_calibrations
 
-    calibrations = calibrate(rows)
+    calibrations = calibrate(rows, location=args.bias_model)
     save_calibrations(calibrations, args.calibrate, {**extra, "methods": args.methods})
     for name, calibration in calibrations.items():
         report = calibration.report

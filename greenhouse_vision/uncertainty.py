@@ -6,7 +6,7 @@ spread of its answers over rolls of the crop, the hybrid how far its fit and its
 method the crop's distance and point count. `crop_features` reads those per crop. `fit_calibration` learns, on a
 calibration split with known volumes, what they say about the error ``e = log(predicted / true)``:
 
-1. a *location* model (the method's bias, constant or linear in the features, fitted with Huber weights),
+1. a *location* model (the method's bias: by default linear in the log distance, fitted with Huber weights),
 2. a *scale* model ``log σ = γ · (features, features²)`` (Laplace likelihood of ``e − location``, ridge),
 3. split-conformal quantiles of the standardised residual ``(e − location) / σ`` at 5 % and 95 % (the finite-sample
    rank) per distance bin, so the 90 % interval covers 90 % of the calibration split's crops in each bin, whatever
@@ -44,7 +44,7 @@ COVERAGE = 0.9  # the intervals' nominal coverage
 DISTANCE_BINS = (0.6, 0.9)  # metres: inner edges of the distance bins with their own interval quantiles
 _Z = {0.9: 1.6448536269514722}  # the normal quantile at (1 + coverage) / 2: the std an interval's width implies
 _FLOOR = 1e-4  # |e| below this (0.01 % error) is one: log 0 would dominate the scale fit
-LOCATIONS = ("features", "constant", "none")
+LOCATIONS = ("distance", "features", "constant", "none")
 
 
 def _normal_quantile(p: float) -> float:
@@ -148,6 +148,8 @@ class Calibration:
     upper: list[float]
     count: int
     bins: list[float] = field(default_factory=list)
+    low: list[float] = field(default_factory=list)
+    high: list[float] = field(default_factory=list)
     coverage: float = COVERAGE
     report: dict = field(default_factory=dict)
 
@@ -155,6 +157,8 @@ class Calibration:
         columns = [np.asarray(features[name], dtype=np.float64) for name in self.features]
         size = len(next(iter(features.values()))) if features else 0
         x = np.stack(columns, -1) if columns else np.zeros((size, 0))
+        if self.low:  # no extrapolation: a feature beyond the calibration split's range is held at its edge
+            x = np.clip(x, np.asarray(self.low), np.asarray(self.high))
         x = (x - np.asarray(self.mean)) / np.asarray(self.scale)
         return np.concatenate([np.ones((len(x), 1)), x], -1)
 
@@ -222,7 +226,7 @@ def fit_calibration(
     log_true: np.ndarray,
     features: Mapping[str, np.ndarray],
     coverage: float = COVERAGE,
-    location: str = "features",
+    location: str = "distance",
     ridge: float = 1.0,
     min_count: int = 30,
     bins: Sequence[float] = DISTANCE_BINS,
@@ -234,7 +238,10 @@ def fit_calibration(
         features: name → ``(M,)``, e.g. from `crop_features`; a feature NaN on more than half the rows, or
             constant, is not used.
         coverage: the intervals' nominal coverage.
-        location: ``"features"`` (bias linear in the features), ``"constant"`` (one bias) or ``"none"``.
+        location: the bias model: ``"distance"`` (linear in the log distance: a partial view loses more of the
+            fruit far away; the default), ``"features"`` (linear in every feature: best on data like the
+            calibration split, worst when the data move away from it — see docs/methods/uncertainty.md),
+            ``"constant"`` (one bias) or ``"none"``.
         ridge: the regularisation of both linear models (on standardised features).
         min_count: fewer usable rows raise ValueError.
         bins: inner edges (metres, the crop's median depth) of the distance bins that get their own conformal
@@ -269,6 +276,11 @@ def fit_calibration(
         beta[0] = float(np.median(error))
     elif location == "features":
         beta = _huber_fit(design, error, ridge)
+    elif location == "distance" and "log_distance" in names:  # bias linear in log distance only
+        column = 1 + names.index("log_distance")
+        beta[[0, column]] = _huber_fit(design[:, [0, column]], error, ridge)
+    elif location == "distance":
+        beta[0] = float(np.median(error))
     residual = error - design @ beta
     gamma = _scale_fit(_quadratic(design), np.maximum(np.abs(residual), _FLOOR), ridge)
     standard = residual / np.exp(_quadratic(design) @ gamma)
@@ -289,6 +301,8 @@ def fit_calibration(
         upper=upper,
         count=count,
         bins=list(bins),
+        low=x.min(0).tolist(),
+        high=x.max(0).tolist(),
         coverage=coverage,
     )
     predicted = calibration.predict(log_predicted[keep], {n: x[:, i] for i, n in enumerate(names)})

@@ -80,7 +80,7 @@ def _heteroscedastic(count: int, seed: int):
 
 
 def test_calibration_covers_ninety_percent_everywhere():
-    calibration = fit_calibration("m", *_heteroscedastic(4000, seed=0))
+    calibration = fit_calibration("m", *_heteroscedastic(4000, seed=0), location="features")
     assert "constant" not in calibration.features  # a constant feature is dropped, not divided by 0
     assert calibration.count == 4000
     log_predicted, log_true, features = _heteroscedastic(20000, seed=1)
@@ -101,6 +101,8 @@ def test_constant_and_no_location_models():
     log_predicted, log_true, features = _heteroscedastic(3000, seed=2)
     constant = fit_calibration("m", log_predicted, log_true, features, location="constant")
     none = fit_calibration("m", log_predicted, log_true, features, location="none")
+    distance = fit_calibration("m", log_predicted, log_true, {"log_distance": features["d"]}, location="distance")
+    assert distance.location[0] == pytest.approx(0.1, abs=0.03) and abs(distance.location[1]) < 0.03  # x unseen
     assert constant.location[0] == pytest.approx(0.1, abs=0.02) and not any(constant.location[1:])
     assert not any(none.location)
     with pytest.raises(ValueError, match="unknown location model 'linear'; valid"):

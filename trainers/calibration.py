@@ -64,7 +64,7 @@ def _by_method(rows: list[dict]) -> dict[str, list[dict]]:
 def calibrate(
     rows: list[dict],
     coverage: float = COVERAGE,
-    location: str = "features",
+    location: str = "distance",
     ensemble: bool = True,
     folds: int = 5,
 ) -> dict[str, Calibration]:
@@ -176,7 +176,7 @@ def _interval_columns(row: dict, predicted: dict, flag_width: float) -> None:
         {
             "calibrated_cm3": math.exp(center) if ok else math.nan,
             # the lognormal's std around the calibrated volume, in cm³
-            "volume_std_cm3": math.exp(center) * math.sqrt(math.expm1(sigma**2)) if ok else math.nan,
+            "volume_std_cm3": math.exp(center) * math.sqrt(math.expm1(min(sigma**2, 700.0))) if ok else math.nan,
             "lower_cm3": lower if ok else math.nan,
             "upper_cm3": upper if ok else math.nan,
             "covered": (lower <= true <= upper) if ok and math.isfinite(true) else None,
