@@ -189,7 +189,15 @@ class VolumeEstimator(OnnxModel):
             "mask": np.ones((batch, MIN_POINTS), bool),
         }
         second = self.run({**placeholder, **head})  # the head, with a 9-point placeholder for the network
-        return {"volume": second["volume"], "semiaxes": fit.semiaxes, "point_weights": first["point_weights"]}
+        with np.errstate(divide="ignore", invalid="ignore"):
+            fit_log = np.where(fit.found, np.log(np.maximum(fit.volume, 1e-30) * 1e6), np.nan)
+        return {
+            "volume": second["volume"],
+            "semiaxes": fit.semiaxes,
+            "point_weights": first["point_weights"],
+            "fit_log_volume": fit_log,  # the hybrid's uncertainty features: its fit and its regression
+            "aux_log_volume": first["regression_log_volume"],
+        }
 
     def predict(self, points, mask=None, return_semiaxes: bool = False):
         """Volumes of fruit crops.
@@ -203,20 +211,23 @@ class VolumeEstimator(OnnxModel):
         Returns:
             ``(B,)`` float64 volumes in m³ (a one-crop input gives ``(1,)``), and the semi-axes if asked.
         """
+        out = self.outputs(points, mask)
+        if not return_semiaxes:
+            return out["volume"]
+        if "semiaxes" not in out:
+            raise ValueError(f"{self.path} has no semi-axis output")
+        return out["volume"], out["semiaxes"]
+
+    def outputs(self, points, mask=None) -> dict[str, np.ndarray]:
+        """`predict`'s crops → every output of `infer`, in batches, as float64 arrays (``volume`` in m³; a hybrid's
+        ``fit_log_volume`` / ``aux_log_volume`` too, its uncertainty features)."""
         if "colors" in self.input_names:
             raise ValueError(f"{self.path} takes point colours; the runtime supports colour-free regressors only")
         crops = _as_crops(points, mask)
-        volumes, semiaxes = [], []
-        for start in range(0, len(crops), self.batch_size):
-            out = self.infer(self._feeds(crops[start : start + self.batch_size]))
-            volumes.append(out["volume"])
-            semiaxes.append(out.get("semiaxes"))
-        volume = np.concatenate(volumes).astype(np.float64)
-        if not return_semiaxes:
-            return volume
-        if semiaxes[0] is None:
-            raise ValueError(f"{self.path} has no semi-axis output")
-        return volume, np.concatenate(semiaxes).astype(np.float64)
+        batches = [crops[start : start + self.batch_size] for start in range(0, len(crops), self.batch_size)]
+        parts = [self.infer(self._feeds(batch)) for batch in batches]
+        keys = [k for k in parts[0] if k != "point_weights"]  # (per point: batches differ in width)
+        return {k: np.concatenate([part[k] for part in parts]).astype(np.float64) for k in keys}
 
 
 class MildewClassifier(OnnxModel):

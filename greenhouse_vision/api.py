@@ -36,7 +36,8 @@ _BATCH = 32
 @dataclass
 class VolumeResult:
     """One crop's estimate: ``volume_cm3`` and, where the model gives them, ``semiaxes_mm`` (descending);
-    ``found=False`` with a ``reason`` when there is none; ``warnings`` (e.g. units) that did not stop it."""
+    ``found=False`` with a ``reason`` when there is none; ``warnings`` (e.g. units) that did not stop it; with a
+    calibration, an error bar (``volume_std_cm3``, ``lower_cm3``–``upper_cm3``: 90 %) and ``flagged``."""
 
     source: str
     found: bool
@@ -45,6 +46,13 @@ class VolumeResult:
     num_points: int = 0
     reason: str | None = None
     warnings: list[str] = field(default_factory=list)
+    # with a calibration (``load(..., calibration=FILE)``): the calibrated (bias-corrected) volume, its std, the
+    # 90 % interval for the true volume, and whether that interval is wider than ``flag_width`` × the volume
+    calibrated_cm3: float | None = None
+    volume_std_cm3: float | None = None
+    lower_cm3: float | None = None
+    upper_cm3: float | None = None
+    flagged: bool | None = None
 
     def to_dict(self) -> dict:
         row = asdict(self)
@@ -66,6 +74,55 @@ class MildewResult:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+@dataclass
+class _Volumes:
+    """What a model's ``_volumes`` gives: ``volume (B,)`` m³, ``semiaxes (B, 3)`` m (or None), ``found (B,)``,
+    ``reasons`` (why nothing was found, or None), ``features`` (each crop's own uncertainty features beyond
+    `crop_features`' defaults, or None) and, for the ensemble, its finished ``intervals``."""
+
+    volume: np.ndarray
+    semiaxes: np.ndarray | None
+    found: np.ndarray
+    reasons: list | None = None
+    features: list[dict] | None = None
+    intervals: list | None = None
+
+
+def _feature_table(out: _Volumes, crops: list[np.ndarray]) -> dict[str, np.ndarray]:
+    from greenhouse_vision.uncertainty import crop_features
+
+    rows = out.features or [crop_features(crop, float(v)) for crop, v in zip(crops, out.volume)]
+    names = dict.fromkeys(k for row in rows for k in row)
+    return {k: np.array([row.get(k, np.nan) for row in rows], dtype=np.float64) for k in names}
+
+
+def _calibrated(calibration, out: _Volumes, crops) -> tuple[np.ndarray, ...]:
+    """``calibration`` on ``out``: log centre, σ and log bounds per crop (NaN where nothing was found)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_volume = np.where(out.found, np.log(np.asarray(out.volume, dtype=np.float64) * 1e6), np.nan)
+    predicted = calibration.predict(log_volume, _feature_table(out, crops))
+    return predicted["log_center"], predicted["sigma"], predicted["log_lower"], predicted["log_upper"]
+
+
+def _interval_dicts(log_center, sigma, lower, upper, volume, flag_width: float) -> list[dict | None]:
+    out = []
+    for c, s, lo, hi, v in zip(log_center, sigma, lower, upper, volume):
+        if not (np.isfinite(c) and np.isfinite(s)):
+            out.append(None)
+            continue
+        center = float(np.exp(c))
+        out.append(
+            {
+                "calibrated_cm3": center,
+                "volume_std_cm3": center * float(np.sqrt(np.expm1(min(s * s, 700.0)))),
+                "lower_cm3": float(np.exp(lo)),
+                "upper_cm3": float(np.exp(hi)),
+                "flagged": bool(np.exp(hi) - np.exp(lo) > flag_width * float(v) * 1e6),
+            }
+        )
+    return out
 
 
 @dataclass
@@ -111,9 +168,13 @@ class Model:
             usable.append((index, points.astype(np.float32), notes + ([problem] if problem else [])))
         for start in range(0, len(usable), _BATCH):
             chunk = usable[start : start + _BATCH]
-            volumes, semiaxes, found, *why = self._volumes([points for _, points, _ in chunk])
-            reasons = why[0] if why else [None] * len(chunk)
-            for (index, points, notes), volume, axes, ok, reason in zip(chunk, volumes, semiaxes, found, reasons):
+            crops = [points for _, points, _ in chunk]
+            out = self._volumes(crops)
+            intervals = self._intervals(out, crops)
+            semiaxes = out.semiaxes if out.semiaxes is not None else [None] * len(chunk)
+            reasons = out.reasons or [None] * len(chunk)
+            rows = zip(chunk, out.volume, semiaxes, out.found, reasons, intervals)
+            for (index, points, notes), volume, axes, ok, reason, interval in rows:
                 ok = bool(ok) and bool(np.isfinite(volume))
                 results[index] = VolumeResult(
                     items[index].source,
@@ -123,13 +184,25 @@ class Model:
                     len(points),
                     None if ok else (reason or "no valid ellipsoid in this crop"),
                     notes,
+                    **(interval if ok and interval else {}),
                 )
         return results
 
-    def _volumes(self, crops: list[np.ndarray]):
-        """``(volume m³ (B,), semiaxes m (B, 3) or Nones, found (B,)[, reasons])`` for checked crops; the
-        optional fourth is a list of why nothing was found (None where found or unknown)."""
+    def _volumes(self, crops: list[np.ndarray]) -> _Volumes:
+        """The estimates for checked crops (float32 ``(N_i, 3)`` metres)."""
         raise NotImplementedError
+
+    calibration = None  # a `greenhouse_vision.uncertainty.Calibration` of this model's estimates
+    flag_width = 1.0
+
+    def _intervals(self, out: _Volumes, crops: list[np.ndarray]) -> list[dict | None]:
+        """Each crop's calibrated volume, std and 90 % interval in cm³ and its flag (None without a calibration)."""
+        if out.intervals is not None:
+            return out.intervals
+        if self.calibration is None:
+            return [None] * len(crops)
+        log_center, sigma, lower, upper = _calibrated(self.calibration, out, crops)
+        return _interval_dicts(log_center, sigma, lower, upper, out.volume, self.flag_width)
 
     # -- mildew ----------------------------------------------------------------------------------------------
     def _predict_images(self, items: list[_Item]) -> list[MildewResult]:
@@ -171,10 +244,7 @@ class _OnnxModel(Model):
             self.threshold, self.class_names = self.runtime.threshold, self.runtime.class_names
 
     def _volumes(self, crops):
-        with_axes = "semiaxes" in self.runtime.output_names or self.runtime.fitter is not None
-        out = self.runtime.predict(crops, return_semiaxes=with_axes)
-        volume, semiaxes = out if with_axes else (out, [None] * len(crops))
-        return volume, semiaxes, np.isfinite(volume) & (volume > 0)
+        return _regressor_volumes(self.runtime.outputs(crops), crops)
 
     def _p_mildew(self, images):
         return self.runtime.predict(images)
@@ -201,10 +271,7 @@ class _CheckpointModel(Model):
         network = self.trained.network
         num_points, padding = getattr(network, "num_points", None), getattr(network, "padding", "mask")
         points, mask = pad_crops(crops, num_points, self._rng, padding)
-        out = self.trained.run_feeds({"points": points, "mask": mask})
-        volume = out["volume"].astype(np.float64)
-        semiaxes = out.get("semiaxes", [None] * len(crops))
-        return volume, semiaxes, np.isfinite(volume) & (volume > 0)
+        return _regressor_volumes(self.trained.run_feeds({"points": points, "mask": mask}), crops)
 
     def _p_mildew(self, images):
         from greenhouse_vision.preprocess import normalise_images, square_resize
@@ -213,6 +280,25 @@ class _CheckpointModel(Model):
         squares = [square_resize(image, int(hparams["image_size"])) for image in images]
         feeds = {"image": normalise_images(squares, hparams["mean"], hparams["std"])}
         return self.trained.run_feeds(feeds)["probabilities"][:, 1]
+
+
+def _regressor_volumes(out: dict[str, np.ndarray], crops) -> _Volumes:
+    """A regressor's (or the hybrid's) outputs → `_Volumes`, with the hybrid's own uncertainty features."""
+    from greenhouse_vision.uncertainty import crop_features, hybrid_features
+
+    volume = np.asarray(out["volume"], dtype=np.float64)
+    extra = [{}] * len(crops)
+    if "fit_log_volume" in out:
+        own = hybrid_features(out["fit_log_volume"], out["aux_log_volume"])
+        extra = [{k: float(v[i]) for k, v in own.items()} for i in range(len(crops))]
+    features = [crop_features(c, float(v), extra=e) for c, v, e in zip(crops, volume, extra)]
+    semiaxes = out.get("semiaxes")
+    return _Volumes(
+        volume,
+        None if semiaxes is None else np.asarray(semiaxes),
+        np.isfinite(volume) & (volume > 0),
+        features=features,
+    )
 
 
 class _FitterModel(Model):
@@ -229,7 +315,7 @@ class _FitterModel(Model):
         import torch
 
         from greenhouse_vision.datasets import Crop, collate_crops
-        from greenhouse_vision.trainers.evaluation import _takes_seeds, crop_seed
+        from greenhouse_vision.trainers.evaluation import _takes_seeds, crop_seed, fit_features
 
         items = [Crop(points=crop.astype(np.float64)) for crop in crops]
         batch = collate_crops(items, dtype=torch.float64)
@@ -238,16 +324,46 @@ class _FitterModel(Model):
         with torch.no_grad():
             generator = torch.Generator().manual_seed(self.seed)
             fit = self.fitter(batch["points"], batch["mask"], generator=generator, **extra)
-        return fit.volume.numpy(), fit.semiaxes.numpy(), fit.found.numpy(), fit.reasons()
+        features = [fit_features(fit, i, crop) for i, crop in enumerate(crops)]
+        return _Volumes(fit.volume.numpy(), fit.semiaxes.numpy(), fit.found.numpy(), fit.reasons(), features)
 
 
-def load(model: str | Path, **kwargs) -> Model:
-    """A model to ``predict`` with: a ``.ckpt`` (torch), an ``.onnx`` (torch-free runtime) or a fitter's name.
+def load(
+    model: str | Path,
+    calibration: str | Path | None = None,
+    method: str | None = None,
+    members: dict[str, str | Path] | None = None,
+    flag_width: float = 1.0,
+    **kwargs,
+) -> Model:
+    """A model to ``predict`` with: a ``.ckpt`` (torch), an ``.onnx`` (torch-free runtime), a fitter's name, or
+    ``"ensemble"``.
 
-    Keyword arguments go to the backend: a checkpoint's inference overrides (``test_rotations``), the runtime's
-    ``providers`` / ``threads``, or the fitter's settings (``threshold``, ``num_hypotheses``, ``seed``).
+    Args:
+        model: the file or name.
+        calibration: a ``gv-evaluate --calibrate`` file: every estimate then carries a calibrated volume, its std
+            and a 90 % interval (`VolumeResult`); needed by ``"ensemble"``.
+        method: which of the file's calibrations is this model's (default: the fitter's name, or for a model file
+            the file's only regressor entry).
+        members: for ``"ensemble"``: the model file of each member the calibration names that is not a fitter,
+            e.g. ``{"pointnet2": "model.onnx"}`` (a checkpoint or an ONNX file; fitters are built by name, each
+            with the ``kwargs`` it takes).
+        flag_width: a crop whose 90 % interval is wider than this × its volume is ``flagged``.
+        kwargs: go to the backend: a checkpoint's inference overrides (``test_rotations``), the runtime's
+            ``providers`` / ``threads``, or the fitter's settings (``threshold``, ``num_hypotheses``, ``seed``).
     """
     text = str(model)
+    if text == "ensemble":
+        return _EnsembleModel(calibration, members or {}, flag_width, **kwargs)
+    built = _build(text, **kwargs)
+    if calibration is not None:
+        calibrations = _read_calibrations(calibration)
+        built.calibration = calibrations[_calibration_name(calibrations, text, method, calibration)]
+        built.flag_width = flag_width
+    return built
+
+
+def _build(text: str, **kwargs) -> Model:
     suffix = Path(text).suffix.lower()
     if suffix == ".onnx":
         return _OnnxModel(text, **kwargs)
@@ -265,8 +381,89 @@ def load(model: str | Path, **kwargs) -> Model:
     close = difflib.get_close_matches(text, fitters, n=2, cutoff=0.6)
     hint = f" (did you mean {', '.join(repr(c) for c in close)}?)" if close else ""
     raise ValueError(
-        f"{text!r} is neither a model file (.ckpt, .onnx) nor a registered fitter{hint}; fitters: {fitters}"
+        f"{text!r} is neither a model file (.ckpt, .onnx), a registered fitter nor 'ensemble'{hint}; fitters: {fitters}"
     )
+
+
+def _read_calibrations(calibration) -> dict:
+    from greenhouse_vision.uncertainty import load_calibrations
+
+    return load_calibrations(calibration)[0]
+
+
+def _calibration_name(calibrations: dict, model: str, method: str | None, path) -> str:
+    """The calibration entry for ``model``: ``method``, else a fitter's own name, else the only non-fitter."""
+    from greenhouse_vision.models import list_models
+
+    if method is not None:
+        if method not in calibrations:
+            raise ValueError(f"{path} has no calibration {method!r}; it has {sorted(calibrations)}")
+        return method
+    if model in calibrations:
+        return model
+    fitters = set(list_models("fitter")) | {"ensemble"}
+    others = [name for name in calibrations if name not in fitters]
+    if len(others) != 1:
+        raise ValueError(f"which of {path}'s calibrations {sorted(calibrations)} is {model}'s? pass method=NAME")
+    return others[0]
+
+
+def _accepted(fitter: str, kwargs: dict) -> dict:
+    """The keyword arguments of ``kwargs`` the fitter ``fitter`` (or its `_FitterModel`: ``seed``) takes."""
+    import inspect
+
+    from greenhouse_vision.models.registry import registered
+
+    names = set(inspect.signature(registered(fitter)).parameters) | {"seed"}
+    return {k: v for k, v in kwargs.items() if k in names}
+
+
+class _EnsembleModel(Model):
+    """``"ensemble"``: its members' calibrated estimates weighted by inverse variance, with the ensemble's own
+    calibrated interval (as ``gv-evaluate --methods ensemble``)."""
+
+    def __init__(self, calibration, members: dict, flag_width: float = 1.0, **kwargs):
+        from greenhouse_vision.models import list_models
+
+        if calibration is None:
+            raise ValueError("the ensemble weighs its members by calibrated errors: load('ensemble', calibration=FILE)")
+        super().__init__("ensemble")
+        calibrations = _read_calibrations(calibration)
+        if "ensemble" not in calibrations:
+            raise ValueError(f"{calibration} has no ensemble: calibrate two or more methods together")
+        self.calibration = calibrations["ensemble"]
+        self.flag_width = flag_width
+        self.members = {}
+        for name in self.calibration.report["members"]:
+            if name in members:
+                self.members[name] = _build(str(members[name]))
+            elif name in list_models("fitter"):  # the fitter settings each fitter takes
+                self.members[name] = _build(name, **_accepted(name, kwargs))
+            else:
+                raise ValueError(f"the ensemble's member {name!r} is a trained model: pass members={{{name!r}: PATH}}")
+            self.members[name].calibration = calibrations[name]
+
+    def _volumes(self, crops):
+        from greenhouse_vision.uncertainty import combine, crop_features, ensemble_features
+
+        centers, sigmas = [], []
+        for model in self.members.values():
+            log_center, sigma, _, _ = _calibrated(model.calibration, model._volumes(crops), crops)
+            centers.append(log_center)
+            sigmas.append(sigma)
+        centers, sigmas = np.stack(centers, 1), np.stack(sigmas, 1)
+        center, sigma, spread = combine(centers, sigmas)
+        count = np.isfinite(centers).sum(1)
+        base = [crop_features(crop, float("nan")) for crop in crops]
+        table = {k: np.array([b[k] for b in base]) for k in ("log_distance", "log_points")}
+        own = self.calibration.predict(center, ensemble_features(sigma, spread, count, table))
+        volume = np.exp(own["log_center"]) * 1e-6  # m³: the ensemble's calibrated centre
+        found = count > 0
+        intervals = _interval_dicts(
+            own["log_center"], own["sigma"], own["log_lower"], own["log_upper"], volume, self.flag_width
+        )
+        reasons = [None if ok else "no member method found a volume" for ok in found]
+        return _Volumes(np.where(found, volume, np.nan), None, found, reasons, intervals=intervals)
 
 
 # ---- inputs ------------------------------------------------------------------------------------------------

@@ -33,6 +33,7 @@ __all__ = [
     "DISTANCE_BINS",
     "Calibration",
     "crop_features",
+    "hybrid_features",
     "fit_calibration",
     "combine",
     "ensemble_features",
@@ -98,6 +99,15 @@ def crop_features(
     for key, value in (extra or {}).items():
         features[key] = float(value)
     return features
+
+
+def hybrid_features(fit_log_volume: np.ndarray, regression_log_volume: np.ndarray) -> dict[str, np.ndarray]:
+    """The hybrid's own uncertainty features, ``(B,)`` each: ``fit_found`` (1 where its fitter answered) and
+    ``disagreement`` (|log fit volume − log regression volume|, 0 without a fit)."""
+    fit_log_volume = np.asarray(fit_log_volume, dtype=np.float64)
+    fitted = np.isfinite(fit_log_volume)
+    gap = np.abs(np.where(fitted, fit_log_volume, 0.0) - np.asarray(regression_log_volume, dtype=np.float64))
+    return {"fit_found": fitted.astype(np.float64), "disagreement": np.where(fitted, gap, 0.0)}
 
 
 def _ellipsoid_features(points, center, semiaxes, rotation, inliers) -> dict[str, float]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import difflib
 from collections.abc import Callable
 
-__all__ = ["register_model", "build_model", "list_models", "model_kind"]
+__all__ = ["register_model", "build_model", "list_models", "model_kind", "registered"]
 
 _REGISTRY: dict[str, tuple[Callable, str]] = {}
 
@@ -30,6 +30,12 @@ def list_models(kind: str | None = None) -> list[str]:
 def model_kind(name: str) -> str:
     _check(name)
     return _REGISTRY[name][1]
+
+
+def registered(name: str) -> Callable:
+    """The class or factory registered as ``name`` (to read its signature); unknown names raise ValueError."""
+    _check(name)
+    return _REGISTRY[name][0]
 
 
 def build_model(name: str, **kwargs):

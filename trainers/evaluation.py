@@ -27,10 +27,11 @@ from greenhouse_vision.models.ellipsoid import FIT_STATUS
 from greenhouse_vision.models.ops import ellipsoid_iou
 from greenhouse_vision.preprocess import crop_indices
 from greenhouse_vision.trainers.tasks import load_model
-from greenhouse_vision.uncertainty import crop_features
+from greenhouse_vision.uncertainty import crop_features, hybrid_features
 
 __all__ = [
     "RegressorMethod",
+    "fit_features",
     "build_methods",
     "evaluate_crops",
     "summarize",
@@ -104,14 +105,12 @@ class RegressorMethod:
         out = self.model(points.float(), mask, **seeded)
         volume = out["volume"].double()
         nan = lambda *shape: torch.full(shape, float("nan"), dtype=torch.float64)
+        # (the regressor's spread over test-time rolls, ``log_volume_spread``, is not a feature: it added nothing
+        # measurable to its calibration — docs/methods/uncertainty.md — and the ONNX graph does not give it)
         extra = {}
-        if "log_volume_spread" in out:  # a regressor's spread over test-time rolls
-            extra["spread"] = out["log_volume_spread"].double()
         if "fit_log_volume" in out:  # the hybrid: did its fitter answer, and how far from its own regression
-            fitted = torch.isfinite(out["fit_log_volume"])
-            gap = (out["fit_log_volume"] - out["aux_log_volume"]).abs().double()
-            extra["fit_found"] = fitted.double()
-            extra["disagreement"] = torch.where(fitted, gap, torch.zeros_like(gap))
+            own = hybrid_features(out["fit_log_volume"].double().numpy(), out["aux_log_volume"].double().numpy())
+            extra = {k: torch.from_numpy(v) for k, v in own.items()}
         return EllipsoidFit(
             center=nan(batch, 3),
             semiaxes=nan(batch, 3),
@@ -266,7 +265,7 @@ def _row(crop: Crop, name: str, fit, i: int, iou, batch, has_labels: bool, secon
         "fruit": crop.fruit,
         "object_id": crop.object_id,
         "frame_id": crop.frame_id,
-        "distance_m": float(np.median(np.asarray(crop.points)[:, 2])),
+        "distance_m": _distance(crop.points),
         "num_points": len(crop.points),
         "found": found,
         "volume_cm3": volume * 1e6,
@@ -280,7 +279,7 @@ def _row(crop: Crop, name: str, fit, i: int, iou, batch, has_labels: bool, secon
         "reason": None if found else _reason(fit, i),
     }
     if found:
-        row.update({f"u_{k}": v for k, v in _features(crop, fit, i, volume).items()})
+        row.update({f"u_{k}": v for k, v in fit_features(fit, i, crop.points).items()})
     if has_labels and found and bool(fit.inliers[i].any()):
         n = len(crop.points)
         predicted = fit.inliers[i, :n].numpy()
@@ -291,17 +290,26 @@ def _row(crop: Crop, name: str, fit, i: int, iou, batch, has_labels: bool, secon
     return row
 
 
-def _features(crop: Crop, fit, i: int, volume: float) -> dict[str, float]:
-    """`crop_features` of fit ``i``: its ellipsoid where it has one, and what the method says of itself."""
-    n = len(crop.points)
+def fit_features(fit, i: int, points) -> dict[str, float]:
+    """`crop_features` of cloud ``i`` of a batched fit: its ellipsoid and inliers where it has them, soft RANSAC's
+    hypothesis spread, and what the method says of itself (``fit.extra``). ``points``: the crop, ``(N, 3)``."""
+    volume = float(fit.volume[i])
     extra = {k: float(v[i]) for k, v in (fit.extra or {}).items()}
     volume_std = getattr(fit, "volume_std", None)
-    if volume_std is not None:  # soft RANSAC: the spread of its hypotheses' volumes
+    if volume_std is not None and bool(fit.found[i]):  # soft RANSAC: the spread of its hypotheses' volumes
         extra["spread"] = float(volume_std[i]) / max(volume, 1e-12)
-    has_ellipsoid = bool(torch.isfinite(fit.center[i]).all())
+    has_ellipsoid = bool(fit.found[i]) and bool(torch.isfinite(fit.center[i]).all())
     ellipsoid = (fit.center[i].numpy(), fit.semiaxes[i].numpy(), fit.rotation[i].numpy()) if has_ellipsoid else ()
+    n = len(points)
     inliers = fit.inliers[i, :n].numpy() if has_ellipsoid and bool(fit.inliers[i].any()) else None
-    return crop_features(crop.points, volume, *ellipsoid, inliers=inliers, extra=extra)
+    return crop_features(points, volume, *ellipsoid, inliers=inliers, extra=extra)
+
+
+def _distance(points) -> float:
+    """The crop's median depth over its finite points (metres)."""
+    points = np.asarray(points, dtype=np.float64)
+    finite = points[np.isfinite(points).all(1)]
+    return float(np.median(finite[:, 2])) if len(finite) else float("nan")
 
 
 def _mean(values) -> float | None:

@@ -188,7 +188,8 @@ def _trained(network: nn.Module, hparams: dict, source: str, trained: bool) -> T
     @torch.inference_mode()
     def run_feeds(feeds: dict) -> dict:
         out = network(torch.from_numpy(feeds["points"]), torch.from_numpy(feeds["mask"]))
-        return {k: out[k].numpy() for k in ("volume", "semiaxes") if k in out}
+        # with the hybrid's fit and regression log-volumes (its uncertainty features) where it has them
+        return {k: out[k].numpy() for k in ("volume", "semiaxes", "fit_log_volume", "aux_log_volume") if k in out}
 
     return TrainedModel("volume", network, hparams, source, trained, run_feeds)
 

@@ -1,0 +1,73 @@
+"""Error bars through the Python API: ``load(..., calibration=)`` and ``load("ensemble")`` give what gv-evaluate
+gives for the same crops."""
+
+import math
+
+import numpy as np
+import pytest
+
+from greenhouse_vision import load
+from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+from greenhouse_vision.trainers.calibration import ENSEMBLE, apply_calibrations, calibrate, ensemble_rows
+from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops
+from greenhouse_vision.uncertainty import save_calibrations
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    """A calibration of ransac and direct (fitters: no weights needed) on 60 crops, and 12 other crops."""
+    methods = build_methods("ransac,direct", iterations=200)
+    spec = named_set("noisy_segment")
+    calibration_crops = [generate_crop(spec, 1, i) for i in range(60)]
+    calibrations = calibrate(evaluate_crops(calibration_crops, methods, progress=False))
+    path = save_calibrations(calibrations, tmp_path_factory.mktemp("cal") / "cal.json")
+    crops = [generate_crop(spec, 2, i) for i in range(12)]
+    rows = evaluate_crops(crops, methods, progress=False)
+    apply_calibrations(rows, calibrations)
+    rows += ensemble_rows(rows, calibrations)
+    return path, crops, rows
+
+
+def test_a_calibrated_fitter_gives_gv_evaluates_intervals(setup):
+    path, crops, rows = setup
+    results = load("ransac", calibration=path, num_hypotheses=200).predict([c.points for c in crops])
+    expected = [r for r in rows if r["method"] == "ransac"]
+    for result, row in zip(results, expected):
+        assert result.found == row["found"]
+        if not result.found:
+            assert result.lower_cm3 is None and result.flagged is None
+            continue
+        assert result.volume_cm3 == pytest.approx(row["volume_cm3"], rel=1e-5)  # the API reads points as float32
+        for key in ("calibrated_cm3", "volume_std_cm3", "lower_cm3", "upper_cm3"):
+            assert getattr(result, key) == pytest.approx(row[key], rel=1e-4), key  # (its features from float32 points)
+        assert result.lower_cm3 < result.calibrated_cm3 < result.upper_cm3
+        assert result.flagged == row["flagged"]
+        assert {"lower_cm3", "upper_cm3", "flagged"} <= set(result.to_dict())
+
+
+def test_the_ensemble_through_load_matches_gv_evaluate(setup):
+    path, crops, rows = setup
+    results = load(ENSEMBLE, calibration=path, num_hypotheses=200).predict([c.points for c in crops])
+    expected = [r for r in rows if r["method"] == ENSEMBLE]
+    assert len(results) == len(expected) == 12
+    for result, row in zip(results, expected):
+        assert result.found == row["found"]
+        assert result.volume_cm3 == pytest.approx(row["volume_cm3"], rel=1e-4)
+        assert result.lower_cm3 == pytest.approx(row["lower_cm3"], rel=1e-4)
+        assert result.upper_cm3 == pytest.approx(row["upper_cm3"], rel=1e-4)
+        assert math.isclose(result.calibrated_cm3, result.volume_cm3)  # the ensemble reports its calibrated centre
+
+
+def test_uncalibrated_models_give_no_error_bar_and_bad_calibrations_are_refused(setup, tmp_path):
+    path, crops, _ = setup
+    (result,) = load("ransac", num_hypotheses=200).predict(crops[0].points)
+    assert result.volume_std_cm3 is None and result.lower_cm3 is None
+    with pytest.raises(ValueError, match=r"calibration=FILE"):
+        load(ENSEMBLE)
+    with pytest.raises(ValueError, match=r"has no calibration 'pointnet2'; it has \['direct', 'ensemble', 'ransac'\]"):
+        load("ransac", calibration=path, method="pointnet2")
+    with pytest.raises(ValueError, match="pass method=NAME"):
+        load("llsq", calibration=path)  # a fitter the file does not know, and no single regressor entry
+    with pytest.raises(FileNotFoundError, match="no calibration file"):
+        load("ransac", calibration=tmp_path / "absent.json")
+    assert np.isfinite(load("direct", calibration=path).predict(crops[0].points)[0].upper_cm3)
