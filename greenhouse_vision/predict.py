@@ -2,12 +2,14 @@
 
     gv-predict --model best.ckpt|model.onnx|ransac SOURCE [SOURCE ...] [--out DIR]
     gv-predict --model ransac capture/ --boxes detections.csv [--truth truth.csv]   # an RGB-D capture
+    gv-predict --model ensemble --calibration cal.json --member pointnet2=model.onnx crops/   # with error bars
 
 SOURCE is a photo, a folder of photos, a crop (.npz, .ply, .pcd), a folder of crops, or an RGB-D capture (a
 folder with color/ and depth/ PNGs and intrinsic.json, or a RealSense .bag) cut into crops by --boxes (a
 detector's boxes) or --colour (an HSV mask). Writes DIR/predictions.csv and .json (one row per item: volume in
 cm³ and semi-axes in mm, or P(mildew) and the class at the model's threshold; found and a reason when there is
-no estimate) and, for captures, DIR/yield.md and .json: each fruit's median volume over the frames it is in.
+no estimate; with --calibration a std and a 90 % interval) and, for captures, DIR/yield.md and .json: each
+fruit's median volume over the frames it is in (with --calibration also the views fused by their uncertainty).
 A .onnx model runs on the torch-free runtime; a .ckpt or a fitter's name needs the training install.
 """
 
@@ -36,6 +38,25 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--truth", help="for an RGB-D capture: CSV object_id,volume_cm3 (adds errors to the table)")
     parser.add_argument("--depth-scale", type=float, help="for a PNG capture: depth units per metre (RealSense: 1000)")
     parser.add_argument("--threshold", type=float, help="a fitter's inlier threshold in metres")
+    parser.add_argument(
+        "--calibration",
+        metavar="FILE.json",
+        help="a gv-evaluate --calibrate file: each volume gets a std and a 90 %% interval (needed by --model ensemble)",
+    )
+    parser.add_argument("--calibration-method", metavar="NAME", help="which of the file's calibrations is --model's")
+    parser.add_argument(
+        "--member",
+        action="append",
+        default=[],
+        metavar="LABEL=PATH",
+        help="for --model ensemble: a trained member's model file (e.g. pointnet2=model.onnx); fitters need none",
+    )
+    parser.add_argument(
+        "--flag-width",
+        type=float,
+        default=1.0,
+        help="flag volumes whose 90 %% interval is wider than this fraction of the volume (default 1.0)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser.parse_args(argv)
 
@@ -125,17 +146,39 @@ def _yield_rows(results, name: str) -> list[dict]:
                 "distance_m": ids.get("distance_m", float("nan")),
             }
         )
+        if result.lower_cm3 is not None:  # calibrated: the yield report fuses views by their intervals
+            keys = ("calibrated_cm3", "volume_std_cm3", "lower_cm3", "upper_cm3", "flagged")
+            rows[-1].update({key: getattr(result, key) for key in keys})
     return rows
+
+
+def _member(text: str) -> tuple[str, str]:
+    if "=" not in text:
+        raise ValueError(f"--member {text!r}: expected LABEL=PATH, e.g. pointnet2=model.onnx")
+    label, path = (part.strip() for part in text.split("=", 1))
+    return label, path
 
 
 def _table(results, task: str, limit: int = 20) -> str:
     if task == "volume":
-        lines = ["| item | found | volume cm³ | semi-axes mm | reason |", "|---|---|---|---|---|"]
+        intervals = any(getattr(r, "lower_cm3", None) is not None for r in results)
+        extra = " 90 % interval cm³ |" if intervals else ""
+        lines = [
+            f"| item | found | volume cm³ |{extra} semi-axes mm | reason |",
+            "|---|---|---|---|---|" + "---|" * intervals,
+        ]
         for r in results[:limit]:
             volume = "–" if r.volume_cm3 is None else f"{r.volume_cm3:.1f}"
             axes = "–" if r.semiaxes_mm is None else " ".join(f"{a:.1f}" for a in r.semiaxes_mm)
-            reason = "; ".join(filter(None, [r.reason, *r.warnings]))
-            lines.append(f"| {Path(r.source).name} | {'yes' if r.found else 'no'} | {volume} | {axes} | {reason} |")
+            reason = "; ".join(
+                filter(None, [r.reason, *r.warnings, "flagged: interval too wide" if r.flagged else None])
+            )
+            cell = ""
+            if intervals:
+                cell = " – |" if r.lower_cm3 is None else f" {r.lower_cm3:.1f}–{r.upper_cm3:.1f} |"
+            lines.append(
+                f"| {Path(r.source).name} | {'yes' if r.found else 'no'} | {volume} |{cell} {axes} | {reason} |"
+            )
     else:
         lines = ["| item | P(mildew) | class | reason |", "|---|---|---|---|"]
         for r in results[:limit]:
@@ -166,6 +209,10 @@ def main(argv=None) -> int:
         from greenhouse_vision.api import load
 
         kwargs = {"threshold": args.threshold} if args.threshold is not None else {}
+        if args.calibration:
+            kwargs.update(calibration=args.calibration, method=args.calibration_method, flag_width=args.flag_width)
+        if args.member:
+            kwargs["members"] = dict(_member(text) for text in args.member)
         model = load(args.model, **kwargs)
         sources, captures = [], []
         for source in map(Path, args.sources):

@@ -71,3 +71,27 @@ def test_uncalibrated_models_give_no_error_bar_and_bad_calibrations_are_refused(
     with pytest.raises(FileNotFoundError, match="no calibration file"):
         load("ransac", calibration=tmp_path / "absent.json")
     assert np.isfinite(load("direct", calibration=path).predict(crops[0].points)[0].upper_cm3)
+
+
+def test_predict_cli_writes_intervals_for_the_ensemble(setup, tmp_path, capsys):
+    import csv
+
+    from greenhouse_vision import predict as predict_cli
+    from greenhouse_vision.datasets import save_crop
+
+    path, crops, rows = setup
+    folder = tmp_path / "crops"
+    folder.mkdir()
+    for i, crop in enumerate(crops[:4]):
+        save_crop(folder / f"c{i}.npz", crop)
+    out = tmp_path / "out"
+    args = ["--model", ENSEMBLE, "--calibration", str(path), str(folder), "--out", str(out), "--no-progress"]
+    assert predict_cli.main(args) == 0
+    assert "90 % interval cm³" in capsys.readouterr().out
+    written = list(csv.DictReader((out / "predictions.csv").open()))
+    expected = load(ENSEMBLE, calibration=path).predict([c.points for c in crops[:4]])  # ransac at its defaults
+    for row, want in zip(written, expected):
+        assert float(row["lower_cm3"]) == pytest.approx(want.lower_cm3, rel=1e-4)
+        assert float(row["upper_cm3"]) == pytest.approx(want.upper_cm3, rel=1e-4)
+    assert predict_cli.main([*args[:4], "--member", "pointnet2", str(folder), "--out", str(out)]) == 2
+    assert "expected LABEL=PATH" in capsys.readouterr().err
