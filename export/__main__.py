@@ -28,6 +28,15 @@ def main(argv: list[str] | None = None) -> int:
     onnx.add_argument("--opset", type=int, default=18)
     onnx.add_argument("--exporter", default="auto", choices=["auto", "dynamo", "torchscript"])
     onnx.add_argument("--no-parity", action="store_true", help="skip the onnxruntime-vs-torch check")
+    onnx.add_argument(
+        "--calibration",
+        metavar="FILE.json",
+        help="a gv-evaluate --calibrate file: store this regressor's calibration in the ONNX metadata (the runtime "
+        "then gives every volume a std and a 90 %% interval)",
+    )
+    onnx.add_argument(
+        "--calibration-method", metavar="NAME", help="which of the file's calibrations (default: its one regressor)"
+    )
 
     bench = commands.add_parser("bench", help="time ONNX models against a deployment profile")
     bench.add_argument("models", nargs="+", help="ONNX files written by `python -m greenhouse_vision.export onnx`")
@@ -62,6 +71,15 @@ def _onnx(args) -> int:
     if args.test_rotations is not None and not args.ckpt:
         raise ValueError("--test-rotations applies to --ckpt; with --config, set model.args.test_rotations")
     exportable = from_checkpoint(args.ckpt, args.test_rotations) if args.ckpt else from_config(args.config, args.set)
+    if args.calibration:
+        from greenhouse_vision.models import list_models
+        from greenhouse_vision.uncertainty import choose_calibration, load_calibrations
+
+        if exportable.task != "volume":
+            raise ValueError(f"--calibration applies to volume models; this is a {exportable.task} model")
+        calibrations, _ = load_calibrations(args.calibration)
+        chosen = choose_calibration(calibrations, "", args.calibration_method, list_models("fitter"), args.calibration)
+        exportable.metadata["calibration"] = chosen.to_dict()
     result = export_onnx(exportable, args.out, opset=args.opset, exporter=args.exporter)
     try:
         cases = None if args.no_parity else check_parity(exportable, result.path)

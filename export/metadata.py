@@ -18,6 +18,7 @@ Every value is a string; structured values are JSON. Keys:
 ``source``          the checkpoint or config it came from
 ``package_version`` greenhouse-vision version that exported it
 ``config_digest``   short hash of the resolved training config
+``calibration``     volume, optional: a `greenhouse_vision.uncertainty.Calibration` (``gv-export --calibration``)
 ==================  ==========================================================================================
 """
 
@@ -40,6 +41,7 @@ _JSON_KEYS = (
     "trained",
     "decision_threshold",
     "hybrid",
+    "calibration",
 )
 _REQUIRED = ("task", "inputs", "outputs", "preprocessing", "units", "package_version", "config_digest")
 

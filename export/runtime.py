@@ -34,6 +34,8 @@ from greenhouse_vision.preprocess import (
     square_resize,
     units_problem,
 )
+from greenhouse_vision.uncertainty import Calibration, feature_table, regressor_features
+from greenhouse_vision.uncertainty import intervals as calibrated_intervals
 
 __all__ = ["PROVIDERS", "OnnxModel", "VolumeEstimator", "MildewClassifier", "UnitsWarning", "load", "create_session"]
 
@@ -139,6 +141,8 @@ class VolumeEstimator(OnnxModel):
         self.padding = "repeat" if self.metadata["preprocessing"].get("padding") == "repeat" else "mask"
         self.rng = np.random.default_rng(seed)
         self.batch_size = batch_size
+        calibration = self.metadata.get("calibration")  # gv-export --calibration: error bars on the robot
+        self.calibration = Calibration.from_dict(calibration) if calibration else None
         hybrid = self.metadata.get("hybrid")
         # the hybrid model: its graph runs twice around the differentiable RANSAC's forward pass in numpy
         self.fitter = SoftRansacNumpy(hybrid["fitter"]) if hybrid else None
@@ -217,6 +221,16 @@ class VolumeEstimator(OnnxModel):
         if "semiaxes" not in out:
             raise ValueError(f"{self.path} has no semi-axis output")
         return out["volume"], out["semiaxes"]
+
+    def intervals(self, points, mask=None) -> dict[str, np.ndarray]:
+        """`predict` with the file's calibration: per crop ``volume`` (m³, the model's), ``calibrated`` (the
+        bias-corrected volume), ``std`` (its std) and ``lower`` / ``upper`` (the 90 % interval), all m³."""
+        if self.calibration is None:
+            raise ValueError(f"{self.path} carries no calibration: export it with gv-export onnx --calibration FILE")
+        crops = _as_crops(points, mask)
+        out = self.outputs(crops)
+        bounds = calibrated_intervals(self.calibration, out["volume"], feature_table(regressor_features(crops, out)))
+        return {"volume": out["volume"]} | {k: bounds[k] for k in ("calibrated", "std", "lower", "upper")}
 
     def outputs(self, points, mask=None) -> dict[str, np.ndarray]:
         """`predict`'s crops → every output of `infer`, in batches, as float64 arrays (``volume`` in m³; a hybrid's

@@ -90,36 +90,29 @@ class _Volumes:
     intervals: list | None = None
 
 
-def _feature_table(out: _Volumes, crops: list[np.ndarray]) -> dict[str, np.ndarray]:
-    from greenhouse_vision.uncertainty import crop_features
+def _calibrated(calibration, out: _Volumes, crops) -> dict[str, np.ndarray]:
+    """``calibration`` on ``out``: `uncertainty.intervals` (m³, NaN where nothing was found)."""
+    from greenhouse_vision.uncertainty import crop_features, feature_table, intervals
 
     rows = out.features or [crop_features(crop, float(v)) for crop, v in zip(crops, out.volume)]
-    names = dict.fromkeys(k for row in rows for k in row)
-    return {k: np.array([row.get(k, np.nan) for row in rows], dtype=np.float64) for k in names}
+    return intervals(calibration, np.where(out.found, out.volume, np.nan), feature_table(rows))
 
 
-def _calibrated(calibration, out: _Volumes, crops) -> tuple[np.ndarray, ...]:
-    """``calibration`` on ``out``: log centre, σ and log bounds per crop (NaN where nothing was found)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        log_volume = np.where(out.found, np.log(np.asarray(out.volume, dtype=np.float64) * 1e6), np.nan)
-    predicted = calibration.predict(log_volume, _feature_table(out, crops))
-    return predicted["log_center"], predicted["sigma"], predicted["log_lower"], predicted["log_upper"]
-
-
-def _interval_dicts(log_center, sigma, lower, upper, volume, flag_width: float) -> list[dict | None]:
+def _interval_dicts(bounds: dict[str, np.ndarray], volume, flag_width: float) -> list[dict | None]:
+    """`uncertainty.intervals`' arrays → per crop the `VolumeResult` fields in cm³ (None without an interval)."""
     out = []
-    for c, s, lo, hi, v in zip(log_center, sigma, lower, upper, volume):
-        if not (np.isfinite(c) and np.isfinite(s)):
+    for i, v in enumerate(volume):
+        if not (np.isfinite(bounds["calibrated"][i]) and np.isfinite(bounds["std"][i])):
             out.append(None)
             continue
-        center = float(np.exp(c))
+        cm3 = {key: float(bounds[key][i]) * 1e6 for key in ("calibrated", "std", "lower", "upper")}
         out.append(
             {
-                "calibrated_cm3": center,
-                "volume_std_cm3": center * float(np.sqrt(np.expm1(min(s * s, 700.0)))),
-                "lower_cm3": float(np.exp(lo)),
-                "upper_cm3": float(np.exp(hi)),
-                "flagged": bool(np.exp(hi) - np.exp(lo) > flag_width * float(v) * 1e6),
+                "calibrated_cm3": cm3["calibrated"],
+                "volume_std_cm3": cm3["std"],
+                "lower_cm3": cm3["lower"],
+                "upper_cm3": cm3["upper"],
+                "flagged": bool(cm3["upper"] - cm3["lower"] > flag_width * float(v) * 1e6),
             }
         )
     return out
@@ -201,8 +194,7 @@ class Model:
             return out.intervals
         if self.calibration is None:
             return [None] * len(crops)
-        log_center, sigma, lower, upper = _calibrated(self.calibration, out, crops)
-        return _interval_dicts(log_center, sigma, lower, upper, out.volume, self.flag_width)
+        return _interval_dicts(_calibrated(self.calibration, out, crops), out.volume, self.flag_width)
 
     # -- mildew ----------------------------------------------------------------------------------------------
     def _predict_images(self, items: list[_Item]) -> list[MildewResult]:
@@ -240,6 +232,7 @@ class _OnnxModel(Model):
         super().__init__(str(path))
         self.runtime = load_runtime(path, **kwargs)
         self.task = self.runtime.metadata["task"]
+        self.calibration = getattr(self.runtime, "calibration", None)  # exported with gv-export --calibration
         if self.task == "mildew":
             self.threshold, self.class_names = self.runtime.threshold, self.runtime.class_names
 
@@ -284,21 +277,12 @@ class _CheckpointModel(Model):
 
 def _regressor_volumes(out: dict[str, np.ndarray], crops) -> _Volumes:
     """A regressor's (or the hybrid's) outputs → `_Volumes`, with the hybrid's own uncertainty features."""
-    from greenhouse_vision.uncertainty import crop_features, hybrid_features
+    from greenhouse_vision.uncertainty import regressor_features
 
     volume = np.asarray(out["volume"], dtype=np.float64)
-    extra = [{}] * len(crops)
-    if "fit_log_volume" in out:
-        own = hybrid_features(out["fit_log_volume"], out["aux_log_volume"])
-        extra = [{k: float(v[i]) for k, v in own.items()} for i in range(len(crops))]
-    features = [crop_features(c, float(v), extra=e) for c, v, e in zip(crops, volume, extra)]
     semiaxes = out.get("semiaxes")
-    return _Volumes(
-        volume,
-        None if semiaxes is None else np.asarray(semiaxes),
-        np.isfinite(volume) & (volume > 0),
-        features=features,
-    )
+    semiaxes = None if semiaxes is None else np.asarray(semiaxes)
+    return _Volumes(volume, semiaxes, np.isfinite(volume) & (volume > 0), features=regressor_features(crops, out))
 
 
 class _FitterModel(Model):
@@ -357,8 +341,11 @@ def load(
         return _EnsembleModel(calibration, members or {}, flag_width, **kwargs)
     built = _build(text, **kwargs)
     if calibration is not None:
+        from greenhouse_vision.models import list_models
+        from greenhouse_vision.uncertainty import choose_calibration
+
         calibrations = _read_calibrations(calibration)
-        built.calibration = calibrations[_calibration_name(calibrations, text, method, calibration)]
+        built.calibration = choose_calibration(calibrations, text, method, list_models("fitter"), calibration)
         built.flag_width = flag_width
     return built
 
@@ -389,23 +376,6 @@ def _read_calibrations(calibration) -> dict:
     from greenhouse_vision.uncertainty import load_calibrations
 
     return load_calibrations(calibration)[0]
-
-
-def _calibration_name(calibrations: dict, model: str, method: str | None, path) -> str:
-    """The calibration entry for ``model``: ``method``, else a fitter's own name, else the only non-fitter."""
-    from greenhouse_vision.models import list_models
-
-    if method is not None:
-        if method not in calibrations:
-            raise ValueError(f"{path} has no calibration {method!r}; it has {sorted(calibrations)}")
-        return method
-    if model in calibrations:
-        return model
-    fitters = set(list_models("fitter")) | {"ensemble"}
-    others = [name for name in calibrations if name not in fitters]
-    if len(others) != 1:
-        raise ValueError(f"which of {path}'s calibrations {sorted(calibrations)} is {model}'s? pass method=NAME")
-    return others[0]
 
 
 def _accepted(fitter: str, kwargs: dict) -> dict:
@@ -444,24 +414,22 @@ class _EnsembleModel(Model):
             self.members[name].calibration = calibrations[name]
 
     def _volumes(self, crops):
-        from greenhouse_vision.uncertainty import combine, crop_features, ensemble_features
+        from greenhouse_vision.uncertainty import _in_m3, combine, crop_features, ensemble_features
 
         centers, sigmas = [], []
         for model in self.members.values():
-            log_center, sigma, _, _ = _calibrated(model.calibration, model._volumes(crops), crops)
-            centers.append(log_center)
-            sigmas.append(sigma)
+            member = _calibrated(model.calibration, model._volumes(crops), crops)
+            centers.append(member["log_center"])
+            sigmas.append(member["sigma"])
         centers, sigmas = np.stack(centers, 1), np.stack(sigmas, 1)
         center, sigma, spread = combine(centers, sigmas)
         count = np.isfinite(centers).sum(1)
         base = [crop_features(crop, float("nan")) for crop in crops]
         table = {k: np.array([b[k] for b in base]) for k in ("log_distance", "log_points")}
-        own = self.calibration.predict(center, ensemble_features(sigma, spread, count, table))
-        volume = np.exp(own["log_center"]) * 1e-6  # m³: the ensemble's calibrated centre
+        own = _in_m3(self.calibration.predict(center, ensemble_features(sigma, spread, count, table)))
+        volume = own["calibrated"]  # m³: the ensemble's calibrated centre
         found = count > 0
-        intervals = _interval_dicts(
-            own["log_center"], own["sigma"], own["log_lower"], own["log_upper"], volume, self.flag_width
-        )
+        intervals = _interval_dicts(own, volume, self.flag_width)
         reasons = [None if ok else "no member method found a volume" for ok in found]
         return _Volumes(np.where(found, volume, np.nan), None, found, reasons, intervals=intervals)
 

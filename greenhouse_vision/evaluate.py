@@ -31,9 +31,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     source.add_argument(
         "--synthetic",
         metavar="SET",
-        help="a named synthetic set: noisy_segment, realsense_segment, realsense_clutter, ... (a wrong name lists all)",
+        help="a named synthetic set: noisy_segment, realsense_segment, realsense_clutter, ... (a wrong name lists "
+        "all), or several, comma-separated",
     )
-    parser.add_argument("--count", type=int, default=500, help="crops of the --synthetic set (default 500)")
+    parser.add_argument("--count", type=int, default=500, help="crops of each --synthetic set (default 500)")
     parser.add_argument("--data-seed", type=int, default=0, help="seed of the --synthetic set (training's test seed)")
     parser.add_argument(
         "--set",
@@ -183,9 +184,9 @@ def main(argv=None) -> int:
                 raise ValueError(f"the ensemble's members {wanted} are regressors: add {wanted[0]}=CKPT to --methods")
             names += fitters
         methods = build_methods(names, args.iterations, args.threshold, args.test_rotations, ransac=ransac)
-        spec = named_set(args.synthetic) if args.synthetic else None
-        if spec is not None:
-            crops = [generate_crop(spec, args.data_seed, i) for i in range(args.count)]
+        if args.synthetic:  # one set, or several comma-separated (--count crops of each), e.g. to calibrate
+            specs = [named_set(name.strip()) for name in args.synthetic.split(",") if name.strip()]
+            crops = [generate_crop(spec, args.data_seed, i) for spec in specs for i in range(args.count)]
             skipped, source = [], f"synthetic {args.synthetic} (seed {args.data_seed})"
         else:
             crops, skipped = load_crops(args.data)

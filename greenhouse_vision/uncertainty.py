@@ -34,9 +34,13 @@ __all__ = [
     "Calibration",
     "crop_features",
     "hybrid_features",
+    "regressor_features",
     "fit_calibration",
     "combine",
     "ensemble_features",
+    "choose_calibration",
+    "feature_table",
+    "intervals",
     "save_calibrations",
     "load_calibrations",
 ]
@@ -108,6 +112,17 @@ def hybrid_features(fit_log_volume: np.ndarray, regression_log_volume: np.ndarra
     fitted = np.isfinite(fit_log_volume)
     gap = np.abs(np.where(fitted, fit_log_volume, 0.0) - np.asarray(regression_log_volume, dtype=np.float64))
     return {"fit_found": fitted.astype(np.float64), "disagreement": np.where(fitted, gap, 0.0)}
+
+
+def regressor_features(crops: Sequence[np.ndarray], outputs: Mapping[str, np.ndarray]) -> list[dict[str, float]]:
+    """`crop_features` of each crop for a regressor's (or the hybrid's) outputs: ``volume`` (m³) and, for the
+    hybrid, ``fit_log_volume`` / ``aux_log_volume`` (`hybrid_features`)."""
+    volume = np.asarray(outputs["volume"], dtype=np.float64)
+    extra = [{}] * len(crops)
+    if "fit_log_volume" in outputs:
+        own = hybrid_features(outputs["fit_log_volume"], outputs["aux_log_volume"])
+        extra = [{k: float(v[i]) for k, v in own.items()} for i in range(len(crops))]
+    return [crop_features(c, float(v), extra=e) for c, v, e in zip(crops, volume, extra)]
 
 
 def _ellipsoid_features(points, center, semiaxes, rotation, inliers) -> dict[str, float]:
@@ -412,6 +427,52 @@ def ensemble_features(sigma: np.ndarray, spread: np.ndarray, members: np.ndarray
             "log_distance": np.asarray(base["log_distance"], dtype=np.float64),
             "log_points": np.asarray(base["log_points"], dtype=np.float64),
         }
+
+
+def feature_table(rows: Sequence[Mapping[str, float]]) -> dict[str, np.ndarray]:
+    """Per-crop feature dicts (`crop_features`) → name → ``(B,)`` array (NaN where a crop lacks one)."""
+    names = dict.fromkeys(name for row in rows for name in row)
+    return {name: np.array([row.get(name, np.nan) for row in rows], dtype=np.float64) for name in names}
+
+
+def intervals(calibration: Calibration, volume: np.ndarray, features: Mapping[str, np.ndarray]) -> dict:
+    """``calibration`` applied to volumes in m³ (NaN or ≤ 0 where nothing was found) → ``calibrated`` (the
+    bias-corrected volume), ``std`` (its lognormal std), ``lower`` / ``upper`` (the interval), all ``(B,)`` m³, NaN
+    where there is no volume."""
+    volume = np.asarray(volume, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_volume = np.log(np.where(volume > 0, volume, np.nan) * 1e6)
+    return _in_m3(calibration.predict(log_volume, features))
+
+
+def _in_m3(predicted: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    center = np.exp(predicted["log_center"])
+    return {
+        "calibrated": center * 1e-6,
+        "std": center * np.sqrt(np.expm1(np.minimum(predicted["sigma"] ** 2, 700.0))) * 1e-6,
+        "lower": np.exp(predicted["log_lower"]) * 1e-6,
+        "upper": np.exp(predicted["log_upper"]) * 1e-6,
+        "log_center": predicted["log_center"],
+        "sigma": predicted["sigma"],
+    }
+
+
+def choose_calibration(
+    calibrations: Mapping[str, Calibration], model: str, method: str | None, fitters: Sequence[str], where=""
+) -> Calibration:
+    """The entry of ``calibrations`` (a `load_calibrations` file, named ``where``) for ``model``: ``method`` when
+    given, else the entry named like the model (a fitter), else the file's only entry that is neither a fitter
+    nor the ensemble; a clear error otherwise."""
+    if method is not None:
+        if method not in calibrations:
+            raise ValueError(f"{where} has no calibration {method!r}; it has {sorted(calibrations)}")
+        return calibrations[method]
+    if model in calibrations:
+        return calibrations[model]
+    others = [name for name in calibrations if name not in set(fitters) | {"ensemble"}]
+    if len(others) != 1:
+        raise ValueError(f"which of {where}'s calibrations {sorted(calibrations)} is {model}'s? name one (method)")
+    return calibrations[others[0]]
 
 
 def save_calibrations(calibrations: Mapping[str, Calibration], path: str | Path, extra: dict | None = None) -> Path:

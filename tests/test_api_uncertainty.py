@@ -66,7 +66,7 @@ def test_uncalibrated_models_give_no_error_bar_and_bad_calibrations_are_refused(
         load(ENSEMBLE)
     with pytest.raises(ValueError, match=r"has no calibration 'pointnet2'; it has \['direct', 'ensemble', 'ransac'\]"):
         load("ransac", calibration=path, method="pointnet2")
-    with pytest.raises(ValueError, match="pass method=NAME"):
+    with pytest.raises(ValueError, match=r"name one \(method\)"):
         load("llsq", calibration=path)  # a fitter the file does not know, and no single regressor entry
     with pytest.raises(FileNotFoundError, match="no calibration file"):
         load("ransac", calibration=tmp_path / "absent.json")

@@ -1,0 +1,54 @@
+"""A calibration stored in the ONNX metadata: the torch-free runtime's intervals match the checkpoint's through
+the Python API, and ``load(model.onnx)`` uses them without being told."""
+
+import numpy as np
+import pytest
+
+from greenhouse_vision import load
+from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+from greenhouse_vision.export import __main__ as export_cli
+from greenhouse_vision.export.runtime import load as load_runtime
+from greenhouse_vision.trainers.calibration import calibrate
+from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops
+from greenhouse_vision.uncertainty import save_calibrations
+
+
+@pytest.fixture(scope="module")
+def calibrated(volume_checkpoint, tmp_path_factory):
+    spec = named_set("realsense_segment")
+    crops = [generate_crop(spec, 1, i) for i in range(40)]
+    rows = evaluate_crops(crops, build_methods(f"tiny={volume_checkpoint}"), progress=False)
+    folder = tmp_path_factory.mktemp("calibrated")
+    path = save_calibrations(calibrate(rows), folder / "cal.json")
+    onnx = folder / "calibrated.onnx"
+    code = export_cli.main(["onnx", "--ckpt", str(volume_checkpoint), "--out", str(onnx), "--calibration", str(path)])
+    assert code == 0
+    return path, onnx, [generate_crop(spec, 2, i).points for i in range(6)]
+
+
+def test_the_runtime_gives_the_checkpoints_intervals(calibrated, volume_checkpoint):
+    path, onnx, crops = calibrated
+    runtime = load_runtime(onnx)
+    assert runtime.calibration is not None and runtime.calibration.method == "tiny"
+    bounds = runtime.intervals(crops)
+    torch_results = load(volume_checkpoint, calibration=path).predict(crops)
+    for i, result in enumerate(torch_results):
+        assert bounds["volume"][i] * 1e6 == pytest.approx(result.volume_cm3, rel=1e-4)
+        assert bounds["lower"][i] * 1e6 == pytest.approx(result.lower_cm3, rel=1e-4)
+        assert bounds["upper"][i] * 1e6 == pytest.approx(result.upper_cm3, rel=1e-4)
+        assert bounds["lower"][i] < bounds["calibrated"][i] < bounds["upper"][i]
+    # load(model.onnx) reads the stored calibration by itself
+    (first,) = load(onnx).predict(crops[0])
+    assert first.lower_cm3 == pytest.approx(bounds["lower"][0] * 1e6, rel=1e-6)
+
+
+def test_files_without_a_calibration_say_how_to_add_one(volume_onnx, mildew_checkpoint, calibrated, tmp_path, capsys):
+    _, result = volume_onnx
+    with pytest.raises(ValueError, match="gv-export onnx --calibration"):
+        load_runtime(result.path).intervals(np.zeros((20, 3)) + [0, 0, 0.5])
+    (plain,) = load(result.path).predict(calibrated[2][0])
+    assert plain.lower_cm3 is None
+    out = tmp_path / "m.onnx"
+    args = ["onnx", "--ckpt", str(mildew_checkpoint), "--out", str(out), "--calibration", str(calibrated[0])]
+    assert export_cli.main(args) == 2
+    assert "applies to volume models" in capsys.readouterr().err
