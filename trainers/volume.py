@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
 from lightning.pytorch.loggers import TensorBoardLogger
 from torch import nn
@@ -32,6 +33,7 @@ from greenhouse_vision.trainers.config import to_dict
 from greenhouse_vision.trainers.metrics import VolumeMetrics, volume_figure
 from greenhouse_vision.trainers.tasks import TrainedModel
 from greenhouse_vision.trainers.teacher import TeacherConfig, pseudo_label
+from greenhouse_vision.uncertainty import fit_calibration, hybrid_features, save_calibrations
 
 __all__ = [
     "VolumeConfig",
@@ -311,6 +313,8 @@ class VolumeTask(L.LightningModule):
         self.loss = VolumeLoss(loss["semiaxes_weight"], loss.get("aux_weight", 0.0))
         self.val_metrics = VolumeMetrics()
         self.test_metrics = nn.ModuleList(VolumeMetrics() for _ in test_sets)
+        self.calibration = None  # fitted on the validation split at test time (docs/methods/uncertainty.md)
+        self._test_outputs: dict[int, list] = {}
 
     @classmethod
     def from_config(cls, config: VolumeConfig) -> VolumeTask:
@@ -332,6 +336,7 @@ class VolumeTask(L.LightningModule):
         size = len(batch["volume"])
         if split == "test":
             self.test_metrics[dataloader_idx].update(out["volume"], batch["volume"])
+            self._test_outputs.setdefault(dataloader_idx, []).append(_interval_inputs(out, batch))
             return None
         loss = self.loss(out, batch)
         if split == "val":
@@ -363,14 +368,41 @@ class VolumeTask(L.LightningModule):
         self._figure("val/predictions", self.val_metrics)
         self.val_metrics.reset()
 
+    def on_test_start(self) -> None:
+        """Calibrate 90 % intervals on the validation split with the weights under test (the test sets then
+        report coverage and width beside MRVE, and the run folder gets ``calibration.json``)."""
+        self.calibration, self._test_outputs = None, {}
+        datamodule = getattr(self.trainer, "datamodule", None)
+        if getattr(datamodule, "val_set", None) is None:
+            return
+        parts = []
+        with torch.no_grad():
+            for batch in datamodule.val_dataloader():
+                batch = self.transfer_batch_to_device(batch, self.device, 0)
+                parts.append(_interval_inputs(self(batch), batch))
+        log_predicted, log_true, features = _stack_interval_inputs(parts)
+        try:
+            self.calibration = fit_calibration(self.hparams.model["name"], log_predicted, log_true, features)
+        except ValueError as error:  # too few validation crops: no intervals, not a failed run
+            log.warning("no interval calibration: %s", error)
+            return
+        if self.trainer.is_global_zero and self.trainer.default_root_dir:
+            path = Path(self.trainer.default_root_dir) / "calibration.json"
+            save_calibrations({self.calibration.method: self.calibration}, path, {"data": "validation split"})
+
     def on_test_epoch_end(self) -> None:
-        for name, metric in zip(self.hparams.test_sets, self.test_metrics):
+        for index, (name, metric) in enumerate(zip(self.hparams.test_sets, self.test_metrics)):
             if not metric.update_called:
                 continue
             for key, value in metric.compute().items():
                 self.log(f"test/{name}/{key}", value, add_dataloader_idx=False)
+            if self.calibration is not None and self._test_outputs.get(index):
+                coverage, width = _coverage(self.calibration, self._test_outputs[index])
+                self.log(f"test/{name}/coverage90", coverage, add_dataloader_idx=False)
+                self.log(f"test/{name}/interval_width", width, add_dataloader_idx=False)
             self._figure(f"test/{name}", metric)
             metric.reset()
+        self._test_outputs = {}
 
     def _figure(self, tag: str, metric: VolumeMetrics) -> None:
         if not isinstance(self.logger, TensorBoardLogger) or not self.trainer.is_global_zero:
@@ -383,6 +415,44 @@ class VolumeTask(L.LightningModule):
     def configure_optimizers(self):
         steps = self.trainer.estimated_stepping_batches
         return build_optimizer(self.parameters(), OptimConfig(**self.hparams.optim), steps)
+
+
+def _interval_inputs(out: dict, batch: dict) -> dict[str, torch.Tensor]:
+    """What a calibration reads of one batch: log predicted / true volumes (cm³), the crops' median depth and
+    point count, and the hybrid's fit and regression log-volumes where it has them."""
+    mask = batch["mask"]
+    depth = torch.where(mask, batch["points"][..., 2], torch.full_like(batch["points"][..., 2], float("nan")))
+    part = {
+        "log_predicted": torch.log(out["volume"].detach().double() * 1e6),
+        "log_true": torch.log(batch["volume"].double() * 1e6),
+        "distance": torch.nanmedian(depth, dim=1).values.double(),
+        "points": mask.sum(1).double(),
+    }
+    if "fit_log_volume" in out:
+        part["fit_log_volume"] = out["fit_log_volume"].detach().double()
+        part["aux_log_volume"] = out["aux_log_volume"].detach().double()
+    return {k: v.cpu() for k, v in part.items()}
+
+
+def _stack_interval_inputs(parts: list[dict]) -> tuple:
+    joined = {k: torch.cat([p[k] for p in parts]).numpy() for k in parts[0]}
+    features = {
+        "log_distance": np.log(np.maximum(joined["distance"], 0.05)),
+        "log_points": np.log(np.maximum(joined["points"], 1)),
+        "log_volume": joined["log_predicted"],
+    }
+    if "fit_log_volume" in joined:
+        features.update(hybrid_features(joined["fit_log_volume"], joined["aux_log_volume"]))
+    return joined["log_predicted"], joined["log_true"], features
+
+
+def _coverage(calibration, parts: list[dict]) -> tuple[float, float]:
+    """The fraction of true volumes inside their 90 % intervals, and the median interval width over the volume."""
+    log_predicted, log_true, features = _stack_interval_inputs(parts)
+    predicted = calibration.predict(log_predicted, features)
+    inside = (predicted["log_lower"] <= log_true) & (log_true <= predicted["log_upper"])
+    width = (np.exp(predicted["log_upper"]) - np.exp(predicted["log_lower"])) / np.exp(log_predicted)
+    return float(inside.mean()), float(np.median(width))
 
 
 CONFIG = VolumeConfig
