@@ -220,7 +220,8 @@ def main(argv=None) -> int:
         for method, metrics in intervals.items():
             summary[method].update(metrics)
         print()
-        print(markdown_table(intervals, UNCERTAINTY_KEYS, title="90 % intervals"))
+        title = "90 % intervals" + (" (in-sample: on the crops that calibrated them)" if args.calibrate else "")
+        print(markdown_table(intervals, UNCERTAINTY_KEYS, title=title))
         print()
         print(distance_table(rows))
         if args.reliability_plot:

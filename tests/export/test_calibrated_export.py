@@ -12,6 +12,8 @@ from greenhouse_vision.trainers.calibration import calibrate
 from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops
 from greenhouse_vision.uncertainty import save_calibrations
 
+pytestmark = pytest.mark.slow  # trains and exports models (session fixtures)
+
 
 @pytest.fixture(scope="module")
 def calibrated(volume_checkpoint, tmp_path_factory):

@@ -202,6 +202,7 @@ def test_real_crop_directory_is_split_by_object_and_tested(tmp_path):
     assert not any(key.startswith("test/noisy_segment") for key in metrics["test"])
 
 
+@pytest.mark.slow
 def test_the_test_sets_report_interval_coverage_and_the_run_keeps_its_calibration(tmp_path):
     from greenhouse_vision.uncertainty import load_calibrations
 
