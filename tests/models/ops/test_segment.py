@@ -93,3 +93,72 @@ def test_candidates_come_biggest_first_and_empty_when_there_are_none():
     assert masks[0, 1, 120:].float().mean() > 0.9 and not masks[0, 1, :120].any()
     assert not (masks[0, 0] & masks[0, 1]).any()
     assert torch.equal(masks[:, 0], central_component(points))
+
+
+def _blob(generator, count: int, x: float, z: float = 1.0, sigma: float = 0.01) -> torch.Tensor:
+    return torch.randn(1, count, 3, generator=generator, dtype=torch.float64) * sigma + torch.tensor([x, 0.0, z])
+
+
+def test_breadth_first_search_agrees_whatever_the_point_order(clutter):
+    """The crops' own order puts the fruit first; shuffled, a search that started from only some points (or a
+    propagation that stopped early) would label the fruit wrongly."""
+    _, batch = clutter
+    order = torch.randperm(batch["points"].shape[1], generator=torch.Generator().manual_seed(4))
+    points, mask = batch["points"][:, order], batch["mask"][:, order]
+    fast = central_component(points, mask, max_points=1024)
+    assert torch.equal(fast, central_component_naive(points, mask))
+    assert torch.equal(fast, central_component(batch["points"], batch["mask"], max_points=1024)[:, order])
+
+
+def test_tiny_crops_fewer_points_than_neighbours_or_candidates():
+    corners = torch.tensor([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=torch.float64)
+    small = (corners * 0.002 + torch.tensor([0.0, 0.0, 1.0])).unsqueeze(0)  # a 2 mm cube: 8 < 12 neighbours
+    assert central_component(small).all()  # the cube's diagonal (√3 · 2 mm) is within 3 spacings: one component
+    two = small[:, :2]
+    masks = central_components(two, candidates=3)
+    assert masks.shape == (1, 3, 2) and masks[0, 0].all() and not masks[0, 1:].any()
+
+
+def test_non_finite_points_never_join_a_component():
+    generator = torch.Generator().manual_seed(6)
+    points = _blob(generator, 60, 0.0)
+    points[0, [3, 17, 40]] = float("nan")
+    points[0, 41, 2] = float("inf")
+    kept = central_component(points)  # no mask: finiteness alone decides
+    assert not kept[0, [3, 17, 40, 41]].any() and kept[0].sum() == 56
+
+
+def test_the_biggest_component_when_none_comes_near_the_centre():
+    generator = torch.Generator().manual_seed(7)
+    points = torch.cat([_blob(generator, 150, 0.2), _blob(generator, 250, -0.2)], dim=1)  # nothing in the middle
+    kept = central_component(points)
+    assert kept[0, 150:].float().mean() > 0.95 and not kept[0, :150].any()
+
+
+def test_a_few_far_speckles_do_not_widen_the_window_onto_a_side_blob():
+    """3 % of the points far to one side lie beyond the 95 % quantile: the window keeps its width and the bigger
+    blob at the side stays outside it (a window from the full range would take it in and pick it)."""
+    generator = torch.Generator().manual_seed(8)
+    fruit, left, right = _blob(generator, 200, 0.0), _blob(generator, 300, -0.1), _blob(generator, 300, 0.1)
+    speckles = torch.rand(1, 25, 3, generator=generator, dtype=torch.float64) * 0.05 + torch.tensor([3.0, 0.0, 1.0])
+    kept = central_component(torch.cat([fruit, left, right, speckles], dim=1))
+    assert kept[0, :200].float().mean() > 0.9 and not kept[0, 200:].any()
+
+
+def test_the_default_window_of_every_entry_point_prefers_the_central_fruit():
+    generator = torch.Generator().manual_seed(9)
+    points = torch.cat([_blob(generator, 200, 0.0), _blob(generator, 300, 0.1), _blob(generator, 300, -0.1)], dim=1)
+    for kept in (central_component(points), central_component_naive(points), central_components(points)[:, 0]):
+        assert kept[0, :200].float().mean() > 0.9 and not kept[0, 200:].any()
+
+
+def test_large_crops_never_build_a_distance_matrix_beyond_max_points(monkeypatch):
+    from greenhouse_vision.models.ops import segment
+
+    widths = []
+    edges = segment._edges
+    monkeypatch.setattr(segment, "_edges", lambda points, *rest: widths.append(points.shape[1]) or edges(points, *rest))
+    generator = torch.Generator().manual_seed(10)
+    points = torch.cat([_blob(generator, 600, 0.0), _blob(generator, 300, 0.1)], dim=1)
+    central_component(points, max_points=128)
+    assert widths == [128]  # the kNN graph of the 128-point subset only, not of all 900 points
