@@ -162,3 +162,33 @@ def test_large_crops_never_build_a_distance_matrix_beyond_max_points(monkeypatch
     points = torch.cat([_blob(generator, 600, 0.0), _blob(generator, 300, 0.1)], dim=1)
     central_component(points, max_points=128)
     assert widths == [128]  # the kNN graph of the 128-point subset only, not of all 900 points
+
+
+def test_a_one_point_crop_is_its_own_component():
+    point = torch.tensor([[[0.0, 0.0, 1.0]]], dtype=torch.float64)
+    assert central_component(point).tolist() == [[True]]
+    masks = central_components(point, candidates=4)
+    assert masks.shape == (1, 4, 1) and masks[0, 0].all() and not masks[0, 1:].any()
+
+
+def test_the_window_is_lateral_in_both_directions():
+    generator = torch.Generator().manual_seed(11)
+    blob = lambda count, y: _blob(generator, count, 0.0) + torch.tensor([0.0, y, 0.0])
+    points = torch.cat([blob(200, 0.0), blob(300, 0.1), blob(300, -0.1)], dim=1)  # neighbours above and below
+    kept = central_component(points)
+    assert kept[0, :200].float().mean() > 0.9 and not kept[0, 200:].any()
+
+
+def test_a_batch_without_a_mask_segments_each_crop():
+    generator = torch.Generator().manual_seed(12)
+    points = torch.cat([_blob(generator, 100, 0.0), _blob(generator, 100, 0.0)], dim=0)  # (2, 100, 3)
+    kept = central_component(points)
+    assert kept.shape == (2, 100) and kept.float().mean() > 0.9
+
+
+def test_a_point_beyond_the_link_radius_of_the_subset_stays_out():
+    generator = torch.Generator().manual_seed(13)
+    fruit = _blob(generator, 600, 0.0)
+    stray = torch.tensor([[[0.0, 0.0, 0.93]]], dtype=torch.float64)  # 7 cm in front: nearest subset point in the fruit
+    kept = central_component(torch.cat([fruit, stray], dim=1), max_points=128)
+    assert kept[0, :600].float().mean() > 0.9 and not kept[0, 600]
