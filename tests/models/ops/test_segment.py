@@ -189,6 +189,9 @@ def test_a_batch_without_a_mask_segments_each_crop():
 def test_a_point_beyond_the_link_radius_of_the_subset_stays_out():
     generator = torch.Generator().manual_seed(13)
     fruit = _blob(generator, 600, 0.0)
-    stray = torch.tensor([[[0.0, 0.0, 0.93]]], dtype=torch.float64)  # 7 cm in front: nearest subset point in the fruit
-    kept = central_component(torch.cat([fruit, stray], dim=1), max_points=128)
-    assert kept[0, :600].float().mean() > 0.9 and not kept[0, 600]
+    # 7 cm in front, between the fruit's first points: some are not in the even subset, and their nearest subset
+    # point is the fruit's — too far to join it
+    stray = torch.tensor([[[0.0, 0.0, 0.93], [0.03, 0.0, 0.93], [-0.03, 0.0, 0.93]]], dtype=torch.float64)
+    points = torch.cat([fruit[:, :1], stray, fruit[:, 1:]], dim=1)
+    kept = central_component(points, max_points=128)
+    assert not kept[0, 1:4].any() and kept[0, 4:].float().mean() > 0.9
