@@ -207,6 +207,10 @@ def ensemble_rows(rows: list[dict], calibrations: dict[str, Calibration], flag_w
     table = _member_table({m: grouped[m] for m in members}, predictions)
     center, sigma, spread, count, base, true = _combined(table, members)
     own = _predict(calibrations[ENSEMBLE], center, ensemble_features(sigma, spread, count, base))
+    seconds: dict[int, float] = {}  # each crop's members' time together
+    for method in members:
+        for row in grouped[method]:
+            seconds[_crop_key(row)] = seconds.get(_crop_key(row), 0.0) + row["seconds"]
     out = []
     for j, key in enumerate(sorted(table)):
         entry = table[key]
@@ -224,7 +228,7 @@ def ensemble_rows(rows: list[dict], calibrations: dict[str, Calibration], flag_w
             "num_inliers": 0,
             "inlier_precision": math.nan,
             "inlier_recall": math.nan,
-            "seconds": sum(r["seconds"] for m in members for r in grouped[m] if _crop_key(r) == key),
+            "seconds": seconds[key],
             "reason": None if found else "no member method found a volume",
             "u_members": float(count[j]),
         }

@@ -89,6 +89,7 @@ def test_the_ensemble_beats_both_members_and_answers_when_one_fails(calibrations
     apply_calibrations(rows, calibrations)
     ensemble = ensemble_rows(rows, calibrations)
     assert len(ensemble) == 2000 and all(r["found"] for r in ensemble)  # "far" answers where "near" failed
+    assert all(r["seconds"] == pytest.approx(0.002) for r in ensemble)  # both members' time
     summary = summarize(rows + ensemble)
     best = min(summary["near"]["mrve"], summary["far"]["mrve"])
     assert summary[ENSEMBLE]["mrve"] < 0.8 * best
