@@ -295,7 +295,8 @@ class RansacEllipsoid(nn.Module):
             key, coeffs = self._optimize(design, prepared, spread, threshold_sq, key, coeffs, 1)
         if self.rescale:  # LO again at the noise scale the winner's own residuals show
             scale_sq = self._rescaled(design, coeffs, threshold_sq, prepared)  # (k·σ̂)², k = rescale
-            key, _ = score_hypotheses(design, coeffs, scale_sq, self.residual, marginal=self.marginal)
+            rescored, _ = score_hypotheses(design, coeffs, scale_sq, self.residual, marginal=self.marginal)
+            key = torch.where(torch.isfinite(key), rescored, key)  # a cloud without a hypothesis stays without one
             key, coeffs = self._optimize(design, prepared, spread, scale_sq, key, coeffs, self.lo_iterations)
         inliers = inlier_mask(design, coeffs, threshold_sq, self.residual)[:, 0] & prepared.mask
         found = torch.isfinite(key[:, 0]) & prepared.enough & (inliers.sum(-1) >= self.sample_size)

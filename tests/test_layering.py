@@ -10,6 +10,8 @@ LAYERS = {
     "greenhouse_vision.preprocess": 0,
     "greenhouse_vision.resources": 0,
     "greenhouse_vision.uncertainty": 0,
+    "greenhouse_vision.export.ransac_np": 0,
+    "greenhouse_vision.export.soft_ransac_np": 0,
     "greenhouse_vision.models.ops": 1,
     "greenhouse_vision.models": 2,
     "greenhouse_vision.datasets": 3,

@@ -1,0 +1,585 @@
+"""The classical RANSAC fitter in numpy, for the torch-free runtime: `models.ransac.RansacEllipsoid`'s forward pass.
+
+The robot runs the ``ensemble`` (fitter + regressor, weighted by their calibrated errors) without torch: the
+regressor is an ONNX graph, the fitter is this file. It is a line-for-line port of the torch fitter with its
+defaults (the crop's central component, marginal scoring, the fruit's size prior, LO-RANSAC with the adaptive
+stop, the final refit and the rescaled LO) in float64, one crop at a time: a crop's fit depends on its own points
+and seed only, as ``RansacEllipsoid(seeds=...)`` promises. The tests hold it to the torch fitter on the same
+minimal samples (`tests/export/test_ransac_np.py`), setting by setting. Where each piece comes from:
+
+| numpy (here)                    | torch                                                               |
+|---------------------------------|---------------------------------------------------------------------|
+| `central_components`            | `models.ops.segment.central_components` (float32 distances as there) |
+| `even_subset`                   | `models.ops.sampling.even_subset`                                   |
+| `RansacNumpy._fit`              | `RansacEllipsoid._fit` (`prepare_points`, `far_design`, ...)        |
+| `RansacNumpy._search`           | `RansacEllipsoid._search` (the chunked loop and its adaptive stop)  |
+| `_score`                        | `models.ops.hypotheses.score_hypotheses`                            |
+| `_refit_weights`                | `models.ops.hypotheses.refit_weights`                               |
+| `_ellipsoid`                    | `models.ellipsoid.fit_from_normalized` / `quadric_to_ellipsoid`      |
+| the filters, solves, invariants | `export.soft_ransac_np` (shared with the soft fitter's port)         |
+
+Its random minimal samples come from numpy's generator, so a crop's fit is not the torch fitter's bit for bit
+(another draw of the same algorithm); `docs/results.md` compares the two on the realistic sets.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from greenhouse_vision.export.soft_ransac_np import (
+    _axis_filter,
+    _gradient_quadric,
+    _is_ellipsoid,
+    _monomials,
+    _oriented,
+    _solve,
+    _volume,
+    sample_subsets,
+)
+
+__all__ = ["DEFAULTS", "FRUIT_SEMIAXES", "FitNumpy", "RansacNumpy", "central_components", "crop_seed", "even_subset"]
+
+_SAMPLE = 9
+_TINY = np.finfo(np.float64).tiny
+EXPLAINED_WITHIN = 2.0  # models.ransac.EXPLAINED_WITHIN
+RESCALE_FLOOR = 0.0005  # models.ransac.RESCALE_FLOOR
+STATUS_FOUND, STATUS_TOO_FEW, STATUS_NO_ELLIPSOID, STATUS_UNEXPLAINED = range(4)  # models.ellipsoid.FIT_STATUS
+REASONS = {
+    STATUS_TOO_FEW: "fewer than 9 valid points",
+    STATUS_NO_ELLIPSOID: "no ellipsoid passed the filters",
+    STATUS_UNEXPLAINED: "the best ellipsoid explains too little of the fruit's points",
+}
+
+# models.ransac.FRUIT_SEMIAXES (a test holds the two equal)
+FRUIT_SEMIAXES = {
+    "any": (0.006, 0.08),
+    "tomato": (0.006, 0.07),
+    "tangerine": (0.012, 0.05),
+    "apple": (0.015, 0.06),
+}
+
+# RansacEllipsoid's keyword defaults (a test holds them equal); chunk_elements bounds memory here too.
+DEFAULTS = {
+    "num_hypotheses": 1000,
+    "threshold": 0.003,
+    "residual": "sampson",
+    "max_axis_ratio": 2.0,
+    "max_axis_factor": 5.0,
+    "min_semiaxis": None,
+    "max_semiaxis": None,
+    "confidence": 0.999,
+    "local_optimization": True,
+    "lo_candidates": 4,
+    "lo_iterations": 3,
+    "refit": True,
+    "chunk_elements": 1 << 23,
+    "dim": 3,
+    "segment": True,
+    "scoring": "marginal",
+    "depth_noise": 0.0,
+    "fruit": "any",
+    "min_explained": 0.3,
+    "segment_candidates": 3,
+    "score_points": 512,
+    "rescale": 2.0,
+}
+
+# hypotheses per chunk at most: the adaptive stop usually comes after a few dozen, and numpy gains nothing from
+# solving the other 900 (the stop, and so the fit, are the same whatever the chunking)
+_CHUNK = 128
+
+
+@dataclass
+class FitNumpy:
+    """One crop's fit, as `models.ellipsoid.EllipsoidFit` for one cloud: metres and m³, NaN where not found;
+    ``inliers`` over the crop's points (``(N,)``), ``status`` one of the ``STATUS_*`` codes."""
+
+    found: bool
+    volume: float
+    center: np.ndarray
+    semiaxes: np.ndarray
+    rotation: np.ndarray
+    inliers: np.ndarray
+    status: int
+    num_hypotheses: int = 0
+    num_valid_hypotheses: int = 0
+    num_dropped_points: int = 0
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def num_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+    @property
+    def reason(self) -> str | None:
+        """Why nothing was found (None when it was)."""
+        return None if self.found else REASONS.get(self.status, "not found")
+
+
+def crop_seed(points: np.ndarray, seed: int = 0) -> int:
+    """`trainers.evaluation.crop_seed`: ``seed`` mixed with a checksum of the crop's float32 points."""
+    points = np.ascontiguousarray(np.asarray(points, dtype=np.float32))
+    return (zlib.crc32(points.tobytes()) + 1_000_003 * int(seed)) % (2**63 - 1)
+
+
+class RansacNumpy:
+    """`RansacEllipsoid` (ellipsoids, inference) in numpy, with the same keyword arguments and defaults.
+
+    Example::
+
+        fit = RansacNumpy().fit(crop)            # crop (N, 3) metres; fit.volume in m³
+        fits = RansacNumpy(fruit="tomato").fit_many(crops, seed=0)
+    """
+
+    def __init__(self, **settings):
+        unknown = sorted(set(settings) - set(DEFAULTS))
+        if unknown:
+            raise ValueError(f"unknown RANSAC settings {unknown}; valid: {sorted(DEFAULTS)}")
+        merged = {**DEFAULTS, **settings}
+        if merged["dim"] != 3:
+            raise ValueError("the numpy fitter fits ellipsoids only (dim=3)")
+        if merged["residual"] not in ("sampson", "algebraic"):
+            raise ValueError(f"residual must be 'sampson' or 'algebraic', got {merged['residual']!r}")
+        if merged["scoring"] not in ("marginal", "count"):
+            raise ValueError(f"scoring must be 'marginal' or 'count', got {merged['scoring']!r}")
+        if merged["fruit"] is not None and merged["fruit"] not in FRUIT_SEMIAXES:
+            raise ValueError(f"fruit must be one of {sorted(FRUIT_SEMIAXES)} or None, got {merged['fruit']!r}")
+        if not isinstance(merged["num_hypotheses"], int) or merged["num_hypotheses"] < 1:
+            raise ValueError(f"num_hypotheses must be a positive integer, got {merged['num_hypotheses']!r}")
+        self.settings = merged
+        if merged["fruit"] is not None:
+            low, high = FRUIT_SEMIAXES[merged["fruit"]]
+            merged["min_semiaxis"] = low if merged["min_semiaxis"] is None else merged["min_semiaxis"]
+            merged["max_semiaxis"] = high if merged["max_semiaxis"] is None else merged["max_semiaxis"]
+        for name, value in merged.items():
+            setattr(self, name, value)
+        self.marginal = self.scoring == "marginal"
+        self.filters = (float(self.max_axis_ratio), float(self.max_axis_factor), self.min_semiaxis, self.max_semiaxis)
+        # where the minimal samples come from: (mask (N,), count, seed) → (count, 9) indices (tests swap it)
+        self.sampler = _default_sampler
+
+    def __repr__(self) -> str:
+        changed = {k: v for k, v in self.settings.items() if DEFAULTS.get(k) != v}
+        return f"RansacNumpy({', '.join(f'{k}={v!r}' for k, v in changed.items())})"
+
+    def fit_many(self, crops, seed: int = 0) -> list[FitNumpy]:
+        """One fit per crop ``(N_i, 3)``, each seeded by `crop_seed` (the same crop, the same fit, anywhere)."""
+        return [self.fit(crop, crop_seed(crop, seed)) for crop in crops]
+
+    def fit(self, points: np.ndarray, seed: int = 0) -> FitNumpy:
+        """Fit one crop: ``points (N, 3)`` metres (non-finite rows are dropped and counted)."""
+        points = np.asarray(points, dtype=np.float64)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+        finite = np.isfinite(points).all(-1)
+        dropped = int((~finite).sum())
+        if not self.segment:
+            fit = self._fit(points, finite, seed)
+            fit.num_dropped_points = dropped
+            return fit
+        components = central_components(points, finite, candidates=self.segment_candidates)  # (k, N)
+        fit = self._fit(points, components[0], seed)
+        for candidate in range(1, len(components)):
+            if fit.found or not components[candidate].any() or fit.status == STATUS_TOO_FEW:
+                break
+            other = self._fit(points, components[candidate], seed)
+            if other.found:
+                fit = other
+        fit.num_dropped_points = dropped
+        # inliers among all the crop's points, not only the component the fit was made on
+        if fit.found:
+            design = _monomials(np.where(finite[:, None], points, 0.0))
+            metric = _metric_quadric(fit.center, fit.semiaxes, fit.rotation)
+            residual_sq = _squared_residuals(design, metric[None], self.residual)[0]
+            tau = self._threshold(points, components[0] & finite)
+            fit.inliers = finite & (residual_sq < tau**2)
+        else:
+            fit.inliers = np.zeros(len(points), bool)
+        return fit
+
+    # ---- one component ------------------------------------------------------------------------------------
+
+    def _threshold(self, points: np.ndarray, mask: np.ndarray) -> float:
+        """``threshold + depth_noise · z²`` at the (lower) median depth of the points in ``mask``, metres."""
+        if not self.depth_noise:
+            return float(self.threshold)
+        z = _lower_median(points[mask, 2])
+        return float(self.threshold) + self.depth_noise * (0.0 if math.isnan(z) else z) ** 2
+
+    def _fit(self, points: np.ndarray, mask: np.ndarray, seed: int) -> FitNumpy:
+        mask = mask & np.isfinite(points).all(-1)
+        num_valid = int(mask.sum())
+        clean = np.where(mask[:, None], points, 0.0)
+        centroid = clean.sum(0) / max(num_valid, 1)
+        centred = (clean - centroid) * mask[:, None]
+        scale = math.sqrt(float((centred**2).sum()) / max(num_valid, 1))
+        scale = scale if scale > 0 else 1.0
+        normalized = centred / scale
+        enough = num_valid >= _SAMPLE
+        design = _monomials(np.where(mask[:, None], normalized, 1e3))  # (N, 10), padding far away
+        threshold_sq = (self._threshold(points, mask) / scale) ** 2
+        spread = _spread(normalized, mask)
+        subsets = self.sampler(mask, self.num_hypotheses, seed)  # (H, 9)
+
+        scored, scored_valid = design, num_valid
+        if self.score_points and num_valid > self.score_points:  # score on an even subset of the points
+            thin = even_subset(mask, self.score_points)
+            order = np.argsort(~thin, kind="stable")[: self.score_points]
+            scored = _monomials(np.where(thin[order, None], normalized[order], 1e3))
+            scored_valid = int(thin.sum())
+        context = (np.array([spread]), np.array([scale]))
+        key, coeffs, valid_count, used = self._search(
+            design, subsets, scored, scored_valid, threshold_sq, enough, context
+        )
+        if self.local_optimization:
+            key, coeffs = self._optimize(scored, threshold_sq, key, coeffs, self.lo_iterations, context)
+        top = int(np.argmax(key))
+        key, coeffs = key[top : top + 1], coeffs[top : top + 1]
+        if scored is not design:
+            rescored, _ = _score(design, coeffs, threshold_sq, self.residual, self.marginal)
+            key = np.where(np.isfinite(key), rescored, key)
+        if self.refit:
+            key, coeffs = self._optimize(design, threshold_sq, key, coeffs, 1, context)
+        if self.rescale:
+            scale_sq = self._rescaled(design, coeffs, threshold_sq, mask, scale)
+            rescored, _ = _score(design, coeffs, scale_sq, self.residual, self.marginal)
+            key = np.where(np.isfinite(key), rescored, key)  # a cloud without a hypothesis stays without one
+            key, coeffs = self._optimize(design, scale_sq, key, coeffs, self.lo_iterations, context)
+        residual_sq = _squared_residuals(design, coeffs, self.residual)[0]
+        inliers = (residual_sq < threshold_sq) & mask
+        found = bool(np.isfinite(key[0])) and enough and int(inliers.sum()) >= _SAMPLE
+        status = STATUS_NO_ELLIPSOID if enough else STATUS_TOO_FEW
+        near = (residual_sq < EXPLAINED_WITHIN**2 * threshold_sq) & mask
+        explained = int(near.sum()) >= self.min_explained * num_valid
+        if self.segment and self.min_explained > 0 and found and not explained:
+            status, found = STATUS_UNEXPLAINED, False
+        fit = _ellipsoid(coeffs[0], centroid, scale, inliers, found and bool(_is_ellipsoid(coeffs[0])))
+        if fit.found and not self._plausible(fit.semiaxes):
+            fit = _ellipsoid(coeffs[0], centroid, scale, inliers, False)
+        fit.status = STATUS_FOUND if fit.found else status
+        fit.num_hypotheses, fit.num_valid_hypotheses = used, valid_count
+        return fit
+
+    def _plausible(self, semiaxes: np.ndarray) -> bool:
+        largest, smallest = semiaxes[0], semiaxes[-1]
+        ok = bool(np.isfinite(semiaxes).all()) and largest <= 1.01 * self.max_axis_ratio * smallest
+        if self.min_semiaxis is not None:
+            ok = ok and smallest >= 0.99 * self.min_semiaxis
+        if self.max_semiaxis is not None:
+            ok = ok and largest <= 1.01 * self.max_semiaxis
+        return bool(ok)
+
+    def _rescaled(self, design, coeffs, threshold_sq, mask, scale) -> float:
+        """``(k·σ̂)²`` within ``[RESCALE_FLOOR, τ]`` (normalised units): σ̂ = 1.4826 × the median |r| of the
+        winner's points within τ."""
+        residual = _squared_residuals(design, coeffs, self.residual)[0]
+        near = mask & (residual < threshold_sq)
+        sigma = 1.4826 * _lower_median(np.sqrt(residual[near]))
+        sigma = 0.0 if math.isnan(sigma) else sigma
+        tau = min(max(self.rescale * sigma, RESCALE_FLOOR / scale), math.sqrt(threshold_sq))
+        return tau**2
+
+    def _filter(self, coeffs: np.ndarray, context) -> np.ndarray:
+        spread, scale = context
+        return _axis_filter(coeffs[None], spread, scale, *self.filters)[0]
+
+    def _search(self, design, subsets, scored, scored_valid, threshold_sq, enough, context):
+        """Solve, filter and score the minimal samples chunk by chunk until the adaptive stop; the
+        ``lo_candidates`` best keys ``(L,)`` and coefficients ``(L, 10)``, the valid and the used counts."""
+        best_key = np.full(self.lo_candidates, -np.inf)
+        best_coeffs = np.zeros((self.lo_candidates, 10))
+        valid_count = used = drawn = 0
+        running, done = -np.inf, False
+        chunk = max(1, min(self.num_hypotheses, _CHUNK, self.chunk_elements // max(1, len(scored))))
+        while drawn < len(subsets) and not done:
+            index = subsets[drawn : drawn + chunk]  # (Hc, 9)
+            width = len(index)
+            rows = design[index]  # (Hc, 9, 10)
+            solution, ok = _fast_solve(rows[..., :-1], np.ones(rows.shape[:-1]))
+            coeffs = np.concatenate([solution, -np.ones((width, 1))], -1)
+            valid = ok & self._filter(coeffs, context) & enough
+            key = np.full(width, -np.inf)
+            support = key.copy()
+            if valid.any():
+                value, count = _score(scored, coeffs[valid], threshold_sq, self.residual, self.marginal)
+                key[valid] = value
+                support[valid] = count if self.marginal else value
+            use = np.ones(width, bool)
+            if self.confidence is not None:
+                best_so_far = np.maximum(running, np.maximum.accumulate(support))
+                needed = self._required(best_so_far, scored_valid)
+                meets = drawn + 1 + np.arange(width) >= needed
+                first = int(np.argmax(meets)) if meets.any() else width
+                use = np.arange(width) <= first
+                done = bool(meets.any())
+            key = np.where(use, key, -np.inf)
+            running = max(running, float(np.where(use, support, -np.inf).max()))
+            valid_count += int((valid & use).sum())
+            used += int(use.sum())
+            merged_key = np.concatenate([best_key, key])
+            top = np.argsort(-merged_key, kind="stable")[: self.lo_candidates]
+            best_key, best_coeffs = merged_key[top], np.concatenate([best_coeffs, coeffs])[top]
+            drawn += width
+        return best_key, best_coeffs, valid_count, used
+
+    def _required(self, best: np.ndarray, num_points: int) -> np.ndarray:
+        """``m = ln(1 − P) / ln(1 − w^K)`` per position, infinite while nothing is valid."""
+        ratio = np.clip(np.maximum(np.ceil(best), 0) / max(num_points, 1), 0, 1)
+        clean = ratio**_SAMPLE
+        with np.errstate(divide="ignore"):
+            required = math.log(1 - self.confidence) / np.log1p(-np.minimum(clean, 1 - 1e-12))
+        return np.where(clean > 0, required, np.inf)
+
+    def _optimize(self, design, threshold_sq, key, coeffs, iterations, context):
+        """LO: Sampson-weighted refits on each candidate's inliers, kept where the score does not drop."""
+        for _ in range(iterations):
+            weights = _refit_weights(design, coeffs, threshold_sq, self.residual, self.marginal)  # (L, N)
+            refit, ok = _refit(design, weights)
+            ok = ok & self._filter(refit, context) & np.isfinite(key)
+            new_key, _ = _score(design, refit, threshold_sq, self.residual, self.marginal)
+            better = ok & (new_key >= key)
+            key = np.where(better, new_key, key)
+            coeffs = np.where(better[:, None], refit, coeffs)
+        return key, coeffs
+
+
+# ---- the hypothesis ops (models.ops.hypotheses), one cloud --------------------------------------------------
+
+
+def _default_sampler(mask: np.ndarray, count: int, seed: int) -> np.ndarray:
+    return sample_subsets(mask[None], count, np.random.default_rng(seed))[0]
+
+
+def _values(design: np.ndarray, coeffs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``f`` and ``‖∇f‖²`` ``(H, N)`` of hypotheses ``(H, 10)`` at ``design (N, 10)``, one product."""
+    values = np.concatenate([coeffs, _gradient_quadric(coeffs)]) @ design.T
+    return values[: len(coeffs)], values[len(coeffs) :]
+
+
+def _squared_residuals(design: np.ndarray, coeffs: np.ndarray, residual: str) -> np.ndarray:
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        if residual == "sampson":
+            value, grad_sq = _values(design, coeffs)
+            return value**2 / np.maximum(grad_sq, _TINY)
+        unit = coeffs / np.maximum(np.linalg.norm(coeffs, axis=-1, keepdims=True), _TINY)
+        return (unit @ design.T) ** 2
+
+
+def _score(design, coeffs, threshold_sq: float, residual: str, marginal: bool):
+    """`score_hypotheses` for one cloud: ``key (H,)`` and ``count (H,)`` (points with ``|r| < τ``)."""
+    num_points = len(design)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        if residual == "sampson":
+            value, grad_sq = _values(design, coeffs)
+            scaled = np.minimum(value**2 / (grad_sq * threshold_sq), 1.0)
+        else:
+            unit = coeffs / (
+                np.maximum(np.linalg.norm(coeffs, axis=-1, keepdims=True), _TINY) * math.sqrt(threshold_sq)
+            )
+            scaled = np.minimum((unit @ design.T) ** 2, 1.0)
+        if marginal:
+            outliers = (scaled == 1.0).sum(-1)
+            key = ((np.sqrt(scaled) - 1.0) ** 2).sum(-1)
+            return key, (num_points - outliers).astype(np.float64)
+        total = scaled.sum(-1)
+        outliers = np.floor(scaled).sum(-1)
+        count = num_points - outliers
+        return count - (total - outliers) / num_points, count
+
+
+def _refit_weights(design, coeffs, threshold_sq: float, residual: str, marginal: bool) -> np.ndarray:
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        value, grad_sq = _values(design, coeffs)
+        if residual == "sampson":
+            residual_sq = value**2 / np.maximum(grad_sq, _TINY)
+        else:
+            residual_sq = (value / np.maximum(np.linalg.norm(coeffs, axis=-1, keepdims=True), _TINY)) ** 2
+        ratio = residual_sq / threshold_sq
+        weight = (1.0 - np.sqrt(np.minimum(ratio, 1.0))) if marginal else (ratio < 1).astype(np.float64)
+        typical = (grad_sq * weight).sum(-1, keepdims=True) / np.maximum(weight.sum(-1, keepdims=True), 1)
+        return weight / np.maximum(grad_sq, 1e-3 * np.maximum(typical, 1e-12))
+
+
+def _fast_solve(matrix: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`soft_ransac_np._solve` (singular systems: ``ok`` False, x = 0) with one LU for the usual batch that has no
+    exactly singular system (numpy then raises, and the slower flagging solve takes over)."""
+    if np.isfinite(matrix).all():
+        try:
+            with np.errstate(invalid="ignore", over="ignore"):
+                solution = np.linalg.solve(matrix, rhs[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            return _solve(matrix, rhs)
+        ok = np.isfinite(solution).all(-1)
+        return np.where(ok[..., None], solution, 0.0), ok
+    return _solve(matrix, rhs)
+
+
+def _refit(design: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`models.ops.hypotheses.weighted_refit` (no ridge) of candidates ``weights (L, N)``: ``(L, 10)``, ``ok (L,)``."""
+    reduced = design[:, :-1]  # (N, 9)
+    weighted = weights[..., None] * reduced  # (L, N, 9)
+    normal = np.swapaxes(weighted, 1, 2) @ reduced  # (L, 9, 9)
+    solution, ok = _fast_solve(normal, weighted.sum(1))
+    return np.concatenate([solution, -np.ones((len(solution), 1))], -1), ok
+
+
+def _spread(normalized: np.ndarray, mask: np.ndarray) -> float:
+    if not mask.any():
+        return 0.0
+    inside = normalized[mask]
+    return float((inside.max(0) - inside.min(0)).max())
+
+
+def _lower_median(values: np.ndarray) -> float:
+    """torch's median: the lower of the two middle values (NaN for none)."""
+    values = np.sort(np.asarray(values, dtype=np.float64)[~np.isnan(values)])
+    return float(values[(len(values) - 1) // 2]) if len(values) else math.nan
+
+
+def _ellipsoid(coeffs: np.ndarray, centroid, scale: float, inliers: np.ndarray, found: bool) -> FitNumpy:
+    """`fit_from_normalized` for one cloud: the quadric in the normalised frame → metres (NaN where not found)."""
+    nan3 = np.full(3, np.nan)
+    if not found:
+        return FitNumpy(False, math.nan, nan3, nan3.copy(), np.full((3, 3), np.nan), np.zeros_like(inliers), 0)
+    c = _oriented(coeffs)
+    a11, a22, a33, d, e, f, g, h, i, j = c
+    shape = np.array([[a11, d / 2, e / 2], [d / 2, a22, f / 2], [e / 2, f / 2, a33]])
+    half = np.array([g / 2, h / 2, i / 2])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        center = -np.linalg.solve(shape, half)
+        value = j + half @ center
+        eigenvalues, eigenvectors = np.linalg.eigh(shape)  # ascending → semi-axes descending
+        semiaxes = np.sqrt(-value / eigenvalues)
+    if np.linalg.det(eigenvectors) < 0:
+        eigenvectors[:, -1] *= -1
+    volume = float(_volume(coeffs)) * scale**3
+    return FitNumpy(
+        found=True,
+        volume=volume,
+        center=centroid + center * scale,
+        semiaxes=semiaxes * scale,
+        rotation=eigenvectors,
+        inliers=inliers.copy(),
+        status=STATUS_FOUND,
+    )
+
+
+def _metric_quadric(center, semiaxes, rotation) -> np.ndarray:
+    """`ellipsoid_to_quadric` normalised to unit norm: the fit's quadric in metres, ``(10,)``."""
+    shape = (rotation / semiaxes**2) @ rotation.T
+    half = -shape @ center
+    constant = center @ shape @ center - 1
+    c = np.array([shape[0, 0], shape[1, 1], shape[2, 2], 2 * shape[0, 1], 2 * shape[0, 2], 2 * shape[1, 2],
+                  2 * half[0], 2 * half[1], 2 * half[2], constant])  # fmt: skip
+    return c / np.linalg.norm(c)
+
+
+# ---- segmentation (models.ops.segment) and even subsets (models.ops.sampling), one crop ---------------------
+
+
+def even_subset(mask: np.ndarray, max_points: int) -> np.ndarray:
+    """Every ⌈n / max_points⌉-th valid point, as a mask ``(N,)``."""
+    count = int(mask.sum())
+    rank = np.cumsum(mask) - 1
+    step = max(1, (count + max_points - 1) // max_points)
+    return mask & (rank % step == 0)
+
+
+def _cdist_sq(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Squared distances in float32 the way torch's ``cdist(compute_mode="use_mm_for_euclid_dist")`` has them
+    (``|a|² + |b|² − 2ab`` from one product, clamped, rooted and squared again)."""
+    a, b = a.astype(np.float32), b.astype(np.float32)
+    left = np.concatenate([-2 * a, (a * a).sum(-1, keepdims=True), np.ones((len(a), 1), np.float32)], -1)
+    right = np.concatenate([b, np.ones((len(b), 1), np.float32), (b * b).sum(-1, keepdims=True)], -1)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return np.sqrt(np.maximum(left @ right.T, np.float32(1e-30))) ** 2
+
+
+def _link_radius_sq(points: np.ndarray, valid: np.ndarray, radius_factor: float):
+    """``(N, N)`` squared distances (self and padding effectively infinite) and the link radius²."""
+    far = 1e3 * (1 + np.arange(len(points), dtype=np.float32))
+    spots = np.where(valid[:, None], np.nan_to_num(points).astype(np.float32), far[:, None])
+    d2 = _cdist_sq(spots, spots)
+    np.fill_diagonal(d2, np.inf)
+    nearest = d2.min(-1) if len(points) else np.zeros(0, np.float32)
+    spacing = _lower_median(nearest[valid].astype(np.float64))
+    spacing = np.float32(0.0 if math.isnan(spacing) else spacing)
+    return d2, float(spacing * np.float32(radius_factor**2))  # float32, as torch has it
+
+
+def _lateral_window(xy: np.ndarray, valid: np.ndarray, tail: float = 0.05):
+    if not valid.any():
+        return np.zeros(2), np.zeros(2)
+    low, center, high = np.quantile(xy[valid], [tail, 0.5, 1 - tail], axis=0)
+    return center, (high - low) / 2
+
+
+def central_components(
+    points: np.ndarray,
+    mask: np.ndarray | None = None,
+    radius_factor: float = 3.0,
+    central_fraction: float = 0.5,
+    neighbours: int = 12,
+    max_rounds: int = 200,
+    max_points: int = 256,
+    candidates: int = 1,
+) -> np.ndarray:
+    """`models.ops.segment.central_components` for one crop ``(N, 3)``: masks ``(candidates, N)`` of its biggest
+    connected components near the lateral centre, biggest first (all-False rows where it has fewer)."""
+    points = np.asarray(points, dtype=np.float64)
+    valid = np.ones(len(points), bool) if mask is None else np.asarray(mask, bool).copy()
+    valid &= np.isfinite(points).all(-1)
+    count = len(points)
+    if count > max_points:
+        thin = even_subset(valid, max_points)
+        order = np.argsort(~thin, kind="stable")[:max_points]
+        subset, in_subset = points[order], thin[order]
+        kept = central_components(
+            subset, in_subset, radius_factor, central_fraction, neighbours, max_rounds, candidates=candidates
+        )
+        spots = np.where(in_subset[:, None], np.nan_to_num(subset), 1e6)
+        d2 = _cdist_sq(np.nan_to_num(points), spots)
+        nearest = d2.argmin(-1)
+        _, radius_sq = _link_radius_sq(subset, in_subset, radius_factor)
+        close = d2[np.arange(count), nearest] <= radius_sq
+        return (valid & close)[None] & kept[:, nearest]
+    d2, radius_sq = _link_radius_sq(points, valid, radius_factor)
+    k = min(neighbours, count - 1) if count > 1 else 1
+    if count <= 1:
+        index, linked = np.zeros((count, 1), np.int64), np.zeros((count, 1), bool)
+    else:
+        index = np.argpartition(d2, k - 1, axis=-1)[:, :k]  # the k nearest (their order does not matter)
+        linked = (np.take_along_axis(d2, index, -1) <= radius_sq) & valid[:, None]
+    flat = np.where(linked, index, np.arange(count)[:, None]).reshape(-1)
+    labels = np.arange(count)
+    for _ in range(max_rounds):
+        pulled = labels[flat].reshape(count, -1).min(-1) if count else labels
+        pushed = labels.copy()
+        np.minimum.at(pushed, flat, np.repeat(labels, flat.size // max(count, 1)))
+        updated = np.minimum(pulled, pushed)
+        updated = updated[updated]  # pointer jumping
+        if np.array_equal(updated, labels):
+            break
+        labels = updated
+    return _pick(labels, valid, points, central_fraction, candidates)
+
+
+def _pick(labels, valid, points, central_fraction: float, candidates: int) -> np.ndarray:
+    count = len(labels)
+    sizes = np.bincount(labels, weights=valid, minlength=count).astype(np.int64)
+    center, half = _lateral_window(points[:, :2], valid)
+    near = valid & (np.abs(np.nan_to_num(points[:, :2]) - center) <= central_fraction * half).all(-1)
+    central = np.zeros(count, bool)
+    central[labels[near]] = True
+    score = np.where(central, sizes, 0)
+    if score.max(initial=0) <= 0:
+        score = sizes
+    chosen = np.argsort(-score, kind="stable")[: min(candidates, count)]
+    masks = valid[None] & (labels[None] == chosen[:, None]) & (score[chosen] > 0)[:, None]
+    if len(masks) < candidates:
+        masks = np.concatenate([masks, np.zeros((candidates - len(masks), count), bool)])
+    return masks

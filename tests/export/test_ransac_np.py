@@ -1,0 +1,169 @@
+"""The classical fitter's numpy twin (`export.ransac_np`) against the torch fitter it ports.
+
+Both are given the same minimal samples (torch's sampler is swapped for the twin's), so every fit must agree to
+rounding: found, status, volume, inliers and the adaptive stop's hypothesis count, under each setting changed
+from its default. Then what the twin must do on its own: known answers, seeds, errors.
+"""
+
+import inspect
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import greenhouse_vision.models.ransac as torch_ransac
+from greenhouse_vision.export import ransac_np
+from greenhouse_vision.export.ransac_np import DEFAULTS, RansacNumpy, central_components, crop_seed
+from greenhouse_vision.models.ops.segment import central_components as torch_components
+from greenhouse_vision.trainers.evaluation import crop_seed as torch_crop_seed
+
+
+def _surface(rng, points=300, noise=0.001, semiaxes=(0.035, 0.03, 0.028), depth=0.7, outliers=0.0):
+    """The camera-facing half of an ellipsoid ``depth`` metres away, with Gaussian noise and uniform outliers."""
+    direction = rng.normal(size=(points, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    direction[:, 2] = -np.abs(direction[:, 2])
+    cloud = np.array([0.0, 0.0, depth]) + direction * np.array(semiaxes) + rng.normal(0, noise, (points, 3))
+    count = int(outliers * points)
+    if count:
+        cloud[:count] = cloud.mean(0) + rng.uniform(-0.06, 0.06, (count, 3))
+    return cloud
+
+
+def _cluttered(rng):
+    """A fruit, a board 5 cm behind it and a neighbour's edge: what a detector's box holds."""
+    fruit = _surface(rng, 260, noise=0.0015)
+    board = np.column_stack([rng.uniform(-0.06, 0.06, 150), rng.uniform(-0.06, 0.06, 150), np.full(150, 0.75)])
+    neighbour = _surface(rng, 80, semiaxes=(0.03, 0.03, 0.03), depth=0.72) + np.array([0.07, 0.0, 0.0])
+    return np.concatenate([fruit, board + rng.normal(0, 0.001, board.shape), neighbour])
+
+
+@pytest.fixture(scope="module")
+def crops():
+    rng = np.random.default_rng(11)
+    return [
+        _surface(rng),
+        _surface(rng, noise=0.003, outliers=0.2),
+        _surface(rng, 700, noise=0.002, depth=1.1),  # more than score_points and the segmenter's max_points
+        _cluttered(rng),
+        _cluttered(rng),
+        _surface(rng, 8),  # too few points
+        _surface(rng, 300, noise=0.012),  # so noisy that only 2τ, not τ, explains enough of it
+        np.column_stack([rng.uniform(-0.05, 0.05, (200, 2)), np.full(200, 0.8)]),  # a flat board: no ellipsoid
+    ]
+
+
+def _shared_samples(monkeypatch):
+    """Torch's sampler replaced by the twin's (one cloud per call, its seed), so both fit the same samples."""
+
+    def sampler(mask, count, size, generator=None, seeds=None):
+        assert mask.shape[0] == 1 and size == 9
+        return torch.from_numpy(ransac_np._default_sampler(mask[0].numpy(), count, int(seeds[0])))[None]
+
+    monkeypatch.setattr(torch_ransac, "sample_subsets", sampler)
+
+
+def test_defaults_are_the_torch_fitters():
+    signature = inspect.signature(torch_ransac.RansacEllipsoid.__init__).parameters
+    assert {k: p.default for k, p in signature.items() if k != "self"} == DEFAULTS
+    assert ransac_np.FRUIT_SEMIAXES == torch_ransac.FRUIT_SEMIAXES
+    assert (ransac_np.EXPLAINED_WITHIN, ransac_np.RESCALE_FLOOR) == (
+        torch_ransac.EXPLAINED_WITHIN,
+        torch_ransac.RESCALE_FLOOR,
+    )
+    assert crop_seed(np.arange(30.0).reshape(10, 3), 4) == torch_crop_seed(
+        type("C", (), {"points": np.arange(30.0).reshape(10, 3)})(), 4
+    )
+
+
+SETTINGS = [
+    {},
+    {"scoring": "count", "threshold": 0.002},
+    {"segment": False, "fruit": None},
+    {"residual": "algebraic"},
+    {"depth_noise": 0.004, "score_points": 100},
+    {"local_optimization": False, "refit": False, "rescale": None},
+    {"confidence": None, "num_hypotheses": 150},
+    {"fruit": "tangerine", "lo_candidates": 2, "lo_iterations": 1, "segment_candidates": 1},
+    {"max_axis_ratio": 1.3, "min_explained": 0.0},
+]
+
+
+@pytest.mark.parametrize("settings", SETTINGS, ids=lambda s: ",".join(s) or "defaults")
+def test_same_samples_same_fit_as_torch(settings, crops, monkeypatch):
+    _shared_samples(monkeypatch)
+    torch_fitter, numpy_fitter = torch_ransac.RansacEllipsoid(**settings), RansacNumpy(**settings)
+    found = 0
+    for seed, crop in enumerate(crops):
+        expected = torch_fitter(torch.from_numpy(crop)[None], seeds=torch.tensor([seed]))
+        got = numpy_fitter.fit(crop, seed)
+        assert got.found == bool(expected.found[0]) and got.status == int(expected.status[0]), seed
+        assert got.num_hypotheses == int(expected.num_hypotheses[0]), seed
+        assert got.num_valid_hypotheses == int(expected.num_valid_hypotheses[0]), seed
+        assert np.array_equal(got.inliers, expected.inliers[0].numpy()), seed
+        if got.found:
+            found += 1
+            assert got.volume == pytest.approx(float(expected.volume[0]), rel=1e-9)
+            assert got.center == pytest.approx(expected.center[0].numpy(), abs=1e-9)
+            assert got.semiaxes == pytest.approx(expected.semiaxes[0].numpy(), rel=1e-9)
+            # the axes up to their signs: the same shape matrix
+            shape = (got.rotation / got.semiaxes**2) @ got.rotation.T
+            rotation, semiaxes = expected.rotation[0].numpy(), expected.semiaxes[0].numpy()
+            assert shape == pytest.approx((rotation / semiaxes**2) @ rotation.T, rel=1e-7, abs=1e-3)
+        else:
+            assert math.isnan(got.volume) and not got.inliers.any() and got.reason
+    assert found >= 3  # the comparison saw real fits, not only failures
+
+
+def test_segmentation_is_the_torch_segmentation(crops):
+    for crop in crops[2:5]:  # the large crop (subset path) and the cluttered ones
+        mask = np.isfinite(crop).all(1)
+        expected = torch_components(torch.from_numpy(crop)[None], torch.from_numpy(mask)[None], candidates=3)[0]
+        assert np.array_equal(central_components(crop, mask, candidates=3), expected.numpy())
+    with_nan = crops[3].copy()
+    with_nan[::7] = np.nan
+    expected = torch_components(torch.from_numpy(with_nan)[None], candidates=2)[0]
+    assert np.array_equal(central_components(with_nan, candidates=2), expected.numpy())
+
+
+def test_known_answers_on_its_own():
+    rng = np.random.default_rng(5)
+    semiaxes = (0.04, 0.032, 0.03)
+    crop = _surface(rng, 400, noise=0.001, semiaxes=semiaxes, outliers=0.15)
+    fit = RansacNumpy().fit(crop, seed=3)
+    assert fit.found and fit.reason is None
+    assert fit.volume == pytest.approx(4 / 3 * math.pi * np.prod(semiaxes), rel=0.05)
+    assert fit.semiaxes == pytest.approx(sorted(semiaxes, reverse=True), rel=0.08)
+    assert fit.center == pytest.approx([0.0, 0.0, 0.7], abs=0.004)
+    # the outliers (the first 15 %) are not inliers; most of the surface is
+    assert fit.inliers[:60].mean() < 0.3 and fit.inliers[60:].mean() > 0.8
+    # the adaptive stop: a clean crop needs far fewer than the 1000 hypotheses
+    clean = RansacNumpy().fit(_surface(rng, 400, noise=0.0003), seed=1)
+    assert clean.found and clean.num_hypotheses < 200
+    # the same crop and seed give the same fit; fit_many seeds each crop by its own points
+    again = RansacNumpy().fit(crop, seed=3)
+    assert again.volume == fit.volume and np.array_equal(again.inliers, fit.inliers)
+    alone = RansacNumpy().fit_many([crop])[0]
+    beside = RansacNumpy().fit_many([clean_crop := _surface(rng, 300), crop])[1]
+    assert alone.volume == beside.volume and len(clean_crop) == 300
+
+
+def test_failures_say_why():
+    rng = np.random.default_rng(2)
+    few = RansacNumpy().fit(_surface(rng, 6))
+    assert not few.found and few.status == ransac_np.STATUS_TOO_FEW and "fewer than 9" in few.reason
+    flat = np.column_stack([rng.uniform(-0.05, 0.05, (200, 2)), np.full(200, 0.8)])
+    board = RansacNumpy().fit(flat)
+    assert not board.found and board.status == ransac_np.STATUS_NO_ELLIPSOID
+    nan_rows = _surface(rng, 200)
+    nan_rows[:5] = np.nan
+    assert RansacNumpy().fit(nan_rows).num_dropped_points == 5
+    with pytest.raises(ValueError, match="unknown RANSAC settings \\['thresold'\\]"):
+        RansacNumpy(thresold=0.002)
+    with pytest.raises(ValueError, match="shape \\(N, 3\\)"):
+        RansacNumpy().fit(np.zeros((10, 2)))
+    with pytest.raises(ValueError, match="fruit must be one of"):
+        RansacNumpy(fruit="melon")
+    with pytest.raises(ValueError, match="ellipsoids only"):
+        RansacNumpy(dim=2)
