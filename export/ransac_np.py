@@ -41,18 +41,29 @@ from greenhouse_vision.export.soft_ransac_np import (
     sample_subsets,
 )
 
-__all__ = ["DEFAULTS", "FRUIT_SEMIAXES", "FitNumpy", "RansacNumpy", "central_components", "crop_seed", "even_subset"]
+__all__ = [
+    "DEFAULTS",
+    "FIT_STATUS",
+    "FRUIT_SEMIAXES",
+    "FitNumpy",
+    "RansacNumpy",
+    "central_components",
+    "crop_seed",
+    "even_subset",
+]
 
 _SAMPLE = 9
 _TINY = np.finfo(np.float64).tiny
 EXPLAINED_WITHIN = 2.0  # models.ransac.EXPLAINED_WITHIN
 RESCALE_FLOOR = 0.0005  # models.ransac.RESCALE_FLOOR
-STATUS_FOUND, STATUS_TOO_FEW, STATUS_NO_ELLIPSOID, STATUS_UNEXPLAINED = range(4)  # models.ellipsoid.FIT_STATUS
-REASONS = {
-    STATUS_TOO_FEW: "fewer than 9 valid points",
-    STATUS_NO_ELLIPSOID: "no ellipsoid passed the filters",
-    STATUS_UNEXPLAINED: "the best ellipsoid explains too little of the fruit's points",
-}
+# models.ellipsoid.FIT_STATUS (a test holds the two equal): why nothing was found, by status code
+FIT_STATUS = (
+    "found",
+    "too few valid points",
+    "no ellipsoid passes the shape and size filters",
+    "the best ellipsoid explains too little of the fruit's points",
+)
+STATUS_FOUND, STATUS_TOO_FEW, STATUS_NO_ELLIPSOID, STATUS_UNEXPLAINED = range(len(FIT_STATUS))
 
 # models.ransac.FRUIT_SEMIAXES (a test holds the two equal)
 FRUIT_SEMIAXES = {
@@ -117,7 +128,7 @@ class FitNumpy:
     @property
     def reason(self) -> str | None:
         """Why nothing was found (None when it was)."""
-        return None if self.found else REASONS.get(self.status, "not found")
+        return None if self.found else FIT_STATUS[self.status]
 
 
 def crop_seed(points: np.ndarray, seed: int = 0) -> int:

@@ -285,17 +285,54 @@ def _regressor_volumes(out: dict[str, np.ndarray], crops) -> _Volumes:
     return _Volumes(volume, semiaxes, np.isfinite(volume) & (volume > 0), features=regressor_features(crops, out))
 
 
+BACKENDS = ("torch", "numpy")
+
+
+def _has_torch() -> bool:
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _fitter_names() -> list[str]:
+    """The fitters ``load`` can build here: the registered ones, or without torch the numpy twin's ``ransac``."""
+    if not _has_torch():
+        return ["ransac"]
+    from greenhouse_vision.models import list_models
+
+    return list_models("fitter")
+
+
 class _FitterModel(Model):
-    """A registered ellipsoid fitter: no weights, same results as ``gv-evaluate --methods NAME``."""
+    """A registered ellipsoid fitter: no weights, same results as ``gv-evaluate --methods NAME``.
 
-    def __init__(self, name: str, seed: int = 0, **kwargs):
-        from greenhouse_vision.models import build_model
+    ``backend``: ``"torch"`` (the registered module) or ``"numpy"`` (``ransac`` only: `export.ransac_np`, the same
+    algorithm with numpy's random samples); by default torch where it is installed, numpy where it is not (the
+    robot)."""
 
+    def __init__(self, name: str, seed: int = 0, backend: str | None = None, **kwargs):
         super().__init__(name)
-        self.fitter = build_model(name, **kwargs)
+        backend = backend or ("torch" if _has_torch() else "numpy")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
+        if backend == "numpy":
+            if name != "ransac":
+                raise ValueError(f"{name!r} has no numpy backend (only 'ransac' does); install torch for it")
+            from greenhouse_vision.export.ransac_np import RansacNumpy
+
+            self.fitter = RansacNumpy(**kwargs)
+        else:
+            from greenhouse_vision.models import build_model
+
+            self.fitter = build_model(name, **kwargs)
+        self.backend = backend
         self.seed = seed
 
     def _volumes(self, crops):
+        if self.backend == "numpy":
+            return self._numpy_volumes(crops)
         import torch
 
         from greenhouse_vision.datasets import Crop, collate_crops
@@ -310,6 +347,23 @@ class _FitterModel(Model):
             fit = self.fitter(batch["points"], batch["mask"], generator=generator, **extra)
         features = [fit_features(fit, i, crop) for i, crop in enumerate(crops)]
         return _Volumes(fit.volume.numpy(), fit.semiaxes.numpy(), fit.found.numpy(), fit.reasons(), features)
+
+    def _numpy_volumes(self, crops):
+        from greenhouse_vision.uncertainty import crop_features
+
+        fits = self.fitter.fit_many([crop.astype(np.float64) for crop in crops], self.seed)
+        features = []
+        for crop, fit in zip(crops, fits):  # as trainers.evaluation.fit_features has them
+            ellipsoid = (fit.center, fit.semiaxes, fit.rotation) if fit.found else ()
+            inliers = fit.inliers if fit.found and fit.inliers.any() else None
+            features.append(crop_features(crop, fit.volume, *ellipsoid, inliers=inliers))
+        return _Volumes(
+            np.array([f.volume for f in fits]),
+            np.array([f.semiaxes for f in fits]).reshape(-1, 3),
+            np.array([f.found for f in fits], dtype=bool),
+            [f.reason for f in fits],
+            features,
+        )
 
 
 def load(
@@ -334,18 +388,18 @@ def load(
             with the ``kwargs`` it takes).
         flag_width: a crop whose 90 % interval is wider than this × its volume is ``flagged``.
         kwargs: go to the backend: a checkpoint's inference overrides (``test_rotations``), the runtime's
-            ``providers`` / ``threads``, or the fitter's settings (``threshold``, ``num_hypotheses``, ``seed``).
+            ``providers`` / ``threads``, or the fitter's settings (``threshold``, ``num_hypotheses``, ``seed``, and
+            ``backend``: ``"numpy"`` runs ``ransac`` without torch, the default where torch is not installed).
     """
     text = str(model)
     if text == "ensemble":
         return _EnsembleModel(calibration, members or {}, flag_width, **kwargs)
     built = _build(text, **kwargs)
     if calibration is not None:
-        from greenhouse_vision.models import list_models
         from greenhouse_vision.uncertainty import choose_calibration
 
         calibrations = _read_calibrations(calibration)
-        built.calibration = choose_calibration(calibrations, text, method, list_models("fitter"), calibration)
+        built.calibration = choose_calibration(calibrations, text, method, _fitter_names(), calibration)
         built.flag_width = flag_width
     return built
 
@@ -360,9 +414,7 @@ def _build(text: str, **kwargs) -> Model:
         raise ValueError(f"{text}: not a model file (expected a .ckpt from gv-train or an .onnx from gv-export)")
     import difflib
 
-    from greenhouse_vision.models import list_models
-
-    fitters = list_models("fitter")
+    fitters = _fitter_names()
     if text in fitters:
         return _FitterModel(text, **kwargs)
     close = difflib.get_close_matches(text, fitters, n=2, cutoff=0.6)
@@ -379,13 +431,19 @@ def _read_calibrations(calibration) -> dict:
 
 
 def _accepted(fitter: str, kwargs: dict) -> dict:
-    """The keyword arguments of ``kwargs`` the fitter ``fitter`` (or its `_FitterModel`: ``seed``) takes."""
+    """The keyword arguments of ``kwargs`` the fitter ``fitter`` (or its `_FitterModel`: ``seed``, ``backend``)
+    takes."""
     import inspect
 
-    from greenhouse_vision.models.registry import registered
+    if kwargs.get("backend") == "numpy" or not _has_torch():
+        from greenhouse_vision.export.ransac_np import DEFAULTS
 
-    names = set(inspect.signature(registered(fitter)).parameters) | {"seed"}
-    return {k: v for k, v in kwargs.items() if k in names}
+        names = set(DEFAULTS)
+    else:
+        from greenhouse_vision.models.registry import registered
+
+        names = set(inspect.signature(registered(fitter)).parameters)
+    return {k: v for k, v in kwargs.items() if k in names | {"seed", "backend"}}
 
 
 class _EnsembleModel(Model):
@@ -393,8 +451,6 @@ class _EnsembleModel(Model):
     calibrated interval (as ``gv-evaluate --methods ensemble``)."""
 
     def __init__(self, calibration, members: dict, flag_width: float = 1.0, **kwargs):
-        from greenhouse_vision.models import list_models
-
         if calibration is None:
             raise ValueError("the ensemble weighs its members by calibrated errors: load('ensemble', calibration=FILE)")
         super().__init__("ensemble")
@@ -407,7 +463,7 @@ class _EnsembleModel(Model):
         for name in self.calibration.report["members"]:
             if name in members:
                 self.members[name] = _build(str(members[name]))
-            elif name in list_models("fitter"):  # the fitter settings each fitter takes
+            elif name in _fitter_names():  # the fitter settings each fitter takes
                 self.members[name] = _build(name, **_accepted(name, kwargs))
             else:
                 raise ValueError(f"the ensemble's member {name!r} is a trained model: pass members={{{name!r}: PATH}}")

@@ -95,3 +95,32 @@ def test_predict_cli_writes_intervals_for_the_ensemble(setup, tmp_path, capsys):
         assert float(row["upper_cm3"]) == pytest.approx(want.upper_cm3, rel=1e-4)
     assert predict_cli.main([*args[:4], "--member", "pointnet2", str(folder), "--out", str(out)]) == 2
     assert "expected LABEL=PATH" in capsys.readouterr().err
+
+
+def test_the_numpy_backend_is_the_torch_fitter_on_the_same_samples(setup, monkeypatch):
+    """``backend="numpy"`` (what the robot runs without torch): given torch's fitter the twin's minimal samples,
+    every volume, error bar and uncertainty feature through the API is the same."""
+    import torch
+
+    import greenhouse_vision.models.ransac as torch_ransac
+    from greenhouse_vision.export import ransac_np
+
+    def sampler(mask, count, size, generator=None, seeds=None):
+        rows = [ransac_np._default_sampler(m.numpy(), count, int(s)) for m, s in zip(mask, seeds)]
+        return torch.from_numpy(np.stack(rows))
+
+    monkeypatch.setattr(torch_ransac, "sample_subsets", sampler)
+    path, crops, _ = setup
+    points = [c.points for c in crops]
+    by_torch = load("ransac", calibration=path, num_hypotheses=200).predict(points)
+    by_numpy = load("ransac", calibration=path, num_hypotheses=200, backend="numpy").predict(points)
+    assert sum(r.found for r in by_torch) >= 8
+    for a, b in zip(by_torch, by_numpy):
+        assert a.found == b.found and a.reason == b.reason
+        if a.found:
+            for key in ("volume_cm3", "calibrated_cm3", "volume_std_cm3", "lower_cm3", "upper_cm3"):
+                assert getattr(b, key) == pytest.approx(getattr(a, key), rel=1e-9), key
+    with pytest.raises(ValueError, match="'direct' has no numpy backend"):
+        load("direct", backend="numpy")
+    with pytest.raises(ValueError, match="backend must be one of"):
+        load("ransac", backend="jax")

@@ -54,3 +54,40 @@ def test_files_without_a_calibration_say_how_to_add_one(volume_onnx, mildew_chec
     args = ["onnx", "--ckpt", str(mildew_checkpoint), "--out", str(out), "--calibration", str(calibrated[0])]
     assert export_cli.main(args) == 2
     assert "applies to volume models" in capsys.readouterr().err
+
+
+def test_the_ensemble_runs_on_the_robot_without_torch(volume_checkpoint, calibrated, tmp_path):
+    """ransac + the regressor, weighted by their calibrated errors: the fitter as its numpy twin, the regressor as
+    its ONNX file, in a process where torch cannot be imported — the same numbers as in-process with backend=numpy."""
+    import json
+    import subprocess
+    import sys
+
+    spec = named_set("realsense_segment")
+    crops = [generate_crop(spec, 1, i) for i in range(40)]
+    rows = evaluate_crops(crops, build_methods(f"ransac,tiny={volume_checkpoint}", iterations=200), progress=False)
+    path = save_calibrations(calibrate(rows), tmp_path / "ensemble.json")
+    onnx, test_crops = calibrated[1], calibrated[2]
+    for i, crop in enumerate(test_crops):
+        np.save(tmp_path / f"c{i}.npy", crop)
+    settings = dict(calibration=path, members={"tiny": onnx}, num_hypotheses=200)
+    expected = load("ensemble", backend="numpy", **settings).predict(test_crops)
+    assert all(r.found for r in expected)
+    probe = f"""
+import json, sys
+import numpy as np
+sys.modules["torch"] = None  # any torch import now fails
+from greenhouse_vision import load
+model = load("ensemble", calibration={str(path)!r}, members={{"tiny": {str(onnx)!r}}}, num_hypotheses=200)
+crops = [np.load({str(tmp_path)!r} + f"/c{{i}}.npy") for i in range({len(test_crops)})]
+rows = [r.to_dict() for r in model.predict(crops)]
+print(json.dumps({{"rows": rows, "torch": sys.modules.get("torch") is not None}}))
+"""
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    got = json.loads(result.stdout.strip().splitlines()[-1])
+    assert got["torch"] is False
+    for row, want in zip(got["rows"], expected):
+        assert row["found"] and want.lower_cm3 < row["volume_cm3"] < want.upper_cm3
+        for key in ("volume_cm3", "lower_cm3", "upper_cm3", "volume_std_cm3"):
+            assert row[key] == pytest.approx(getattr(want, key), rel=1e-6), key

@@ -15,6 +15,7 @@ import torch
 import greenhouse_vision.models.ransac as torch_ransac
 from greenhouse_vision.export import ransac_np
 from greenhouse_vision.export.ransac_np import DEFAULTS, RansacNumpy, central_components, crop_seed
+from greenhouse_vision.models.ellipsoid import FIT_STATUS
 from greenhouse_vision.models.ops.segment import central_components as torch_components
 from greenhouse_vision.trainers.evaluation import crop_seed as torch_crop_seed
 
@@ -68,6 +69,7 @@ def test_defaults_are_the_torch_fitters():
     signature = inspect.signature(torch_ransac.RansacEllipsoid.__init__).parameters
     assert {k: p.default for k, p in signature.items() if k != "self"} == DEFAULTS
     assert ransac_np.FRUIT_SEMIAXES == torch_ransac.FRUIT_SEMIAXES
+    assert ransac_np.FIT_STATUS == FIT_STATUS
     assert (ransac_np.EXPLAINED_WITHIN, ransac_np.RESCALE_FLOOR) == (
         torch_ransac.EXPLAINED_WITHIN,
         torch_ransac.RESCALE_FLOOR,
@@ -152,7 +154,7 @@ def test_known_answers_on_its_own():
 def test_failures_say_why():
     rng = np.random.default_rng(2)
     few = RansacNumpy().fit(_surface(rng, 6))
-    assert not few.found and few.status == ransac_np.STATUS_TOO_FEW and "fewer than 9" in few.reason
+    assert not few.found and few.status == ransac_np.STATUS_TOO_FEW and few.reason == "too few valid points"
     flat = np.column_stack([rng.uniform(-0.05, 0.05, (200, 2)), np.full(200, 0.8)])
     board = RansacNumpy().fit(flat)
     assert not board.found and board.status == ransac_np.STATUS_NO_ELLIPSOID
