@@ -47,6 +47,12 @@ def main(argv: list[str] | None = None) -> int:
     bench.add_argument("--warmup", type=int, default=10)
     bench.add_argument("--runs", type=int, default=100)
     bench.add_argument("--time-limit", type=float, help="seconds per batch size before stopping (≥ 10 runs)")
+    bench.add_argument(
+        "--ensemble", metavar="CAL.json", help="also time the ensemble of this calibration file, torch-free, per frame"
+    )
+    bench.add_argument(
+        "--member", action="append", default=[], metavar="NAME=PATH", help="an ensemble member's ONNX file"
+    )
     bench.add_argument("--json", help="write the full report as JSON")
     bench.add_argument("--markdown", help="write the report as Markdown")
 
@@ -94,6 +100,11 @@ def _onnx(args) -> int:
 def _bench(args) -> int:
     from greenhouse_vision.export.bench import bench, format_table, load_profile, write_reports
 
+    wrong = [member for member in args.member if "=" not in member]
+    if wrong or (args.member and not args.ensemble):
+        print(f"error: --member takes NAME=PATH, with --ensemble CAL.json (got {args.member})", file=sys.stderr)
+        return 2
+
     report = bench(
         args.models,
         load_profile(args.profile),
@@ -103,6 +114,8 @@ def _bench(args) -> int:
         warmup=args.warmup,
         runs=args.runs,
         time_limit=args.time_limit,
+        ensemble=args.ensemble,
+        members=dict(member.split("=", 1) for member in args.member),
     )
     print(format_table(report))
     write_reports(report, args.json, args.markdown)

@@ -266,6 +266,32 @@ def _measure_torch(ckpt: str, onnx_path: str, threads: int, plan: dict) -> dict:
     }
 
 
+def _measure_ensemble(calibration: str, members: dict, threads: int, plan: dict) -> dict:
+    """In a child process where torch cannot be imported (as on the robot): the ``ensemble`` end to end through
+    the Python API (its fitter as the numpy twin, its regressors on onnxruntime), one depth frame per call."""
+    import sys
+
+    sys.modules["torch"] = None  # any torch import now fails: the robot's install
+    from greenhouse_vision.api import load as load_model
+
+    model = load_model("ensemble", calibration=calibration, members=members, providers=["cpu"], threads=threads)
+    timings = {}
+    for batch in plan["batches"]:
+        crops = _crops(batch, plan["points"], seed=batch)
+        timings[str(batch)] = _stats(time_calls(lambda crops=crops: model.predict(crops), *plan["repeat"]), batch)
+        timings[str(batch)]["preprocess_ms"] = 0.0  # inside predict
+    members_text = ", ".join(f"{name} ({getattr(m, 'backend', 'onnxruntime')})" for name, m in model.members.items())
+    return {
+        "provider": "CPUExecutionProvider",
+        "warnings": [],
+        "task": "volume",
+        "trained": True,
+        "input": f"{plan['points']} points per crop; members {members_text}; torch not importable",
+        "timings": timings,
+        "peak_rss_mib": peak_rss_mib(),
+    }
+
+
 def _in_child(function, *args):
     with ProcessPoolExecutor(max_workers=1, mp_context=get_context("spawn")) as pool:
         return pool.submit(function, *args).result()
@@ -282,6 +308,8 @@ def bench(
     time_limit: float | None = None,
     frame_hw: tuple[int, int] = (720, 1280),
     progress=print,
+    ensemble: str | Path | None = None,
+    members: dict[str, str | Path] | None = None,
 ) -> dict:
     """Benchmark each ONNX file (and the matching checkpoint in torch eager) against ``profile``.
 
@@ -294,6 +322,8 @@ def bench(
         warmup, runs: untimed and timed calls per batch size.
         time_limit: stop timing a batch size after this many seconds (at least 10 runs); for very large models.
         frame_hw: the camera frame classifier inputs are cut from (height, width).
+        ensemble: a ``gv-evaluate --calibrate`` file with an ensemble: it is timed too, torch-free, end to end per
+            depth frame, with ``members`` (name → ONNX file) for its trained members.
     """
     from greenhouse_vision.export.runtime import load
 
@@ -334,6 +364,24 @@ def bench(
             progress(f"  torch eager: {ckpts[index]} ...")
             entry["torch"] = _in_child(_measure_torch, str(ckpts[index]), str(path), applied, plan)
         entry["verdicts"] = _verdicts(entry, meta, budget, batch, host, profile)
+        report["models"].append(entry)
+    if ensemble is not None:
+        budget = profile.budgets.get("volume", {})
+        batch = int(budget.get("crops_per_frame", 1))
+        plan = {
+            "batches": sorted({1, batch}),
+            "repeat": (warmup, runs, time_limit),
+            "points": int(budget.get("points_per_crop", 270)),
+        }
+        progress(f"benchmarking the ensemble of {ensemble} (torch-free) on {applied} threads ...")
+        named = {name: str(path) for name, path in (members or {}).items()}
+        entry = {
+            "model": str(ensemble),
+            "name": "ensemble",
+            **_in_child(_measure_ensemble, str(ensemble), named, applied, plan),
+        }
+        entry["model_config"] = {"members": named}
+        entry["verdicts"] = _verdicts(entry, {"preprocessing": {}}, budget, batch, host, profile)
         report["models"].append(entry)
     return report
 

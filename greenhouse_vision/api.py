@@ -461,8 +461,10 @@ class _EnsembleModel(Model):
         self.flag_width = flag_width
         self.members = {}
         for name in self.calibration.report["members"]:
-            if name in members:
-                self.members[name] = _build(str(members[name]))
+            if name in members:  # the runtime's settings go to its ONNX members
+                runtime = {k: kwargs[k] for k in ("providers", "threads") if k in kwargs}
+                is_onnx = Path(str(members[name])).suffix.lower() == ".onnx"
+                self.members[name] = _build(str(members[name]), **(runtime if is_onnx else {}))
             elif name in _fitter_names():  # the fitter settings each fitter takes
                 self.members[name] = _build(name, **_accepted(name, kwargs))
             else:

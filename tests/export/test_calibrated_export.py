@@ -56,18 +56,23 @@ def test_files_without_a_calibration_say_how_to_add_one(volume_onnx, mildew_chec
     assert "applies to volume models" in capsys.readouterr().err
 
 
-def test_the_ensemble_runs_on_the_robot_without_torch(volume_checkpoint, calibrated, tmp_path):
+@pytest.fixture(scope="module")
+def ensemble(volume_checkpoint, tmp_path_factory):
+    """A calibration of ransac + the tiny regressor together (so with an ensemble entry)."""
+    spec = named_set("realsense_segment")
+    crops = [generate_crop(spec, 1, i) for i in range(40)]
+    rows = evaluate_crops(crops, build_methods(f"ransac,tiny={volume_checkpoint}", iterations=200), progress=False)
+    return save_calibrations(calibrate(rows), tmp_path_factory.mktemp("ensemble") / "ensemble.json")
+
+
+def test_the_ensemble_runs_on_the_robot_without_torch(ensemble, calibrated, tmp_path):
     """ransac + the regressor, weighted by their calibrated errors: the fitter as its numpy twin, the regressor as
     its ONNX file, in a process where torch cannot be imported — the same numbers as in-process with backend=numpy."""
     import json
     import subprocess
     import sys
 
-    spec = named_set("realsense_segment")
-    crops = [generate_crop(spec, 1, i) for i in range(40)]
-    rows = evaluate_crops(crops, build_methods(f"ransac,tiny={volume_checkpoint}", iterations=200), progress=False)
-    path = save_calibrations(calibrate(rows), tmp_path / "ensemble.json")
-    onnx, test_crops = calibrated[1], calibrated[2]
+    path, onnx, test_crops = ensemble, calibrated[1], calibrated[2]
     for i, crop in enumerate(test_crops):
         np.save(tmp_path / f"c{i}.npy", crop)
     settings = dict(calibration=path, members={"tiny": onnx}, num_hypotheses=200)
@@ -91,3 +96,23 @@ print(json.dumps({{"rows": rows, "torch": sys.modules.get("torch") is not None}}
         assert row["found"] and want.lower_cm3 < row["volume_cm3"] < want.upper_cm3
         for key in ("volume_cm3", "lower_cm3", "upper_cm3", "volume_std_cm3"):
             assert row[key] == pytest.approx(getattr(want, key), rel=1e-6), key
+
+
+def test_the_harness_times_the_torch_free_ensemble_per_depth_frame(ensemble, calibrated, tmp_path, capsys):
+    from greenhouse_vision.export.bench import bench, format_markdown, load_profile
+
+    onnx = calibrated[1]
+    report = bench([onnx], load_profile("profiles/robot_laptop"), warmup=0, runs=2, ensemble=ensemble,
+                   members={"tiny": onnx}, progress=lambda *_: None)  # fmt: skip
+    entry = report["models"][-1]
+    assert entry["name"] == "ensemble" and set(entry["timings"]) == {"1", "14"}
+    assert "ransac (numpy)" in entry["input"] and "torch not importable" in entry["input"]
+    assert entry["timings"]["14"]["batch"] == 14 and entry["timings"]["14"]["mean_ms"] > 0
+    (verdict,) = entry["verdicts"]
+    assert verdict["budget"] == "≥ 10 depth frames/s (14 crops each)"
+    assert verdict["verdict"].startswith(("PASS", "FAIL"))
+    assert verdict["measured"] == pytest.approx(1e3 / entry["timings"]["14"]["mean_ms"])
+    assert "| ensemble |" in format_markdown(report)
+    args = ["bench", str(onnx), "--member", f"tiny={onnx}"]
+    assert export_cli.main(args) == 2 and "with --ensemble" in capsys.readouterr().err
+    assert export_cli.main(["bench", str(onnx), "--ensemble", str(ensemble), "--member", "tiny"]) == 2
