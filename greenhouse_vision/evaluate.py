@@ -49,6 +49,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     parser.add_argument("--iterations", type=int, help="RANSAC hypotheses per cloud (default 1000)")
     parser.add_argument(
+        "--backend",
+        choices=["torch", "numpy"],
+        default="torch",
+        help="run ransac as the torch module (default) or as the robot's numpy twin (export/ransac_np.py)",
+    )
+    parser.add_argument(
         "--test-rotations",
         type=int,
         metavar="K",
@@ -183,7 +189,9 @@ def main(argv=None) -> int:
                 wanted = [m for m in absent if m not in fitters]
                 raise ValueError(f"the ensemble's members {wanted} are regressors: add {wanted[0]}=CKPT to --methods")
             names += fitters
-        methods = build_methods(names, args.iterations, args.threshold, args.test_rotations, ransac=ransac)
+        methods = build_methods(
+            names, args.iterations, args.threshold, args.test_rotations, ransac=ransac, backend=args.backend
+        )
         if args.synthetic:  # one set, or several comma-separated (--count crops of each), e.g. to calibrate
             specs = [named_set(name.strip()) for name in args.synthetic.split(",") if name.strip()]
             crops = [generate_crop(spec, args.data_seed, i) for spec in specs for i in range(args.count)]

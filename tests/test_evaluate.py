@@ -212,3 +212,34 @@ def test_uncertainty_flags_refuse_what_cannot_work(tmp_path, capsys):
     # five crops cannot calibrate anything: a clear error, not a traceback
     assert evaluate.main([*common, "--methods", "direct", "--calibrate", str(tmp_path / "c.json")]) == 2
     assert "no method could be calibrated: direct: 5 estimates" in capsys.readouterr().err
+
+
+def test_the_numpy_backend_evaluates_the_same_fits_on_the_same_samples(crop_dir, tmp_path, monkeypatch):
+    """``--backend numpy`` (the robot's fitter) through gv-evaluate: given torch's fitter the same minimal samples,
+    every row — volume, IoU, inliers' precision and recall, found — is the same."""
+    import torch
+
+    import greenhouse_vision.models.ransac as torch_ransac
+    from greenhouse_vision.export import ransac_np
+
+    def sampler(mask, count, size, generator=None, seeds=None):
+        rows = [ransac_np._default_sampler(m.numpy(), count, int(s)) for m, s in zip(mask, seeds)]
+        return torch.from_numpy(np.stack(rows))
+
+    monkeypatch.setattr(torch_ransac, "sample_subsets", sampler)
+    rows = {}
+    for backend in ("torch", "numpy"):
+        out_csv = tmp_path / f"{backend}.csv"
+        args = ["--data", str(crop_dir), "--methods", "ransac", "--iterations", "300", "--backend", backend]
+        assert evaluate.main([*args, "--csv", str(out_csv), "--no-progress"]) == 0
+        rows[backend] = list(csv.DictReader(out_csv.open()))
+    assert len(rows["numpy"]) == 7 and sum(r["found"] == "True" for r in rows["numpy"]) >= 5
+    for a, b in zip(rows["torch"], rows["numpy"]):
+        assert a["file"] == b["file"] and a["found"] == b["found"]
+        for key in ("volume_cm3", "rve", "inlier_precision", "inlier_recall"):
+            if a.get(key) not in (None, "", "nan"):
+                # (gv-evaluate's torch fitter works in float32 points, the twin in float64)
+                assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-6, abs=1e-6), key
+        if a["iou"] not in ("", "nan"):  # Monte Carlo IoU: the axes' signs (eigh's choice) move its samples
+            assert float(b["iou"]) == pytest.approx(float(a["iou"]), abs=2e-3)
+    assert evaluate.parse_args(["--synthetic", "realistic"]).backend == "torch"

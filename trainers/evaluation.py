@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from greenhouse_vision.datasets.crops import Crop, collate_crops
 from greenhouse_vision.datasets.volume import torch_permutation
+from greenhouse_vision.export.ransac_np import RansacNumpy
 from greenhouse_vision.models import EllipsoidFit, build_model, list_models
 from greenhouse_vision.models.ellipsoid import FIT_STATUS
 from greenhouse_vision.models.ops import ellipsoid_iou
@@ -50,12 +51,16 @@ def build_methods(
     threshold: float | None = None,
     test_rotations: int | None = None,
     ransac: dict | None = None,
+    backend: str = "torch",
 ) -> dict:
     """``"ransac,llsq,direct"`` → ``{name: fitter}``; unknown names raise ValueError listing the choices.
 
     ``iterations`` and ``threshold`` apply to the RANSAC fitters, ``ransac`` (keyword arguments such as
     ``segment``, ``scoring``, ``fruit``) to the hard one, ``test_rotations`` to PointNet++ regressors.
+    ``backend="numpy"`` runs ``ransac`` as the robot's numpy twin (`export.ransac_np`) instead of the torch module.
     """
+    if backend not in ("torch", "numpy"):
+        raise ValueError(f"backend must be 'torch' or 'numpy', got {backend!r}")
     if isinstance(names, str):
         names = [n.strip() for n in names.split(",") if n.strip()]
     if not names:
@@ -78,8 +83,54 @@ def build_methods(
                 kwargs["threshold"] = threshold
         if name == "ransac":
             kwargs.update(ransac or {})
+        if name == "ransac" and backend == "numpy":
+            methods[name] = NumpyFitterMethod(RansacNumpy(**kwargs))
+            continue
         methods[name] = build_model(name, **kwargs)
     return methods
+
+
+class NumpyFitterMethod:
+    """The robot's numpy fitter (`export.ransac_np.RansacNumpy`) behind the fitters' call signature: each cloud
+    fitted on its own with its own seed (``seeds``, as the torch fitter takes them), returned as an `EllipsoidFit`."""
+
+    def __init__(self, fitter: RansacNumpy):
+        self.fitter = fitter
+
+    def forward(self, points, mask, generator=None, seeds=None):
+        batch, count = mask.shape
+        if seeds is None:
+            seeds = torch.randint(0, 2**62, (batch,), generator=generator)
+        fits = []
+        for i in range(batch):
+            fits.append(self.fitter.fit(points[i, mask[i]].double().numpy(), int(seeds[i])))
+        inliers = torch.zeros(batch, count, dtype=torch.bool)
+        for i, fit in enumerate(fits):
+            inliers[i, mask[i]] = torch.from_numpy(fit.inliers)
+        stack = lambda key: torch.from_numpy(np.stack([np.asarray(getattr(f, key), dtype=np.float64) for f in fits]))
+        coefficients = [_unit_quadric(f) for f in fits]
+        return EllipsoidFit(
+            center=stack("center"),
+            semiaxes=stack("semiaxes"),
+            rotation=stack("rotation"),
+            volume=stack("volume"),
+            coefficients=torch.from_numpy(np.stack(coefficients)),
+            inliers=inliers,
+            num_inliers=inliers.sum(1),
+            num_hypotheses=torch.tensor([f.num_hypotheses for f in fits]),
+            num_valid_hypotheses=torch.tensor([f.num_valid_hypotheses for f in fits]),
+            num_dropped_points=torch.tensor([f.num_dropped_points for f in fits]),
+            found=torch.tensor([f.found for f in fits]),
+            status=torch.tensor([f.status for f in fits]),
+        ).to(points.dtype)  # as the torch fitter gives it
+
+    __call__ = forward
+
+
+def _unit_quadric(fit) -> np.ndarray:
+    from greenhouse_vision.export.ransac_np import _metric_quadric
+
+    return _metric_quadric(fit.center, fit.semiaxes, fit.rotation) if fit.found else np.full(10, np.nan)
 
 
 class RegressorMethod:
