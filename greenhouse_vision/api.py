@@ -474,9 +474,15 @@ class _EnsembleModel(Model):
     def _volumes(self, crops):
         from greenhouse_vision.uncertainty import _in_m3, combine, crop_features, ensemble_features
 
+        from concurrent.futures import ThreadPoolExecutor
+
+        # the members side by side: onnxruntime (and torch) release the GIL, so the regressor runs while the
+        # numpy fitter does; each member keeps its own state, so the results are those of running them in turn
+        with ThreadPoolExecutor(max_workers=len(self.members)) as pool:
+            outputs = list(pool.map(lambda model: model._volumes(crops), self.members.values()))
         centers, sigmas = [], []
-        for model in self.members.values():
-            member = _calibrated(model.calibration, model._volumes(crops), crops)
+        for model, out in zip(self.members.values(), outputs):
+            member = _calibrated(model.calibration, out, crops)
             centers.append(member["log_center"])
             sigmas.append(member["sigma"])
         centers, sigmas = np.stack(centers, 1), np.stack(sigmas, 1)
