@@ -472,9 +472,9 @@ class _EnsembleModel(Model):
             self.members[name].calibration = calibrations[name]
 
     def _volumes(self, crops):
-        from greenhouse_vision.uncertainty import _in_m3, combine, crop_features, ensemble_features
-
         from concurrent.futures import ThreadPoolExecutor
+
+        from greenhouse_vision.uncertainty import _in_m3, combine, crop_features, ensemble_features
 
         # the members side by side: onnxruntime (and torch) release the GIL, so the regressor runs while the
         # numpy fitter does; each member keeps its own state, so the results are those of running them in turn
