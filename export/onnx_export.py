@@ -319,7 +319,10 @@ _EXPORTABLES = {"volume": _volume_exportable, "mildew": _mildew_exportable}
 def _exportable(loaded) -> Exportable:
     if loaded.task not in _EXPORTABLES:
         raise ValueError(f"{loaded.source}: cannot export task {loaded.task!r}; valid tasks: {sorted(_EXPORTABLES)}")
-    return _EXPORTABLES[loaded.task](loaded)
+    exportable = _EXPORTABLES[loaded.task](loaded)
+    if getattr(loaded, "calibration", None):  # the checkpoint's own intervals travel to the robot
+        exportable.metadata["calibration"] = loaded.calibration
+    return exportable
 
 
 def from_checkpoint(path: str | Path, test_rotations: int | None = None) -> Exportable:

@@ -252,6 +252,10 @@ class _CheckpointModel(Model):
         super().__init__(str(path))
         self.trained = load_model(path, **overrides)
         self.task = self.trained.task
+        if self.trained.calibration:  # stored by training: error bars without a calibration file
+            from greenhouse_vision.uncertainty import Calibration
+
+            self.calibration = Calibration.from_dict(self.trained.calibration)
         hparams = self.trained.hparams
         if self.task == "mildew":
             self.threshold = float(hparams.get("decision_threshold", 0.5))

@@ -9,7 +9,14 @@ import torch
 
 from greenhouse_vision.models.checkpoint import clean_state_dict, read_state
 
-__all__ = ["package_version", "read_checkpoint", "checkpoint_task", "model_state_dict", "check_same_model"]
+__all__ = [
+    "package_version",
+    "read_checkpoint",
+    "checkpoint_task",
+    "model_state_dict",
+    "check_same_model",
+    "store_calibration",
+]
 
 
 def package_version() -> str:
@@ -58,3 +65,17 @@ def check_same_model(saved: dict, wanted: dict, path: str | Path) -> None:
     ]
     if differences:
         raise ValueError(f"checkpoint {path} holds a different model ({'; '.join(differences)})")
+
+
+def store_calibration(path: str | Path, calibration) -> None:
+    """Write ``calibration`` (a `greenhouse_vision.uncertainty.Calibration`) into the checkpoint at ``path`` under
+    ``"calibration"`` (atomically: a half-written checkpoint never replaces a good one). Loading the checkpoint
+    (``load(ckpt)``, ``gv-export onnx --ckpt``) then gives intervals without a separate file."""
+    import os
+
+    path = Path(path)
+    checkpoint = read_checkpoint(path)
+    checkpoint["calibration"] = calibration.to_dict()
+    partial = path.with_name(path.name + ".partial")
+    torch.save(checkpoint, partial)
+    os.replace(partial, path)

@@ -18,7 +18,7 @@ from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, Mode
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
 from greenhouse_vision.resources import find_config
-from greenhouse_vision.trainers.checkpoints import read_checkpoint
+from greenhouse_vision.trainers.checkpoints import read_checkpoint, store_calibration
 from greenhouse_vision.trainers.config import (
     apply_overrides,
     config_digest,
@@ -150,6 +150,9 @@ def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) ->
     own_best = run_dir / "checkpoints" / "best.ckpt"
     tested_with = own_best if own_best.is_file() else None
     trainer.test(task, datamodule=datamodule, ckpt_path=tested_with, verbose=False)
+    calibration = getattr(task, "calibration", None)  # the regressor's intervals, fitted on the validation split
+    if calibration is not None and tested_with is not None and trainer.is_global_zero:
+        store_calibration(tested_with, calibration)
     last = run_dir / "checkpoints" / "last.ckpt"
     metrics = {
         "run_dir": str(run_dir),

@@ -40,6 +40,8 @@ class TrainedModel:
         trained: False for an architecture built from a config with random weights.
         run_feeds: ``feeds → outputs``: the network on the numpy inputs the ONNX runtime would feed its graph
             (``points``/``mask`` or ``image``), for torch-vs-runtime comparisons.
+        calibration: a regressor's interval calibration stored in its checkpoint by training (a
+            `greenhouse_vision.uncertainty.Calibration` as a dict), or None.
     """
 
     task: str
@@ -48,6 +50,7 @@ class TrainedModel:
     source: str
     trained: bool = True
     run_feeds: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] = field(default=None, repr=False)
+    calibration: dict | None = field(default=None, repr=False)
 
 
 def task_module(task: str) -> ModuleType:

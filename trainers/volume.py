@@ -170,13 +170,26 @@ def load(checkpoint: dict, path: str | Path, test_rotations: int | None = None) 
         network.load_state_dict(model_state_dict(checkpoint))
     except RuntimeError as error:
         raise ValueError(f"{path}: weights do not match model {hparams['model']}: {error}") from error
+    calibration = checkpoint.get("calibration")  # written by training after its test (trainers.runner)
     if test_rotations is not None:
         if not hasattr(network, "test_rotations"):
             raise ValueError(f"{path}: a {hparams['model']['name']} model takes no test_rotations")
         if test_rotations < 1:
             raise ValueError(f"test_rotations must be ≥ 1, got {test_rotations}")
+        if calibration is not None and int(test_rotations) != network.test_rotations:
+            log.warning(
+                "%s: its stored interval calibration is for %d test-time rolls, not %d: left out (calibrate again "
+                "with gv-evaluate --test-rotations %d --calibrate)",
+                path,
+                network.test_rotations,
+                test_rotations,
+                test_rotations,
+            )
+            calibration = None
         network.test_rotations = int(test_rotations)
-    return _trained(network.eval(), dict(hparams), str(path), trained=True)
+    trained = _trained(network.eval(), dict(hparams), str(path), trained=True)
+    trained.calibration = calibration
+    return trained
 
 
 def untrained(config: VolumeConfig) -> TrainedModel:

@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import lightning as L
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -203,7 +204,7 @@ def test_real_crop_directory_is_split_by_object_and_tested(tmp_path):
 
 
 @pytest.mark.slow
-def test_the_test_sets_report_interval_coverage_and_the_run_keeps_its_calibration(tmp_path):
+def test_the_test_sets_report_interval_coverage_and_the_run_keeps_its_calibration(tmp_path, caplog):
     from greenhouse_vision.uncertainty import load_calibrations
 
     overrides = _tiny(tmp_path, "data.synthetic.val_count=40", "data.synthetic.test_count=40")
@@ -216,3 +217,23 @@ def test_the_test_sets_report_interval_coverage_and_the_run_keeps_its_calibratio
     assert calibration.method == "pointnet2_volume" and calibration.count == 40
     assert extra == {"data": "validation split"}
     assert {"log_distance", "log_points", "log_volume"} >= set(calibration.features)
+    # the best checkpoint carries the same calibration: load(ckpt) and its ONNX export give error bars by themselves
+    import logging
+
+    from greenhouse_vision import load
+    from greenhouse_vision.export.onnx_export import from_checkpoint
+
+    best = Path(metrics["run_dir"]) / "checkpoints" / "best.ckpt"
+    trained = load_model(best)
+    assert trained.calibration == calibration.to_dict()
+    assert from_checkpoint(best).metadata["calibration"] == calibration.to_dict()
+    crop = np.random.default_rng(0).normal(0, 0.01, (200, 3)) + [0, 0, 0.6]
+    (result,) = load(best).predict(crop)
+    assert result.lower_cm3 < result.calibrated_cm3 < result.upper_cm3
+    (by_file,) = load(best, calibration=Path(metrics["run_dir"]) / "calibration.json").predict(crop)
+    assert by_file.lower_cm3 == pytest.approx(result.lower_cm3) and by_file.upper_cm3 == pytest.approx(result.upper_cm3)
+    rolls = trained.network.test_rotations
+    with caplog.at_level(logging.WARNING):  # other rolls than it was calibrated with: left out, with a warning
+        assert load_model(best, test_rotations=rolls + 1).calibration is None
+    assert f"is for {rolls} test-time rolls, not {rolls + 1}" in caplog.text
+    assert load_model(best, test_rotations=rolls).calibration == calibration.to_dict()
