@@ -54,3 +54,88 @@ def test_kappa_edge_cases_and_bad_files(tmp_path):
 def _write_bad(path):
     path.write_text("image,label\n1,pm\n")
     return path
+
+
+def test_labels_differing_in_case_or_spaces_are_one_label(tmp_path):
+    from greenhouse_vision.datasets.annotators import normalise_label
+
+    assert normalise_label("  Powdery   Mildew ") == "powdery mildew"
+    assert normalise_label("OK") == normalise_label("ok\t") == "ok"
+    rows = [(" 1", "a ", "PM"), ("1", "b", " pm "), ("2", "a", "Ok"), ("2", "b", "pm")]
+    labels = read_annotations(_write(tmp_path / "labels.csv", rows))
+    assert labels == {"a": {"1": "pm", "2": "ok"}, "b": {"1": "pm", "2": "pm"}}
+
+
+def test_repeated_rows_warn_and_contradicting_ones_fail_naming_both_rows(tmp_path):
+    rows = [("1", "a", "pm"), ("1", "b", "pm"), ("1", "a", "PM"), ("2", "a", "ok"), ("2", "a", "ok"), ("2", "b", "ok")]
+    with pytest.warns(UserWarning, match="2 repeated rows"):
+        labels = read_annotations(_write(tmp_path / "repeated.csv", rows))
+    assert labels["a"] == {"1": "pm", "2": "ok"}
+    clash = [("1", "a", "pm"), ("1", "b", "ok"), ("1", "a", "ok")]
+    with pytest.raises(ValueError, match=r"'a' labelled '1' twice, differently: 'pm' \(row 2\) and 'ok' \(row 4\)"):
+        read_annotations(_write(tmp_path / "clash.csv", clash))
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        read_annotations(tmp_path / "absent.csv")
+
+
+def test_kappa_with_three_uneven_categories_by_hand():
+    a = ["x", "x", "y", "z", "x", "y"]
+    b = ["x", "y", "y", "z", "z", "y"]
+    # observed 4/6; chance = Σ_c P_a(c)·P_b(c) = (3/6)(1/6) + (2/6)(3/6) + (1/6)(2/6) = (3 + 6 + 2) / 36 = 11/36
+    assert cohen_kappa(a, b) == pytest.approx((4 / 6 - 11 / 36) / (1 - 11 / 36))
+    assert np.isnan(cohen_kappa([], []))
+    assert cohen_kappa(["x", "y", "x"], ["x", "y", "x"]) == pytest.approx(1.0)
+
+
+def test_pairs_without_shared_images_and_the_consensus_threshold(tmp_path):
+    # a and b share images 1–3 (agree on 1, 2); c shares nothing with b and image 4 with a (agreeing)
+    rows = [("1", "a", "pm"), ("2", "a", "ok"), ("3", "a", "ok"), ("4", "a", "ok")]
+    rows += [("1", "b", "pm"), ("2", "b", "ok"), ("3", "b", "pm"), ("4", "c", "ok"), ("5", "c", "pm")]
+    labels = read_annotations(_write(tmp_path / "labels.csv", rows))
+    result = agreement(labels)
+    assert result.annotators == ["a", "b", "c"]
+    assert np.isnan(result.fraction[1, 2]) and np.isnan(result.kappa[2, 1]) and result.shared[1, 2] == 0
+    assert result.fraction[0, 1] == pytest.approx(2 / 3) and result.fraction[0, 2] == 1.0
+    assert result.shared.diagonal().tolist() == [4, 3, 2] and result.shared[0, 1] == result.shared[1, 0] == 3
+    assert result.fraction.diagonal().tolist() == [1.0, 1.0, 1.0]
+    # κ(a, b): observed 2/3, chance (1/3)(2/3) + (2/3)(1/3) = 4/9 → (2/3 − 4/9) / (5/9) = 0.4; κ(a, c) on one image:
+    # chance 1 → NaN; so the mean κ is over the one defined pair
+    assert result.kappa[0, 1] == pytest.approx(0.4) and np.isnan(result.kappa[0, 2])
+    assert result.mean_kappa == pytest.approx(0.4)
+    assert result.mean_agreement == pytest.approx((2 / 3 + 1.0) / 2)
+    assert result.consensus == [("1", "pm"), ("2", "ok"), ("4", "ok")]  # 3 and 5: a split, and a single vote
+    assert agreement(labels, min_annotators=1).consensus == [("1", "pm"), ("2", "ok"), ("4", "ok"), ("5", "pm")]
+    assert agreement(labels, min_annotators=3).consensus == []
+    as_dict = result.to_dict()
+    assert as_dict["fraction"][1][2] is None and as_dict["kappa"][0][1] == pytest.approx(0.4)
+    assert as_dict["shared"] == [[4, 3, 1], [3, 3, 0], [1, 0, 2]]
+    assert as_dict["consensus_size"] == 3 and as_dict["mean_kappa"] == pytest.approx(0.4)
+    assert as_dict["annotators"] == ["a", "b", "c"]
+
+
+def test_no_shared_image_at_all_gives_nan_means(tmp_path):
+    result = agreement(read_annotations(_write(tmp_path / "labels.csv", [("1", "a", "pm"), ("2", "b", "ok")])))
+    assert np.isnan(result.mean_agreement) and np.isnan(result.mean_kappa) and result.consensus == []
+
+
+def test_the_cli_writes_what_it_prints(tmp_path, capsys):
+    import json
+
+    rows = [("1", "ann", "pm"), ("2", "ann", "ok"), ("3", "ann", "ok"), ("1", "bo", "pm"), ("2", "bo", "pm")]
+    rows += [("3", "bo", "ok")]
+    out = tmp_path / "out"
+    assert main([str(_write(tmp_path / "labels.csv", rows)), "--out", str(out), "--min-annotators", "2"]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[0].split() == ["ann", "bo"]
+    assert printed[1].split() == ["ann", "1.00", "0.67"] and printed[2].split() == ["bo", "0.67", "1.00"]
+    assert "mean off-diagonal agreement 0.667, mean Cohen's κ 0.400, consensus subset 2 images" in printed[3]
+    saved = json.loads((out / "agreement.json").read_text())
+    assert saved["mean_agreement"] == pytest.approx(2 / 3) and saved["consensus_size"] == 2
+    with (out / "consensus.csv").open() as handle:
+        assert list(csv.reader(handle)) == [["path", "label"], ["1", "pm"], ["3", "ok"]]
+    import matplotlib.image
+
+    picture = matplotlib.image.imread(out / "agreement.png")  # 120 dpi × (4 + 2·A, 2 + A) inches for A = 2
+    assert picture.shape[:2] == (4 * 120, 8 * 120)
+    assert main([str(tmp_path / "labels.csv"), "--out", str(tmp_path / "o3"), "--min-annotators", "3"]) == 0
+    assert "consensus subset 0 images" in capsys.readouterr().out
