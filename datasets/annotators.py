@@ -22,7 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Agreement", "normalise_label", "read_annotations", "agreement", "cohen_kappa", "main"]
+__all__ = [
+    "Agreement",
+    "agreement",
+    "cohen_kappa",
+    "heatmap",
+    "heatmap_figure",
+    "main",
+    "normalise_label",
+    "read_annotations",
+]
 
 
 @dataclass
@@ -136,7 +145,8 @@ def agreement(labels: dict[str, dict[str, str]], min_annotators: int = 2) -> Agr
     )
 
 
-def heatmap(result: Agreement, path: str | Path) -> Path:
+def heatmap_figure(result: Agreement):
+    """The agreement and κ matrices side by side, each cell labelled ("–" where undefined), colours on [0, 1]."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -152,6 +162,14 @@ def heatmap(result: Agreement, path: str | Path) -> Path:
         axis.set_yticks(range(size), result.annotators)
         axis.set_title(f"{title} (mean off-diagonal {np.nanmean(matrix[~np.eye(size, dtype=bool)]):.2f})")
     figure.tight_layout()
+    return figure
+
+
+def heatmap(result: Agreement, path: str | Path) -> Path:
+    """`heatmap_figure` saved as a PNG (120 dpi) at ``path`` (its folder made when missing)."""
+    import matplotlib.pyplot as plt
+
+    figure = heatmap_figure(result)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=120)

@@ -74,8 +74,27 @@ def test_repeated_rows_warn_and_contradicting_ones_fail_naming_both_rows(tmp_pat
     clash = [("1", "a", "pm"), ("1", "b", "ok"), ("1", "a", "ok")]
     with pytest.raises(ValueError, match=r"'a' labelled '1' twice, differently: 'pm' \(row 2\) and 'ok' \(row 4\)"):
         read_annotations(_write(tmp_path / "clash.csv", clash))
+    later = [("1", "a", "ok"), ("1", "b", "ok"), ("1", "a", "pm")]  # the second label sorts after the first
+    with pytest.raises(ValueError, match=r"'ok' \(row 2\) and 'pm' \(row 4\)"):
+        read_annotations(_write(tmp_path / "later.csv", later))
     with pytest.raises(FileNotFoundError, match="does not exist"):
         read_annotations(tmp_path / "absent.csv")
+
+
+def test_extra_columns_are_allowed_and_missing_ones_named(tmp_path):
+    path = tmp_path / "extra.csv"
+    path.write_text("image,annotator,label,notes\n1,a,pm,edge\n1,b,pm,\n")
+    assert read_annotations(path) == {"a": {"1": "pm"}, "b": {"1": "pm"}}
+    path.write_text("image,label,notes\n1,pm,x\n")
+    with pytest.raises(ValueError, match=r"missing columns \['annotator'\]"):
+        read_annotations(path)
+
+
+def test_disagreement_counts_whichever_label_sorts_first(tmp_path):
+    rows = [("1", "a", "pm"), ("1", "b", "ok"), ("2", "a", "ok"), ("2", "b", "ok")]
+    result = agreement(read_annotations(_write(tmp_path / "labels.csv", rows)))
+    assert result.fraction[0, 1] == 0.5 and result.fraction[1, 0] == 0.5
+    assert result.kappa.diagonal().tolist() == [1.0, 1.0]
 
 
 def test_kappa_with_three_uneven_categories_by_hand():
@@ -122,9 +141,10 @@ def test_the_cli_writes_what_it_prints(tmp_path, capsys):
     import json
 
     rows = [("1", "ann", "pm"), ("2", "ann", "ok"), ("3", "ann", "ok"), ("1", "bo", "pm"), ("2", "bo", "pm")]
-    rows += [("3", "bo", "ok")]
-    out = tmp_path / "out"
-    assert main([str(_write(tmp_path / "labels.csv", rows)), "--out", str(out), "--min-annotators", "2"]) == 0
+    rows += [("3", "bo", "ok"), ("4", "bo", "ok")]
+    out = tmp_path / "runs" / "nested" / "out"  # folders made as needed
+    labels = _write(tmp_path / "labels.csv", rows)
+    assert main([str(labels), "--out", str(out)]) == 0  # at least 2 annotators by default: image 4 is left out
     printed = capsys.readouterr().out.splitlines()
     assert printed[0].split() == ["ann", "bo"]
     assert printed[1].split() == ["ann", "1.00", "0.67"] and printed[2].split() == ["bo", "0.67", "1.00"]
@@ -133,9 +153,35 @@ def test_the_cli_writes_what_it_prints(tmp_path, capsys):
     assert saved["mean_agreement"] == pytest.approx(2 / 3) and saved["consensus_size"] == 2
     with (out / "consensus.csv").open() as handle:
         assert list(csv.reader(handle)) == [["path", "label"], ["1", "pm"], ["3", "ok"]]
+    assert main([str(labels), "--out", str(out), "--min-annotators", "1"]) == 0  # again into the same folder
+    assert "consensus subset 3 images" in capsys.readouterr().out
+    assert main([str(labels), "--out", str(tmp_path / "o3"), "--min-annotators", "3"]) == 0
+    assert "consensus subset 0 images" in capsys.readouterr().out
     import matplotlib.image
 
-    picture = matplotlib.image.imread(out / "agreement.png")  # 120 dpi × (4 + 2·A, 2 + A) inches for A = 2
-    assert picture.shape[:2] == (4 * 120, 8 * 120)
-    assert main([str(tmp_path / "labels.csv"), "--out", str(tmp_path / "o3"), "--min-annotators", "3"]) == 0
-    assert "consensus subset 0 images" in capsys.readouterr().out
+    three = _write(tmp_path / "three.csv", rows + [("1", "cy", "pm")])
+    assert main([str(three), "--out", str(tmp_path / "o4")]) == 0
+    picture = matplotlib.image.imread(tmp_path / "o4" / "agreement.png")  # 120 dpi × (4 + 2·A, 2 + A) inches
+    assert picture.shape[:2] == (5 * 120, 10 * 120)
+
+
+def test_the_heatmap_shows_each_matrix_on_its_own_panel(tmp_path):
+    from greenhouse_vision.datasets.annotators import heatmap, heatmap_figure
+
+    rows = [("1", "a", "pm"), ("2", "a", "ok"), ("3", "a", "ok"), ("1", "b", "pm"), ("2", "b", "ok")]
+    rows += [("3", "b", "pm"), ("9", "c", "ok")]
+    result = agreement(read_annotations(_write(tmp_path / "labels.csv", rows)))
+    figure = heatmap_figure(result)
+    assert len(figure.axes) == 2
+    for axis, matrix, name in zip(figure.axes, (result.fraction, result.kappa), ("agreement", "Cohen's κ")):
+        (image,) = axis.get_images()
+        np.testing.assert_array_equal(np.ma.filled(image.get_array(), np.nan), matrix)
+        assert image.get_clim() == (0, 1)
+        texts = [t.get_text() for t in axis.texts]
+        assert len(texts) == 9 and texts[0] == "1.00" and texts.count("–") == 4  # c shares nothing with a or b
+        assert axis.get_title() == f"{name} (mean off-diagonal {np.nanmean(matrix[~np.eye(3, dtype=bool)]):.2f})"
+        assert [t.get_text() for t in axis.get_xticklabels()] == ["a", "b", "c"]
+        assert all(t.get_rotation() == 30 for t in axis.get_xticklabels())
+    assert figure.axes[0].texts[1].get_text() == f"{result.fraction[0, 1]:.2f}"
+    path = heatmap(result, tmp_path / "deep" / "folder" / "agreement.png")
+    assert path.is_file()
