@@ -167,3 +167,55 @@ def test_markdown_json_and_plot(rows, tmp_path):
 
     assert matplotlib.image.imread(paths["plot"]).shape[:2] == (2 * 400, 1000)  # 10 × 4 inches per method, 100 dpi
     assert np.isfinite(report["m"]["total"]["total_rve"])
+
+
+def test_method_names_are_compared_by_value_and_unfound_rows_never_count(tmp_path):
+    name = "".join(["rans", "ac"])  # equal to "ransac" but another object, as names read from a file are
+    rows = [_row("T1", "0", 100.0, 100.0, method="ransac"), _row("T1", "1", 300.0, 100.0, method=name)]
+    rows.append({**_row("T1", "2", 0.0, 100.0, method=name, found=False), "volume_cm3": 0.0})  # finite, not found
+    # a wide spread: the interquartile range is q3 − q1, not anything that happens to agree with it
+    rows += [_row("W", "0", 10.0, 50.0, method=name), _row("W", "1", 100.0, 50.0, method=name)]
+    report = yield_report(rows)
+    assert list(report) == ["ransac"]
+    t1 = report["ransac"]["objects"]["T1"]
+    assert (t1["frames"], t1["found"], t1["median_cm3"]) == (3, 2, 200.0)
+    assert report["ransac"]["objects"]["W"]["iqr_cm3"] == pytest.approx(77.5 - 32.5)
+
+
+def test_small_volumes_keep_their_intervals_and_all_flagged_leaves_no_truth():
+    # a 5 cm³ cherry tomato: its std is below 1 cm³ and its view is still usable
+    (small,) = yield_report([_calibrated("C", "0", 5.0, 0.1, 5.0)])["m"]["objects"].values()
+    assert small["flagged"] is False and small["fused_cm3"] == pytest.approx(5.0)
+    flagged = yield_report([_calibrated("A", "0", 50.0, 0.2, 50.0, flagged=True)])["m"]["total"]
+    assert flagged["objects_flagged"] == 1 and flagged["fused_cm3"] == 0.0 and math.isnan(flagged["fused_true_cm3"])
+
+
+def test_the_figure_plots_each_methods_objects_and_crops(rows, tmp_path):
+    from greenhouse_vision.trainers.yield_report import yield_figure
+
+    report = yield_report(rows)
+    figure = yield_figure(report, rows)
+    assert len(figure.axes) == 4 and tuple(figure.get_size_inches()) == (10, 8)
+    left, right = figure.axes[:2]
+    # per object with truth: median against true, error bars of half the IQR, the identity line from 0.8·min to 1.2·max
+    points, _, (bars,) = left.containers[0].lines
+    np.testing.assert_allclose(np.asarray(points.get_xdata(), float), [120.0, 50.0])
+    np.testing.assert_allclose(np.asarray(points.get_ydata(), float), [110.0, 50.0])
+    segments = bars.get_segments()
+    np.testing.assert_allclose([s[:, 1] for s in segments], [[110 - 7.5, 110 + 7.5], [50 - 5.0, 50 + 5.0]])
+    (diagonal,) = [line for line in left.get_lines() if line.get_linestyle() == "--"]
+    np.testing.assert_allclose(np.asarray(diagonal.get_xdata(), float), [40.0, 144.0])
+    np.testing.assert_allclose(np.asarray(diagonal.get_ydata(), float), [40.0, 144.0])
+    assert diagonal.get_linewidth() == 1
+    # per crop of this method with truth: relative error against distance, −1 for a failed fit
+    (scatter,) = right.collections
+    expected = [(0.7, -20 / 120), (0.8, -10 / 120), (0.9, 10 / 120), (1.0, -1.0), (0.8, -0.2), (0.8, 0.2)]
+    np.testing.assert_allclose(scatter.get_offsets(), expected)
+    assert scatter.get_sizes().tolist() == [10.0]
+    (zero,) = right.get_lines()
+    assert tuple(zero.get_ydata()) == (0, 0) and zero.get_linewidth() == 1
+    np.testing.assert_allclose(figure.axes[3].collections[0].get_offsets(), [(0.8, 500 / 120 - 1)])
+    one = yield_figure({"m": report["m"]}, rows)  # a single method still gets its two panels
+    assert len(one.axes) == 2 and tuple(one.get_size_inches()) == (10, 4)
+    again = write_yield(report, rows, tmp_path / "a" / "b")
+    assert write_yield(report, rows, tmp_path / "a" / "b") == again  # into an existing folder too
