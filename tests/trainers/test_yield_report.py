@@ -180,6 +180,10 @@ def test_method_names_are_compared_by_value_and_unfound_rows_never_count(tmp_pat
     t1 = report["ransac"]["objects"]["T1"]
     assert (t1["frames"], t1["found"], t1["median_cm3"]) == (3, 2, 200.0)
     assert report["ransac"]["objects"]["W"]["iqr_cm3"] == pytest.approx(77.5 - 32.5)
+    from greenhouse_vision.trainers.yield_report import yield_figure
+
+    (_, right) = yield_figure(report, rows).axes  # every crop of the method in its panel, whatever its name object
+    assert len(right.collections[0].get_offsets()) == 5
 
 
 def test_small_volumes_keep_their_intervals_and_all_flagged_leaves_no_truth():
