@@ -113,3 +113,29 @@ def test_edges_a_mutation_probe_found():
     message = units_problem(crop(0.001))
     assert "1 mm" in message and "wrong scale" in message
     assert units_problem(np.zeros(3)) is None  # not a point array: nothing to say
+
+
+def test_more_edges_for_the_second_mutation_run():
+    # the NaN message counts rows, not coordinates
+    bad = np.zeros((12, 3))
+    bad[1] = np.nan
+    bad[5, :2] = np.inf
+    with pytest.raises(ValueError, match="has 2 points with NaN or infinite"):
+        check_points(bad)
+    # an odd size difference: the crop starts at ⌊(W − H) / 2⌋ (one more column dropped on the right)
+    image = np.zeros((3, 6, 3), np.uint8)
+    image[:, :, 0] = np.arange(6)
+    square = square_resize(image, 3)
+    assert square[0, :, 0].tolist() == [1, 2, 3]
+    tall = np.zeros((6, 3, 3), np.uint8)
+    tall[:, :, 1] = np.arange(6)[:, None]
+    assert square_resize(tall, 3)[:, 0, 1].tolist() == [1, 2, 3]
+    # enlarging: linear interpolation of a square (not area), shrinking: area (the mean of each 2×2 block)
+    block = np.zeros((4, 4, 3), np.uint8)
+    block[:2, :2] = 100
+    assert square_resize(block, 2)[..., 0].tolist() == [[100, 0], [0, 0]]
+    ramp = np.zeros((2, 2, 3), np.uint8)
+    ramp[:, 1] = 200
+    assert square_resize(ramp, 4)[0, :, 0].tolist() == [0, 50, 150, 200]
+    # two points are enough to judge the units
+    assert "millimetres" in units_problem(np.array([[0.0, 0.0, 0.0], [40.0, 40.0, 40.0]]))
