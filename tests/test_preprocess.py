@@ -139,3 +139,34 @@ def test_more_edges_for_the_second_mutation_run():
     assert square_resize(ramp, 4)[0, :, 0].tolist() == [0, 50, 150, 200]
     # two points are enough to judge the units
     assert "millimetres" in units_problem(np.array([[0.0, 0.0, 0.0], [40.0, 40.0, 40.0]]))
+
+
+def test_units_at_their_exact_bounds_and_odd_inputs():
+    low, high = PLAUSIBLE_EXTENT_M
+    # two points repeated: the 5–95 % side is exactly the spacing (x and y exact; z a rounding below)
+    cube = lambda side: np.repeat(np.array([[0, 0, 1.0], [side, side, 1.0 + side]]), 20, axis=0)
+    assert units_problem(cube(high)) is None and units_problem(cube(low)) is None  # the bounds are plausible
+    assert "millimetres" in units_problem(cube(1.0))  # a metre-wide "fruit"
+    assert units_problem(np.full((30, 3), 0.7)) is None  # all points identical: nothing to judge, no message
+    # millimetres up to a 500 m extent, then micrometres
+    for side, unit in ((600.0, "millimetres"), (499_700.0, "millimetres"), (500_000.0, "micrometres")):
+        assert unit in units_problem(cube(side)), side
+    for side in (500_400.0, 500_600.0):
+        assert "micrometres" in units_problem(cube(side)), side
+    assert "wrong scale" in units_problem(cube(5e-6)) and "kilometres" in units_problem(cube(4e-6))
+    # NaN rows are dropped before judging; a 1-D array is not a crop
+    with_nan = np.concatenate([cube(40.0), np.full((1, 3), np.nan)])
+    assert "millimetres" in units_problem(with_nan)
+    assert units_problem(np.array([0.0, 100.0, 200.0])) is None
+
+
+def test_shapes_that_are_not_images_or_crops():
+    with pytest.raises(ValueError, match="RGB image"):
+        square_resize(np.zeros((4, 4, 3, 3), np.uint8), 2)
+    for wrong in (np.zeros(3), np.zeros((20, 3, 3)), np.zeros((2, 3, 3))):
+        with pytest.raises(ValueError, match=r"must have shape \(N, 3\)"):
+            check_points(wrong)
+    # shrinking by 3: area interpolation averages each 3×3 block (linear would sample its centre pixel)
+    image = np.zeros((6, 6, 3), np.uint8)
+    image[0, 0] = 90
+    assert square_resize(image, 2)[..., 0].tolist() == [[10, 0], [0, 0]]
