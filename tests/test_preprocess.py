@@ -170,3 +170,16 @@ def test_shapes_that_are_not_images_or_crops():
     image = np.zeros((6, 6, 3), np.uint8)
     image[0, 0] = 90
     assert square_resize(image, 2)[..., 0].tolist() == [[10, 0], [0, 0]]
+
+
+def test_what_the_second_runs_last_survivors_asked_for():
+    # a padding name read from a config file is an equal string, not the same object
+    repeat = "".join(["re", "peat"])
+    np.testing.assert_array_equal(crop_indices(3, 6, repeat, np.random.default_rng(0).permutation), [0, 0, 1, 1, 2, 2])
+    # a batch of crops is not one crop: no verdict on it, and no error
+    assert units_problem(np.full((2, 20, 3), 40.0) * np.arange(20)[None, :, None]) is None
+    # the message gives the extent in millimetres
+    tiny = np.repeat(np.array([[0, 0, 1.0], [0.001, 0.001, 1.001]]), 20, axis=0)
+    assert units_problem(tiny).startswith("median extent 1 mm is smaller")
+    with pytest.raises(ValueError, match="RGB image"):
+        square_resize(np.zeros((4, 4, 2), np.uint8), 2)
