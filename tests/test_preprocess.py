@@ -177,7 +177,7 @@ def test_what_the_second_runs_last_survivors_asked_for():
     repeat = "".join(["re", "peat"])
     np.testing.assert_array_equal(crop_indices(3, 6, repeat, np.random.default_rng(0).permutation), [0, 0, 1, 1, 2, 2])
     # a batch of crops is not one crop: no verdict on it, and no error
-    assert units_problem(np.full((2, 20, 3), 40.0) * np.arange(20)[None, :, None]) is None
+    assert units_problem(np.full((2, 20, 3), 40.0) * np.arange(20)[None, :, None] * [[[1.0]], [[2.0]]]) is None
     # the message gives the extent in millimetres
     tiny = np.repeat(np.array([[0, 0, 1.0], [0.001, 0.001, 1.001]]), 20, axis=0)
     assert units_problem(tiny).startswith("median extent 1 mm is smaller")
