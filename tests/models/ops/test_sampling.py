@@ -49,3 +49,42 @@ def test_even_subset_matches_its_naive_twin(max_points):
     assert (got <= mask).all() and (got.sum(1) <= max_points).all() and got[3].sum() == 0
     if max_points >= 300:
         assert torch.equal(got, mask)  # nothing to thin
+
+
+def test_per_cloud_seeds_are_checked_and_make_each_cloud_its_own():
+    mask = torch.ones(2, 30, dtype=torch.bool)
+    mask[1, 20:] = False
+    seeded = sample_subsets(mask, 50, 9, seeds=torch.tensor([7, 8]))
+    alone = sample_subsets(mask[1:], 50, 9, seeds=torch.tensor([8]))
+    assert torch.equal(seeded[1], alone[0])  # the second cloud's subsets depend on its seed and points only
+    assert bool((seeded[1] < 20).all()) and not torch.equal(
+        seeded[0], sample_subsets(mask[:1], 50, 9, seeds=torch.tensor([8]))[0]
+    )
+    for wrong in (torch.tensor([7]), torch.tensor([7, 8, 9]), torch.tensor([[7, 8]])):
+        with pytest.raises(ValueError, match=r"seeds must have shape \(2,\), one per cloud"):
+            sample_subsets(mask, 5, 9, seeds=wrong)
+
+
+def test_subsets_are_uniform_and_stay_on_valid_points():
+    # 9 of 10 points: the one left out must be uniform over the 10 (Floyd's algorithm draws from [0, upper])
+    mask = torch.ones(1, 10, dtype=torch.bool)
+    subsets = sample_subsets(mask, 20000, 9, torch.Generator().manual_seed(1))[0]
+    counts = torch.bincount(subsets.flatten(), minlength=10).double() / 20000
+    assert torch.allclose(counts, torch.full((10,), 0.9, dtype=torch.float64), atol=0.01)
+    # fewer valid points than the subset size: repeated indices, but only ever valid ones; an empty cloud: index 0
+    few = torch.zeros(2, 12, dtype=torch.bool)
+    few[0, 3:8] = True
+    picked = sample_subsets(few, 100, 9, torch.Generator().manual_seed(2))
+    assert bool(((picked[0] >= 3) & (picked[0] < 8)).all())
+    assert set(picked[0].flatten().tolist()) == {3, 4, 5, 6, 7} and bool((picked[1] == 0).all())
+
+
+def test_even_subset_at_an_exact_multiple():
+    from greenhouse_vision.models.ops import even_subset, even_subset_naive
+
+    mask = torch.ones(1, 512, dtype=torch.bool)
+    for reference in (even_subset, even_subset_naive):
+        thin = reference(mask, 256)
+        assert int(thin.sum()) == 256 and bool(thin[0, ::2].all())  # every second point: step 2, not 3
+    odd = torch.ones(1, 513, dtype=torch.bool)
+    assert int(even_subset(odd, 256).sum()) == 171 == int(even_subset_naive(odd, 256).sum())  # step ⌈513 / 256⌉ = 3
