@@ -161,7 +161,7 @@ class RansacNumpy:
             raise ValueError(f"fruit must be one of {sorted(FRUIT_SEMIAXES)} or None, got {merged['fruit']!r}")
         if not isinstance(merged["num_hypotheses"], int) or merged["num_hypotheses"] < 1:
             raise ValueError(f"num_hypotheses must be a positive integer, got {merged['num_hypotheses']!r}")
-        self.settings = merged
+        self.settings = dict(merged)  # as given (the fruit's bounds below are filled in on the attributes only)
         if merged["fruit"] is not None:
             low, high = FRUIT_SEMIAXES[merged["fruit"]]
             merged["min_semiaxis"] = low if merged["min_semiaxis"] is None else merged["min_semiaxis"]

@@ -149,6 +149,13 @@ def test_known_answers_on_its_own():
     alone = RansacNumpy().fit_many([crop])[0]
     beside = RansacNumpy().fit_many([clean_crop := _surface(rng, 300), crop])[1]
     assert alone.volume == beside.volume and len(clean_crop) == 300
+    # fit_many mixes its seed with each crop's checksum
+    reseeded = RansacNumpy().fit_many([crop], seed=1)[0]
+    assert reseeded.volume == RansacNumpy().fit(crop, crop_seed(crop, 1)).volume != alone.volume
+    # the repr names what differs from the defaults (the fruit's bounds are derived, not settings)
+    assert repr(RansacNumpy()) == "RansacNumpy()"
+    assert repr(RansacNumpy(fruit="tomato", threshold=0.002)) == "RansacNumpy(threshold=0.002, fruit='tomato')"
+    assert RansacNumpy(fruit="tomato").min_semiaxis == ransac_np.FRUIT_SEMIAXES["tomato"][0]
 
 
 def test_failures_say_why():
