@@ -7,7 +7,7 @@ set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 py="$root/.venv/bin/python"
 "$py" -m pip install --quiet 'cosmic-ray>=8.9'
-work="${MUTATION_WORK:-$root/runs/mutation}"  # another folder lets two runs share the machine (one core each)
+work=$(realpath -m "${MUTATION_WORK:-$root/runs/mutation}")  # another folder lets two runs share the machine (one core each)
 rm -rf "$work/src"
 mkdir -p "$work"
 git clone --quiet "$root" "$work/src"
