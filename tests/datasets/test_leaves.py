@@ -168,3 +168,189 @@ def test_cherry_sample_indexes_and_splits_by_leaf():
     assert not (groups[0] & groups[1] or groups[0] & groups[2] or groups[1] & groups[2])
     image = LeafImages(parts[2], 256)[0][0]
     assert image.shape == (3, 256, 256)
+
+
+# ------------------------------------------------------------------ known answers the mutation run asked for
+
+
+def _paths(samples, label=None):
+    return Counter(s.record.path for s in samples if label is None or s.record.label == label)
+
+
+def test_undersample_keeps_every_positive_once_and_distinct_seeded_negatives():
+    records = _toy(40, 8)
+    samples = balance(records, "undersample", seed=3)
+    assert _paths(samples, 1) == Counter(f"p{i}.jpg" for i in range(8))
+    negatives = _paths(samples, 0)
+    assert len(negatives) == 8 and set(negatives.values()) == {1}
+    assert balance(records, "undersample", seed=3) == samples
+    assert _paths(balance(records, "undersample", seed=4), 0) != negatives
+    assert [s.record.label for s in samples] == [1] * 8 + [0] * 8  # positives first
+    # fewer negatives than positives: every negative, every positive, none repeated
+    few = balance(_toy(5, 8), "undersample", seed=0)
+    assert class_counts({"x": few})["x"] == {"negative": 5, "positive": 8, "strong": 0}
+    assert set(_paths(few).values()) == {1}
+
+
+def test_duplicate_repeats_positives_as_evenly_as_possible():
+    records = _toy(40, 7)
+    samples = balance(records, "duplicate", seed=0)
+    assert _paths(samples, 0) == Counter(f"n{i}.jpg" for i in range(40))  # every negative once
+    positives = _paths(samples, 1)
+    assert sum(positives.values()) == 40 and len(positives) == 7
+    assert sorted(positives.values()) == [5, 5, 6, 6, 6, 6, 6]  # 40 = 7 · 5 + 5: five positives get a 6th copy
+    assert balance(records, "duplicate", seed=1) != samples  # which five is seeded
+    # as many positives as negatives or more: the records once each, positives first
+    even = balance(_toy(6, 6), "duplicate", seed=0)
+    assert [s.record.path for s in even] == [f"p{i}.jpg" for i in range(6)] + [f"n{i}.jpg" for i in range(6)]
+    more = balance(_toy(3, 6), "duplicate", seed=0)
+    assert set(_paths(more).values()) == {1} and len(more) == 9
+
+
+def test_augment_marks_strong_copies_as_configured():
+    records = _toy(10, 3)
+    samples = balance(records, "augment", seed=0, strong_copies=2, strong_negative_fraction=0.3)
+    negatives = [s for s in samples if s.record.label == 0]
+    assert len(negatives) == 10 and sum(s.strong for s in negatives) == 3
+    assert [s.record.path for s in negatives] == [f"n{i}.jpg" for i in range(10)]  # each negative once
+    for i in range(3):
+        copies = [s.strong for s in samples if s.record.path == f"p{i}.jpg"]
+        assert copies == [False, True, True]  # once plain, then strong_copies strong ones
+    none = balance(records, "augment", seed=0, strong_copies=0, strong_negative_fraction=0.0)
+    assert len(none) == 13 and not any(s.strong for s in none)
+    assert sum(s.strong for s in balance(records, "augment", seed=5, strong_negative_fraction=1.0)) == 10 + 3 * 6
+
+
+def test_split_fractions_are_normalised_and_checked():
+    records = _toy(40, 8, per_group=1)
+    assert split_records(records, (3, 1), seed=0) == split_records(records, (0.75, 0.25), seed=0)
+    parts = split_records(records, (3, 1), seed=0)
+    assert [Counter(r.label for r in p) for p in parts] == [Counter({0: 30, 1: 6}), Counter({0: 10, 1: 2})]
+    (whole,) = split_records(records, (1.0,), seed=0)
+    assert sorted(r.path for r in whole) == sorted(r.path for r in records)
+    # ties go to the earlier part: two equal halves of one two-image group each → the first part gets the first
+    pair = [LeafRecord("a.jpg", 0, "g"), LeafRecord("b.jpg", 0, "g"), LeafRecord("c.jpg", 1, "h")]
+    first, second = split_records(pair, (0.5, 0.5), seed=0)
+    assert {r.path for r in first} == {"a.jpg", "b.jpg", "c.jpg"} and second == []
+    assert split_records(pair, (0.0, 1.0), seed=0)[0] == []
+    for bad in ((), (0.5, -0.1), (0.0, 0.0)):
+        with pytest.raises(ValueError, match="non-negative with a positive sum"):
+            split_records(records, bad)
+
+
+def test_a_group_follows_its_majority_label():
+    # group "m" has two positives and one negative: it counts as positive and stays whole
+    records = [LeafRecord(f"n{i}.jpg", 0, f"n{i}") for i in range(8)]
+    records += [LeafRecord("m0.jpg", 1, "m"), LeafRecord("m1.jpg", 1, "m"), LeafRecord("m2.jpg", 0, "m")]
+    records += [LeafRecord("p.jpg", 1, "p")]
+    parts = split_records(records, (0.5, 0.5), seed=0)
+    holder = [i for i, part in enumerate(parts) if any(r.group == "m" for r in part)]
+    assert len(holder) == 1 and sum(r.group == "m" for r in parts[holder[0]]) == 3
+    # the positives (groups m: 3 images, p: 1) are split as two groups, one each side; the 8 negatives 4 / 4
+    assert sorted(sum(r.group in ("m", "p") for r in part) for part in parts) == [1, 3]
+    assert sorted(sum(r.group.startswith("n") for r in part) for part in parts) == [4, 4]
+
+
+def test_class_counts_of_records_and_samples():
+    from greenhouse_vision.datasets.leaves import Sample
+
+    records = _toy(3, 2)
+    report = class_counts({"train": [Sample(records[0], strong=True), Sample(records[3])], "val": records})
+    assert report == {
+        "train": {"negative": 1, "positive": 1, "strong": 1},
+        "val": {"negative": 3, "positive": 2, "strong": 0},
+    }
+
+
+def test_image_size_bounds():
+    assert check_image_size(32) == 32
+    for bad in (0, -32, 16, 48):
+        with pytest.raises(ValueError, match=f"positive multiple of 32, got {bad}"):
+            check_image_size(bad)
+
+
+def _solid_folder(root, colours):
+    """One constant-colour PNG per (r, g, b) in ``colours`` (label = index % 2)."""
+    import cv2
+
+    records = []
+    for i, colour in enumerate(colours):
+        path = root / f"{i}.png"
+        image = np.empty((40, 64, 3), np.uint8)
+        image[...] = colour
+        cv2.imwrite(str(path), image[..., ::-1])  # OpenCV writes BGR
+        records.append(LeafRecord(str(path), i % 2, str(i)))
+    return records
+
+
+def test_dataset_normalises_with_its_mean_and_std_in_rgb_order(tmp_path):
+    colours = [(255, 0, 128), (10, 200, 60)]
+    records = _solid_folder(tmp_path, colours)
+    mean, std = (0.1, 0.3, 0.6), (0.5, 0.25, 0.125)
+    dataset = LeafImages(records, 32, mean=mean, std=std)
+    for index, colour in enumerate(colours):
+        image, label = dataset[index]
+        assert label == index % 2 and image.shape == (3, 32, 32)
+        want = [(c / 255 - m) / s for c, m, s in zip(colour, mean, std)]
+        np.testing.assert_allclose(image[:, 5, 7].numpy(), want, rtol=1e-6)
+        assert float(image.std(dim=(1, 2)).max()) < 1e-6  # a constant colour stays constant
+    assert dataset.labels() == [0, 1] and len(dataset) == 2
+    assert dataset.load(0).shape == (32, 32, 3) and dataset.load(0).dtype == np.uint8
+    default = LeafImages(records[:1], 32)[0][0]
+    from greenhouse_vision.datasets.leaves import IMAGENET_MEAN, IMAGENET_STD
+
+    np.testing.assert_allclose(
+        default[:, 0, 0].numpy(),
+        [(c / 255 - m) / s for c, m, s in zip(colours[0], IMAGENET_MEAN, IMAGENET_STD)],
+        rtol=1e-6,
+    )
+
+
+def test_standard_then_strong_only_where_a_sample_says_so(tmp_path):
+    from greenhouse_vision.datasets.leaves import Sample
+
+    records = _solid_folder(tmp_path, [(100, 100, 100)] * 2)
+    calls = []
+
+    def suite(name, value):
+        def apply(image):
+            calls.append(name)
+            out = image.copy()
+            out[..., 0] = value if name == "standard" else out[..., 0] // 2  # strong halves what standard wrote
+            return {"image": out}
+
+        return apply
+
+    samples = [Sample(records[0]), Sample(records[1], strong=True)]
+    dataset = LeafImages(
+        samples, 32, standard=suite("standard", 200), strong=suite("strong", 0), mean=(0,) * 3, std=(1,) * 3
+    )
+    plain = dataset[0][0]
+    assert calls == ["standard"] and plain[0, 0, 0] == pytest.approx(200 / 255)
+    calls.clear()
+    strong = dataset[1][0]
+    assert calls == ["standard", "strong"] and strong[0, 0, 0] == pytest.approx(100 / 255)
+    assert strong[1, 0, 0] == pytest.approx(100 / 255)  # other channels untouched
+    # a strong sample without a strong suite gets the standard one only
+    calls.clear()
+    LeafImages(samples, 32, standard=suite("standard", 200))[1]
+    assert calls == ["standard"]
+
+
+def test_an_unreadable_sample_is_replaced_by_the_next_one_wrapping_round(tmp_path, caplog):
+    records = _solid_folder(tmp_path, [(255, 0, 0), (0, 255, 0), (0, 0, 255)])
+    dataset = LeafImages(records, 32, mean=(0,) * 3, std=(1,) * 3)
+    Path = type(tmp_path)
+    Path(records[1].path).write_bytes(b"broken")
+    with caplog.at_level(logging.WARNING):
+        image, label = dataset[1]
+    assert label == 0 and image[2, 0, 0] == pytest.approx(1.0)  # sample 2: blue, label 2 % 2 = 0
+    assert "using the next sample" in caplog.text
+    Path(records[2].path).write_bytes(b"broken")
+    image, label = dataset[2]  # 2 and then 0 (wrapping round; 1 is broken too, never reached)
+    assert label == 0 and image[0, 0, 0] == pytest.approx(1.0)  # sample 0: red
+    image, label = dataset[1]  # 1 → 2 → 0
+    assert image[0, 0, 0] == pytest.approx(1.0)
+    Path(records[0].path).write_bytes(b"broken")
+    with pytest.raises(RuntimeError, match="no readable image in the dataset"):
+        dataset[0]
