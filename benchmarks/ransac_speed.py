@@ -6,7 +6,8 @@
 are used: noisy_segment, realsense_segment and realsense_clutter at N ∈ {300, 1 000, 3 000, 10 000} (a cap for the
 ray-cast sets, whose crops hold what the camera sees), batch 1 and 14, default settings (1 000 hypotheses,
 adaptive stop) for the thesis's fitter (``CLASSIC``: count score at 2 mm, every point) and the defaults (marginal
-score, segmentation, size bounds): ms/cloud (after a warm-up) and MRVE. 2D: our ellipse
+score, segmentation, size bounds), and the defaults' numpy twin (`export.ransac_np`, the robot's torch-free
+fitter) one crop at a time: ms/cloud (after a warm-up) and MRVE. 2D: our ellipse
 RANSAC vs scikit-image's ``ransac(EllipseModel)`` at equal iterations, with IoU. Then peak memory of one
 20 000-point cloud with 10 000 hypotheses, measured in a fresh subprocess.
 """
@@ -117,12 +118,36 @@ def bench_realistic(repeats: int, sizes=(300, 1000, 3000, 10000), count: int = 1
                     row = {"set": name, "num_points": points_used, "fitter": label, "batch": batch_size}
                     row |= {"ms_per_cloud": seconds * 1e3, "mrve": float(rve.mean()), "clouds": len(volume)}
                     rows.append(row)
-                    print(
-                        f"{name:18s} N≈{points_used:5d} {label:8s} B={batch_size:2d}: "
-                        f"{seconds * 1e3:7.2f} ms/cloud, MRVE {row['mrve']:.3f} ({len(volume)} crops)",
-                        flush=True,
-                    )
+                    _print_row(row)
+            rows.append(_numpy_twin_row(name, points_used, crops, true, repeats))
+            _print_row(rows[-1])
     return rows
+
+
+def _print_row(row: dict) -> None:
+    print(
+        f"{row['set']:18s} N≈{row['num_points']:5d} {row['fitter']:8s} B={row['batch']:2d}: "
+        f"{row['ms_per_cloud']:7.2f} ms/cloud, MRVE {row['mrve']:.3f} ({row['clouds']} crops)",
+        flush=True,
+    )
+
+
+def _numpy_twin_row(name: str, points_used: int, crops, true: torch.Tensor, repeats: int) -> dict:
+    """The defaults' numpy twin (`export.ransac_np`, the robot's torch-free fitter), one crop at a time."""
+    from greenhouse_vision.export.ransac_np import RansacNumpy
+    from greenhouse_vision.trainers.evaluation import crop_seed
+
+    twin = RansacNumpy()
+    chosen = crops[:4]
+    inputs = [(c.points.astype(np.float64), crop_seed(c)) for c in chosen]
+    run = lambda: [twin.fit(points, seed=seed) for points, seed in inputs]
+    run()  # warm-up
+    seconds = _best_time(run, repeats) / len(inputs)
+    fits = run()
+    truth = true[: len(fits)].numpy()
+    rve = [abs(f.volume - t) / t if f.found else 1.0 for f, t in zip(fits, truth)]
+    row = {"set": name, "num_points": points_used, "fitter": "numpy", "batch": 1}
+    return row | {"ms_per_cloud": seconds * 1e3, "mrve": float(np.mean(rve)), "clouds": len(fits)}
 
 
 def _ellipse_points(count: int, num_points: int, generator: torch.Generator):
@@ -208,15 +233,20 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--naive-clouds", type=int, default=2, help="clouds timed with the slow naive loop")
     parser.add_argument("--json", help="write the figures here")
+    parser.add_argument("--only", choices=("3d", "realistic", "2d", "memory"), help="run one part")
     parser.add_argument("--memory-child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.memory_child:
         _memory_child()
         return
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads", flush=True)
-    results = {"3d": bench_3d(args.repeats, args.naive_clouds)}
-    results["realistic"] = bench_realistic(args.repeats)
-    results |= {"2d": bench_2d(), "memory": bench_memory()}
+    parts = {
+        "3d": lambda: bench_3d(args.repeats, args.naive_clouds),
+        "realistic": lambda: bench_realistic(args.repeats),
+        "2d": bench_2d,
+        "memory": bench_memory,
+    }
+    results = {name: part() for name, part in parts.items() if args.only in (None, name)}
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
 
