@@ -278,3 +278,77 @@ def test_bad_settings():
         CropSettings("dbscan")
     with pytest.raises(ValueError, match="min_points must be"):
         CropSettings(min_points=3)
+
+
+# ------------------------------------------------------------------ back-projection by hand, scales other than 1000
+
+ODD = Intrinsics(6, 4, 40.0, 80.0, 2.25, 1.0)  # fx ≠ fy, principal point off the centre
+
+
+def test_point_map_back_projects_known_pixels_at_any_depth_scale():
+    depth = np.zeros((4, 6), np.uint16)
+    depth[3, 5] = 2000  # 2000 units at 4000 units/m (0.25 mm, an L515's scale) = 0.5 m
+    depth[0, 0] = 4000  # 1.0 m
+    depth[1, 2] = 6000  # 1.5 m: exactly at the truncation, kept
+    depth[2, 1] = 6004  # 1.501 m: beyond it, dropped
+    frame = RGBDFrame(np.zeros((4, 6, 3), np.uint8), depth, ODD, 4000.0)
+    points = frame.point_map(truncation=1.5)
+    assert points.shape == (4, 6, 3) and points.dtype == np.float32
+    np.testing.assert_allclose(points[3, 5], [(5 - 2.25) / 40 * 0.5, (3 - 1.0) / 80 * 0.5, 0.5], rtol=1e-6)
+    np.testing.assert_allclose(points[0, 0], [(0 - 2.25) / 40, (0 - 1.0) / 80, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(points[1, 2], [(2 - 2.25) / 40 * 1.5, 0.0, 1.5], rtol=1e-6, atol=1e-9)
+    valid = np.isfinite(points).all(-1)
+    assert valid.sum() == 3 and not valid[2, 1] and not valid[0, 1]  # beyond truncation; no reading (0)
+    assert np.isnan(points[~valid]).all()  # every coordinate of a missing point, not only z
+    # the same frame at the default truncation: 1.501 m is dropped too; a longer one keeps it
+    assert np.isfinite(frame.point_map()[..., 2]).sum() == 3
+    assert np.isfinite(frame.point_map(truncation=2.0)[2, 1]).all()
+    # 1000 units/m reads the same raw values as four times further away
+    far = RGBDFrame(np.zeros((4, 6, 3), np.uint8), depth, ODD, 1000.0).point_map(truncation=10.0)
+    np.testing.assert_allclose(far[3, 5], 4 * points[3, 5], rtol=1e-6)
+
+
+def test_frame_checks_its_images_and_scale():
+    color, depth = np.zeros((4, 6, 3), np.uint8), np.zeros((4, 6), np.uint16)
+    with pytest.raises(ValueError, match=r"frame x: colour must be \(H, W, 3\) RGB, got \(4, 6\)"):
+        RGBDFrame(depth.astype(np.uint8), depth, ODD, 1000.0, "x")
+    with pytest.raises(ValueError, match=r"depth must be \(H, W\), got \(4, 6, 3\)"):
+        RGBDFrame(color, color.astype(np.uint16), ODD, 1000.0)
+    with pytest.raises(ValueError, match="colour 6×4 and depth 4×6 differ"):
+        RGBDFrame(color, depth.T.copy(), ODD, 1000.0)
+    for scale in (0.0, -1000.0, None):
+        with pytest.raises(ValueError, match="depth_scale must be positive"):
+            RGBDFrame(color, depth, ODD, scale)
+    assert RGBDFrame(color, depth, ODD, 1e-3).shape == (4, 6)
+
+
+def test_frame_folder_depth_scale_from_the_file_or_the_caller(tmp_path):
+    folder = _folder(tmp_path / "f")  # depth PNGs hold 900 everywhere
+    SMALL.to_json(folder / "intrinsic.json", depth_scale=1500.0)
+    (frame, _) = read_frame_folder(folder)
+    assert frame.depth_scale == 1500.0
+    np.testing.assert_allclose(frame.point_map()[..., 2], 0.6, rtol=1e-6)  # 900 / 1500
+    (frame, _) = read_frame_folder(folder, depth_scale=500.0)  # the caller's wins: 1.8 m, beyond 1.5 m
+    assert frame.depth_scale == 500.0 and np.isnan(frame.point_map()).all()
+    other = tmp_path / "elsewhere.json"
+    camera = Intrinsics(40, 30, 30.0, 30.0, 0.0, 0.0)
+    camera.to_json(other, depth_scale=900.0)
+    (frame, _) = read_frame_folder(folder, intrinsics=other)
+    assert frame.intrinsics == camera and frame.depth_scale == 900.0
+    np.testing.assert_allclose(frame.point_map()[10, 20], [20 / 30, 10 / 30, 1.0], rtol=1e-6)
+
+
+def test_intrinsics_from_bag_metadata_and_without_a_scale(tmp_path):
+    path = tmp_path / "bag.json"
+    matrix = [61.0, 0.0, 0.0, 0.0, 62.0, 0.0, 31.5, 23.5, 1.0]
+    path.write_text(
+        json.dumps({"intrinsic": {"width": 64, "height": 48, "intrinsic_matrix": matrix}, "depth_scale": 999.5})
+    )
+    intrinsics, scale = read_intrinsics(path)
+    assert intrinsics == Intrinsics(64, 48, 61.0, 62.0, 31.5, 23.5) and scale == 999.5
+    path.write_text(json.dumps({"width": 64, "height": 48, "intrinsic_matrix": matrix}))
+    assert read_intrinsics(path)[1] is None
+    negative = [61.0, 0.0, 0.0, 0.0, -62.0, 0.0, 31.5, 23.5, 1.0]
+    path.write_text(json.dumps({"width": 64, "height": 48, "intrinsic_matrix": negative}))
+    with pytest.raises(ValueError, match="focal lengths must be positive, got fx=61.0, fy=-62.0"):
+        read_intrinsics(path)
