@@ -29,8 +29,13 @@ for config in "$root"/benchmarks/mutation/${MODULES:-*}.toml; do
   if [[ $resume == 0 || ! -f $work/$name.sqlite ]]; then
     rm -f "$work/$name.sqlite"
     "$root/.venv/bin/cosmic-ray" init "$work/$name.toml" "$work/$name.sqlite"
+    # a config's [cosmic-ray.filters.line-filter] keeps the lines it names (e.g. one part of a big module)
+    if grep -q "line-filter" "$config"; then "$root/.venv/bin/cr-filter-lines" --config "$work/$name.toml" "$work/$name.sqlite"; fi
+    # MUTATION_SAMPLE=K: a seeded uniform sample of K mutants (big modules; the score is then an estimate)
+    if [[ -n ${MUTATION_SAMPLE:-} ]]; then "$py" "$root/scripts/mutation_sample.py" "$work/$name.sqlite" "$MUTATION_SAMPLE"; fi
   fi
   "$root/.venv/bin/cosmic-ray" exec "$work/$name.toml" "$work/$name.sqlite"
   echo "== $name"
   "$root/.venv/bin/cr-report" "$work/$name.sqlite" | tail -3
+  "$py" "$root/scripts/mutation_sample.py" "$work/$name.sqlite" --report
 done
