@@ -16,6 +16,7 @@ install ``numpy onnxruntime-gpu opencv-python-headless`` (``onnxruntime`` on CPU
 from __future__ import annotations
 
 import os
+import sys
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -65,7 +66,7 @@ def create_session(
             f"CUDA was asked for but this onnxruntime has only {available}; running on CPU "
             "(install onnxruntime-gpu with a matching CUDA for the GPU)",
             RuntimeWarning,
-            stacklevel=3,
+            stacklevel=_outside_stacklevel(),
         )
     if PROVIDERS["cpu"] not in chosen:
         chosen.append(PROVIDERS["cpu"])
@@ -310,8 +311,17 @@ def _as_crops(points, mask=None) -> list[np.ndarray]:
         problem = units_problem(crop)
         if problem is not None:
             name = points if isinstance(points, (str, os.PathLike)) else _name_of(points, i)
-            warnings.warn(f"{name}: {problem}", UnitsWarning, stacklevel=3)
+            warnings.warn(f"{name}: {problem}", UnitsWarning, stacklevel=_outside_stacklevel())
     return crops
+
+
+def _outside_stacklevel() -> int:
+    """The ``stacklevel`` for a warning raised by the caller that names the first line outside greenhouse_vision
+    (the user's call, however many of our functions lie between: ``load`` → ``VolumeEstimator`` → …)."""
+    frame, level = sys._getframe(1), 1
+    while frame is not None and frame.f_globals.get("__name__", "").startswith("greenhouse_vision"):
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 def _name_of(points, index: int) -> str:
@@ -376,8 +386,9 @@ def _read_crop(path) -> np.ndarray:
 
 
 def _as_list(images) -> list:
-    """One image (a path or an ``(H, W, 3)`` array) or many (a list or an ``(B, H, W, 3)`` array) → a list."""
-    if isinstance(images, (str, os.PathLike)) or (isinstance(images, np.ndarray) and images.ndim == 3):
+    """One image (a path or an ``(H, W, 3)`` array; ``(H, W)`` too, so that a grey image is named as one) or many
+    (a list or an ``(B, H, W, 3)`` array) → a list."""
+    if isinstance(images, (str, os.PathLike)) or (isinstance(images, np.ndarray) and images.ndim in (2, 3)):
         return [images]
     return list(images)
 

@@ -13,6 +13,7 @@ import warnings
 
 import numpy as np
 import onnx
+import onnxruntime
 import pytest
 from onnx import TensorProto, helper
 
@@ -327,6 +328,10 @@ def test_every_input_form_gives_the_same_volumes(tmp_path):
     padded[0, 9:] = 5.0  # far-off rows the mask must drop
     np.testing.assert_allclose(estimator.predict(padded, mask), want, rtol=1e-6)
     np.testing.assert_allclose(estimator.predict(padded[1:]), want[1:], rtol=1e-6)  # (1, N, 3) without a mask
+    with pytest.raises(ValueError, match=r"points must have shape \(N, 3\) or \(B, N, 3\), got \(2, 3, 20, 3\)"):
+        estimator.predict(np.zeros((2, 3, 20, 3), np.float32))
+    with pytest.raises(ValueError, match=r"got \(2, 12, 2\)"):
+        estimator.predict(np.zeros((2, 12, 2), np.float32))
     with pytest.raises(ValueError, match="mask applies to a padded"):
         estimator.predict(crops, np.ones((2, 12), bool))
     with pytest.raises(ValueError, match=r"mask must have shape \(2, 12\)"):
@@ -362,6 +367,13 @@ def test_units_warning_names_the_crop(tmp_path):
             estimator.predict(given)
         messages = [str(w.message) for w in caught if issubclass(w.category, UnitsWarning)]
         assert len(messages) == 1 and messages[0].startswith(f"{path}: ")
+    # the warning names the user's line, through predict, prepare and the package's own load
+    for call in (estimator.predict, estimator.prepare, lambda c: load(estimator.path).predict(c)):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            call([millimetres])
+        (warning,) = [w for w in caught if issubclass(w.category, UnitsWarning)]
+        assert warning.filename == __file__
     with warnings.catch_warnings():
         warnings.simplefilter("error", UnitsWarning)
         estimator.predict(metres)  # metres: no warning
@@ -543,6 +555,8 @@ def test_bad_images_say_what_is_wrong(tmp_path):
     classifier = MildewClassifier(classifier_graph(tmp_path / "m.onnx"), providers=["cpu"])
     with pytest.raises(ValueError, match=r"image 1 must be \(H, W, 3\) RGB, got shape \(4, 4\)"):
         classifier.predict([_image(COLOURS[0]), np.zeros((4, 4), np.uint8)])
+    with pytest.raises(ValueError, match=r"image 0 must be \(H, W, 3\) RGB, got shape \(4, 4\); convert grey"):
+        classifier.predict(np.zeros((4, 4), np.uint8))  # one grey image, named as one
     with pytest.raises(ValueError, match=r"image 0 must be uint8 RGB \(0–255\), got float32"):
         classifier.predict(np.zeros((4, 4, 3), np.float32))
     with pytest.raises(FileNotFoundError, match="image .*nope.jpg does not exist"):
@@ -567,6 +581,18 @@ def test_load_picks_the_class_and_refuses_the_wrong_one(tmp_path):
     assert model.provider == "CPUExecutionProvider" and model.threads is None and not model.trained
     assert repr(model) == f"OnnxModel({mildew!r}, provider='CPUExecutionProvider')"
     assert VolumeEstimator(volume).trained  # files without the key were trained
+
+
+@pytest.mark.skipif("CUDAExecutionProvider" in onnxruntime.get_available_providers(), reason="CUDA is present")
+def test_cuda_asked_for_but_absent_warns_at_the_users_line(tmp_path):
+    path = volume_graph(tmp_path / "v.onnx")
+    for make in (lambda: VolumeEstimator(path, providers=["cuda", "cpu"]), lambda: create_session(path, ["cuda"])):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            made = make()
+        (warning,) = [w for w in caught if "CUDA was asked for" in str(w.message)]
+        assert warning.category is RuntimeWarning and warning.filename == __file__
+        assert (made.provider if isinstance(made, OnnxModel) else made.get_providers()[0]) == "CPUExecutionProvider"
 
 
 def test_sessions(tmp_path):
