@@ -354,3 +354,58 @@ def test_an_unreadable_sample_is_replaced_by_the_next_one_wrapping_round(tmp_pat
     Path(records[0].path).write_bytes(b"broken")
     with pytest.raises(RuntimeError, match="no readable image in the dataset"):
         dataset[0]
+
+
+def test_imagenet_statistics_and_the_default_split():
+    from greenhouse_vision.datasets.leaves import IMAGENET_MEAN, IMAGENET_STD
+
+    # torchvision's ImageNet statistics, which timm's and torchvision's pretrained weights expect
+    assert IMAGENET_MEAN == (0.485, 0.456, 0.406) and IMAGENET_STD == (0.229, 0.224, 0.225)
+    records = _toy(40, 20, per_group=1)
+    assert split_records(records) == split_records(records, (0.75, 0.15, 0.10), seed=0)
+    assert [len(p) for p in split_records(records)] == [45, 9, 6]
+
+
+def test_variant_names_compare_by_value():
+    records = _toy(10, 2)
+    for variant in ("undersample", "duplicate", "augment"):
+        built = "".join(list(variant))  # an equal string that is not the interned literal (e.g. read from YAML)
+        assert balance(records, built, seed=0) == balance(records, variant, seed=0)
+
+
+def test_records_are_immutable_and_hashable():
+    import dataclasses
+
+    record = LeafRecord("a.jpg", 1, "g")
+    assert len({record, LeafRecord("a.jpg", 1, "g")}) == 1
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        record.label = 0
+
+
+def test_class_names_and_sources_are_checked(tmp_path, caplog):
+    from greenhouse_vision.datasets.leaves import check_image_source
+
+    root = _write_folder(tmp_path / "leaves", healthy=3, mildew=2)
+    for classes in ({"negative": ["healthy"]}, {**CLASSES, "unsure": ["x"]}):
+        with pytest.raises(ValueError, match="classes must map 'negative' and 'positive'"):
+            index_images(root, classes)
+    one_name = index_images(root, {"negative": "healthy", "positive": "powdery_mildew"})  # a name, not a list
+    assert Counter(r.label for r in one_name) == {0: 3, 1: 2}
+    for name in ("photo.bmp", "photo.jpg", "noext"):
+        path = tmp_path / name
+        path.write_bytes(b"x")
+        kind = "suffix-less" if name == "noext" else path.suffix
+        with pytest.raises(ValueError, match=f"{name} is a {kind} file, not a labels .csv"):
+            check_image_source(path)
+    check_image_source(root)  # a folder is fine
+    check_image_source(tmp_path / "labels.CSV")  # not there yet: index_images says so
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        index_images(tmp_path / "nowhere", CLASSES)
+    # the warning counts the unreadable files and names the first of them
+    (root / "healthy" / "a_broken.png").write_bytes(b"junk")
+    (root / "healthy" / "b_broken.png").write_bytes(b"junk")
+    with caplog.at_level(logging.WARNING):
+        records = index_images(root, CLASSES)
+    assert len(records) == 5
+    assert "skipped 2 unreadable images of 7 (e.g. " in caplog.text and "a_broken.png)" in caplog.text
+    assert len(index_images(root, CLASSES, verify=False)) == 7  # without verification the headers are not read
