@@ -330,12 +330,16 @@ def test_every_input_form_gives_the_same_volumes(tmp_path):
     np.testing.assert_allclose(estimator.predict(padded[1:]), want[1:], rtol=1e-6)  # (1, N, 3) without a mask
     with pytest.raises(ValueError, match=r"points must have shape \(N, 3\) or \(B, N, 3\), got \(2, 3, 20, 3\)"):
         estimator.predict(np.zeros((2, 3, 20, 3), np.float32))
-    with pytest.raises(ValueError, match=r"got \(2, 12, 2\)"):
-        estimator.predict(np.zeros((2, 12, 2), np.float32))
+    for shape in ((2, 12, 2), (2, 12, 4)):
+        with pytest.raises(ValueError, match=rf"got \({shape[0]}, 12, {shape[2]}\)"):
+            estimator.predict(np.zeros(shape, np.float32))
     with pytest.raises(ValueError, match="mask applies to a padded"):
         estimator.predict(crops, np.ones((2, 12), bool))
-    with pytest.raises(ValueError, match=r"mask must have shape \(2, 12\)"):
-        estimator.predict(padded, np.ones((2, 11), bool))
+    for shape in ((2, 11), (2, 13), (3, 12), (12, 2)):
+        with pytest.raises(
+            ValueError, match=rf"mask must have shape \(2, 12\) \(B, N\), got \({shape[0]}, {shape[1]}\)"
+        ):
+            estimator.predict(padded, np.ones(shape, bool))
     with pytest.raises(ValueError, match=r"crop 1 must have shape"):
         estimator.predict([crops[0], crops[1][:, :2]])
     with pytest.raises(FileNotFoundError, match="crop .*missing.npz does not exist"):
@@ -472,6 +476,25 @@ def test_hybrid_runs_its_graph_twice_around_the_numpy_fitter(tmp_path):
     assert first["point_weights"].shape == feeds["mask"].shape
 
 
+def test_hybrid_batches_of_different_widths(tmp_path):
+    crops = _crops(sizes=(40, 25, 50, 12, 30))  # batches of 2: widths 40, 50 and 30 (mask padding)
+    estimator = VolumeEstimator(hybrid_graph(tmp_path / "h.onnx"), providers=["cpu"], batch_size=2)
+    out = estimator.outputs(crops)
+    assert set(out) == {"volume", "semiaxes", "fit_log_volume", "aux_log_volume"}
+    assert out["volume"].shape == (5,) and out["semiaxes"].shape == (5, 3)
+    rng = np.random.default_rng(0)
+    want = []
+    for start in range(0, 5, 2):
+        batch = crops[start : start + 2]
+        points, mask = pad_crops(batch, 64, rng, "mask")
+        fit = SoftRansacNumpy(FITTER).fit(
+            points, mask, mask.astype(np.float32), np.full(len(batch), np.float32(0.002)), rng
+        )
+        want.append(fit.volume)
+    found = np.isfinite(out["fit_log_volume"])
+    np.testing.assert_allclose(np.exp(out["fit_log_volume"][found]) * 1e-6, np.concatenate(want)[found], rtol=1e-5)
+
+
 def test_hybrid_intervals_read_its_own_features(tmp_path):
     calibration = _calibration(bias=-0.05, sigma=0.3)
     calibration.features, calibration.mean, calibration.scale = ["disagreement"], [0.0], [1.0]
@@ -557,8 +580,9 @@ def test_bad_images_say_what_is_wrong(tmp_path):
         classifier.predict([_image(COLOURS[0]), np.zeros((4, 4), np.uint8)])
     with pytest.raises(ValueError, match=r"image 0 must be \(H, W, 3\) RGB, got shape \(4, 4\); convert grey"):
         classifier.predict(np.zeros((4, 4), np.uint8))  # one grey image, named as one
-    with pytest.raises(ValueError, match=r"image 0 must be uint8 RGB \(0–255\), got float32"):
-        classifier.predict(np.zeros((4, 4, 3), np.float32))
+    for dtype in (np.float32, np.int8, np.uint16, np.int64):
+        with pytest.raises(ValueError, match=rf"image 0 must be uint8 RGB \(0–255\), got {np.dtype(dtype).name}"):
+            classifier.predict(np.zeros((4, 4, 3), dtype))
     with pytest.raises(FileNotFoundError, match="image .*nope.jpg does not exist"):
         classifier.predict(str(tmp_path / "nope.jpg"))
     with pytest.raises(ValueError, match="no images given"):
@@ -606,6 +630,12 @@ def test_sessions(tmp_path):
         create_session(path)  # the default providers never warn, CUDA or not
     with pytest.raises(ValueError, match=r"unknown providers \['tpu'\]; valid providers: \['cuda', 'cpu'\]"):
         create_session(path, ["cpu", "tpu"])
+    for threads in (1, 2):
+        options = create_session(path, ["cpu"], threads=threads).get_session_options()
+        assert (options.intra_op_num_threads, options.inter_op_num_threads) == (threads, 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        create_session(path, ["cpu"])  # CPU asked for: no warning about CUDA
     with pytest.raises(ValueError, match="threads must be ≥ 1, got 0"):
         create_session(path, ["cpu"], threads=0)
     assert create_session(path, ["cpu"], threads=1) is not None
