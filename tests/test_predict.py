@@ -173,3 +173,19 @@ def test_a_photo_given_as_labels_is_a_clear_error(tmp_path, capsys):
     assert evaluate.main(["--classifier", str(ckpt), "--images", str(photo)]) == 2
     err = capsys.readouterr().err
     assert "not a labels .csv" in err and "gv-predict" in err and "Traceback" not in err
+
+
+def test_cli_depth_scale_overrides_the_captures_own(tmp_path):
+    # the rendered capture's intrinsic.json says 1000 units per metre; --depth-scale 2000 reads the same PNGs as
+    # half as far away, so every crop's median depth halves (and would be wrong by 8× in volume)
+    scene = render_scene(tmp_path / "scene", SceneSpec(count=3, frames=1, seed=4))
+    distances = {}
+    for scale in (None, "2000"):
+        out = tmp_path / f"out{scale}"
+        args = ["--model", "ransac", str(scene), "--boxes", str(scene / "boxes.csv"), "--no-progress"]
+        assert predict_cli.main([*args, *(["--depth-scale", scale] if scale else []), "--out", str(out)]) == 0
+        rows = json.loads((out / "predictions.json").read_text())
+        assert len(rows) == 3 and {Path(r["source"]).parent.parent for r in rows} == {out / "crops"}
+        distances[scale] = sorted(float(np.median(np.load(r["source"])["points"][:, 2])) for r in rows)
+    assert 0.3 < distances[None][0] and distances[None][-1] < 1.5
+    np.testing.assert_allclose(distances["2000"], np.array(distances[None]) / 2, rtol=0.02)
