@@ -26,12 +26,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def survivors(database: Path) -> tuple[int, list[tuple[str, str]]]:
-    """The run's mutant count and its survivors as ``(job_id, diff)``."""
+    """The run's mutant count (those run: a sampled or line-filtered run's skipped ones do not count) and its
+    survivors as ``(job_id, diff)``."""
     with sqlite3.connect(database) as connection:
         total = connection.execute("select count(*) from work_items").fetchone()[0]
         done = connection.execute("select count(*) from work_results").fetchone()[0]
         if done < total:
             raise SystemExit(f"error: {database} holds {done} of {total} results: the run has not finished")
+        total -= connection.execute("select count(*) from work_results where worker_outcome = 'SKIPPED'").fetchone()[0]
         rows = connection.execute(
             "select job_id, diff from work_results where test_outcome = 'SURVIVED' order by job_id"
         ).fetchall()
