@@ -209,3 +209,45 @@ def test_classifier_runtime_normalises_known_pixels_as_training_did(mildew_onnx)
     expected = [(1.0 - IMAGENET_MEAN[0]) / IMAGENET_STD[0], -IMAGENET_MEAN[1] / IMAGENET_STD[1]]
     expected.append((128 / 255 - IMAGENET_MEAN[2]) / IMAGENET_STD[2])
     np.testing.assert_allclose(got, expected, rtol=1e-6)
+
+
+def test_runtime_parity_with_torch_fails_when_preprocessing_is_perturbed(mildew_checkpoint, leaf_folder, tmp_path):
+    """A one-step classifier barely reacts to its input, so "runtime ≈ torch" would hold for any preprocessing:
+    sharpen its last layer until P(mildew) spans most of [0, 1] on the leaves, then parity must hold as
+    exported and fail with mean/std swapped or BGR order."""
+    from greenhouse_vision.datasets.leaves import LeafImages, index_images
+    from greenhouse_vision.export.onnx_export import export_onnx, from_checkpoint
+
+    exportable = from_checkpoint(mildew_checkpoint)
+    head = [m for m in exportable.module.modules() if isinstance(m, torch.nn.Linear)][-1]
+    records = index_images(leaf_folder, {"negative": ["healthy"], "positive": ["powdery_mildew"]})[:8]
+    preprocessing = exportable.metadata["preprocessing"]
+    loader = LeafImages(records, preprocessing["image_size"], mean=preprocessing["mean"], std=preprocessing["std"])
+    batch = torch.stack([loader[i][0] for i in range(len(records))])
+    with torch.no_grad():
+        features = {}
+        hook = head.register_forward_hook(lambda module, args, out: features.setdefault("x", args[0]))
+        exportable.module(batch)
+        hook.remove()
+        # logits = 2 · standardised projection of the features on their first principal direction: spread wide
+        x = features["x"] - features["x"].mean(0)
+        direction = torch.linalg.svd(x, full_matrices=False).Vh[0]
+        scale = 2.0 / (x @ direction).std()
+        head.weight.zero_()
+        head.weight[1] = direction * scale
+        head.bias.zero_()
+        head.bias[1] = -float(features["x"].mean(0) @ direction * scale)
+        want = exportable.module(batch)[:, 1].numpy()
+    assert np.ptp(want) > 0.4  # the output now depends strongly on the input
+    path = export_onnx(exportable, tmp_path / "sharp.onnx").path
+    classifier = MildewClassifier(path, providers=["cpu"])
+    paths = [r.path for r in records]
+    tolerance = 5e-4  # the sharp head amplifies float32 noise; a perturbation must move P(mildew) 10× further
+    np.testing.assert_allclose(classifier.predict(paths), want, atol=tolerance)
+    classifier.preprocessing = {**preprocessing, "mean": preprocessing["std"], "std": preprocessing["mean"]}
+    assert np.abs(classifier.predict(paths) - want).max() > 10 * tolerance  # swapped mean and std: parity fails
+    classifier.preprocessing = preprocessing
+    from greenhouse_vision.preprocess import read_image
+
+    bgr = [read_image(p)[..., ::-1].copy() for p in paths]
+    assert np.abs(classifier.predict(bgr) - want).max() > 10 * tolerance  # BGR order: parity fails
