@@ -373,13 +373,25 @@ def test_variant_names_compare_by_value():
         assert balance(records, built, seed=0) == balance(records, variant, seed=0)
 
 
-def test_records_are_immutable_and_hashable():
+def test_records_and_samples_are_immutable_and_hashable():
     import dataclasses
+
+    from greenhouse_vision.datasets.leaves import Sample
 
     record = LeafRecord("a.jpg", 1, "g")
     assert len({record, LeafRecord("a.jpg", 1, "g")}) == 1
+    assert len({Sample(record), Sample(record), Sample(record, strong=True)}) == 2
     with pytest.raises(dataclasses.FrozenInstanceError):
         record.label = 0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        Sample(record).strong = True
+
+
+def test_balance_is_seeded_with_zero_by_default():
+    records = _toy(40, 7)  # not a multiple: duplicate draws the remainder
+    for variant in ("undersample", "duplicate", "augment"):
+        assert balance(records, variant) == balance(records, variant, seed=0)
+        assert balance(records, variant) != balance(records, variant, seed=1)
 
 
 def test_class_names_and_sources_are_checked(tmp_path, caplog):
