@@ -56,6 +56,14 @@ def test_batches_of_any_leading_shape_agree_with_one_solve_per_sample():
     assert coefficients.shape == (2, 3, 10) and ok.shape == (2, 3) and ok.all()
     torch.testing.assert_close(coefficients, expected, rtol=1e-8, atol=1e-10)
     assert torch.equal(ok, expected_ok)
+    differentiable, differentiable_ok = solve_minimal_differentiable(rows)
+    assert differentiable.shape == (2, 3, 10) and torch.equal(differentiable_ok, ok)
+    torch.testing.assert_close(differentiable, coefficients, rtol=1e-10, atol=1e-12)
+    # one NaN sample among them is flagged alone, by all three solves
+    broken = rows.clone()
+    broken[1, 2, 4, 4] = float("nan")
+    for solve in (solve_minimal, solve_minimal_naive, solve_minimal_differentiable):
+        assert solve(broken)[1].tolist() == [[True, True, True], [True, True, False]], solve.__name__
     for i in range(2):
         for j in range(3):
             alone, _ = solve_minimal(rows[i, j])
