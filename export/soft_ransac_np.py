@@ -113,8 +113,9 @@ def _eigenvalue_range(c: np.ndarray):
     q = (a11 + a22 + a33) / 3
     off = a12 * a12 + a13 * a13 + a23 * a23
     p = np.sqrt(np.maximum(((a11 - q) ** 2 + (a22 - q) ** 2 + (a33 - q) ** 2 + 2 * off) / 6, _TINY))
-    r = _det_sym3(a11 - q, a22 - q, a33 - q, a12, a13, a23) / (2 * p**3)
-    phi = np.arccos(np.clip(r, -1, 1)) / 3
+    with np.errstate(divide="ignore", invalid="ignore", under="ignore"):  # a sphere: p³ underflows, r is 0/0
+        r = _det_sym3(a11 - q, a22 - q, a33 - q, a12, a13, a23) / (2 * p**3)
+    phi = np.arccos(np.clip(np.nan_to_num(r, nan=0.0), -1, 1)) / 3  # any angle gives the eigenvalue q then
     return q + 2 * p * np.cos(phi + 2 * math.pi / 3), q + 2 * p * np.cos(phi)
 
 

@@ -153,7 +153,8 @@ def shape_eigenvalue_range(coefficients: Tensor) -> tuple[Tensor, Tensor]:
     tiny = torch.finfo(coefficients.dtype).tiny
     p = spread_sq.clamp_min(tiny).sqrt()
     r = _det_sym3(a11 - q, a22 - q, a33 - q, a12, a13, a23) / (2 * p**3)
-    phi = torch.acos(r.clamp(-1, 1)) / 3
+    # a sphere's A is q·I: p³ underflows to 0 and r is 0/0; any angle gives the eigenvalue q then
+    phi = torch.acos(r.nan_to_num(0.0).clamp(-1, 1)) / 3
     largest = q + 2 * p * torch.cos(phi)
     smallest = q + 2 * p * torch.cos(phi + 2 * math.pi / 3)
     return smallest, largest

@@ -88,3 +88,23 @@ def test_numpy_fitter_rejects_zero_weights():
     fitter = SoftRansacNumpy(SoftRansacEllipsoid().settings())
     with pytest.raises(ValueError, match="weights sum to 0"):
         fitter.fit(points, np.ones((1, 20), bool), np.zeros((1, 20)), np.array([0.002]), np.random.default_rng(0))
+
+
+def test_numpy_eigenvalue_range_of_spheres_and_ellipsoids():
+    import warnings
+
+    from greenhouse_vision.export.soft_ransac_np import _eigenvalue_range
+    from greenhouse_vision.models.ops.quadric import shape_eigenvalue_range
+
+    rng = np.random.default_rng(0)
+    coefficients = np.concatenate([rng.normal(size=(5, 10)), np.zeros((2, 10))])
+    coefficients[5:, :3] = [[4.0] * 3, [1e-3] * 3]  # exact spheres: the closed form's 0/0
+    coefficients[5:, -1] = -1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no RuntimeWarning for the spheres' 0/0
+        low, high = _eigenvalue_range(coefficients)
+    want_low, want_high = shape_eigenvalue_range(torch.from_numpy(coefficients))
+    np.testing.assert_allclose(low, want_low.numpy(), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(high, want_high.numpy(), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(low[5:], [4.0, 1e-3], rtol=1e-12)
+    np.testing.assert_allclose(high[5:], [4.0, 1e-3], rtol=1e-12)

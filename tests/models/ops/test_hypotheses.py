@@ -139,3 +139,83 @@ def test_far_design_and_spread_known_answers():
     design = far_design(normalized, mask)
     torch.testing.assert_close(design[0, :2], monomials(normalized)[0, :2])
     assert design[0, 2, 0] == 1e6 and design[0, 2, -1] == 1.0  # x² of the point moved to 1000
+
+
+# ------------------------------------------------------------------ known answers the mutation sample asked for
+
+
+def _axis_aligned(semiaxes, sign=1.0):
+    """``sign · (Σ x_i² / a_i² − 1)`` in DESIGN's order: an ellipsoid centred at the origin."""
+    a, b, c = semiaxes
+    theta = torch.tensor([1 / a**2, 1 / b**2, 1 / c**2, 0, 0, 0, 0, 0, 0, -1.0], dtype=torch.float64)
+    return sign * theta
+
+
+def test_axis_filter_known_ellipsoids_either_sign():
+    # spread 0.5, factor 5: the largest semi-axis may be 2.5; ratio 2; metric bounds at 0.01 m per unit; exact
+    # spheres included (all three eigenvalues equal: the closed form's 0/0 case)
+    shapes = [(0.5, 0.5, 0.5), (2.4, 2.4, 2.4), (2.6, 2.6, 2.6), (1.8, 1.0, 0.95), (2.0, 0.9, 0.9), (0.55, 0.5, 0.5)]
+    expected = [True, True, False, True, False, True]
+    # a big sphere written with the negative sign has a small negative normalised trace (−3/√(3 + r⁴) > −1)
+    coefficients = torch.stack([_axis_aligned(s, sign) for sign in (1.0, -1.0) for s in shapes])[None]
+    spread, scale = torch.tensor([0.5], dtype=torch.float64), torch.tensor([0.01], dtype=torch.float64)
+    for filter_ in (axis_filter, axis_filter_naive):
+        got = filter_(coefficients, spread, scale, 2.0, 5.0, None, None)
+        assert got[0].tolist() == expected * 2, filter_.__name__
+        # metric bounds: 0.006 m ≤ every semi-axis, the largest ≤ 0.02 m
+        bounded = filter_(coefficients, spread, scale, 2.0, 5.0, 0.006, 0.02)
+        assert bounded[0].tolist() == [False, False, False, True, False, False] * 2, filter_.__name__
+        # another spread moves the size limit: at 1.0 the largest may be 5
+        wide = filter_(coefficients, torch.tensor([1.0], dtype=torch.float64), scale, 2.0, 5.0, None, None)
+        assert wide[0].tolist() == [True, True, True, True, False, True] * 2, filter_.__name__
+
+
+def test_weighted_refit_with_a_ridge_is_the_closed_form():
+    generator = torch.Generator().manual_seed(4)
+    points = torch.randn(2, 30, 3, generator=generator, dtype=torch.float64)
+    design = monomials(points)
+    weights = torch.rand(2, 3, 30, generator=generator, dtype=torch.float64)
+    for ridge in (0.0, 0.05):
+        got, ok = weighted_refit(design, weights, ridge=ridge)
+        assert ok.all() and got.shape == (2, 3, 10)
+        for b in range(2):
+            reduced = design[b, :, :-1]
+            for candidate in range(3):
+                w = weights[b, candidate]
+                normal = reduced.T @ (w[:, None] * reduced)
+                normal = normal + ridge * torch.trace(normal) / 9 * torch.eye(9, dtype=torch.float64)
+                want = torch.linalg.solve(normal, reduced.T @ w)
+                torch.testing.assert_close(got[b, candidate, :-1], want, rtol=1e-9, atol=1e-12)
+                assert got[b, candidate, -1] == -1.0
+    assert not torch.allclose(weighted_refit(design, weights, 0.05)[0], weighted_refit(design, weights)[0])
+
+
+def test_sampson_weights_are_floored_where_the_gradient_vanishes():
+    # the unit sphere: ‖∇f‖² = 4ρ² (4 on it, 0 at its centre); clouds of 5 and 3 surface points plus the centre
+    sphere = torch.tensor([[[1.0, 1, 1, 0, 0, 0, 0, 0, 0, -1]]], dtype=torch.float64).repeat(2, 1, 1)
+    raw = torch.randn(2, 6, 3, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    directions = torch.nn.functional.normalize(raw, dim=-1)
+    points = torch.cat([directions, torch.zeros(2, 1, 3, dtype=torch.float64)], dim=1)  # (2, 7, 3)
+    design = monomials(points)
+    inliers = torch.ones(2, 1, 7, dtype=torch.bool)
+    inliers[1, 0, 3:6] = False  # the second cloud: 3 surface points and the centre
+    typical = torch.tensor([4 * 6 / 7, 4 * 3 / 4], dtype=torch.float64)  # the inliers' mean ‖∇f‖²
+    want = torch.where(inliers[:, 0], 1 / 4.0, 0.0).double()
+    want[:, -1] = 1 / (1e-3 * typical)
+    torch.testing.assert_close(sampson_weights(design, sphere, inliers)[:, 0], want, rtol=1e-9, atol=0)
+    # refit_weights with the algebraic residual counts the centre (|f| / ‖θ‖ = 1/2 < τ = 1) and floors it alike
+    got = refit_weights(design, sphere, torch.tensor([1.0, 1.0], dtype=torch.float64), "algebraic", marginal=False)
+    everything = torch.full((2, 7), 1 / 4.0, dtype=torch.float64)
+    everything[:, -1] = 1 / (1e-3 * 4 * 6 / 7)
+    torch.testing.assert_close(got[:, 0], everything, rtol=1e-9, atol=0)
+
+
+def test_scoring_into_a_given_buffer_of_any_size(hypotheses):
+    _, design, _, coefficients, _ = hypotheses
+    tau_sq = torch.full((2,), 0.01**2, dtype=design.dtype)
+    want = score_hypotheses(design, coefficients, tau_sq, "sampson")
+    needed = design.shape[0] * 2 * coefficients.shape[1] * design.shape[1]
+    for size in (needed // 2, needed, needed + 7):
+        buffer = torch.full((size,), float("nan"), dtype=design.dtype)
+        got = score_hypotheses(design, coefficients, tau_sq, "sampson", buffer=buffer)
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])

@@ -155,13 +155,21 @@ def test_closed_forms_match_their_naive_twins(dim, generator):
     center, semiaxes, rotation = random_ellipsoids(6, dim, generator)
     ellipsoids = ellipsoid_to_quadric(center, semiaxes, rotation)
     others = torch.randn(6, ellipsoids.shape[-1], generator=generator, dtype=torch.float64)  # mostly not ellipsoids
-    coefficients = torch.cat([ellipsoids, others])
+    # exact spheres (equal eigenvalues: the trigonometric method's 0/0), in both precisions' ranges of radius
+    spheres = torch.zeros(3, ellipsoids.shape[-1], dtype=torch.float64)
+    spheres[:, :dim] = torch.tensor([4.0, 1 / 5.76, 1e-3]).view(-1, 1)
+    spheres[:, -1] = -1.0
+    coefficients = torch.cat([ellipsoids, others, spheres])
     for fast, naive in zip(shape_invariants(coefficients), shape_invariants_naive(coefficients)):
         torch.testing.assert_close(fast, naive, rtol=1e-9, atol=1e-12)
     for fast, naive in zip(shape_eigenvalue_range(coefficients), shape_eigenvalue_range_naive(coefficients)):
         torch.testing.assert_close(fast, naive, rtol=1e-7, atol=1e-9)
     torch.testing.assert_close(quadric_volume(coefficients), quadric_volume_naive(coefficients), equal_nan=True)
     assert torch.isfinite(quadric_volume(coefficients[:6])).all() and torch.isnan(quadric_volume(coefficients)).any()
+    assert torch.isfinite(quadric_volume(coefficients[-3:])).all()
+    for low, high in [shape_eigenvalue_range(spheres), shape_eigenvalue_range(spheres.float())]:
+        torch.testing.assert_close(low.double(), spheres[:, 0], rtol=1e-6, atol=0)
+        torch.testing.assert_close(high.double(), spheres[:, 0], rtol=1e-6, atol=0)
     points = torch.randn(40, dim, generator=generator, dtype=torch.float64)
     gradient = gradient_norm_quadric(coefficients)
     for theta, g in zip(coefficients, gradient):
