@@ -330,6 +330,9 @@ def test_every_input_form_gives_the_same_volumes(tmp_path):
     np.testing.assert_allclose(estimator.predict(padded[1:]), want[1:], rtol=1e-6)  # (1, N, 3) without a mask
     with pytest.raises(ValueError, match=r"points must have shape \(N, 3\) or \(B, N, 3\), got \(2, 3, 20, 3\)"):
         estimator.predict(np.zeros((2, 3, 20, 3), np.float32))
+    for bad in (np.zeros(3, np.float32), [0.1, 0.2, 0.3]):  # one point as a flat vector
+        with pytest.raises(ValueError, match=r"points must have shape \(N, 3\) or \(B, N, 3\), got \(3,\)"):
+            estimator.predict(bad)
     for shape in ((2, 12, 2), (2, 12, 4)):
         with pytest.raises(ValueError, match=rf"got \({shape[0]}, 12, {shape[2]}\)"):
             estimator.predict(np.zeros(shape, np.float32))
@@ -350,6 +353,10 @@ def test_every_input_form_gives_the_same_volumes(tmp_path):
         estimator.predict([broken])
     with pytest.raises(ValueError, match="no crops given"):
         estimator.predict([])
+    pickled = tmp_path / "pickled.npz"  # an object array would run pickle code on load: refused
+    np.savez(pickled, points=np.array([crops[0]], dtype=object))
+    with pytest.raises(ValueError, match="pickled.npz is not a readable crop .npz .*Object arrays cannot be loaded"):
+        estimator.predict([pickled])
 
 
 def test_units_warning_names_the_crop(tmp_path):
@@ -463,6 +470,8 @@ def test_hybrid_runs_its_graph_twice_around_the_numpy_fitter(tmp_path):
     np.testing.assert_allclose(out["volume"], want, rtol=2e-5)
     np.testing.assert_allclose(out["aux_log_volume"], regression, rtol=1e-5)
     np.testing.assert_allclose(out["fit_log_volume"], fit_log, rtol=1e-6)
+    found = fit.found  # the fit's log-volume is of cm³: exp gives the fit's volume × 10⁶ exactly
+    np.testing.assert_allclose(np.exp(out["fit_log_volume"][found]), fit.volume[found] * 1e6, rtol=1e-12)
     assert np.isnan(out["fit_log_volume"][3]) and np.isnan(out["semiaxes"][3]).all()
     np.testing.assert_allclose(out["semiaxes"][:3], fit.semiaxes[:3], rtol=1e-6)
     # the placeholder the second pass gets for the network has MIN_POINTS points
@@ -580,6 +589,11 @@ def test_bad_images_say_what_is_wrong(tmp_path):
         classifier.predict([_image(COLOURS[0]), np.zeros((4, 4), np.uint8)])
     with pytest.raises(ValueError, match=r"image 0 must be \(H, W, 3\) RGB, got shape \(4, 4\); convert grey"):
         classifier.predict(np.zeros((4, 4), np.uint8))  # one grey image, named as one
+    for shape in ((4, 4, 2), (4, 4, 4), (4, 4, 3, 1)):  # two channels, RGBA, a stray axis
+        with pytest.raises(
+            ValueError, match=rf"image 1 must be \(H, W, 3\) RGB, got shape \({', '.join(map(str, shape))}\)"
+        ):
+            classifier.predict([_image(COLOURS[0]), np.zeros(shape, np.uint8)])
     for dtype in (np.float32, np.int8, np.uint16, np.int64):
         with pytest.raises(ValueError, match=rf"image 0 must be uint8 RGB \(0–255\), got {np.dtype(dtype).name}"):
             classifier.predict(np.zeros((4, 4, 3), dtype))
