@@ -57,6 +57,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("name", help="a benchmarks/mutation/NAME.toml that `make mutation MODULES=NAME` has run")
     parser.add_argument("--list", action="store_true", help="list the survivors without re-running them")
+    parser.add_argument("--jobs", nargs="+", metavar="PREFIX", help="re-run only the survivors with these job ids")
     args = parser.parse_args(argv)
     database = Path(os.environ.get("MUTATION_WORK", ROOT / "runs" / "mutation")) / f"{args.name}.sqlite"
     if not database.is_file():
@@ -64,6 +65,8 @@ def main(argv=None) -> int:
         return 2
     config = tomllib.loads((ROOT / "benchmarks" / "mutation" / f"{args.name}.toml").read_text())["cosmic-ray"]
     total, alive = survivors(database)
+    if args.jobs:
+        alive = [(job, diff) for job, diff in alive if job.startswith(tuple(args.jobs))]
     print(
         f"{args.name}: {total} mutants, {total - len(alive)} killed by the tool's run "
         f"({(total - len(alive)) / total:.1%})"
@@ -99,6 +102,11 @@ def main(argv=None) -> int:
             print(f"\r  {index}/{len(alive)} re-run, {index - len(still)} now killed", end="", flush=True)
     print()
     killed_now = len(alive) - len(still)
+    if args.jobs:  # a selection: no score for the whole run
+        print(f"now killed: {killed_now} of the {len(alive)} survivors selected")
+        for job, diff, note in still:
+            print(f"  {job[:8]} {changed_line(diff)}{'  (' + note + ')' if note else ''}")
+        return 0
     print(
         f"now killed: {killed_now} of {len(alive)} survivors → {total - len(still)} / {total} = "
         f"{(total - len(still)) / total:.1%}"
