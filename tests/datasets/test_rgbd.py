@@ -47,6 +47,7 @@ def test_intrinsics_round_trip_and_open3d_layout(tmp_path):
     path = SMALL.to_json(tmp_path / "intrinsic.json", depth_scale=1000.0)
     data = json.loads(path.read_text())
     assert data["intrinsic_matrix"][6:8] == [19.5, 14.5]  # column-major: cx, cy in the third column
+    assert data["intrinsic_matrix"] == [50.0, 0.0, 0.0, 0.0, 50.0, 0.0, 19.5, 14.5, 1.0]  # no skew, as Open3D has it
     intrinsics, scale = read_intrinsics(path)
     assert intrinsics == SMALL and scale == 1000.0
     o3d_intrinsics = intrinsics.to_open3d()
@@ -230,6 +231,9 @@ def test_bad_frame_folders(tmp_path):
     cv2.imwrite(str(folder / "depth" / "b.png"), np.zeros((30, 40, 3), np.uint8))
     with pytest.raises(ValueError, match="single-channel 16-bit"):
         list(read_frame_folder(folder, depth_scale=1000))
+    cv2.imwrite(str(folder / "depth" / "b.png"), np.zeros((30, 40), np.uint8))  # one channel, but 8-bit
+    with pytest.raises(ValueError, match="single-channel 16-bit PNG, got uint8"):
+        list(read_frame_folder(folder, depth_scale=1000))
     with pytest.raises(ValueError, match="intrinsics are for 40×30"):
         RGBDFrame(np.zeros((10, 10, 3), np.uint8), np.zeros((10, 10), np.uint16), SMALL, 1000.0)
 
@@ -348,7 +352,11 @@ def test_intrinsics_from_bag_metadata_and_without_a_scale(tmp_path):
     assert intrinsics == Intrinsics(64, 48, 61.0, 62.0, 31.5, 23.5) and scale == 999.5
     path.write_text(json.dumps({"width": 64, "height": 48, "intrinsic_matrix": matrix}))
     assert read_intrinsics(path)[1] is None
-    negative = [61.0, 0.0, 0.0, 0.0, -62.0, 0.0, 31.5, 23.5, 1.0]
-    path.write_text(json.dumps({"width": 64, "height": 48, "intrinsic_matrix": negative}))
-    with pytest.raises(ValueError, match="focal lengths must be positive, got fx=61.0, fy=-62.0"):
-        read_intrinsics(path)
+    for fx, fy in ((61.0, -62.0), (-61.0, 62.0), (0.0, 62.0), (61.0, 0.0)):
+        bad = [fx, 0.0, 0.0, 0.0, fy, 0.0, 31.5, 23.5, 1.0]
+        path.write_text(json.dumps({"width": 64, "height": 48, "intrinsic_matrix": bad}))
+        with pytest.raises(ValueError, match=f"focal lengths must be positive, got fx={fx}, fy={fy}"):
+            read_intrinsics(path)
+    tiny = [0.5, 0.0, 0.0, 0.0, 0.5, 0.0, 31.5, 23.5, 1.0]  # odd but positive: accepted
+    path.write_text(json.dumps({"width": 64, "height": 48, "intrinsic_matrix": tiny}))
+    assert read_intrinsics(path)[0].fx == 0.5

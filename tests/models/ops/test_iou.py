@@ -71,3 +71,26 @@ def test_iou_seeded_and_nan_for_missing(generator):
     assert torch.isnan(iou[1]) and torch.isfinite(iou[[0, 2]]).all()
     with pytest.raises(ValueError, match="num_samples"):
         ellipsoid_iou(center, semiaxes, rotation, other, semiaxes, rotation, num_samples=0)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_stderr_is_the_spread_of_the_estimate(dim):
+    """The reported standard error (the delta method on both conditional fractions) against the spread of the
+    IoU over independent seeds, for overlaps where both fractions are strictly between 0 and 1."""
+    centers = torch.tensor([[0.0] * dim, [0.4] + [0.0] * (dim - 1)], dtype=torch.float64)
+    repeats, samples = 400, 300
+    pairs = [
+        (torch.full((dim,), 1.0), torch.full((dim,), 0.7)),
+        (torch.tensor([1.2, 0.5, 0.8][:dim]), torch.full((dim,), 0.9)),
+    ]
+    for first, second in pairs:
+        semiaxes = [first.double().expand(repeats, -1), second.double().expand(repeats, -1)]
+        center1, center2 = centers[0].expand(repeats, -1), centers[1].expand(repeats, -1)
+        generator = torch.Generator().manual_seed(11)
+        iou, stderr = ellipsoid_iou(
+            center1, semiaxes[0], _eye(repeats, dim), center2, semiaxes[1], _eye(repeats, dim), samples, generator
+        )
+        assert 0.2 < float(iou.mean()) < 0.9
+        spread = float(iou.std())
+        assert float(stderr.mean()) == pytest.approx(spread, rel=0.12)  # 400 repeats: the std is known to ~4 %
+        assert float(stderr.std()) < 0.1 * float(stderr.mean())  # one pair: nearly the same error every time
