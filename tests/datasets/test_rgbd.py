@@ -226,8 +226,10 @@ def test_bad_frame_folders(tmp_path):
     with pytest.raises(ValueError, match="colour 40×30 and depth 20×15 differ"):
         list(read_frame_folder(folder, depth_scale=1000))
     folder = _folder(tmp_path / "ok")
+    (folder / "depth" / "a.txt").write_text("a note beside the depth PNG, sorted after it")
+    (folder / "depth" / "a.tiff").write_bytes(b"not ours either")
     frames = list(read_frame_folder(folder, depth_scale=1000))
-    assert [f.frame_id for f in frames] == ["a", "b"]
+    assert [f.frame_id for f in frames] == ["a", "b"] and (frames[0].depth == 900).all()
     cv2.imwrite(str(folder / "depth" / "b.png"), np.zeros((30, 40, 3), np.uint8))
     with pytest.raises(ValueError, match="single-channel 16-bit"):
         list(read_frame_folder(folder, depth_scale=1000))
