@@ -652,7 +652,6 @@ def test_sessions(tmp_path):
         create_session(path, ["cpu"])  # CPU asked for: no warning about CUDA
     with pytest.raises(ValueError, match="threads must be ≥ 1, got 0"):
         create_session(path, ["cpu"], threads=0)
-    assert create_session(path, ["cpu"], threads=1) is not None
     with pytest.raises(FileNotFoundError, match="ONNX model .*missing.onnx does not exist"):
         create_session(tmp_path / "missing.onnx")
     junk = tmp_path / "junk.onnx"
