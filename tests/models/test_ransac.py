@@ -274,6 +274,69 @@ def test_a_board_bigger_than_the_fruit_gives_way_to_the_fruit():
     assert not alone.found.item()  # only the board was tried
 
 
+def _board_and_fruit(seed: int) -> torch.Tensor:
+    """A fruit in front of a board twice its width (the board is the biggest central component)."""
+    generator = torch.Generator().manual_seed(seed)
+    center = torch.tensor([[0.0, 0.0, 0.8]], dtype=torch.float64)
+    semiaxes = torch.tensor([[0.03, 0.028, 0.025]], dtype=torch.float64)
+    fruit = surface_points(center, semiaxes, torch.eye(3, dtype=torch.float64).unsqueeze(0), 250, generator, cap=0.0)
+    fruit = fruit + 3e-4 * torch.randn(fruit.shape, generator=generator, dtype=torch.float64)
+    return torch.cat([_board(600, torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64), 0.06, generator), fruit], 1)
+
+
+def test_hard_and_hopeless_crops_get_the_same_answer_in_a_batch_as_alone():
+    """Two crops that need their second component, a board alone (no ellipsoid) and a plain fruit, padded into
+    one batch: each row is what that crop gets alone, reasons included."""
+    generator = torch.Generator().manual_seed(12)
+    center, semiaxes, rotation = random_ellipsoids(1, 3, generator)
+    crops = [
+        _board_and_fruit(5),
+        _board(500, torch.tensor([0.0, 0.0, 0.9], dtype=torch.float64), 0.05, generator),
+        _board_and_fruit(6),
+        surface_points(center, semiaxes, rotation, 300, generator, cap=0.2),
+    ]
+    width = max(crop.shape[1] for crop in crops)
+    points = torch.zeros(len(crops), width, 3, dtype=torch.float64)
+    mask = torch.zeros(len(crops), width, dtype=torch.bool)
+    for row, crop in enumerate(crops):
+        points[row, : crop.shape[1]], mask[row, : crop.shape[1]] = crop[0], True
+    seeds = torch.tensor([11, 12, 13, 14])
+    fitter = RansacEllipsoid()
+    batch = fitter(points, mask, seeds=seeds)
+    assert batch.found.tolist() == [True, False, True, True]
+    assert batch.reasons()[1] == "no ellipsoid passes the shape and size filters"
+    for row, crop in enumerate(crops):
+        alone = fitter(crop, seeds=seeds[row : row + 1])
+        assert batch.reasons()[row] == alone.reasons()[0]
+        assert int(batch.num_inliers[row]) == int(alone.num_inliers[0])
+        assert int(batch.num_valid_hypotheses[row]) == int(alone.num_valid_hypotheses[0])
+        torch.testing.assert_close(batch.volume[row : row + 1], alone.volume, rtol=1e-9, atol=0, equal_nan=True)
+
+
+def test_a_threshold_in_metres_at_one_metre_grows_as_depth_squared():
+    """``depth_noise = k``: τ(z) = threshold + k·z² at each crop's median depth."""
+    fitter = RansacEllipsoid(threshold=0.002, depth_noise=0.0025)
+    points = torch.zeros(3, 5, 3, dtype=torch.float64)
+    points[..., 2] = torch.tensor([[1.0] * 5, [0.5, 2.0, 2.0, 2.0, 9.0], [0.4] * 5], dtype=torch.float64)
+    mask = torch.ones(3, 5, dtype=torch.bool)
+    mask[2, 2:] = False
+    expected = [0.002 + 0.0025, 0.002 + 0.0025 * 4, 0.002 + 0.0025 * 0.16]
+    assert fitter._thresholds(points, mask).tolist() == pytest.approx(expected, rel=1e-12)
+    assert RansacEllipsoid(threshold=0.002)._thresholds(points, mask).tolist() == [0.002] * 3
+
+
+def test_the_naive_reference_skips_a_singular_sample():
+    """A minimal sample with repeated points has no solution: the reference goes on with the next ones."""
+    generator = torch.Generator().manual_seed(13)
+    center, semiaxes, rotation = random_ellipsoids(1, 3, generator)
+    points = surface_points(center, semiaxes, rotation, 60, generator)[0].numpy()
+    subsets = sample_subsets(torch.ones(1, 60, dtype=torch.bool), 20, 9, torch.Generator().manual_seed(1))[0].numpy()
+    subsets[:3] = 0  # the first three samples: one point nine times
+    naive = ransac_naive(points, subsets, threshold=1e-6)
+    assert naive["found"] and naive["num_inliers"] == 60
+    np.testing.assert_allclose(np.sort(naive["semiaxes"]), np.sort(semiaxes[0].numpy()), rtol=1e-6)
+
+
 def test_a_fit_that_explains_little_of_the_fruit_is_rejected():
     """A surface patch inside a dense blob of scattered points, all one component: the ellipsoid explains < 30 %."""
     generator = torch.Generator().manual_seed(6)
@@ -285,6 +348,46 @@ def test_a_fit_that_explains_little_of_the_fruit_is_rejected():
     assert not fit.found.item() and fit.reasons() == ["the best ellipsoid explains too little of the fruit's points"]
     kept = RansacEllipsoid(segment_candidates=1, min_explained=0.0)(points, generator=torch.Generator().manual_seed(0))
     assert kept.found.item() and int(kept.num_inliers) < 0.3 * 920
+    # without segmentation there is no component to explain: the thesis's fitter keeps the fit
+    thesis_like = RansacEllipsoid(segment=False, num_hypotheses=5000)
+    unsegmented = thesis_like(points, generator=torch.Generator().manual_seed(0))
+    assert unsegmented.found.item() and int(unsegmented.num_inliers) < 0.3 * 920
+
+
+def test_the_final_plausibility_check_holds_the_smallest_semiaxis_to_the_bounds():
+    """Semi-axes in metres, descending: the ratio and the lower bound are the largest and the smallest axis's."""
+    fitter = RansacEllipsoid(fruit=None, max_axis_ratio=3.0, min_semiaxis=0.015, max_semiaxis=0.06)
+    semiaxes = torch.tensor(
+        [
+            [0.05, 0.04, 0.02],  # ratio 2.5, every axis within 15-60 mm
+            [0.05, 0.04, 0.012],  # ratio 4.2 and the smallest below 15 mm; the middle one alone would pass
+            [0.061, 0.04, 0.03],  # the largest above 60 mm (1 % slack: 60.6 mm)
+            [0.045, 0.02, 0.0152],  # the smallest just within 15 mm, ratio 2.96
+            [0.03, 0.02, 0.99 * 0.015],  # the smallest exactly at the bound's 1 % slack
+            [0.05, 0.03, float("nan")],
+        ],
+        dtype=torch.float64,
+    )
+    assert fitter._plausible(semiaxes).tolist() == [True, False, False, True, True, False]
+    ratio_only = RansacEllipsoid(fruit=None, max_axis_ratio=3.0)
+    assert ratio_only._plausible(torch.tensor([[0.05, 0.04, 0.016], [0.05, 0.04, 0.017]])).tolist() == [False, True]
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_naive_references_ellipsoid_test_is_the_invariants_test(dim):
+    """The reference fitter's own numpy test agrees with `is_ellipsoid` on random quadrics of every kind."""
+    from greenhouse_vision.models.ops import is_ellipsoid
+    from greenhouse_vision.models.ransac import _naive_is_ellipsoid
+
+    generator = torch.Generator().manual_seed(dim)
+    coefficients = torch.randn(400, 6 if dim == 2 else 10, generator=generator, dtype=torch.float64)
+    fast = is_ellipsoid(coefficients).tolist()
+    naive = [_naive_is_ellipsoid(row.numpy(), dim) for row in coefficients]
+    assert naive == fast and 20 < sum(fast) < 380  # both kinds drawn
+    # by hand: an ellipse, a hyperbola with tr A · det M < 0, an imaginary ellipse (x² + y² + 1 = 0)
+    if dim == 2:
+        conics = [[1, 2, 0, 0, 0, -1], [2, -1, 0, 0, 0, 1], [1, 1, 0, 0, 0, 1]]
+        assert [_naive_is_ellipsoid(np.array(c, dtype=float), 2) for c in conics] == [True, False, False]
 
 
 def test_large_clouds_scored_on_a_subset_agree_with_scoring_every_point():
@@ -299,6 +402,34 @@ def test_large_clouds_scored_on_a_subset_agree_with_scoring_every_point():
     assert subset.found.all() and full.found.all()
     assert _relative(subset.volume, true) < 0.02 and _relative(full.volume, true) < 0.02
     assert (subset.num_inliers > 0.9 * 4000).all()  # inliers are counted over every point
+
+
+def test_hypotheses_are_scored_on_at_most_score_points_points(monkeypatch):
+    """The search scores every hypothesis on ``score_points`` points of a large cloud and on every point of a
+    small one (what keeps the cost per hypothesis bounded at any N)."""
+    import greenhouse_vision.models.ransac as ransac_module
+
+    widths = []
+    real = ransac_module.score_hypotheses
+
+    def spy(design, coefficients, *args, **kwargs):
+        widths.append((design.shape[1], coefficients.shape[1]))
+        return real(design, coefficients, *args, **kwargs)
+
+    monkeypatch.setattr(ransac_module, "score_hypotheses", spy)
+    generator = torch.Generator().manual_seed(7)
+    center, semiaxes, rotation = random_ellipsoids(1, 3, generator)
+    for count, fitter, expected in (
+        (4000, RansacEllipsoid(score_points=512), 512),
+        (4000, RansacEllipsoid(score_points=None), 4000),
+        (400, RansacEllipsoid(score_points=512), 400),
+        (512, RansacEllipsoid(score_points=512), 512),
+    ):
+        points = surface_points(center, semiaxes, rotation, count, generator, cap=0.1)
+        widths.clear()
+        assert fitter(points, seeds=torch.arange(1)).found.item()
+        searched = {width for width, hypotheses in widths if hypotheses > 1}  # the search's chunks
+        assert searched == {expected}, (count, fitter.score_points, searched)
 
 
 def test_nan_points_are_counted_when_segmenting():

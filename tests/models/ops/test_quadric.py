@@ -61,7 +61,9 @@ def test_invariants_accept_ellipsoids_reject_others(generator):
     imaginary = torch.tensor([1.0, 1.0, 1.0, 0, 0, 0, 0, 0, 0, 1.0])  # x² + y² + z² = −1
     cylinder = torch.tensor([1.0, 1.0, 0.0, 0, 0, 0, 0, 0, 0, -1.0])
     point = torch.tensor([1.0, 1.0, 1.0, 0, 0, 0, 0, 0, 0, 0.0])
-    assert not is_ellipsoid(torch.stack([one_sheet, two_sheet, imaginary, cylinder, point])).any()
+    # 5x² − y² − z² = 1: two sheets whose tr A · det A = 3 · 5 > 0 and det M < 0; only I2 = −9 tells
+    steep = torch.tensor([5.0, -1.0, -1.0, 0, 0, 0, 0, 0, 0, -1.0])
+    assert not is_ellipsoid(torch.stack([one_sheet, two_sheet, imaginary, cylinder, point, steep])).any()
 
 
 def test_conic_invariants():
@@ -167,6 +169,11 @@ def test_closed_forms_match_their_naive_twins(dim, generator):
     torch.testing.assert_close(quadric_volume(coefficients), quadric_volume_naive(coefficients), equal_nan=True)
     assert torch.isfinite(quadric_volume(coefficients[:6])).all() and torch.isnan(quadric_volume(coefficients)).any()
     assert torch.isfinite(quadric_volume(coefficients[-3:])).all()
+    # a point (xᵀx = 0: r² = 0 exactly) and an imaginary sphere (xᵀx + 1 = 0) have no volume in either form
+    degenerate = torch.zeros(2, ellipsoids.shape[-1], dtype=torch.float64)
+    degenerate[:, :dim] = 1.0
+    degenerate[1, -1] = 1.0
+    assert torch.isnan(quadric_volume(degenerate)).all() and torch.isnan(quadric_volume_naive(degenerate)).all()
     for low, high in [shape_eigenvalue_range(spheres), shape_eigenvalue_range(spheres.float())]:
         torch.testing.assert_close(low.double(), spheres[:, 0], rtol=1e-6, atol=0)
         torch.testing.assert_close(high.double(), spheres[:, 0], rtol=1e-6, atol=0)
