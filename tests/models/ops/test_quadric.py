@@ -169,6 +169,16 @@ def test_closed_forms_match_their_naive_twins(dim, generator):
     torch.testing.assert_close(quadric_volume(coefficients), quadric_volume_naive(coefficients), equal_nan=True)
     assert torch.isfinite(quadric_volume(coefficients[:6])).all() and torch.isnan(quadric_volume(coefficients)).any()
     assert torch.isfinite(quadric_volume(coefficients[-3:])).all()
+    # spheroids (two equal semi-axes, rotated): rounding puts the trigonometric method's cos 3φ just past ±1
+    turned, _ = torch.linalg.qr(torch.randn(64, dim, dim, generator=generator, dtype=torch.float64))
+    a, b = 0.02 + 0.03 * torch.rand(2, 64, 1, generator=generator, dtype=torch.float64)
+    for axes in (torch.cat([a, a, b][:dim], -1), torch.cat([a, b, b][-dim:], -1)):
+        spheroids = ellipsoid_to_quadric(torch.zeros(64, dim, dtype=torch.float64), axes, turned)
+        for fast, naive in zip(shape_eigenvalue_range(spheroids), shape_eigenvalue_range_naive(spheroids)):
+            torch.testing.assert_close(fast, naive, rtol=1e-6, atol=0)
+    # any leading dimensions: (2, 3, P) as six quadrics
+    stacked = ellipsoids.reshape(2, 3, -1)
+    torch.testing.assert_close(quadric_volume_naive(stacked), quadric_volume(stacked))
     # a point (xᵀx = 0: r² = 0 exactly) and an imaginary sphere (xᵀx + 1 = 0) have no volume in either form
     degenerate = torch.zeros(2, ellipsoids.shape[-1], dtype=torch.float64)
     degenerate[:, :dim] = 1.0
