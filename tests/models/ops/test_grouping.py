@@ -110,6 +110,9 @@ def test_dense_points_drop_isolated_points_and_keep_small_clouds():
     for k in (1, 8):  # at k = 1 a copied outlier would otherwise be its own copy's dense neighbour
         alone = dense_points(cloud, k=k)
         assert torch.equal(dense_points(repeats, k=k)[:, :220], alone), "copies are not neighbours of their point"
+    small = torch.cat([cloud[:, :50], cloud[:, 200:208], cloud[:, [0, 3, 201, 205]] + 1e-6], dim=1)  # with copies
+    assert torch.equal(dense_points_naive(small, k=1), dense_points(small, k=1)), "the reference skips copies too"
+    assert torch.equal(dense_points_naive(small), dense_points(small)), "both default to k = 8, ratio = 2"
     few = torch.randn(2, 6, 3, generator=generator)
     mask = torch.tensor([[True] * 6, [True, True] + [False] * 4])
     assert torch.equal(dense_points(few, k=8, mask=mask), mask), "clouds of ≤ k points keep every valid point"
@@ -123,7 +126,7 @@ def test_bad_arguments():
         ball_query(points, points[:, :2], 0.0, 4)
     with pytest.raises(ValueError, match="k must"):
         knn_query(points, points[:, :2], 0)
-    with pytest.raises(ValueError, match="mask must have shape"):
+    with pytest.raises(ValueError, match=r"mask must have shape \(3, 40\), got \(3, 5\)"):
         farthest_point_sample(points, 4, mask[:, :5])
     with pytest.raises(ValueError, match="ratio"):
         dense_points(points, ratio=0.9)
