@@ -354,6 +354,29 @@ def test_a_fit_that_explains_little_of_the_fruit_is_rejected():
     assert unsegmented.found.item() and int(unsegmented.num_inliers) < 0.3 * 920
 
 
+def test_a_fit_explains_the_points_within_two_thresholds_of_it():
+    """A 3 cm sphere (500 points) in a shell of 500 scattered points 1.2–1.8 τ or 2.5–3.5 τ off it (τ = 3 mm):
+    with ``min_explained=0.6`` the first explains all (within 2 τ), the second only half."""
+    generator = torch.Generator().manual_seed(3)
+    for near, far, found in ((1.2, 1.8, True), (2.5, 3.5, False)):
+        directions = torch.randn(1, 1000, 3, generator=generator, dtype=torch.float64)
+        radius = torch.full((1, 1000, 1), 0.03, dtype=torch.float64)
+        side = torch.where(torch.rand(1, 500, 1, generator=generator) < 0.5, -1.0, 1.0).double()
+        radius[:, 500:] += side * 0.003 * (near + (far - near) * torch.rand(1, 500, 1, generator=generator))
+        points = (
+            torch.tensor([0.0, 0.0, 0.8], dtype=torch.float64)
+            + torch.nn.functional.normalize(directions, dim=-1) * radius
+        )
+        fit = RansacEllipsoid(min_explained=0.6)(points, seeds=torch.arange(1))
+        assert fit.found.item() == found, (near, far)
+        if found:
+            assert (
+                int(fit.num_inliers) == 500 and _relative(fit.volume, torch.tensor([4 / 3 * math.pi * 0.03**3])) < 1e-5
+            )
+        else:
+            assert fit.reasons() == ["the best ellipsoid explains too little of the fruit's points"]
+
+
 def test_the_final_plausibility_check_holds_the_smallest_semiaxis_to_the_bounds():
     """Semi-axes in metres, descending: the ratio and the lower bound are the largest and the smallest axis's."""
     fitter = RansacEllipsoid(fruit=None, max_axis_ratio=3.0, min_semiaxis=0.015, max_semiaxis=0.06)
@@ -364,11 +387,12 @@ def test_the_final_plausibility_check_holds_the_smallest_semiaxis_to_the_bounds(
             [0.061, 0.04, 0.03],  # the largest above 60 mm (1 % slack: 60.6 mm)
             [0.045, 0.02, 0.0152],  # the smallest just within 15 mm, ratio 2.96
             [0.03, 0.02, 0.99 * 0.015],  # the smallest exactly at the bound's 1 % slack
+            [0.03, 0.02, 0.012],  # ratio 2.5, only the smallest below 15 mm
             [0.05, 0.03, float("nan")],
         ],
         dtype=torch.float64,
     )
-    assert fitter._plausible(semiaxes).tolist() == [True, False, False, True, True, False]
+    assert fitter._plausible(semiaxes).tolist() == [True, False, False, True, True, False, False]
     ratio_only = RansacEllipsoid(fruit=None, max_axis_ratio=3.0)
     assert ratio_only._plausible(torch.tensor([[0.05, 0.04, 0.016], [0.05, 0.04, 0.017]])).tolist() == [False, True]
 
