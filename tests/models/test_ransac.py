@@ -252,6 +252,8 @@ def test_no_five_litre_tomato_the_size_bounds_say_why():
     assert unbounded.found.item() and _relative(unbounded.semiaxes, semiaxes) < 1e-3
     assert RansacEllipsoid(fruit="tangerine").max_semiaxis < RansacEllipsoid(fruit="apple").max_semiaxis
     assert RansacEllipsoid(fruit="tomato", max_semiaxis=0.2).max_semiaxis == 0.2  # explicit bounds win
+    tomato = RansacEllipsoid(fruit="tomato", min_semiaxis=0.004)
+    assert (tomato.min_semiaxis, tomato.max_semiaxis) == (0.004, RansacEllipsoid(fruit="tomato").max_semiaxis)
     with pytest.raises(ValueError, match="fruit must be one of"):
         RansacEllipsoid(fruit="melon")
 
