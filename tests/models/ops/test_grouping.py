@@ -31,6 +31,15 @@ def test_fps_matches_naive(num_samples):
     assert bool(mask.gather(1, masked).all()), "padding must never be sampled"
 
 
+def test_fps_breaks_ties_towards_the_lower_index_like_its_reference():
+    """Cube corners: every corner is as far from the centroid as the others (and the later picks tie too)."""
+    corners = torch.tensor([[x, y, z] for x in (-1.0, 1.0) for y in (-1.0, 1.0) for z in (-1.0, 1.0)])
+    points = torch.stack([corners, 0.02 * corners[[3, 6, 0, 5, 1, 7, 2, 4]] + 0.5]).double()  # batch of 2, in metres
+    fast, naive = farthest_point_sample(points, 8), farthest_point_sample_naive(points, 8)
+    assert torch.equal(fast, naive) and fast[:, 0].tolist() == [0, 0]
+    assert fast[0, 1].item() == 7  # the opposite corner
+
+
 def test_fps_samples_are_distinct_and_spread():
     points, _ = _clouds(batch=1, count=200)
     index = farthest_point_sample(points, 20)[0]
@@ -78,6 +87,28 @@ def test_ball_query_stays_inside_radius_and_mask():
     assert bool(torch.gather(mask, 1, index.flatten(1)).all())
 
 
+def test_a_query_with_no_point_in_its_ball_gets_its_nearest_point():
+    points, mask = _clouds(batch=2, count=30)
+    queries = torch.tensor([[[9.0, 9.0, 9.0], [0.0, 0.0, 0.0]], [[-9.0, 0.0, 0.0], [0.0, 9.0, 0.0]]]).double()
+    got = ball_query(points, queries, 0.5, 4, mask)
+    assert torch.equal(got, ball_query_naive(points, queries, 0.5, 4, mask))
+    far = torch.where(mask[0], (points[0] - queries[0, 0]).norm(dim=-1), torch.inf).argmin()
+    assert got[0, 0].tolist() == [int(far)] * 4
+
+
+def test_dense_points_of_a_dense_patch_in_metres_match_the_reference():
+    """160 points ~1 mm apart on a 3 mm sphere 0.8 m away and 10 strays, float32 as crops come: the duplicate
+    tolerance (1e-3 × the RMS radius, a few µm) must not swallow real neighbours."""
+    generator = torch.Generator().manual_seed(4)
+    directions = torch.nn.functional.normalize(torch.randn(1, 160, 3, generator=generator), dim=-1)
+    radius = 0.003 + 5e-5 * torch.randn(1, 160, 1, generator=generator)
+    centre = torch.tensor([0.05, -0.02, 0.8])
+    cloud = torch.cat([centre + directions * radius, centre + 0.01 * torch.randn(1, 10, 3, generator=generator)], 1)
+    dense = dense_points(cloud, k=4)
+    assert torch.equal(dense, dense_points_naive(cloud, k=4))
+    assert dense[0, :160].float().mean() > 0.9 and dense[0, 160:].float().mean() < 0.5
+
+
 def test_gather_points_shape_and_values():
     values = torch.arange(24.0).view(2, 4, 3)
     index = torch.tensor([[[3, 0]], [[1, 1]]])
@@ -122,8 +153,9 @@ def test_bad_arguments():
     points, mask = _clouds()
     with pytest.raises(ValueError, match="num_samples"):
         farthest_point_sample(points, 0)
-    with pytest.raises(ValueError, match="radius"):
-        ball_query(points, points[:, :2], 0.0, 4)
+    for radius in (0.0, -0.5):
+        with pytest.raises(ValueError, match="radius must be > 0"):
+            ball_query(points, points[:, :2], radius, 4)
     with pytest.raises(ValueError, match="k must"):
         knn_query(points, points[:, :2], 0)
     with pytest.raises(ValueError, match=r"mask must have shape \(3, 40\), got \(3, 5\)"):
