@@ -47,6 +47,13 @@ def test_untrained_model_predicts_the_prior():
     with torch.no_grad():
         volume = model(_fruit(100))["volume"]
     assert torch.allclose(volume, torch.tensor([80e-6]))
+    # and the semi-axes of the sphere of that volume: r = (3V / 4π)^(1/3), log in cm
+    with torch.no_grad():
+        out = model(_fruit(100))
+    radius_cm = (3 * 80.0 / (4 * math.pi)) ** (1 / 3)
+    torch.testing.assert_close(out["semiaxes"], torch.full((1, 3), radius_cm * 1e-2))
+    torch.testing.assert_close(out["log_semiaxes"], torch.full((1, 3), math.log(radius_cm)))
+    torch.testing.assert_close(out["log_volume"], torch.tensor([math.log(80.0)]))
 
 
 def test_padding_and_mask_match_unpadded():
@@ -105,6 +112,36 @@ def test_colors_and_bad_input():
         model(cloud[0])
     with pytest.raises(ValueError, match="unknown preset"):
         PointNet2Volume(preset="huge")
+    for bad in ({"volume_prior_cm3": 0.0}, {"volume_prior_cm3": -0.5}, {"unit": 0.0}):
+        with pytest.raises(ValueError, match="unit and volume_prior_cm3 must be > 0"):
+            PointNet2Volume(**bad)
+    for bad in ({"density_k": 0}, {"density_filter": 0.5}):
+        with pytest.raises(ValueError, match="density_filter must be None or ≥ 1 and density_k ≥ 1"):
+            PointNet2Volume(**bad)
+    assert PointNet2Volume(density_filter=1.0, density_k=1).density_k == 1
+
+
+def test_presets_are_shared_read_only_and_the_large_one_runs():
+    from dataclasses import FrozenInstanceError
+
+    from greenhouse_vision.models.pointnet2 import PRESETS
+
+    with pytest.raises(FrozenInstanceError):
+        PRESETS["paper"]["stages"][0].radius = 0.5  # a preset's stage cannot be changed under other models
+    large = _randomise_head(PointNet2Volume(preset="large"))
+    with torch.no_grad():
+        out = large(torch.cat([_fruit(300), _fruit(300, radius=0.04, seed=1)]))
+    assert torch.isfinite(out["volume"]).all() and out["volume"][0] != out["volume"][1]
+
+
+def test_training_mode_reads_one_view_whatever_test_rotations_says():
+    model = PointNet2Volume(test_rotations=4, dropout=0.0)
+    torch.nn.init.normal_(model.head[-1].weight, std=0.1)
+    model.train()
+    clouds = torch.cat([_fruit(64), _fruit(64, radius=0.04, seed=1)])
+    out = model(clouds)
+    assert "log_volume_spread" not in out
+    torch.testing.assert_close(out["log_volume"], model.predict(model.encode(clouds).pooled)["log_volume"])
 
 
 def test_gradients_reach_every_parameter():
