@@ -30,7 +30,7 @@ def test_registered_and_paper_parameter_count():
     # Pinned: the reference thesis's regressor has 393 025 parameters; ours is within 0.04 %.
     assert sum(p.numel() for p in model.parameters()) == 392_876
     large = build_model("pointnet2_volume", preset="large")
-    assert sum(p.numel() for p in large.parameters()) > 3 * 392_876
+    assert sum(p.numel() for p in large.parameters()) == 1_463_620  # "about 1.5 M"
 
 
 @pytest.mark.parametrize("count", [9, 130, 830])
@@ -177,3 +177,32 @@ def test_test_rotations_average_rolled_views():
     assert model(clouds)["log_volume"].shape == (2,)
     with pytest.raises(ValueError, match="test_rotations"):
         PointNet2Volume(test_rotations=0)
+
+
+def test_each_stage_groups_offsets_in_units_of_its_ball():
+    """The shared MLP reads each neighbour's offset from its centroid over the ball's radius: within [−1, 1], and
+    on a 3 cm fruit some neighbour reaches near the edge of every stage's ball (12 mm, 30 mm)."""
+    model = PointNet2Volume().eval()
+    seen = []
+    for stage in model.stages:
+        stage.mlp.register_forward_pre_hook(lambda module, args: seen.append(args[0][:, :3].detach()))
+    with torch.no_grad():
+        model(_fruit(600))
+    assert len(seen) == 2
+    for offsets in seen:
+        reach = offsets.norm(dim=1)  # (B, S, K) in radii
+        assert float(reach.max()) <= 1 + 1e-5 and float(reach.max()) > 0.6
+
+
+def test_stages_given_as_tuples_and_without_the_semiaxis_head():
+    from greenhouse_vision.models.pointnet2 import StageSpec
+
+    model = PointNet2Volume(stages=[(64, 0.015, 16, (16, 32)), (16, 0.04, 8, [32, 64])], semiaxes_head=False)
+    assert [stage.spec for stage in model.stages] == [
+        StageSpec(64, 0.015, 16, (16, 32)),
+        StageSpec(16, 0.04, 8, (32, 64)),
+    ]
+    assert model.stages[0].radius == pytest.approx(0.015 / model.unit)
+    with torch.no_grad():
+        out = model.eval()(torch.cat([_fruit(100), _fruit(100, seed=1)]))
+    assert set(out) == {"volume", "log_volume"} and out["volume"].shape == (2,)
