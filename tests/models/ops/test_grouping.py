@@ -109,6 +109,20 @@ def test_dense_points_of_a_dense_patch_in_metres_match_the_reference():
     assert dense[0, :160].float().mean() > 0.9 and dense[0, 160:].float().mean() < 0.5
 
 
+def test_dense_points_where_half_the_surface_is_sampled_in_pairs_1_mm_apart():
+    """60 pairs of points 1 mm apart and 60 single points on a 3 cm fruit 0.8 m away, float32, k = 1: the pairs'
+    nearest neighbours are real (far above the duplicate tolerance), so the single points are the sparse ones."""
+    generator = torch.Generator().manual_seed(5)
+    base = torch.tensor([0.05, -0.02, 0.8]) + 0.03 * torch.nn.functional.normalize(
+        torch.randn(1, 120, 3, generator=generator), dim=-1
+    )
+    offsets = 1e-3 * torch.nn.functional.normalize(torch.randn(1, 60, 3, generator=generator), dim=-1)
+    cloud = torch.cat([base, base[:, :60] + offsets], dim=1)
+    dense = dense_points(cloud, k=1)
+    assert torch.equal(dense, dense_points_naive(cloud, k=1))
+    assert bool(dense[0, :60].all() and dense[0, 120:].all()) and dense[0, 60:120].float().mean() < 0.4
+
+
 def test_gather_points_shape_and_values():
     values = torch.arange(24.0).view(2, 4, 3)
     index = torch.tensor([[[3, 0]], [[1, 1]]])
