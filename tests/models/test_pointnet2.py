@@ -108,8 +108,10 @@ def test_colors_and_bad_input():
     assert torch.isfinite(out["volume"]).all()
     with pytest.raises(ValueError, match="use_colors"):
         model(cloud)
-    with pytest.raises(ValueError, match=r"\(B, N, 3\)"):
-        model(cloud[0])
+    plain = PointNet2Volume()
+    for bad in (cloud[0], cloud.unsqueeze(0), cloud[..., :2]):  # (N, 3), (1, B, N, 3), (B, N, 2)
+        with pytest.raises(ValueError, match=r"points must have shape \(B, N, 3\)"):
+            plain(bad)
     with pytest.raises(ValueError, match="unknown preset"):
         PointNet2Volume(preset="huge")
     for bad in ({"volume_prior_cm3": 0.0}, {"volume_prior_cm3": -0.5}, {"unit": 0.0}):
@@ -173,6 +175,12 @@ def test_test_rotations_average_rolled_views():
     assert torch.allclose(out["volume"], torch.exp(expected) * 1e-6, rtol=1e-5)
     axes = torch.stack([v["log_semiaxes"] for v in views]).mean(0)
     assert torch.allclose(out["log_semiaxes"], axes, atol=1e-5)
+    spread = torch.stack([v["log_volume"] for v in views]).std(0)  # the views' disagreement
+    assert torch.allclose(out["log_volume_spread"], spread, atol=1e-5)
+    coloured = _randomise_head(PointNet2Volume(use_colors=True, test_rotations=3))
+    with torch.no_grad():  # colours roll with their points
+        rolled = coloured(padded, mask.expand(2, -1), colors=torch.rand(2, 90, 3, generator=torch.Generator()))
+    assert torch.isfinite(rolled["log_volume"]).all() and rolled["log_volume_spread"].shape == (2,)
     model.train()  # training sees one view (the augmentation rolls the crops)
     assert model(clouds)["log_volume"].shape == (2,)
     with pytest.raises(ValueError, match="test_rotations"):
@@ -197,10 +205,10 @@ def test_each_stage_groups_offsets_in_units_of_its_ball():
 def test_stages_given_as_tuples_and_without_the_semiaxis_head():
     from greenhouse_vision.models.pointnet2 import StageSpec
 
-    model = PointNet2Volume(stages=[(64, 0.015, 16, (16, 32)), (16, 0.04, 8, [32, 64])], semiaxes_head=False)
+    model = PointNet2Volume(stages=[(64, 0.015, 16, (16, 32)), (16, 0.04, 8, [32, 63])], semiaxes_head=False)
     assert [stage.spec for stage in model.stages] == [
         StageSpec(64, 0.015, 16, (16, 32)),
-        StageSpec(16, 0.04, 8, (32, 64)),
+        StageSpec(16, 0.04, 8, (32, 63)),
     ]
     assert model.stages[0].radius == pytest.approx(0.015 / model.unit)
     with torch.no_grad():

@@ -210,3 +210,15 @@ def test_fused_gradients_of_weights_and_threshold_alone_and_where_the_gradient_v
             grads.append(torch.autograd.grad(value, inputs))
         for got, expected in zip(*grads):
             torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-9)
+
+
+def test_the_plain_formulas_gradient_is_finite_at_a_point_on_the_quadric():
+    from greenhouse_vision.models.ops import monomials
+    from greenhouse_vision.models.ops.soft_score import fused_soft_scores_naive
+
+    points = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 0.6, 0.8], [0.3, 0.2, 0.1]]], dtype=torch.float64)
+    sphere = torch.tensor([[[1.0, 1, 1, 0, 0, 0, 0, 0, 0, -1]]], dtype=torch.float64, requires_grad=True)
+    tau = torch.tensor([0.1], dtype=torch.float64)
+    score = fused_soft_scores_naive(monomials(points), sphere, tau, 5.0 / tau, torch.ones(1, 3, dtype=torch.float64))
+    (gradient,) = torch.autograd.grad(score.sum(), sphere)
+    assert torch.isfinite(gradient).all() and gradient.abs().sum() > 0
