@@ -186,27 +186,29 @@ def test_fused_scores_and_gradients_match_the_plain_formula(noisy, alpha):
 
 
 def test_fused_gradients_of_weights_and_threshold_alone_and_where_the_gradient_vanishes():
-    """Gradients for the weights and τ only, over more hypotheses than one chunk; and a point at a sphere's centre
-    (‖∇f‖² = 0, below the floor, where the plain formula's clamp has no gradient)."""
+    """Gradients for the weights and τ only, over more hypotheses than one chunk; and a point 10 µm (normalised)
+    from two spheres' centre, where ‖∇f‖² = 4e-10 is below the floor and the plain formula's clamp passes no
+    gradient through ‖∇f‖ (for the tiny sphere, r² = 1e-5, that point's distance is near τ)."""
     from greenhouse_vision.models.ops import monomials
     from greenhouse_vision.models.ops.soft_score import fused_soft_scores, fused_soft_scores_naive
 
     generator = torch.Generator().manual_seed(2)
     points = torch.randn(2, 40, 3, generator=generator, dtype=torch.float64)
-    points[:, 0] = 0.0  # the spheres' centre
-    design = monomials(points)
+    points[:, 0] = torch.tensor([1e-5, 0.0, 0.0], dtype=torch.float64)
     sphere = torch.tensor([1.0, 1, 1, 0, 0, 0, 0, 0, 0, -1], dtype=torch.float64)
     coefficients = sphere + 0.2 * torch.randn(2, 80, 10, generator=generator, dtype=torch.float64)
     coefficients[:, 0] = sphere
+    coefficients[:, 1] = sphere * torch.tensor([1.0] * 9 + [1e-5], dtype=torch.float64)
     values = torch.rand(2, 80, generator=generator, dtype=torch.float64)
-    for needs in (("weights", "tau"), ("coefficients",)):
+    for needs in (("weights", "tau"), ("coefficients", "points")):
         weights = torch.rand(2, 40, generator=generator, dtype=torch.float64).requires_grad_("weights" in needs)
         tau = torch.tensor([0.3, 0.5], dtype=torch.float64, requires_grad="tau" in needs)
         theta = coefficients.clone().requires_grad_("coefficients" in needs)
-        inputs = [t for t in (weights, tau, theta) if t.requires_grad]
+        cloud = points.clone().requires_grad_("points" in needs)
+        inputs = [t for t in (weights, tau, theta, cloud) if t.requires_grad]
         grads = []
         for score in (fused_soft_scores, fused_soft_scores_naive):
-            value = (score(design, theta, tau, 5.0 / tau, weights) * values).sum()
+            value = (score(monomials(cloud), theta, tau, 5.0 / tau, weights) * values).sum()
             grads.append(torch.autograd.grad(value, inputs))
         for got, expected in zip(*grads):
             torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-9)
