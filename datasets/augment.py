@@ -7,7 +7,7 @@ probability sits in `AugmentConfig` (``data.augment`` in the mildew configs).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 __all__ = ["AugmentConfig", "standard_suite", "strong_suite"]
 
@@ -36,9 +36,19 @@ class AugmentConfig:
     p_invert: float = 0.02
     p_sepia: float = 0.05
 
+    def __post_init__(self):
+        for field in fields(self):
+            value = getattr(self, field.name)
+            if field.name.startswith("p_") and not 0 <= value <= 1:
+                raise ValueError(f"augment.{field.name} is a probability in [0, 1], got {value!r}")
+        if not 0 <= self.shift < 0.5:
+            raise ValueError(f"augment.shift is a fraction of the image size in [0, 0.5), got {self.shift!r}")
+        if not 0 <= self.rotate_deg <= 180:
+            raise ValueError(f"augment.rotate_deg must be in [0, 180] degrees, got {self.rotate_deg!r}")
+
 
 def standard_suite(config: AugmentConfig = AugmentConfig()):
-    """Flips, a small shift + rotation, a mild HSV shift."""
+    """Flips, a small shift + rotation (either way, borders filled black), a mild HSV shift."""
     import albumentations as A
 
     return A.Compose(

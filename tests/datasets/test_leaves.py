@@ -82,6 +82,73 @@ def test_augmentations_keep_shape_and_dtype():
         assert out.shape == image.shape and out.dtype == np.uint8
 
 
+def test_every_probability_reaches_its_own_transform():
+    from dataclasses import fields
+
+    names = [f.name for f in fields(AugmentConfig) if f.name.startswith("p_")]
+    config = AugmentConfig(**{name: (index + 1) / 100 for index, name in enumerate(names)})  # all different
+    expected = {
+        "HorizontalFlip": "p_hflip",
+        "VerticalFlip": "p_vflip",
+        "Affine": "p_affine",
+        "HueSaturationValue": "p_hsv",
+    }
+    strong = {
+        "Defocus": "p_defocus", "RandomFog": "p_fog", "GaussNoise": "p_noise",
+        "RandomBrightnessContrast": "p_brightness_contrast", "HueSaturationValue": "p_strong_hsv",
+        "ColorJitter": "p_color_jitter", "RGBShift": "p_rgb_shift", "ChannelShuffle": "p_channel_shuffle",
+        "ChannelDropout": "p_channel_dropout", "InvertImg": "p_invert", "ToSepia": "p_sepia",
+    }  # fmt: skip
+    for suite, table in ((standard_suite(config), expected), (strong_suite(config), strong)):
+        got = {type(t).__name__: t.p for t in suite.transforms}
+        assert got == {name: getattr(config, field) for name, field in table.items()}
+    assert sorted([*expected.values(), *strong.values()]) == sorted(names)  # every probability is used
+
+
+def test_the_geometry_is_symmetric_and_the_strong_suite_stronger():
+    import cv2
+
+    config = AugmentConfig(shift=0.08, rotate_deg=12.0)
+    affine = next(t for t in standard_suite(config).transforms if type(t).__name__ == "Affine")
+    args = affine.get_transform_init_args()
+    assert args["rotate"] == (-12.0, 12.0) and args["border_mode"] == cv2.BORDER_CONSTANT
+    assert args["translate_percent"] == {"x": (-0.08, 0.08), "y": (-0.08, 0.08)}
+    mild = next(t for t in standard_suite().transforms if type(t).__name__ == "HueSaturationValue")
+    hsv = next(t for t in strong_suite().transforms if type(t).__name__ == "HueSaturationValue")
+    for limit in ("hue_shift_limit", "sat_shift_limit", "val_shift_limit"):
+        low, high = getattr(mild, limit)
+        strong_low, strong_high = getattr(hsv, limit)
+        assert low == -high and strong_low == -strong_high and strong_high > high  # "stronger HSV shifts"
+
+
+def test_every_transform_runs_when_certain():
+    from dataclasses import fields
+
+    image = render_leaf_image(SyntheticLeafSpec(image_size=64), 1)[0]
+    certain = AugmentConfig(**{f.name: 1.0 for f in fields(AugmentConfig) if f.name.startswith("p_")})
+    for suite in (standard_suite(certain), strong_suite(certain)):
+        for transform in suite.transforms:  # each alone: a bad parameter raises here, not once in 20 epochs
+            out = transform(image=image)["image"]
+            assert out.shape == image.shape and out.dtype == np.uint8, type(transform).__name__
+    dropped = next(t for t in strong_suite(certain).transforms if type(t).__name__ == "ChannelDropout")
+    out = dropped(image=image)["image"]
+    assert sum(int(out[..., c].max() == 0) for c in range(3)) >= 1  # one channel dropped to black
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"p_sepia": 1.05}, "augment.p_sepia is a probability"),
+        ({"p_hflip": -0.1}, "augment.p_hflip is a probability"),
+        ({"shift": 0.5}, "augment.shift"),
+        ({"rotate_deg": -5.0}, "augment.rotate_deg"),
+    ],
+)
+def test_augment_config_says_which_setting_is_wrong(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        AugmentConfig(**kwargs)
+
+
 def _write_folder(root, healthy=6, mildew=4, size=48):
     import cv2
 
