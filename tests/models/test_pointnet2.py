@@ -214,3 +214,14 @@ def test_stages_given_as_tuples_and_without_the_semiaxis_head():
     with torch.no_grad():
         out = model.eval()(torch.cat([_fruit(100), _fruit(100, seed=1)]))
     assert set(out) == {"volume", "log_volume"} and out["volume"].shape == (2,)
+    assert sum(p.numel() for p in PointNet2Volume(semiaxes_head=False).parameters()) == 392_876 - 3 * 201
+
+
+def test_the_head_reads_the_centroids_depth_about_one_metre():
+    model = PointNet2Volume().eval()
+    clouds = torch.cat([_fruit(50, depth=0.45), _fruit(50, depth=1.3, seed=1)])
+    encoding = model.encode(clouds)
+    torch.testing.assert_close(encoding.pooled[:, -1], clouds[..., 2].mean(1) - 1.0)
+    torch.testing.assert_close(encoding.centroid[:, 0], clouds.mean(1))
+    without = PointNet2Volume(depth_feature=False).encode(clouds).pooled
+    assert encoding.pooled.shape == (2, 512 + 1) and without.shape == (2, 512)
