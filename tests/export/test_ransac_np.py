@@ -74,9 +74,36 @@ def test_defaults_are_the_torch_fitters():
         torch_ransac.EXPLAINED_WITHIN,
         torch_ransac.RESCALE_FLOOR,
     )
-    assert crop_seed(np.arange(30.0).reshape(10, 3), 4) == torch_crop_seed(
-        type("C", (), {"points": np.arange(30.0).reshape(10, 3)})(), 4
+    crop = type("C", (), {"points": np.arange(30.0).reshape(10, 3)})()
+    assert crop_seed(crop.points, 4) == torch_crop_seed(crop, 4) and crop_seed(crop.points) == torch_crop_seed(crop)
+
+
+def test_the_final_size_check_is_the_torch_fitters():
+    semiaxes = np.array(
+        [
+            [0.05, 0.04, 0.02],
+            [0.05, 0.04, 0.012],
+            [0.061, 0.04, 0.03],
+            [0.045, 0.02, 0.0152],
+            [0.03, 0.02, 0.99 * 0.015],
+            [0.03, 0.02, 0.012],
+            [0.05, 0.03, np.nan],
+        ]
     )
+    answers = []
+    for settings in ({"fruit": None, "max_axis_ratio": 3.0, "min_semiaxis": 0.015, "max_semiaxis": 0.06}, {}):
+        twin, torch_fitter = RansacNumpy(**settings), torch_ransac.RansacEllipsoid(**settings)
+        expected = torch_fitter._plausible(torch.from_numpy(semiaxes)).tolist()
+        assert [twin._plausible(row) for row in semiaxes] == expected
+        answers += expected
+    assert answers[:7] == [True, False, False, True, True, False, False]
+
+
+def test_segmenting_a_crop_without_valid_points_gives_empty_components():
+    empty = central_components(np.full((12, 3), np.nan), candidates=2)
+    assert empty.shape == (2, 12) and not empty.any()
+    masked = central_components(np.random.default_rng(0).normal(size=(12, 3)), np.zeros(12, bool))
+    assert masked.shape == (1, 12) and not masked.any()
 
 
 SETTINGS = [
@@ -162,6 +189,8 @@ def test_failures_say_why():
     rng = np.random.default_rng(2)
     few = RansacNumpy().fit(_surface(rng, 6))
     assert not few.found and few.status == ransac_np.STATUS_TOO_FEW and few.reason == "too few valid points"
+    # as the torch fitter counts it: every hypothesis drawn (none of them valid), nothing dropped or inlying
+    assert (few.num_hypotheses, few.num_valid_hypotheses, few.num_dropped_points, few.num_inliers) == (1000, 0, 0, 0)
     flat = np.column_stack([rng.uniform(-0.05, 0.05, (200, 2)), np.full(200, 0.8)])
     board = RansacNumpy().fit(flat)
     assert not board.found and board.status == ransac_np.STATUS_NO_ELLIPSOID
