@@ -149,6 +149,34 @@ def test_augment_config_says_which_setting_is_wrong(kwargs, message):
         AugmentConfig(**kwargs)
 
 
+def test_the_augmentation_table_in_the_docs_is_what_the_suites_do():
+    """docs/training.md's table: every transform of both suites, in order, its probability field and default, and
+    every strength it lists (albumentations' own reading of the arguments)."""
+    import ast
+    import re
+    from pathlib import Path
+
+    docs = Path(__file__).resolve().parents[2] / "docs" / "training.md"
+    rows = [
+        [cell.strip() for cell in line.strip().strip("|").split("|")]
+        for line in docs.read_text().splitlines()
+        if line.startswith("| standard |") or line.startswith("| strong |")
+    ]
+    config = AugmentConfig()
+    for name, suite in (("standard", standard_suite(config)), ("strong", strong_suite(config))):
+        table = [row for row in rows if row[0] == name]
+        assert [row[1] for row in table] == [type(t).__name__ for t in suite.transforms]
+        for (_, _, probability, strength), transform in zip(table, suite.transforms):
+            field, default = re.fullmatch(r"`(p_\w+)` ([\d.]+)", probability).groups()
+            assert getattr(config, field) == float(default) == transform.p
+            args = transform.get_transform_init_args()
+            for key, value in re.findall(r"(\w+)=(\([^)]*\)|[\d.]+)", strength):
+                got = args[key]
+                got = [got["x"], got["y"]] if isinstance(got, dict) else [got]
+                for one in got:
+                    assert np.allclose(one, ast.literal_eval(value)), (name, type(transform).__name__, key)
+
+
 def _write_folder(root, healthy=6, mildew=4, size=48):
     import cv2
 
