@@ -1,6 +1,7 @@
 import csv
 import logging
 from collections import Counter
+from dataclasses import FrozenInstanceError
 
 import numpy as np
 import pytest
@@ -147,6 +148,8 @@ def test_every_transform_runs_when_certain():
 def test_augment_config_says_which_setting_is_wrong(kwargs, message):
     with pytest.raises(ValueError, match=message):
         AugmentConfig(**kwargs)
+    with pytest.raises(FrozenInstanceError):  # a config is validated once: it cannot change after
+        AugmentConfig().p_fog = 2.0
 
 
 def test_the_augmentation_table_in_the_docs_is_what_the_suites_do():
