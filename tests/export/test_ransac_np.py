@@ -185,6 +185,15 @@ def test_known_answers_on_its_own():
     assert RansacNumpy(fruit="tomato").min_semiaxis == ransac_np.FRUIT_SEMIAXES["tomato"][0]
 
 
+def test_chunking_does_not_change_the_fit():
+    rng = np.random.default_rng(7)
+    crop = _surface(rng, 300, noise=0.001, outliers=0.1)
+    whole = RansacNumpy(confidence=None, num_hypotheses=300).fit(crop, seed=2)
+    for chunk_elements in (300 * 37, 300 * 64 + 1):  # uneven chunks of 37 and 64 hypotheses
+        chunked = RansacNumpy(confidence=None, num_hypotheses=300, chunk_elements=chunk_elements).fit(crop, seed=2)
+        assert chunked.volume == whole.volume and np.array_equal(chunked.inliers, whole.inliers)
+
+
 def test_failures_say_why():
     rng = np.random.default_rng(2)
     few = RansacNumpy().fit(_surface(rng, 6))
