@@ -50,8 +50,9 @@ def test_best_threshold_prefers_the_tie_nearest_one_half_and_scores_accuracy():
     threshold, accuracy = best_threshold(torch.tensor([0.2, 0.3, 0.4]), torch.tensor([0, 0, 0]))
     assert accuracy == 1.0 and threshold > 0.4
     # the threshold is inclusive: p == threshold calls positive
-    threshold, _ = best_threshold(torch.tensor([0.2, 0.5, 0.7]), torch.tensor([0, 1, 1]))
+    threshold, accuracy = best_threshold(torch.tensor([0.2, 0.5, 0.7]), torch.tensor([0, 1, 1]))
     assert binary_at(torch.tensor([0.2, 0.5, 0.7]), torch.tensor([0, 1, 1]), threshold)["accuracy"] == 1.0
+    assert (threshold, accuracy) == (0.5, 1.0)  # 0.5 itself scores 3 of 3 only if p = 0.5 counts as positive
 
 
 def test_binary_at_on_uneven_counts_and_empty_calls():
@@ -104,6 +105,7 @@ def test_figures_show_what_they_say():
     grid = image_grid_figure(torch.rand(5, 3, 8, 8), [f"img {i}" for i in range(5)], columns=2)
     assert len(grid.axes) == 6 and [a.get_title() for a in grid.axes[:5]] == [f"img {i}" for i in range(5)]
     assert grid.axes[0].get_images()[0].get_array().shape == (8, 8, 3) and not grid.axes[5].get_images()
+    assert not any(axis.axison for axis in grid.axes)  # pictures without ticks, the spare cell blank
 
 
 def test_best_threshold_breaks_ties_towards_one_half_not_away_from_it():
