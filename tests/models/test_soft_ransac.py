@@ -86,7 +86,7 @@ def test_degenerate_clouds_have_no_nan_gradients():
     fit = SoftRansacEllipsoid(num_hypotheses=32, threshold=0.002)(
         points, mask, generator=torch.Generator().manual_seed(0)
     )
-    assert not fit.found[:2].any() and (fit.volume[:2] == 0).all()
+    assert not fit.found[:2].any() and (fit.volume[:2] == 0).all() and (fit.volume_std[:2] == 0).all()
     (fit.volume * fit.found).sum().backward()
     assert torch.isfinite(points.grad).all()
 
@@ -148,6 +148,32 @@ def test_gradcheck_per_cloud_threshold():
 
     threshold = torch.tensor([0.002, 0.004], dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(volume, (threshold,), eps=1e-8, atol=1e-5)
+    # a per-cloud threshold in metres is the constructor's threshold, cloud by cloud
+    for tau in (0.002, 0.004):
+        given = volume(torch.full((2,), tau, dtype=torch.float64))
+        built = SoftRansacEllipsoid(num_hypotheses=6, threshold=tau, alpha=5.0, refit_top=2, refit_iterations=2)
+        torch.testing.assert_close(given, built(points, generator=torch.Generator().manual_seed(1)).volume)
+
+
+def test_volume_and_its_std_are_the_hypotheses_softmax_mean_and_spread(noisy):
+    batch, _ = noisy
+    fit = SoftRansacEllipsoid(num_hypotheses=64, alpha=20.0)(
+        batch["points"], batch["mask"], generator=torch.Generator().manual_seed(3)
+    )
+    weights, volumes = fit.hypothesis_weights, fit.hypothesis_volumes
+    mean = (weights * volumes).sum(1)
+    torch.testing.assert_close(fit.volume, mean)
+    torch.testing.assert_close(fit.volume_std, ((weights * (volumes - mean[:, None]) ** 2).sum(1)).sqrt() * fit.found)
+    assert fit.found.all() and (fit.volume_std > 0).all()
+
+
+def test_the_soft_fitter_filters_hypotheses_as_the_hard_one_does():
+    import inspect
+
+    soft = inspect.signature(SoftRansacEllipsoid.__init__).parameters
+    hard = inspect.signature(RansacEllipsoid.__init__).parameters
+    for name in ("max_axis_ratio", "max_axis_factor", "min_semiaxis", "max_semiaxis"):
+        assert soft[name].default == hard[name].default, name
 
 
 @pytest.mark.parametrize("alpha", [1.0, 1000.0])
