@@ -47,3 +47,15 @@ def test_fitters_registered_and_masks_respected(generator):
     mask[:, 100:] = False
     fit = build_model("llsq")(padded, mask)
     torch.testing.assert_close(fit.semiaxes, semiaxes, rtol=1e-6, atol=0)
+
+
+@pytest.mark.parametrize(("name", "needed"), [("llsq", 9), ("direct", 9), ("sphere", 4)])
+def test_a_cloud_below_the_fitters_minimum_is_not_found(name, needed, generator):
+    """Nine points determine a quadric (a sphere: four); one fewer is "too few", not a fit."""
+    center, semiaxes, rotation = random_ellipsoids(1, 3, generator)
+    semiaxes = semiaxes[:, :1].expand(-1, 3) if name == "sphere" else semiaxes
+    points = surface_points(center, semiaxes, rotation, needed, generator)
+    mask = torch.ones(2, needed, dtype=torch.bool)
+    mask[1, -1] = False
+    fit = build_model(name)(points.expand(2, -1, -1), mask)
+    assert fit.found.tolist() == [True, False] and torch.isnan(fit.volume[1])
