@@ -143,6 +143,8 @@ def test_every_transform_runs_when_certain():
         ({"p_hflip": -0.1}, "augment.p_hflip is a probability"),
         ({"shift": 0.5}, "augment.shift"),
         ({"rotate_deg": -5.0}, "augment.rotate_deg"),
+        ({"rotate_deg": 181.0}, "augment.rotate_deg"),
+        ({"shift": -0.01}, "augment.shift"),
     ],
 )
 def test_augment_config_says_which_setting_is_wrong(kwargs, message):
