@@ -48,6 +48,10 @@ class ParityError(AssertionError):
     """onnxruntime and torch disagree beyond the tolerances."""
 
 
+# a regressor's graph outputs, in this order where it has them (the uncertainty head's scale: an error-bar feature)
+VOLUME_OUTPUTS = {"volume": ["B"], "semiaxes": ["B", 3], "log_volume_scale": ["B"]}
+
+
 class _VolumeGraph(nn.Module):
     """The regressor's dict output as a tuple of named tensors (ONNX graphs return positional outputs)."""
 
@@ -57,7 +61,7 @@ class _VolumeGraph(nn.Module):
 
     def forward(self, points, mask, colors=None):
         out = self.model(points, mask, colors)
-        return (out["volume"], out["semiaxes"]) if "semiaxes" in out else (out["volume"],)
+        return tuple(out[name] for name in VOLUME_OUTPUTS if name in out)
 
 
 class _HybridGraph(nn.Module):
@@ -244,10 +248,8 @@ def _volume_exportable(loaded) -> Exportable:
         inputs.append({"name": "colors", "shape": ["B", "N", 3], "dtype": "float32"})
         example = (*example, torch.rand(2, 64, 3))
     with torch.no_grad():
-        has_semiaxes = len(wrapped(*example)) == 2
-    outputs = [{"name": "volume", "shape": ["B"], "dtype": "float32"}]
-    if has_semiaxes:
-        outputs.append({"name": "semiaxes", "shape": ["B", 3], "dtype": "float32"})
+        names = [name for name in VOLUME_OUTPUTS if name in wrapped.model(*example)]
+    outputs = [{"name": name, "shape": VOLUME_OUTPUTS[name], "dtype": "float32"} for name in names]
     return Exportable(
         module=wrapped,
         task="volume",
@@ -260,7 +262,7 @@ def _volume_exportable(loaded) -> Exportable:
             "outputs": outputs,
             "preprocessing": _volume_preprocessing(model, use_colors),
             "class_names": [],
-            "units": {"points": "m", "volume": "m^3", "semiaxes": "m"},
+            "units": {"points": "m", "volume": "m^3", "semiaxes": "m", "log_volume_scale": "log of a fraction"},
             **_common_metadata(config, source, trained),
         },
     )

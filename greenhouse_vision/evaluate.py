@@ -97,6 +97,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         "uncertainty feature (tighter on data like the calibration crops, worse off them), one constant, or none",
     )
     uncertainty.add_argument(
+        "--ignore-features",
+        metavar="NAMES",
+        help="comma-separated uncertainty features --calibrate must not read (e.g. log_scale: an ablation, or a "
+        "feature your runtime does not give); names as in docs/methods/uncertainty.md",
+    )
+    uncertainty.add_argument(
         "--flag-width",
         type=float,
         default=1.0,
@@ -272,7 +278,8 @@ def _write_calibration(rows, args, extra) -> dict:
     from greenhouse_vision.trainers.calibration import calibrate
     from greenhouse_vision.uncertainty import save_calibrations
 
-    calibrations = calibrate(rows, location=args.bias_model)
+    ignore = [name.strip() for name in (args.ignore_features or "").split(",") if name.strip()]
+    calibrations = calibrate(rows, location=args.bias_model, ignore=ignore)
     save_calibrations(calibrations, args.calibrate, {**extra, "methods": args.methods})
     for name, calibration in calibrations.items():
         report = calibration.report

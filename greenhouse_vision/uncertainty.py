@@ -115,13 +115,16 @@ def hybrid_features(fit_log_volume: np.ndarray, regression_log_volume: np.ndarra
 
 
 def regressor_features(crops: Sequence[np.ndarray], outputs: Mapping[str, np.ndarray]) -> list[dict[str, float]]:
-    """`crop_features` of each crop for a regressor's (or the hybrid's) outputs: ``volume`` (m³) and, for the
-    hybrid, ``fit_log_volume`` / ``aux_log_volume`` (`hybrid_features`)."""
+    """`crop_features` of each crop for a regressor's (or the hybrid's) outputs: ``volume`` (m³), for the
+    hybrid ``fit_log_volume`` / ``aux_log_volume`` (`hybrid_features`), and for a heteroscedastic head
+    ``log_volume_scale`` (feature ``log_scale``)."""
     volume = np.asarray(outputs["volume"], dtype=np.float64)
-    extra = [{}] * len(crops)
+    own = {}
     if "fit_log_volume" in outputs:
         own = hybrid_features(outputs["fit_log_volume"], outputs["aux_log_volume"])
-        extra = [{k: float(v[i]) for k, v in own.items()} for i in range(len(crops))]
+    if "log_volume_scale" in outputs:
+        own["log_scale"] = np.asarray(outputs["log_volume_scale"], dtype=np.float64)
+    extra = [{k: float(v[i]) for k, v in own.items()} for i in range(len(crops))]
     return [crop_features(c, float(v), extra=e) for c, v, e in zip(crops, volume, extra)]
 
 

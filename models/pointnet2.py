@@ -25,6 +25,10 @@ from greenhouse_vision.models.registry import register_model
 __all__ = ["PointNet2Volume", "SetAbstraction", "StageSpec", "Encoding", "PRESETS"]
 
 
+# the uncertainty head's log Laplace scale: its value at initialisation (a 10 % error) and its bounds (0.1 %, 5×)
+LOG_SCALE_PRIOR, LOG_SCALE_MIN, LOG_SCALE_MAX = math.log(0.1), math.log(1e-3), math.log(5.0)
+
+
 @dataclass(frozen=True)
 class StageSpec:
     """One set-abstraction stage: ``num_samples`` centroids, ``k`` neighbours within ``radius`` metres."""
@@ -105,6 +109,10 @@ class PointNet2Volume(nn.Module):
         use_colors: take ``colors (B, N, 3)`` in [0, 1] as point features.
         depth_feature: feed the centroid's depth (z, metres) to the head.
         semiaxes_head: also predict the three semi-axes (an auxiliary training target).
+        uncertainty_head: also predict the Laplace scale of the log-volume's error (``log_volume_scale``, a
+            heteroscedastic head trained by `models.losses.VolumeLoss`'s ``scale_weight`` term): how far this
+            crop's answer is likely to be off, an uncertainty feature of the calibration
+            (docs/methods/uncertainty.md).
         unit: metres per normalised unit (a fixed scale, so size is kept).
         volume_prior_cm3: the head's output is log-volume relative to this.
         num_points: the point count the network is trained at; runtimes subsample larger crops to it.
@@ -133,6 +141,7 @@ class PointNet2Volume(nn.Module):
         use_colors: bool = False,
         depth_feature: bool = True,
         semiaxes_head: bool = True,
+        uncertainty_head: bool = False,
         unit: float = 0.05,
         volume_prior_cm3: float = 100.0,
         num_points: int = 512,
@@ -159,6 +168,7 @@ class PointNet2Volume(nn.Module):
         self.use_colors = use_colors
         self.depth_feature = depth_feature
         self.semiaxes_head = semiaxes_head
+        self.uncertainty_head = uncertainty_head
         self.num_points = num_points
         self.density_filter = density_filter
         self.density_k = density_k
@@ -181,7 +191,7 @@ class PointNet2Volume(nn.Module):
             layers += [nn.Linear(width, hidden, bias=False), nn.BatchNorm1d(hidden), nn.ReLU(inplace=True)]
             layers.append(nn.Dropout(dropout))
             width = hidden
-        layers.append(nn.Linear(width, 4 if semiaxes_head else 1))
+        layers.append(nn.Linear(width, 1 + 3 * int(semiaxes_head) + int(uncertainty_head)))
         self.head = nn.Sequential(*layers)
         nn.init.zeros_(self.head[-1].weight)
         nn.init.zeros_(self.head[-1].bias)
@@ -196,8 +206,10 @@ class PointNet2Volume(nn.Module):
 
         Returns:
             ``volume (B,)`` m³, ``log_volume (B,)`` (natural log of cm³), with the semi-axis head
-            ``semiaxes (B, 3)`` metres and ``log_semiaxes (B, 3)`` (log cm), and with ``test_rotations`` > 1 in
-            eval mode ``log_volume_spread (B,)``: the std of the views' log-volumes.
+            ``semiaxes (B, 3)`` metres and ``log_semiaxes (B, 3)`` (log cm), with the uncertainty head
+            ``log_volume_scale (B,)`` (log of the predicted Laplace scale of the log-volume's error; with
+            test-time rolls the mean over the views), and with ``test_rotations`` > 1 in eval mode
+            ``log_volume_spread (B,)``: the std of the views' log-volumes.
         """
         views = 1 if self.training else self.test_rotations
         if views == 1:
@@ -247,12 +259,15 @@ class PointNet2Volume(nn.Module):
         return self._outputs(self.head(pooled))
 
     def _outputs(self, out: Tensor) -> dict[str, Tensor]:
-        """The head's raw ``(B, 1 | 4)`` output → log-volume, volume (and semi-axes) around the priors."""
+        """The head's raw ``(B, 1 | 2 | 4 | 5)`` output → log-volume, volume (semi-axes, the error's scale) around
+        the priors."""
         # exp of the small residual times the prior (not exp of the summed log): one float32 rounding of a
         # log near 5 would already move a 300 cm³ volume by 1e-4 cm³
         log_volume = out[:, 0] + self.log_volume_prior
         result = {"log_volume": log_volume, "volume": torch.exp(out[:, 0]) * (math.exp(self.log_volume_prior) * 1e-6)}
         if self.semiaxes_head:
-            result["log_semiaxes"] = out[:, 1:] + self.log_axis_prior
-            result["semiaxes"] = torch.exp(out[:, 1:]) * (math.exp(self.log_axis_prior) * 1e-2)
+            result["log_semiaxes"] = out[:, 1:4] + self.log_axis_prior
+            result["semiaxes"] = torch.exp(out[:, 1:4]) * (math.exp(self.log_axis_prior) * 1e-2)
+        if self.uncertainty_head:  # around a 10 % scale; bounded so that an outlier crop cannot make the NLL explode
+            result["log_volume_scale"] = (out[:, -1] + LOG_SCALE_PRIOR).clamp(LOG_SCALE_MIN, LOG_SCALE_MAX)
         return result

@@ -15,6 +15,7 @@ from greenhouse_vision.uncertainty import (
     crop_features,
     fit_calibration,
     load_calibrations,
+    regressor_features,
     save_calibrations,
 )
 
@@ -59,6 +60,28 @@ def test_features_read_inliers_residuals_and_extras():
     assert out["log_points"] == pytest.approx(math.log(500))
     no_fit = crop_features(points, float("nan"))  # a regressor's crop: no ellipsoid features, NaN volume
     assert "coverage" not in no_fit and math.isnan(no_fit["log_volume"])
+
+
+def test_regressor_features_carry_the_hybrids_and_the_heads_own_numbers():
+    rng = np.random.default_rng(2)
+    crops = [np.array([0.0, 0.0, 0.7]) + 0.03 * _sphere(50, rng), np.array([0.0, 0.0, 1.2]) + 0.02 * _sphere(30, rng)]
+    volume = np.array([1.1e-4, 0.3e-4])
+    plain = regressor_features(crops, {"volume": volume})
+    assert [sorted(f) for f in plain] == [["log_distance", "log_points", "log_volume"]] * 2
+    assert plain[1]["log_volume"] == pytest.approx(math.log(30.0)) and plain[1]["log_points"] == pytest.approx(
+        math.log(30)
+    )
+    outputs = {
+        "volume": volume,
+        "log_volume_scale": np.log([0.05, 0.4]),  # a heteroscedastic head's scale: feature log_scale
+        "fit_log_volume": np.array([math.log(120.0), np.nan]),  # the hybrid's fit: none for the second crop
+        "aux_log_volume": np.array([math.log(100.0), math.log(25.0)]),
+    }
+    both = regressor_features(crops, outputs)
+    assert [f["log_scale"] for f in both] == pytest.approx(np.log([0.05, 0.4]).tolist())
+    assert both[0]["fit_found"] == 1.0 and both[0]["disagreement"] == pytest.approx(math.log(1.2))
+    assert both[1]["fit_found"] == 0.0 and both[1]["disagreement"] == 0.0
+    assert both[0]["log_distance"] == plain[0]["log_distance"]
 
 
 def test_conformal_rank_and_normal_quantile():

@@ -42,8 +42,8 @@ DISTANCE_BINS = (0.0, *INTERVAL_BINS, math.inf)  # metres: the crop's median dep
 FLAG_WIDTH = 1.0  # default: a crop whose 90 % interval is wider than its volume is flagged
 
 
-def _features(rows: list[dict]) -> dict[str, np.ndarray]:
-    names = dict.fromkeys(k for r in rows for k in r if k.startswith("u_"))
+def _features(rows: list[dict], ignore: Sequence[str] = ()) -> dict[str, np.ndarray]:
+    names = dict.fromkeys(k for r in rows for k in r if k.startswith("u_") and k[2:] not in ignore)
     return {n[2:]: np.array([r.get(n, math.nan) for r in rows], dtype=np.float64) for n in names}
 
 
@@ -67,21 +67,28 @@ def calibrate(
     location: str = "distance",
     ensemble: bool = True,
     folds: int = 5,
+    ignore: Sequence[str] = (),
 ) -> dict[str, Calibration]:
     """One calibration per method of ``rows`` (found crops with a known volume), plus ``ensemble``'s over the
     methods calibrated when ``ensemble`` and there are at least two. A method with too few answers is left out
-    (with a warning); ValueError when none can be calibrated.
+    (with a warning); ValueError when none can be calibrated. ``ignore`` names uncertainty features (without
+    the rows' ``u_`` prefix) that no calibration may read: an ablation, or a feature your runtime cannot give.
 
     The ensemble is calibrated on member intervals from ``folds``-fold cross-fitting (each crop's member intervals
     from calibrations that did not see it), so its own calibration does not learn from members' in-sample
     optimism.
     """
+    available = {k[2:] for r in rows for k in r if k.startswith("u_")}
+    unknown = sorted(set(ignore) - available)
+    if unknown:  # a misspelt name would otherwise ablate nothing, silently
+        raise ValueError(f"unknown uncertainty features {unknown} to ignore; these rows have {sorted(available)}")
     grouped = {m: r for m, r in _by_method(rows).items() if m != ENSEMBLE}
     calibrations, problems = {}, []
     for method, mine in grouped.items():
         log_predicted, log_true = _logs(mine)
         try:
-            calibrations[method] = fit_calibration(method, log_predicted, log_true, _features(mine), coverage, location)
+            features = _features(mine, ignore)
+            calibrations[method] = fit_calibration(method, log_predicted, log_true, features, coverage, location)
         except ValueError as error:  # one method with too few answers does not stop the others
             problems.append(str(error))
             log.warning("not calibrated: %s", error)
@@ -89,7 +96,7 @@ def calibrate(
         raise ValueError("no method could be calibrated: " + "; ".join(problems))
     if ensemble and len(calibrations) >= 2:
         members = list(calibrations)
-        out_of_fold = {m: _cross_fitted(grouped[m], coverage, location, folds) for m in members}
+        out_of_fold = {m: _cross_fitted(grouped[m], coverage, location, folds, ignore) for m in members}
         table = _member_table({m: grouped[m] for m in members}, out_of_fold)
         center, sigma, spread, count, base, true = _combined(table, members)
         features = ensemble_features(sigma, spread, count, base)
@@ -99,12 +106,12 @@ def calibrate(
     return calibrations
 
 
-def _cross_fitted(rows: list[dict], coverage: float, location: str, folds: int) -> list[dict]:
+def _cross_fitted(rows: list[dict], coverage: float, location: str, folds: int, ignore: Sequence[str]) -> list[dict]:
     """Each row's member prediction from a calibration fitted on the other folds (crop index mod ``folds``)."""
     out = [None] * len(rows)
     fold = np.array([_crop_key(r) for r in rows]) % folds
     log_predicted, log_true = _logs(rows)
-    features = _features(rows)
+    features = _features(rows, ignore)
     for k in range(folds):
         train, test = fold != k, np.flatnonzero(fold == k)
         subset = {n: v[train] for n, v in features.items()}

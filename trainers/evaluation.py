@@ -162,6 +162,8 @@ class RegressorMethod:
         if "fit_log_volume" in out:  # the hybrid: did its fitter answer, and how far from its own regression
             own = hybrid_features(out["fit_log_volume"].double().numpy(), out["aux_log_volume"].double().numpy())
             extra = {k: torch.from_numpy(v) for k, v in own.items()}
+        if "log_volume_scale" in out:  # a heteroscedastic head: the error scale it predicts for this crop
+            extra["log_scale"] = out["log_volume_scale"].double()
         return EllipsoidFit(
             center=nan(batch, 3),
             semiaxes=nan(batch, 3),

@@ -121,10 +121,12 @@ class VolumeDataConfig:
 @dataclass
 class VolumeLossConfig:
     """L1 on log-volume (≈ relative error) plus ``semiaxes_weight`` × L1 on log semi-axes where known, plus
-    ``aux_weight`` × L1 on a model's auxiliary log-volume (the hybrid's regression fallback) when it has one."""
+    ``aux_weight`` × L1 on a model's auxiliary log-volume (the hybrid's regression fallback) when it has one, plus
+    ``scale_weight`` × the Laplace NLL of a heteroscedastic head's error scale (`models.losses.VolumeLoss`)."""
 
     semiaxes_weight: float = 0.1
     aux_weight: float = 0.5
+    scale_weight: float = 0.1
 
 
 @dataclass
@@ -204,7 +206,8 @@ def _trained(network: nn.Module, hparams: dict, source: str, trained: bool) -> T
     def run_feeds(feeds: dict) -> dict:
         out = network(torch.from_numpy(feeds["points"]), torch.from_numpy(feeds["mask"]))
         # with the hybrid's fit and regression log-volumes (its uncertainty features) where it has them
-        return {k: out[k].numpy() for k in ("volume", "semiaxes", "fit_log_volume", "aux_log_volume") if k in out}
+        keys = ("volume", "semiaxes", "fit_log_volume", "aux_log_volume", "log_volume_scale")
+        return {k: out[k].numpy() for k in keys if k in out}
 
     return TrainedModel("volume", network, hparams, source, trained, run_feeds)
 
@@ -323,11 +326,12 @@ class VolumeTask(L.LightningModule):
         self.save_hyperparameters()
         self.model = build_volume_model(model, num_points)
         # checkpoints from before the auxiliary term have no aux_weight: it was off for them
-        self.loss = VolumeLoss(loss["semiaxes_weight"], loss.get("aux_weight", 0.0))
+        self.loss = VolumeLoss(loss["semiaxes_weight"], loss.get("aux_weight", 0.0), loss.get("scale_weight", 0.0))
         self.val_metrics = VolumeMetrics()
         self.test_metrics = nn.ModuleList(VolumeMetrics() for _ in test_sets)
         self.calibration = None  # fitted on the validation split at test time (docs/methods/uncertainty.md)
         self._test_outputs: dict[int, list] = {}
+        self._val_outputs: list[dict] = []
 
     @classmethod
     def from_config(cls, config: VolumeConfig) -> VolumeTask:
@@ -355,6 +359,7 @@ class VolumeTask(L.LightningModule):
         if split == "val":
             self.log("val/loss", loss, batch_size=size, sync_dist=True)
             self.val_metrics.update(out["volume"], batch["volume"])
+            self._val_outputs.append(_interval_inputs(out, batch))
             return loss
         mrve = ((out["volume"] - batch["volume"]).abs() / batch["volume"]).mean()
         self.log("train/loss", loss, prog_bar=True, batch_size=size)
@@ -380,6 +385,12 @@ class VolumeTask(L.LightningModule):
             self.log(f"val/{key}", metrics[key], prog_bar=key == "mrve")
         self._figure("val/predictions", self.val_metrics)
         self.val_metrics.reset()
+        parts, self._val_outputs = self._val_outputs, []
+        if parts and not self.trainer.sanity_checking:
+            halves = _split_coverage(parts, self.hparams.model["name"])
+            if halves is not None:  # too few validation crops for two halves: no curve
+                self.log("val/coverage90", halves[0])
+                self.log("val/interval_width", halves[1])
 
     def on_test_start(self) -> None:
         """Calibrate 90 % intervals on the validation split with the weights under test (the test sets then
@@ -432,7 +443,7 @@ class VolumeTask(L.LightningModule):
 
 def _interval_inputs(out: dict, batch: dict) -> dict[str, torch.Tensor]:
     """What a calibration reads of one batch: log predicted / true volumes (cm³), the crops' median depth and
-    point count, and the hybrid's fit and regression log-volumes where it has them."""
+    point count, the hybrid's fit and regression log-volumes and a heteroscedastic head's scale where there are."""
     mask = batch["mask"]
     depth = torch.where(mask, batch["points"][..., 2], torch.full_like(batch["points"][..., 2], float("nan")))
     part = {
@@ -441,9 +452,9 @@ def _interval_inputs(out: dict, batch: dict) -> dict[str, torch.Tensor]:
         "distance": torch.nanmedian(depth, dim=1).values.double(),
         "points": mask.sum(1).double(),
     }
-    if "fit_log_volume" in out:
-        part["fit_log_volume"] = out["fit_log_volume"].detach().double()
-        part["aux_log_volume"] = out["aux_log_volume"].detach().double()
+    for key in ("fit_log_volume", "aux_log_volume", "log_volume_scale"):
+        if key in out:
+            part[key] = out[key].detach().double()
     return {k: v.cpu() for k, v in part.items()}
 
 
@@ -456,6 +467,8 @@ def _stack_interval_inputs(parts: list[dict]) -> tuple:
     }
     if "fit_log_volume" in joined:
         features.update(hybrid_features(joined["fit_log_volume"], joined["aux_log_volume"]))
+    if "log_volume_scale" in joined:  # the heteroscedastic head's own error scale
+        features["log_scale"] = joined["log_volume_scale"]
     return joined["log_predicted"], joined["log_true"], features
 
 
@@ -466,6 +479,19 @@ def _coverage(calibration, parts: list[dict]) -> tuple[float, float]:
     inside = (predicted["log_lower"] <= log_true) & (log_true <= predicted["log_upper"])
     width = (np.exp(predicted["log_upper"]) - np.exp(predicted["log_lower"])) / np.exp(log_predicted)
     return float(inside.mean()), float(np.median(width))
+
+
+def _split_coverage(parts: list[dict], method: str) -> tuple[float, float] | None:
+    """The 90 % intervals' coverage and median width on the odd-numbered validation crops, calibrated on the
+    even ones (an honest curve per epoch: a calibration never scores its own crops); None with too few crops."""
+    joined = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+    halves = [{k: v[start::2] for k, v in joined.items()} for start in (0, 1)]
+    log_predicted, log_true, features = _stack_interval_inputs([halves[0]])
+    try:
+        calibration = fit_calibration(method, log_predicted, log_true, features)
+    except ValueError:
+        return None
+    return _coverage(calibration, [halves[1]])
 
 
 CONFIG = VolumeConfig

@@ -1,7 +1,8 @@
-# PointNet++ volume regressor (preset "paper", 392 876 parameters) on realistic synthetic crops: deformed fruit,
-# detector-box and instance-mask crops with clutter, the D435 depth model with every artefact drawn from off to
-# twice typical (data.synthetic.domain: realistic; docs/methods/sensor.md). `make train` runs this (meant to fit
-# in 15 minutes on 2 CPU cores). Test sets: the realistic set (the headline) and the thesis's noisy_segment.
+# PointNet++ volume regressor (preset "paper", 393 077 parameters with the uncertainty head) on realistic
+# synthetic crops: deformed fruit, detector-box and instance-mask crops with clutter, the D435 depth model with
+# every artefact drawn from off to twice typical (data.synthetic.domain: realistic; docs/methods/sensor.md).
+# `make train` runs this (meant to fit in 15 minutes on 2 CPU cores). Test sets: the realistic set (the
+# headline) and the thesis's noisy_segment.
 name: pointnet2
 task: volume
 seed: 0
@@ -14,6 +15,9 @@ model:
     # docs/results.md). Override at inference with `gv-evaluate --test-rotations K` or `gv-export onnx
     # --test-rotations K`.
     test_rotations: 4
+    # a heteroscedastic head: each crop's predicted error scale, a feature of the 90 % intervals and of the
+    # ensemble's weights (docs/methods/uncertainty.md); it does not train the volume (loss.scale_weight)
+    uncertainty_head: true
 data:
   num_points: 512
   batch_size: 16

@@ -20,7 +20,7 @@ COMMON = [
 # With the density filter of the shipped configs, so its kNN / sort / topk export with a dynamic point count.
 TINY_POINTNET = (
     "model.args={stages: [[16, 0.012, 8, [8, 16]], [8, 0.03, 8, [16, 16]]], global_widths: [16, 32], "
-    "head_widths: [16], density_filter: 2.0, test_rotations: 3}"
+    "head_widths: [16], density_filter: 2.0, test_rotations: 3, uncertainty_head: true}"
 )
 
 

@@ -32,6 +32,7 @@ def test_the_runtime_gives_the_checkpoints_intervals(calibrated, volume_checkpoi
     path, onnx, crops = calibrated
     runtime = load_runtime(onnx)
     assert runtime.calibration is not None and runtime.calibration.method == "tiny"
+    assert "log_scale" in runtime.calibration.features  # the uncertainty head's output, read from the ONNX graph
     bounds = runtime.intervals(crops)
     torch_results = load(volume_checkpoint, calibration=path).predict(crops)
     for i, result in enumerate(torch_results):

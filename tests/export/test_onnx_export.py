@@ -30,6 +30,7 @@ def test_volume_export_dynamic_batch_and_points(volume_onnx, volume_checkpoint):
     for count in (9, 130, 830):
         assert any(f"N {count}" in label for label in labels)
     assert all(c.passed and c.max_abs_diff["volume"] <= 1e-3 for c in cases)  # cm³
+    assert all(c.max_abs_diff["log_volume_scale"] <= 1e-4 for c in cases)  # the uncertainty head's, in the graph
     meta = _props(result.path)
     hparams = read_checkpoint(volume_checkpoint)["hyper_parameters"]
     assert meta["task"] == "volume" and meta["trained"] is True
@@ -37,7 +38,7 @@ def test_volume_export_dynamic_batch_and_points(volume_onnx, volume_checkpoint):
     assert meta["preprocessing"]["padding"] == "repeat" and meta["preprocessing"]["test_rotations"] == 3
     assert meta["units"]["volume"] == "m^3"
     assert [i["name"] for i in meta["inputs"]] == ["points", "mask"]
-    assert [o["name"] for o in meta["outputs"]] == ["volume", "semiaxes"]
+    assert [o["name"] for o in meta["outputs"]] == ["volume", "semiaxes", "log_volume_scale"]
     assert meta["config_digest"] == config_digest(hparams["config"])
     assert meta["package_version"] and meta["exporter"] == "dynamo"
 

@@ -225,3 +225,38 @@ def test_the_head_reads_the_centroids_depth_about_one_metre():
     torch.testing.assert_close(encoding.centroid[:, 0], clouds.mean(1))
     without = PointNet2Volume(depth_feature=False).encode(clouds).pooled
     assert encoding.pooled.shape == (2, 512 + 1) and without.shape == (2, 512)
+
+
+def test_the_uncertainty_head_adds_a_bounded_scale_and_leaves_the_volume_alone():
+    from greenhouse_vision.models.pointnet2 import LOG_SCALE_MAX, LOG_SCALE_MIN, LOG_SCALE_PRIOR
+
+    plain = _randomise_head(PointNet2Volume(test_rotations=3))
+    torch.manual_seed(0)
+    headed = PointNet2Volume(uncertainty_head=True, test_rotations=3)
+    state = {k: v for k, v in plain.state_dict().items() if not k.startswith(f"head.{len(plain.head) - 1}.")}
+    headed.load_state_dict(state, strict=False)
+    scale_row = torch.randn(headed.head[-1].weight.shape[1], generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():  # the first four rows are the plain model's, the fifth a random scale
+        headed.head[-1].weight.copy_(torch.cat([plain.head[-1].weight, 0.5 * scale_row[None]]))
+        headed.head[-1].bias.copy_(torch.cat([plain.head[-1].bias, torch.tensor([0.3])]))
+    headed.eval()
+    assert sum(p.numel() for p in headed.parameters()) == sum(p.numel() for p in plain.parameters()) + 201
+    clouds = torch.cat([_fruit(80), _fruit(80, radius=0.04, seed=1), _fruit(80, depth=0.5, seed=2)])
+    with torch.no_grad():
+        want, out = plain(clouds), headed(clouds)
+        hidden = [headed.head[:-1](headed.encode(_roll(clouds, 2 * math.pi * k / 3)).pooled) for k in range(3)]
+    for key in ("log_volume", "volume", "log_semiaxes", "semiaxes", "log_volume_spread"):
+        torch.testing.assert_close(out[key], want[key])
+    raw = torch.stack([h @ (0.5 * scale_row) + 0.3 for h in hidden]).mean(0)  # the views' mean log scale
+    torch.testing.assert_close(out["log_volume_scale"], (raw + LOG_SCALE_PRIOR).clamp(LOG_SCALE_MIN, LOG_SCALE_MAX))
+    assert "log_volume_scale" not in want
+    with torch.no_grad():  # bounded both ways, and at the prior (a 10 % error) when untrained
+        headed.head[-1].bias[-1] = 50.0
+        assert torch.allclose(headed(clouds)["log_volume_scale"], torch.tensor(math.log(5.0)))
+        headed.head[-1].bias[-1] = -50.0
+        assert torch.allclose(headed(clouds)["log_volume_scale"], torch.tensor(math.log(1e-3)))
+    fresh = PointNet2Volume(uncertainty_head=True, semiaxes_head=False).eval()
+    with torch.no_grad():
+        untrained = fresh(clouds)
+    assert "semiaxes" not in untrained
+    torch.testing.assert_close(untrained["log_volume_scale"], torch.full((3,), math.log(0.1)))

@@ -190,3 +190,16 @@ def test_yield_report_fuses_views_by_inverse_variance_and_leaves_flagged_crops_o
     # the frame's calibrated total is T1's view alone: its lognormal mean 100·e^(σ²/2)
     assert frame["calibrated_total_cm3"] == pytest.approx(100 * math.exp(0.005))
     assert "1 objects flagged" in yield_markdown({"m": report})
+
+
+def test_ignored_features_are_left_out_as_if_the_rows_never_had_them():
+    rows = _rows(600, seed=7, fail_every=10)
+    ablated = calibrate(rows, ignore=["log_points"])
+    stripped = [{k: v for k, v in r.items() if k != "u_log_points"} for r in rows]
+    without = calibrate(stripped)
+    assert set(ablated) == set(without) == {"near", "far", ENSEMBLE}
+    for name in ablated:
+        assert ablated[name].to_dict() == without[name].to_dict()
+    assert "log_points" in calibrate(rows)["near"].features and "log_points" not in ablated["near"].features
+    with pytest.raises(ValueError, match=r"unknown uncertainty features \['log_pionts'\] to ignore"):
+        calibrate(rows, ignore=["log_pionts"])

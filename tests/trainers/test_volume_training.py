@@ -207,16 +207,19 @@ def test_real_crop_directory_is_split_by_object_and_tested(tmp_path):
 def test_the_test_sets_report_interval_coverage_and_the_run_keeps_its_calibration(tmp_path, caplog):
     from greenhouse_vision.uncertainty import load_calibrations
 
-    overrides = _tiny(tmp_path, "data.synthetic.val_count=40", "data.synthetic.test_count=40")
+    overrides = _tiny(tmp_path, "data.synthetic.val_count=64", "data.synthetic.test_count=40")
     metrics = run_training(ROOT / "configs" / "volume" / "pointnet2.yaml", overrides)
+    # every epoch's validation: intervals calibrated on half of the split, scored on the other half
+    assert 0.0 <= metrics["val"]["val/coverage90"] <= 1.0 and metrics["val"]["val/interval_width"] > 0
     coverage = {k: v for k, v in metrics["test"].items() if k.endswith("/coverage90")}
     assert coverage and all(0.0 <= v <= 1.0 for v in coverage.values())
     assert all(metrics["test"][k.replace("coverage90", "interval_width")] > 0 for k in coverage)
     calibrations, extra = load_calibrations(Path(metrics["run_dir"]) / "calibration.json")
     (calibration,) = calibrations.values()
-    assert calibration.method == "pointnet2_volume" and calibration.count == 40
+    assert calibration.method == "pointnet2_volume" and calibration.count == 64
     assert extra == {"data": "validation split"}
-    assert {"log_distance", "log_points", "log_volume"} >= set(calibration.features)
+    # the shipped config's uncertainty head: its predicted scale is one of the calibration's features
+    assert {"log_distance", "log_points", "log_volume", "log_scale"} >= set(calibration.features) >= {"log_scale"}
     # the best checkpoint carries the same calibration: load(ckpt) and its ONNX export give error bars by themselves
     import logging
 
