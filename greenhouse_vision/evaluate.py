@@ -16,7 +16,14 @@ import sys
 from pathlib import Path
 
 ENSEMBLE = "ensemble"  # trainers.calibration.ENSEMBLE, named here so that parsing needs no torch import
-UNCERTAINTY_KEYS = ("coverage", "sharpness", "mrve_calibrated", "flagged_rate", "widest10_error_share")
+UNCERTAINTY_KEYS = (
+    "coverage",
+    "sharpness",
+    "mrve_calibrated",
+    "flagged_rate",
+    "widest10_error_share",
+    "top10_error_share",
+)
 
 
 def parse_args(argv=None) -> argparse.Namespace:

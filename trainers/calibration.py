@@ -244,22 +244,24 @@ def ensemble_rows(rows: list[dict], calibrations: dict[str, Calibration], flag_w
     return out
 
 
-def _widest_share(mine: list[dict], fraction: float = 0.1) -> float | None:
+def _widest_share(mine: list[dict], fraction: float = 0.1, oracle: bool = False) -> float | None:
     """The share of the total absolute volume error (cm³) in the ``fraction`` of crops with the widest intervals
-    in cm³: what leaving them out of a yield total would remove."""
+    in cm³: what leaving them out of a yield total would remove. The error is the calibrated volume's (the one a
+    yield report sums). ``oracle`` ranks by the error itself instead: the most any flag of that many crops could
+    remove (errors of similar size everywhere leave little for any flag to find)."""
     usable = [r for r in mine if r.get("covered") is not None and r["found"]]
     if len(usable) < 10:
         return None
     width = np.array([r["upper_cm3"] - r["lower_cm3"] for r in usable])
-    error = np.array([abs(r["volume_cm3"] - r["true_volume_cm3"]) for r in usable])
-    widest = np.argsort(-width)[: max(1, round(fraction * len(usable)))]
+    error = np.array([abs(r["calibrated_cm3"] - r["true_volume_cm3"]) for r in usable])
+    widest = np.argsort(-(error if oracle else width))[: max(1, round(fraction * len(usable)))]
     return float(error[widest].sum() / error.sum()) if error.sum() > 0 else None
 
 
 def uncertainty_summary(rows: list[dict]) -> dict[str, dict]:
     """Per method with intervals: ``coverage`` (of the 90 % intervals, found crops with truth), ``sharpness``
     (median interval width over the volume), ``mrve_calibrated`` (MRVE of the bias-corrected volumes, failures
-    as 1), ``flagged_rate`` and ``widest10_error_share``."""
+    as 1), ``flagged_rate``, ``widest10_error_share`` and ``top10_error_share`` (the oracle's: `_widest_share`)."""
     summary = {}
     for method, mine in _by_method(rows).items():
         covered = [r["covered"] for r in mine if r.get("covered") is not None]
@@ -279,6 +281,7 @@ def uncertainty_summary(rows: list[dict]) -> dict[str, dict]:
             "mrve_calibrated": float(np.mean(rve)) if rve else None,
             "flagged_rate": float(np.mean([bool(r["flagged"]) for r in found])),
             "widest10_error_share": _widest_share(mine),
+            "top10_error_share": _widest_share(mine, oracle=True),
         }
     return summary
 

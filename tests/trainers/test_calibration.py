@@ -111,16 +111,22 @@ def test_flags_and_the_error_share_of_the_widest_intervals(calibrations):
     assert flagged and all(r["upper_cm3"] - r["lower_cm3"] > 0.5 * r["volume_cm3"] for r in flagged)
     assert all(not r["flagged"] for r in near if r["distance_m"] < 0.5)  # σ < 0.05 there: never half as wide
     assert intervals["near"]["flagged_rate"] == pytest.approx(len(flagged) / len(near))
-    # the widest 10 % in cm³ by hand: 20 crops with widths 1 … 20 cm³ and errors 1 cm³, but 5 cm³ for the two
-    # widest: they hold 10 of the 28 cm³ of error
+    # the widest 10 % in cm³ by hand: 20 crops with widths 1 … 20 cm³ and calibrated errors 1 cm³, but 5 cm³ for
+    # the two widest: they hold 10 of the 28 cm³ of error (the raw volumes, all 10 cm³ off, are not what a yield
+    # report sums)
     hand = []
     for i in range(20):
         error = 5.0 if i >= 18 else 1.0
         hand.append(
             {"method": "m", "found": True, "covered": True, "lower_cm3": 100.0, "upper_cm3": 101.0 + i}
-            | {"volume_cm3": 100.0 + error, "true_volume_cm3": 100.0, "calibrated_cm3": 100.0, "flagged": False}
+            | {"volume_cm3": 90.0, "true_volume_cm3": 100.0, "calibrated_cm3": 100.0 + error, "flagged": False}
         )
     assert _widest_share(hand) == pytest.approx(10 / 28)
+    assert _widest_share(hand, oracle=True) == pytest.approx(10 / 28)  # the widest are the worst here
+    hand[0]["calibrated_cm3"] = 120.0  # the narrowest interval now holds the largest error: only the oracle finds it
+    assert _widest_share(hand) == pytest.approx(10 / 47)
+    assert _widest_share(hand, oracle=True) == pytest.approx(25 / 47)
+    assert intervals["near"]["top10_error_share"] >= intervals["near"]["widest10_error_share"]
 
 
 def test_reports(calibrations):
