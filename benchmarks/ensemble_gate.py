@@ -97,12 +97,8 @@ def main(argv=None) -> None:
     calibration, test = load(args.calibration_rows, args.regressor), load(args.test_rows, args.regressor)
     gate = Gate(calibration)
     truth = test["true"]
-    foresight = np.where(
-        np.isfinite(test["fit"])
-        & (np.abs(np.nan_to_num(test["fit"], nan=np.inf) - truth) < np.abs(test["net"] - truth)),
-        test["fit"],
-        test["net"],
-    )
+    fit_better = np.abs(np.nan_to_num(test["fit"], nan=np.inf) - truth) < np.abs(test["net"] - truth)
+    foresight = np.where(np.isfinite(test["fit"]) & fit_better, test["fit"], test["net"])
     estimates = {
         "ransac (calibrated; failures as 1)": np.where(np.isfinite(test["fit"]), test["fit"], np.inf),
         f"{args.regressor} (calibrated)": test["net"],
