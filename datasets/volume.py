@@ -116,6 +116,10 @@ class PointCloudSet(torch.utils.data.Dataset):
     Without ``augment`` (evaluation), resampling is seeded by ``seed + index`` so each item is fixed and small crops
     repeat their points evenly, as at inference (`evaluate.py`, the ONNX runtime); with it, subsets and repeats are
     drawn from the global torch RNG (seeded per worker by Lightning's ``seed_everything(workers=True)``).
+
+    ``padding`` is the model's (its ``padding`` attribute, as inference prepares crops for it): ``"repeat"`` fills
+    a small crop with repeats of its points; ``"mask"`` keeps every point once and pads with masked zeros (the
+    hybrid, whose fitter must not draw a point twice into one minimal sample). Larger crops give a subset either way.
     """
 
     def __init__(
@@ -125,9 +129,13 @@ class PointCloudSet(torch.utils.data.Dataset):
         augment: Augment | None = None,
         seed: int = 0,
         colors: bool = False,
+        padding: str = "repeat",
     ):
         if num_points < MIN_POINTS:
             raise ValueError(f"num_points must be ≥ {MIN_POINTS}, got {num_points}")
+        if padding not in ("repeat", "mask"):
+            raise ValueError(f"unknown padding {padding!r}; valid: 'repeat', 'mask'")
+        self.padding = padding
         self.crops = list(crops)
         self.num_points = num_points
         self.augment = augment
@@ -140,17 +148,25 @@ class PointCloudSet(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict[str, Tensor]:
         crop = self.crops[index]
         generator = None if self.augment else torch.Generator().manual_seed(self.seed + index)
-        pick = resample_indices(len(crop.points), self.num_points, generator, "random" if self.augment else "even")
+        count = len(crop.points)
+        if self.padding == "mask" and count < self.num_points:  # every point once, in a random order when training
+            pick = torch.randperm(count, generator=generator) if self.augment else torch.arange(count)
+        else:
+            pick = resample_indices(count, self.num_points, generator, "random" if self.augment else "even")
         points = torch.as_tensor(np.asarray(crop.points), dtype=torch.float32)[pick]
+        valid = len(pick)
         volume = float("nan") if crop.volume is None else float(crop.volume)
         semiaxes = torch.full((3,), float("nan"))
         if crop.semiaxes is not None:
             semiaxes = torch.as_tensor(np.sort(np.asarray(crop.semiaxes, dtype=np.float32))[::-1].copy())
         if self.augment is not None:
             points, volume, semiaxes = self._augment(points, volume, semiaxes)
+        mask = torch.arange(self.num_points) < valid
+        if valid < self.num_points:  # masked zero rows after the crop's points
+            points = torch.cat([points, points.new_zeros(self.num_points - valid, 3)])
         item = {
             "points": points,
-            "mask": torch.ones(self.num_points, dtype=torch.bool),
+            "mask": mask,
             "volume": torch.tensor(volume, dtype=torch.float32),
             "semiaxes": semiaxes,
             "weight": torch.tensor(float(crop.extra.get("label_weight", 1.0)), dtype=torch.float32),
@@ -159,7 +175,7 @@ class PointCloudSet(torch.utils.data.Dataset):
         if self.colors:
             rgb = torch.zeros(self.num_points, 3)
             if crop.colors is not None:
-                rgb = torch.as_tensor(np.asarray(crop.colors), dtype=torch.float32)[pick] / 255.0
+                rgb[:valid] = torch.as_tensor(np.asarray(crop.colors), dtype=torch.float32)[pick] / 255.0
             item["colors"] = rgb
         return item
 

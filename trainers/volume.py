@@ -27,6 +27,7 @@ from greenhouse_vision.datasets.synthetic.parallel import generate_many
 from greenhouse_vision.datasets.volume import Augment, PointCloudSet, check_crops, split_crops
 from greenhouse_vision.models import build_model, list_models
 from greenhouse_vision.models.losses import VolumeLoss
+from greenhouse_vision.models.registry import registered
 from greenhouse_vision.trainers.checkpoints import check_same_model, model_state_dict, read_checkpoint
 from greenhouse_vision.trainers.common import OptimConfig, RunConfig, build_optimizer, make_loader
 from greenhouse_vision.trainers.config import to_dict
@@ -213,11 +214,16 @@ def _trained(network: nn.Module, hparams: dict, source: str, trained: bool) -> T
 
 
 class VolumeDataModule(L.LightningDataModule):
-    """Synthetic crops generated once per split in memory (seeded), plus real crop directories."""
+    """Synthetic crops generated once per split in memory (seeded), plus real crop directories.
 
-    def __init__(self, config: VolumeDataConfig, teacher: TeacherConfig | None = None):
+    ``padding``: how the model is fed crops smaller than ``num_points`` at inference (its ``padding`` attribute:
+    repeats, or masked zeros for the hybrid), so that it trains, validates and tests on crops prepared the same way.
+    """
+
+    def __init__(self, config: VolumeDataConfig, teacher: TeacherConfig | None = None, padding: str = "repeat"):
         super().__init__()
         self.config = config
+        self.padding = padding
         self.teacher = teacher or TeacherConfig()
         self.pseudo_label_stats: dict = {}
         self.train_set = self.val_set = None
@@ -268,8 +274,8 @@ class VolumeDataModule(L.LightningDataModule):
                 self._pseudo_label(train, "train")
                 if self.teacher.label_val:
                     self._pseudo_label(val, "val")
-            self.train_set = PointCloudSet(train, c.num_points, c.augment, colors=c.colors)
-            self.val_set = PointCloudSet(val, c.num_points, seed=1, colors=c.colors)
+            self.train_set = PointCloudSet(train, c.num_points, c.augment, **self._fed)
+            self.val_set = PointCloudSet(val, c.num_points, seed=1, **self._fed)
             log.info("volume data: %d train and %d val crops", len(train), len(val))
         if stage in (None, "test") and not self.test_sets:
             if s.enabled and s.test_count > 0:
@@ -277,9 +283,13 @@ class VolumeDataModule(L.LightningDataModule):
                     spec = named_set(name)
                     make = partial(generate_crop, spec, s.test_seed)
                     crops = self._synthetic(s.test_count, f"test {name}", make)
-                    self.test_sets[name] = PointCloudSet(crops, c.num_points, seed=2, colors=c.colors)
+                    self.test_sets[name] = PointCloudSet(crops, c.num_points, seed=2, **self._fed)
             if real.get("test"):
-                self.test_sets["crops"] = PointCloudSet(real["test"], c.num_points, seed=2, colors=c.colors)
+                self.test_sets["crops"] = PointCloudSet(real["test"], c.num_points, seed=2, **self._fed)
+
+    @property
+    def _fed(self) -> dict:
+        return {"colors": self.config.colors, "padding": self.padding}
 
     def _pseudo_label(self, crops: list[Crop], split: str) -> None:
         show = self.trainer is None or (self.trainer.is_global_zero and self.trainer.progress_bar_callback is not None)
@@ -503,4 +513,7 @@ def build(config: VolumeConfig) -> tuple[VolumeTask, VolumeDataModule]:
     if teacher.enabled and teacher.cache_dir is None:  # next to the data: the crop folder, else the run outputs
         root = Path(config.data.crops.root) / ".pseudo_labels" if config.data.crops.root else None
         teacher = replace(teacher, cache_dir=str(root or Path(config.output_dir) / "pseudo_labels"))
-    return VolumeTask.from_config(config), VolumeDataModule(config.data, teacher)
+    if config.model.name not in list_models("regressor"):
+        raise ValueError(f"unknown regressor {config.model.name!r}; valid regressors: {list_models('regressor')}")
+    padding = getattr(registered(config.model.name), "padding", "repeat")  # as inference will feed it
+    return VolumeTask.from_config(config), VolumeDataModule(config.data, teacher, padding)

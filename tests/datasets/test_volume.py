@@ -50,6 +50,35 @@ def test_point_cloud_set_items_and_determinism():
     assert torch.isclose(item["volume"], torch.tensor(1e-4))
 
 
+def test_mask_padding_keeps_every_point_once_as_inference_feeds_the_hybrid():
+    from greenhouse_vision.preprocess import pad_crops
+
+    crops = [_crop(40, seed=0), _crop(900, seed=1)]
+    crops[0].colors = np.full((40, 3), 255, dtype=np.uint8)
+    crops[1].colors = np.zeros((900, 3), dtype=np.uint8)
+    evaluation = PointCloudSet(crops, num_points=128, seed=5, padding="mask", colors=True)
+    small, large = evaluation[0], evaluation[1]
+    assert small["points"].shape == (128, 3) and int(small["mask"].sum()) == 40 and bool(small["mask"][:40].all())
+    torch.testing.assert_close(small["points"][:40].double(), torch.as_tensor(crops[0].points))  # in order, once
+    assert bool((small["points"][40:] == 0).all()) and bool((small["colors"][40:] == 0).all())
+    assert bool((small["colors"][:40] == 1).all())
+    assert bool(large["mask"].all()) and len(torch.unique(large["points"], dim=0)) == 128  # a subset, no repeats
+    # what inference gives the model: the same points, the same mask
+    points, mask = pad_crops([crops[0].points], 128, np.random.default_rng(0), "mask")
+    assert points.shape == (1, 40, 3) and bool(mask.all())  # (inference pads to the batch's widest crop)
+    np.testing.assert_allclose(points[0], small["points"][:40].numpy(), rtol=0, atol=1e-7)
+    augmented = PointCloudSet(crops, 128, Augment(rotate_deg=0, jitter_m=0.0), padding="mask")[0]
+    assert int(augmented["mask"].sum()) == 40 and bool((augmented["points"][40:] == 0).all())
+    got = augmented["points"][:40].double().numpy()
+    order = lambda a: a[np.lexsort(a.T[::-1])]  # noqa: E731
+    np.testing.assert_allclose(order(got), order(np.asarray(crops[0].points)), atol=1e-6)  # each point once
+    assert not np.allclose(got, crops[0].points, atol=1e-6)  # shuffled: training draws its own order
+    repeated = PointCloudSet(crops, 128, seed=5)[0]  # the regressor's default: repeats fill the crop
+    assert bool(repeated["mask"].all())
+    with pytest.raises(ValueError, match="valid: 'repeat', 'mask'"):
+        PointCloudSet(crops, 128, padding="zeros")
+
+
 def test_augmentation_keeps_depth_and_scales_volume():
     crop = _crop(64)
     rotated = PointCloudSet([crop], 64, Augment(rotate_deg=180, jitter_m=0.0))[0]["points"].double()

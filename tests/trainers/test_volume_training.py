@@ -240,3 +240,14 @@ def test_the_test_sets_report_interval_coverage_and_the_run_keeps_its_calibratio
         assert load_model(best, test_rotations=rolls + 1).calibration is None
     assert f"is for {rolls} test-time rolls, not {rolls + 1}" in caplog.text
     assert load_model(best, test_rotations=rolls).calibration == calibration.to_dict()
+
+
+def test_each_model_trains_on_crops_padded_as_inference_will_feed_it():
+    from greenhouse_vision.trainers.volume import build
+
+    for name, padding in (("pointnet2", "repeat"), ("hybrid_realsense", "mask")):
+        config = load_run_config(ROOT / "configs" / "volume" / f"{name}.yaml", TINY)
+        task, datamodule = build(config)
+        assert datamodule.padding == padding == task.model.padding
+        datamodule.setup("fit")
+        assert datamodule.train_set.padding == datamodule.val_set.padding == padding
