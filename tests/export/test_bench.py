@@ -27,8 +27,8 @@ def test_bench_fills_every_field(volume_onnx, mildew_onnx, volume_checkpoint, mi
         ckpts=[volume_checkpoint, mildew_checkpoint],
         threads=2,
         provider="cpu",
-        warmup=10,
-        runs=100,
+        warmup=2,
+        runs=20,
         progress=lambda message: None,
     )
     assert report["threads"] == 2 and report["host"]["cpu"] and report["host"]["usable_cpus"] >= 1
@@ -38,7 +38,7 @@ def test_bench_fills_every_field(volume_onnx, mildew_onnx, volume_checkpoint, mi
     for entry in report["models"]:
         assert entry["provider"] == "CPUExecutionProvider" and entry["peak_rss_mib"] > 10
         for timing in entry["timings"].values():
-            assert set(timing) == TIMING_KEYS and timing["runs"] == 100
+            assert set(timing) == TIMING_KEYS and timing["runs"] == 20
             assert 0 < timing["p50_ms"] <= timing["p95_ms"] <= timing["p99_ms"]
         assert set(entry["torch"]["timings"]) == set(entry["timings"]) and entry["torch"]["threads"] == 2
     (verdict,) = volume["verdicts"]

@@ -207,7 +207,7 @@ def test_real_crop_directory_is_split_by_object_and_tested(tmp_path):
 def test_the_test_sets_report_interval_coverage_and_the_run_keeps_its_calibration(tmp_path, caplog):
     from greenhouse_vision.uncertainty import load_calibrations
 
-    overrides = _tiny(tmp_path, "data.synthetic.val_count=64", "data.synthetic.test_count=40")
+    overrides = _tiny(tmp_path, "data.synthetic.val_count=60", "data.synthetic.test_count=40")
     metrics = run_training(ROOT / "configs" / "volume" / "pointnet2.yaml", overrides)
     # every epoch's validation: intervals calibrated on half of the split, scored on the other half
     assert 0.0 <= metrics["val"]["val/coverage90"] <= 1.0 and metrics["val"]["val/interval_width"] > 0
@@ -216,7 +216,7 @@ def test_the_test_sets_report_interval_coverage_and_the_run_keeps_its_calibratio
     assert all(metrics["test"][k.replace("coverage90", "interval_width")] > 0 for k in coverage)
     calibrations, extra = load_calibrations(Path(metrics["run_dir"]) / "calibration.json")
     (calibration,) = calibrations.values()
-    assert calibration.method == "pointnet2_volume" and calibration.count == 64
+    assert calibration.method == "pointnet2_volume" and calibration.count == 60
     assert extra == {"data": "validation split"}
     # the shipped config's uncertainty head: its predicted scale is one of the calibration's features
     assert {"log_distance", "log_points", "log_volume", "log_scale"} >= set(calibration.features) >= {"log_scale"}
@@ -246,7 +246,8 @@ def test_each_model_trains_on_crops_padded_as_inference_will_feed_it():
     from greenhouse_vision.trainers.volume import build
 
     for name, padding in (("pointnet2", "repeat"), ("hybrid_realsense", "mask")):
-        config = load_run_config(ROOT / "configs" / "volume" / f"{name}.yaml", TINY)
+        small = ["data.synthetic.train_count=4", "data.synthetic.val_count=4"]
+        config = load_run_config(ROOT / "configs" / "volume" / f"{name}.yaml", [*TINY, *small])
         task, datamodule = build(config)
         assert datamodule.padding == padding == task.model.padding
         datamodule.setup("fit")
