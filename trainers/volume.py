@@ -27,7 +27,6 @@ from greenhouse_vision.datasets.synthetic.parallel import generate_many
 from greenhouse_vision.datasets.volume import Augment, PointCloudSet, check_crops, split_crops
 from greenhouse_vision.models import build_model, list_models
 from greenhouse_vision.models.losses import VolumeLoss
-from greenhouse_vision.models.registry import registered
 from greenhouse_vision.trainers.checkpoints import check_same_model, model_state_dict, read_checkpoint
 from greenhouse_vision.trainers.common import OptimConfig, RunConfig, build_optimizer, make_loader
 from greenhouse_vision.trainers.config import to_dict
@@ -513,7 +512,6 @@ def build(config: VolumeConfig) -> tuple[VolumeTask, VolumeDataModule]:
     if teacher.enabled and teacher.cache_dir is None:  # next to the data: the crop folder, else the run outputs
         root = Path(config.data.crops.root) / ".pseudo_labels" if config.data.crops.root else None
         teacher = replace(teacher, cache_dir=str(root or Path(config.output_dir) / "pseudo_labels"))
-    if config.model.name not in list_models("regressor"):
-        raise ValueError(f"unknown regressor {config.model.name!r}; valid regressors: {list_models('regressor')}")
-    padding = getattr(registered(config.model.name), "padding", "repeat")  # as inference will feed it
-    return VolumeTask.from_config(config), VolumeDataModule(config.data, teacher, padding)
+    task = VolumeTask.from_config(config)
+    padding = getattr(task.model, "padding", "repeat")  # as inference will feed the model
+    return task, VolumeDataModule(config.data, teacher, padding)
