@@ -52,5 +52,9 @@ def test_the_scale_term_is_the_laplace_nll_and_trains_only_the_scale():
     best = torch.log(errors).requires_grad_()
     VolumeLoss(scale_weight=1.0)({"log_volume": predicted.detach(), "log_volume_scale": best}, _batch(true)).backward()
     torch.testing.assert_close(best.grad, torch.zeros(2, dtype=torch.float64))
+    weighted = VolumeLoss(scale_weight=0.2)(out, _batch(true, weight=[1.0, 0.25])).item()  # label weights apply
+    assert weighted == pytest.approx(
+        (errors[0] + 0.25 * errors[1]).item() / 1.25 + 0.2 * (nll[0] + 0.25 * nll[1]).item() / 1.25
+    )
     off = VolumeLoss(scale_weight=0.0)(out, _batch(true))  # weight 0: the head's output is ignored
     assert off.item() == pytest.approx(errors.mean().item())
