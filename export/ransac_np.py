@@ -539,8 +539,8 @@ def central_components(
     max_points: int = 256,
     candidates: int = 1,
 ) -> np.ndarray:
-    """`models.ops.segment.central_components` for one crop ``(N, 3)``: masks ``(candidates, N)`` of its biggest
-    connected components near the lateral centre, biggest first (all-False rows where it has fewer)."""
+    """`models.ops.segment.central_components` for one crop ``(N, 3)``: masks ``(candidates, N)`` of the connected
+    components with the most points near its lateral centre, most first (all-False rows where it has fewer)."""
     points = np.asarray(points, dtype=np.float64)
     valid = np.ones(len(points), bool) if mask is None else np.asarray(mask, bool).copy()
     valid &= np.isfinite(points).all(-1)
@@ -584,9 +584,8 @@ def _pick(labels, valid, points, central_fraction: float, candidates: int) -> np
     sizes = np.bincount(labels, weights=valid, minlength=count).astype(np.int64)
     center, half = _lateral_window(points[:, :2], valid)
     near = valid & (np.abs(np.nan_to_num(points[:, :2]) - center) <= central_fraction * half).all(-1)
-    central = np.zeros(count, bool)
-    central[labels[near]] = True
-    score = np.where(central, sizes, 0)
+    central = np.bincount(labels[near], minlength=count).astype(np.int64)  # central points per label
+    score = np.where(central > 0, central * (count + 1) + sizes, 0)  # most central first, then the bigger
     if score.max(initial=0) <= 0:
         score = sizes
     chosen = np.argsort(-score, kind="stable")[: min(candidates, count)]

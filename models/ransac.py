@@ -103,7 +103,7 @@ class RansacEllipsoid(nn.Module):
         refit: a final Sampson-weighted least-squares refit on the winner's inliers, kept if it scores no worse.
         chunk_elements: hypotheses × points evaluated at once, bounding memory (≈ 12 bytes each).
         dim: 3 for ellipsoids, 2 for ellipses.
-        segment: fit each crop's largest connected component near its centre (`models.ops.segment`), for crops
+        segment: fit the connected component that fills each crop's centre (`models.ops.segment`), for crops
             straight from a detector box (board, leaves or a neighbour in it); ellipsoids only.
         scoring: ``"marginal"`` (MSAC averaged over a uniform prior on the threshold up to ``threshold``: no
             threshold to tune) or ``"count"`` (the thesis's inlier count at ``threshold``).
@@ -112,7 +112,8 @@ class RansacEllipsoid(nn.Module):
             ``min_semiaxis`` / ``max_semiaxis`` are not given) or None (no size prior); ellipsoids only.
         min_explained: when segmenting, a fit with fewer than this fraction of its component's points within
             ``EXPLAINED_WITHIN`` thresholds of it is rejected (``status``: explains too little).
-        segment_candidates: central components tried per crop, biggest first, until one gives a plausible fit.
+        segment_candidates: central components tried per crop, most central first, until one gives a plausible
+            fit.
         score_points: clouds with more valid points score hypotheses and run LO on an even subset of this many
             (the refit and the inliers use every point); None scores every point.
         rescale: after the search, LO again with the threshold at ``rescale`` × the winner's robust residual
@@ -240,7 +241,7 @@ class RansacEllipsoid(nn.Module):
             return self._fit(points, mask, generator, seeds)
         mask = check_points(points, mask, self.dim)
         dropped = (mask & ~torch.isfinite(points).all(-1)).sum(1)
-        # the fruit's own points of a crop cut from a detector box; the next central component where the biggest
+        # the fruit's own points of a crop cut from a detector box; the next central component where the first
         # is a leaf or the board and gives no plausible fruit
         components = central_components(points, mask, candidates=self.segment_candidates)  # (B, k, N)
         fit = self._fit(points, components[:, 0], generator, seeds)

@@ -1,9 +1,10 @@
-"""The fruit's own points in a crop cut from a detector box: the largest connected component near the centre.
+"""The fruit's own points in a crop cut from a detector box: the connected component that fills its centre.
 
 A box holds the fruit and whatever else the camera saw through it: the board behind (centimetres deeper), a leaf
 in front, part of a neighbour. Points closer than ``radius_factor`` × the crop's median nearest-neighbour spacing
-are linked; the components of that graph are the surfaces, and the fruit is the biggest one among those that
-come near the crop's lateral centre (the box is centred on the fruit).
+are linked; the components of that graph are the surfaces, and the fruit is the one with the most points in the
+crop's lateral centre (the box is centred on the fruit; the board behind it can be bigger, a ring around the
+fruit's shadow, but holds few of the centre's points).
 """
 
 from __future__ import annotations
@@ -29,9 +30,9 @@ def _link_radius_sq(points: Tensor, valid: Tensor, radius_factor: float) -> tupl
 
 
 def _pick(labels: Tensor, valid: Tensor, points: Tensor, central_fraction: float, candidates: int = 1) -> Tensor:
-    """Per cloud, the ``candidates`` biggest components with a point within ``central_fraction`` of the crop's
-    lateral half-size of its centre (the biggest overall when none is), biggest first, as masks ``(B, k, N)`` (an
-    all-False mask where a cloud has fewer components)."""
+    """Per cloud, the ``candidates`` components with the most points within ``central_fraction`` of the crop's
+    lateral half-size of its centre (ties: the bigger first; the biggest overall when none has such a point), as
+    masks ``(B, k, N)`` (an all-False mask where a cloud has fewer components)."""
     batch, count = labels.shape
     sizes = torch.zeros(batch, count, dtype=torch.long, device=labels.device)
     sizes.scatter_add_(1, labels, valid.long())  # (B, N): points per component label
@@ -39,10 +40,12 @@ def _pick(labels: Tensor, valid: Tensor, points: Tensor, central_fraction: float
     xy = points[..., :2]
     near = valid & ((xy - center.unsqueeze(1)).abs() <= central_fraction * half.unsqueeze(1)).all(-1)  # (B, N)
     central = torch.zeros(batch, count, dtype=torch.long, device=labels.device)
-    central = central.scatter_reduce(1, labels, near.long(), reduce="amax") > 0  # (B, N): label has a central point
-    score = torch.where(central, sizes, torch.zeros_like(sizes))
+    central = central.scatter_add(1, labels, near.long())  # (B, N): central points per label
+    # most central points first, then the bigger: the board's ring around the fruit's shadow is bigger than the
+    # fruit but holds few of the window's points
+    score = torch.where(central > 0, central * (count + 1) + sizes, torch.zeros_like(sizes))
     score = torch.where(score.amax(1, keepdim=True) > 0, score, sizes)
-    top, chosen = score.topk(min(candidates, count), dim=1)  # (B, k): the winning labels, biggest first
+    top, chosen = score.topk(min(candidates, count), dim=1)  # (B, k): the winning labels, most central first
     masks = valid.unsqueeze(1) & (labels.unsqueeze(1) == chosen.unsqueeze(-1)) & (top > 0).unsqueeze(-1)
     if masks.shape[1] < candidates:
         masks = torch.cat([masks, masks.new_zeros(batch, candidates - masks.shape[1], count)], dim=1)
@@ -78,8 +81,8 @@ def central_component(
     max_rounds: int = 200,
     max_points: int = 256,
 ) -> Tensor:
-    """Mask ``(B, N)`` of each crop's fruit: its largest connected component near the lateral centre (the first
-    of `central_components`; the arguments are theirs)."""
+    """Mask ``(B, N)`` of each crop's fruit: the connected component with the most points near its lateral
+    centre (the first of `central_components`; the arguments are theirs)."""
     return central_components(points, mask, radius_factor, central_fraction, neighbours, max_rounds, max_points)[:, 0]
 
 
@@ -93,8 +96,8 @@ def central_components(
     max_points: int = 256,
     candidates: int = 1,
 ) -> Tensor:
-    """Masks ``(B, k, N)`` of each crop's ``candidates`` largest connected components near the lateral centre,
-    biggest first: the fruit, and what to try when the biggest is a leaf or the board.
+    """Masks ``(B, k, N)`` of each crop's ``candidates`` connected components with the most points near its
+    lateral centre, most first (ties: the bigger): the fruit, and what to try when the first is a leaf or the board.
 
     The graph links each point to those of its ``neighbours`` nearest that lie within ``radius_factor`` × the
     crop's median nearest-neighbour distance (both ways); components come from min-label propagation with
@@ -105,8 +108,8 @@ def central_components(
             thousand points).
         mask: ``(B, N)`` valid points (default all).
         radius_factor: the link radius in median nearest-neighbour distances.
-        central_fraction: a component counts as central when one of its points lies within this fraction of the
-            crop's lateral half-extent of its lateral centre.
+        central_fraction: the central window: points within this fraction of the crop's lateral half-extent of
+            its lateral centre; components are ranked by their points in it (none in it: not a candidate).
         neighbours: links per point considered (k of the kNN graph).
         max_rounds: propagation rounds at most (it stops as soon as no label changes).
         max_points: larger crops are segmented on an even subset of this many points, every other point joining

@@ -154,6 +154,18 @@ def test_segmentation_is_the_torch_segmentation(crops):
     with_nan[::7] = np.nan
     expected = torch_components(torch.from_numpy(with_nan)[None], candidates=2)[0]
     assert np.array_equal(central_components(with_nan, candidates=2), expected.numpy())
+    # the board's ring around the fruit's shadow: ranked by central points, not size, in both
+    ring = np.concatenate([crops[0], _ring(1000, 0.04, 0.09) + [0, 0, 0.1] + crops[0].mean(0)])
+    expected = torch_components(torch.from_numpy(ring)[None], candidates=3)[0].numpy()
+    assert np.array_equal(central_components(ring, candidates=3), expected)
+    assert expected[0, : len(crops[0])].mean() > 0.9 and not expected[0, len(crops[0]) :].any()
+
+
+def _ring(count: int, inner: float, outer: float) -> np.ndarray:
+    """``count`` points of a flat annulus ``inner``–``outer`` metres from the origin in the x–y plane."""
+    rng = np.random.default_rng(11)
+    angle, radius = 2 * np.pi * rng.random(count), np.sqrt(inner**2 + (outer**2 - inner**2) * rng.random(count))
+    return np.stack([radius * np.cos(angle), radius * np.sin(angle), np.zeros(count)], 1)
 
 
 def test_known_answers_on_its_own():

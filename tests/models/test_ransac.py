@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from greenhouse_vision.models import build_model
+from greenhouse_vision.models import ransac as ransac_module
 from greenhouse_vision.models.ops import sample_subsets
 from greenhouse_vision.models.ops.segment import central_components
 from greenhouse_vision.models.ransac import CLASSIC, RansacEllipse, RansacEllipsoid, ransac_naive
@@ -259,25 +260,37 @@ def test_no_five_litre_tomato_the_size_bounds_say_why():
 
 
 def test_a_board_bigger_than_the_fruit_gives_way_to_the_fruit():
-    """The biggest central component is a board behind the fruit (no ellipsoid fits it): the next one is fitted."""
-    generator = torch.Generator().manual_seed(5)
-    center = torch.tensor([[0.0, 0.0, 0.8]], dtype=torch.float64)
-    semiaxes = torch.tensor([[0.03, 0.028, 0.025]], dtype=torch.float64)
-    fruit = surface_points(center, semiaxes, torch.eye(3, dtype=torch.float64).unsqueeze(0), 250, generator, cap=0.0)
-    fruit = fruit + 3e-4 * torch.randn(fruit.shape, generator=generator, dtype=torch.float64)
-    board = _board(600, torch.tensor([0.0, 0.0, 0.95], dtype=torch.float64), 0.06, generator)
-    points = torch.cat([board, fruit], dim=1)
+    """The board behind the fruit is bigger, but the fruit fills the centre: it is the first component, the board the
+    second, and the fit is the fruit's."""
+    points = _board_and_fruit(5)
     components = central_components(points, candidates=2)
-    assert components[0, 0, :600].float().mean() > 0.9 and components[0, 1, 600:].float().mean() > 0.9  # biggest first
+    assert components[0, 0, 600:].float().mean() > 0.9 and not components[0, 0, :600].any()
+    assert components[0, 1, :600].float().mean() > 0.9 and not components[0, 1, 600:].any()
     fit = RansacEllipsoid()(points, generator=torch.Generator().manual_seed(0))
-    assert fit.found.item() and _relative(fit.volume, 4 / 3 * math.pi * semiaxes.prod(-1)) < 0.03
+    assert fit.found.item() and _relative(fit.volume, torch.tensor(4 / 3 * math.pi * 0.03 * 0.028 * 0.025)) < 0.03
+    assert fit.inliers[0, 600:].float().mean() > 0.9 and not fit.inliers[0, :600].any()
+
+
+def test_when_the_first_component_gives_no_fruit_the_next_is_fitted(monkeypatch):
+    """Components handed over board first (as a leaf or the board can come first): the board gives no ellipsoid,
+    the next component is fitted; with one candidate only the board is tried."""
+    points = _board_and_fruit(5)
+    board = torch.zeros(1, 3, points.shape[1], dtype=torch.bool)
+    board[0, 0, :600], board[0, 1, 600:] = True, True
+
+    def board_first(points, mask, candidates):
+        return board[:, :candidates]
+
+    monkeypatch.setattr(ransac_module, "central_components", board_first)
+    fit = RansacEllipsoid()(points, generator=torch.Generator().manual_seed(0))
+    assert fit.found.item() and _relative(fit.volume, torch.tensor(4 / 3 * math.pi * 0.03 * 0.028 * 0.025)) < 0.03
     assert fit.inliers[0, 600:].float().mean() > 0.9 and not fit.inliers[0, :600].any()
     alone = RansacEllipsoid(segment_candidates=1)(points, generator=torch.Generator().manual_seed(0))
-    assert not alone.found.item()  # only the board was tried
+    assert not alone.found.item() and alone.reasons() == ["no ellipsoid passes the shape and size filters"]
 
 
 def _board_and_fruit(seed: int) -> torch.Tensor:
-    """A fruit in front of a board twice its width (the board is the biggest central component)."""
+    """A fruit in front of a board twice its width (the board is the bigger component, the fruit the central one)."""
     generator = torch.Generator().manual_seed(seed)
     center = torch.tensor([[0.0, 0.0, 0.8]], dtype=torch.float64)
     semiaxes = torch.tensor([[0.03, 0.028, 0.025]], dtype=torch.float64)

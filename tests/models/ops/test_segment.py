@@ -81,7 +81,7 @@ def test_a_few_far_speckles_do_not_move_the_centre_off_the_fruit():
     assert kept[0, :300].float().mean() > 0.95 and not kept[0, 300:].any()
 
 
-def test_candidates_come_biggest_first_and_empty_when_there_are_none():
+def test_candidates_come_most_central_first_and_empty_when_there_are_none():
     generator = torch.Generator().manual_seed(3)
     blob = lambda count, z: (
         torch.randn(1, count, 3, generator=generator, dtype=torch.float64) * 0.005 + torch.tensor([0.0, 0.0, z])
@@ -93,6 +93,28 @@ def test_candidates_come_biggest_first_and_empty_when_there_are_none():
     assert masks[0, 1, 120:].float().mean() > 0.9 and not masks[0, 1, :120].any()
     assert not (masks[0, 0] & masks[0, 1]).any()
     assert torch.equal(masks[:, 0], central_component(points))
+
+
+def _ring_around_a_cap(generator) -> torch.Tensor:
+    """A cap of 200 points (r ≤ 2.5 cm at 1 m) in front of the board, and the board as the camera sees it around the
+    fruit's shadow: a flat ring of 700 points 3–8 cm from the centre, 10 cm behind (realsense_clutter's blow-ups)."""
+    angle = 2 * torch.pi * torch.rand(900, generator=generator, dtype=torch.float64)
+    u = torch.rand(900, generator=generator, dtype=torch.float64)
+    radius = torch.cat([0.025 * u[:200].sqrt(), (0.03**2 + (0.08**2 - 0.03**2) * u[200:]).sqrt()])
+    depth = torch.cat([1.0 - (0.03**2 - radius[:200].square()).sqrt(), torch.full((700,), 1.1, dtype=torch.float64)])
+    points = torch.stack([radius * angle.cos(), radius * angle.sin(), depth], -1)
+    return (points + 0.0005 * torch.randn(points.shape, generator=generator, dtype=torch.float64)).unsqueeze(0)
+
+
+def test_the_fruit_in_the_middle_wins_over_the_bigger_ring_of_board_around_it():
+    """The ring reaches into the central window (its inner edge is 3 cm from the centre, the window ±4 cm) and is
+    2–3.5× the fruit's size, but the fruit holds most of the window's points: it comes first, the ring second."""
+    points = _ring_around_a_cap(torch.Generator().manual_seed(12))
+    masks = central_components(points, candidates=2)
+    assert masks[0, 0, :200].float().mean() > 0.95 and not masks[0, 0, 200:].any()
+    assert masks[0, 1, 200:].sum() > 400 and not masks[0, 1, :200].any()  # (most of) the ring
+    naive = central_component_naive(points)  # every point in the graph (no subset): the same choice
+    assert naive[0, :200].float().mean() > 0.95 and not naive[0, 200:].any()
 
 
 def _blob(generator, count: int, x: float, z: float = 1.0, sigma: float = 0.01) -> torch.Tensor:
