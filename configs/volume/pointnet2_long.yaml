@@ -1,5 +1,7 @@
-# The longer schedule: the same network and data recipe as pointnet2.yaml with 1.5× the crops and 3× the steps
-# (12 000 optimiser steps).
+# The longer schedule: the same network and data recipe as pointnet2.yaml (realistic crops, the uncertainty head,
+# 4 test-time rolls) with 2.2× the crops and the optimiser steps: 24 000 crops × 5 epochs = 7 500 steps of 16
+# (about 50 minutes on 2 idle CPU cores of the AMD EPYC host; docs/results.md). Until 2026-12-17 this file was the
+# simple-domain recipe of 12 000 steps (its figures in docs/results.md, "Volume regressor").
 name: pointnet2_long
 task: volume
 seed: 0
@@ -8,26 +10,24 @@ model:
   preset: paper
   args:
     dropout: 0.0   # no head dropout (the class default is 0.3; docs/history.md says why)
-    # evaluation and export average 4 rolls of each crop about the optical axis (accuracy against latency:
-    # docs/results.md). Override at inference with `gv-evaluate --test-rotations K` or `gv-export onnx
-    # --test-rotations K`.
     test_rotations: 4
+    uncertainty_head: true
 data:
   num_points: 512
   batch_size: 16
   synthetic:
-    domain: simple  # trained before the sensor model (docs/results.md); the realistic long run is still to do
-    test_sets: [noisy_segment, realsense_clutter]
+    domain: realistic
     train_count: 24000
     val_count: 1000
     test_count: 500
+    test_sets: [realistic, noisy_segment]
 optim:
   name: adamw
   lr: 0.002
   weight_decay: 0.0001
-  warmup_steps: 300
+  warmup_steps: 200
 trainer:
   accelerator: auto
   devices: 1
-  max_epochs: 8
+  max_epochs: 5
   gradient_clip_val: 1.0
