@@ -217,3 +217,31 @@ def test_a_point_beyond_the_link_radius_of_the_subset_stays_out():
     points = torch.cat([fruit[:, :1], stray, fruit[:, 1:]], dim=1)
     kept = central_component(points, max_points=128)
     assert not kept[0, 1:4].any() and kept[0, 4:].float().mean() > 0.9
+
+
+def _grid(xs, ys, z: float) -> torch.Tensor:
+    x, y = torch.meshgrid(torch.tensor(xs), torch.tensor(ys), indexing="ij")
+    return torch.stack([x.flatten(), y.flatten(), torch.full((x.numel(),), z)], -1).double()
+
+
+def test_components_with_as_many_central_points_come_bigger_first_in_either_order():
+    """Two 1 cm grids one behind the other hold the same 33 points of the central window; the one behind has wings
+    beyond it (135 points against 55): it comes first whichever is listed first, in torch and in the numpy twin."""
+    from greenhouse_vision.export.ransac_np import central_components as numpy_components
+
+    ys = [j * 0.01 for j in range(-2, 3)]
+    front = _grid([i * 0.01 for i in range(-5, 6)], ys, 1.0)
+    wings = [i * 0.01 for i in range(6, 14)]
+    back = torch.cat(
+        [_grid([i * 0.01 for i in range(-5, 6)], ys, 1.2), _grid(wings, ys, 1.2), _grid([-w for w in wings], ys, 1.2)]
+    )
+    for first, second in ((front, back), (back, front)):
+        points = torch.cat([first, second])[None]
+        is_back = torch.zeros(points.shape[1], dtype=torch.bool)
+        is_back[len(first) :] = first is front
+        is_back[: len(first)] = first is back
+        for masks in (
+            central_components(points, candidates=2)[0],
+            torch.from_numpy(numpy_components(points[0].numpy(), candidates=2)),
+        ):
+            assert torch.equal(masks[0], is_back) and torch.equal(masks[1], ~is_back)
