@@ -15,10 +15,10 @@ from torch import Tensor
 from greenhouse_vision.models.ops.quadric import (
     coefficients_to_matrix,
     dim_from_coefficients,
+    eigenvalue_range_from_invariants,
+    ellipsoid_from_invariants,
     gradient_norm_quadric,
-    is_ellipsoid,
     monomials,
-    shape_eigenvalue_range,
     shape_invariants,
 )
 
@@ -48,7 +48,7 @@ def axis_filter(
     min_semiaxis: float | None,
     max_semiaxis: float | None,
 ) -> Tensor:
-    """Real ellipsoids whose semi-axes pass the thesis's filters (closed forms: no LU or eigensolver).
+    """Real ellipsoids whose semi-axes pass the thesis's filters (closed forms: no LU or eigensolver; float64).
 
     Args:
         coefficients: ``(B, H, P)`` in the normalised frame.
@@ -59,11 +59,17 @@ def axis_filter(
         ``(B, H)`` bool.
     """
     dim = dim_from_coefficients(coefficients)
-    valid = is_ellipsoid(coefficients)
-    oriented = torch.where(coefficients[..., :dim].sum(-1, keepdim=True) < 0, -coefficients, coefficients)
-    _, _, det_shape, det_form, _ = shape_invariants(oriented)
+    # one set of invariants, in float64, serves the ellipsoid test, the centre's value and the eigenvalue range:
+    # those of the unit-norm coefficients (the semi-axes do not depend on the scale), signed so that tr A ≥ 0.
+    # A non-finite coefficient makes the unit-norm ones NaN, so every test below fails for it.
+    coefficients = coefficients.double()
+    norm = coefficients.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(coefficients.dtype).tiny)
+    sign = torch.where(coefficients[..., :dim].sum(-1, keepdim=True) < 0, -norm, norm)
+    invariants = shape_invariants(coefficients / sign)
+    valid = ellipsoid_from_invariants(invariants, True, dim)  # is_ellipsoid
+    trace, minors, det_shape, det_form = invariants[:4]
     radius_sq = -det_form / torch.where(valid, det_shape, torch.ones_like(det_shape))  # -f(centre)
-    low, high = shape_eigenvalue_range(oriented)
+    low, high = eigenvalue_range_from_invariants(trace, minors, det_shape, dim)
     largest = (radius_sq / low).clamp_min(0).sqrt()
     smallest = (radius_sq / high).clamp_min(0).sqrt()
     valid = valid & (largest <= max_axis_ratio * smallest) & (largest <= max_axis_factor * spread.unsqueeze(-1))

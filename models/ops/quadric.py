@@ -12,6 +12,7 @@ input's dtype and device, and is free of data-dependent Python control flow.
 
 from __future__ import annotations
 
+import functools
 import math
 from itertools import combinations
 
@@ -30,6 +31,8 @@ __all__ = [
     "shape_invariants",
     "shape_eigenvalue_range",
     "is_ellipsoid",
+    "ellipsoid_from_invariants",
+    "eigenvalue_range_from_invariants",
     "quadric_volume",
     "gradient_norm_quadric",
     "algebraic_distance",
@@ -87,20 +90,42 @@ def monomials(points: Tensor) -> Tensor:
 def coefficients_to_matrix(coefficients: Tensor) -> Tensor:
     """``(..., P)`` coefficients → ``(..., d+1, d+1)`` symmetric form M."""
     dim = dim_from_coefficients(coefficients)
-    half = coefficients / 2
-    if dim == 3:
-        a, b, c, d, e, f, g, h, i, j = coefficients.unbind(-1)
-        _, _, _, d2, e2, f2, g2, h2, i2, _ = half.unbind(-1)
-        rows = [[a, d2, e2, g2], [d2, b, f2, h2], [e2, f2, c, i2], [g2, h2, i2, j]]
-    else:
-        a, b, c, d, e, f = coefficients.unbind(-1)
-        _, _, c2, d2, e2, _ = half.unbind(-1)
-        rows = [[a, c2, d2], [c2, b, e2], [d2, e2, f]]
-    return torch.stack([torch.stack(row, dim=-1) for row in rows], dim=-2)
+    index, scale = _matrix_layout(dim, coefficients.dtype, coefficients.device)
+    flat = coefficients.index_select(-1, index) * scale  # one gather and one product: small batches pay per op
+    return flat.unflatten(-1, (dim + 1, dim + 1))
 
 
-def _det_sym3(a11, a22, a33, a12, a13, a23):
-    return a11 * (a22 * a33 - a23 * a23) - a12 * (a12 * a33 - a13 * a23) + a13 * (a12 * a23 - a13 * a22)
+@functools.lru_cache(maxsize=32)
+def _matrix_layout(dim: int, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
+    """Which coefficient fills each entry of the flattened form M, and its factor (½ off the diagonal)."""
+    size = dim + 1
+    slots = {(i, i): i for i in range(dim)} | {(dim, dim): num_coefficients(dim) - 1}
+    slots |= {pair: dim + k for k, pair in enumerate(_pairs(dim))}
+    slots |= {(i, dim): dim + len(_pairs(dim)) + i for i in range(dim)}
+    index = [slots[(min(r, c), max(r, c))] for r in range(size) for c in range(size)]
+    scale = [1.0 if r == c else 0.5 for r in range(size) for c in range(size)]
+    return torch.tensor(index, device=device), torch.tensor(scale, dtype=dtype, device=device)
+
+
+@functools.lru_cache(maxsize=32)
+def _identity(size: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    return torch.eye(size, dtype=dtype, device=device)
+
+
+@functools.lru_cache(maxsize=32)
+def _coefficient_layout(dim: int, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+    """The two entries of the flattened form M that each coefficient sums (the diagonal's twice), and the
+    factor (½ on the diagonal) that makes the sum the coefficient."""
+    size = dim + 1
+    pairs = [(i, i) for i in range(dim)] + _pairs(dim) + [(i, dim) for i in range(dim)] + [(dim, dim)]
+    first = [r * size + c for r, c in pairs]
+    second = [c * size + r for r, c in pairs]
+    scale = [0.5 if r == c else 1.0 for r, c in pairs]
+    return (
+        torch.tensor(first, device=device),
+        torch.tensor(second, device=device),
+        torch.tensor(scale, dtype=dtype, device=device),
+    )
 
 
 def shape_invariants(coefficients: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
@@ -112,22 +137,16 @@ def shape_invariants(coefficients: Tensor) -> tuple[Tensor, Tensor, Tensor, Tens
     """
     dim = dim_from_coefficients(coefficients)
     if dim == 3:
-        a11, a22, a33, d, e, f, g, h, i, j = coefficients.unbind(-1)
-        a12, a13, a23, p1, p2, p3 = d / 2, e / 2, f / 2, g / 2, h / 2, i / 2
-        adj11, adj22, adj33 = a22 * a33 - a23 * a23, a11 * a33 - a13 * a13, a11 * a22 - a12 * a12
-        adj12, adj13, adj23 = a13 * a23 - a12 * a33, a12 * a23 - a13 * a22, a12 * a13 - a11 * a23
-        adj_p = torch.stack(
-            [
-                adj11 * p1 + adj12 * p2 + adj13 * p3,
-                adj12 * p1 + adj22 * p2 + adj23 * p3,
-                adj13 * p1 + adj23 * p2 + adj33 * p3,
-            ],
-            dim=-1,
-        )
-        i1 = a11 + a22 + a33
-        i2 = adj11 + adj22 + adj33
-        i3 = _det_sym3(a11, a22, a33, a12, a13, a23)
-        i4 = j * i3 - (adj_p * torch.stack([p1, p2, p3], dim=-1)).sum(-1)
+        # a few batched ops on the matrix form rather than dozens on scalars: small batches pay per op
+        matrix = coefficients_to_matrix(coefficients)
+        shape, half_linear, constant = matrix[..., :3, :3], matrix[..., :3, 3], matrix[..., 3, 3]
+        # the adjugate's row i is row i+1 × row i+2 (A is symmetric, so rows and columns alike)
+        adjugate = torch.linalg.cross(shape.roll(-1, -2), shape.roll(-2, -2), dim=-1)
+        adj_p = (adjugate * half_linear.unsqueeze(-2)).sum(-1)
+        i1 = shape.diagonal(dim1=-2, dim2=-1).sum(-1)
+        i2 = adjugate.diagonal(dim1=-2, dim2=-1).sum(-1)
+        i3 = (shape[..., 0, :] * adjugate[..., 0, :]).sum(-1)
+        i4 = constant * i3 - (adj_p * half_linear).sum(-1)
         return i1, i2, i3, i4, adj_p
     a11, a22, c, d, e, f = coefficients.unbind(-1)
     a12, p1, p2 = c / 2, d / 2, e / 2
@@ -145,14 +164,33 @@ def shape_eigenvalue_range(coefficients: Tensor) -> tuple[Tensor, Tensor]:
         mean = (a11 + a22) / 2
         radius = (((a11 - a22) / 2) ** 2 + c * c).sqrt()
         return mean - radius, mean + radius
-    a11, a22, a33 = coefficients[..., 0], coefficients[..., 1], coefficients[..., 2]
-    a12, a13, a23 = coefficients[..., 3] / 2, coefficients[..., 4] / 2, coefficients[..., 5] / 2
-    q = (a11 + a22 + a33) / 3
-    off = a12 * a12 + a13 * a13 + a23 * a23
-    spread_sq = ((a11 - q) ** 2 + (a22 - q) ** 2 + (a33 - q) ** 2 + 2 * off) / 6
+    shape = coefficients_to_matrix(coefficients)[..., :3, :3]
+    q = shape.diagonal(dim1=-2, dim2=-1).mean(-1)
+    centred = shape - q[..., None, None] * _identity(3, coefficients.dtype, coefficients.device)
+    spread_sq = centred.square().sum((-2, -1)) / 6
     tiny = torch.finfo(coefficients.dtype).tiny
     p = spread_sq.clamp_min(tiny).sqrt()
-    r = _det_sym3(a11 - q, a22 - q, a33 - q, a12, a13, a23) / (2 * p**3)
+    det = (centred[..., 0, :] * torch.linalg.cross(centred[..., 1, :], centred[..., 2, :], dim=-1)).sum(-1)
+    r = det / (2 * p**3)
+    # a sphere's A is q·I: p³ underflows to 0 and r is 0/0; any angle gives the eigenvalue q then
+    phi = torch.acos(r.nan_to_num(0.0).clamp(-1, 1)) / 3
+    largest = q + 2 * p * torch.cos(phi)
+    smallest = q + 2 * p * torch.cos(phi + 2 * math.pi / 3)
+    return smallest, largest
+
+
+def eigenvalue_range_from_invariants(trace: Tensor, minors: Tensor, det: Tensor, dim: int) -> tuple[Tensor, Tensor]:
+    """`shape_eigenvalue_range` from the invariants ``I1 = tr A``, ``I2`` and ``I3 = det A`` (for a caller that has
+    them): the roots of ``λ³ − I1 λ² + I2 λ − I3`` by the same trigonometric method, with ``q = I1/3``,
+    ``p² = (I1² − 3 I2)/9`` and ``det(A − qI) = 2q³ − I2 q + I3``. These differences cancel where A is close to
+    q·I: use float64 (the error is then ~1e-8 of the eigenvalues for a sphere, far less for a fruit's shape)."""
+    if dim == 2:  # I2 = I3 = det A
+        mean = trace / 2
+        radius = (mean * mean - det).clamp_min(0).sqrt()
+        return mean - radius, mean + radius
+    q = trace / 3
+    p = ((trace * trace - 3 * minors) / 9).clamp_min(torch.finfo(trace.dtype).tiny).sqrt()
+    r = (det + q * (2 * q * q - minors)) / (2 * p**3)
     # a sphere's A is q·I: p³ underflows to 0 and r is 0/0; any angle gives the eigenvalue q then
     phi = torch.acos(r.nan_to_num(0.0).clamp(-1, 1)) / 3
     largest = q + 2 * p * torch.cos(phi)
@@ -164,10 +202,10 @@ def matrix_to_coefficients(matrix: Tensor) -> Tensor:
     """``(..., d+1, d+1)`` symmetric form → ``(..., P)`` coefficients (inverse of `coefficients_to_matrix`)."""
     dim = matrix.shape[-1] - 1
     num_coefficients(dim)
-    squares = [matrix[..., i, i] for i in range(dim)]
-    cross = [matrix[..., i, j] + matrix[..., j, i] for i, j in _pairs(dim)]
-    linear = [matrix[..., i, dim] + matrix[..., dim, i] for i in range(dim)]
-    return torch.stack(squares + cross + linear + [matrix[..., dim, dim]], dim=-1)
+    first, second, scale = _coefficient_layout(dim, matrix.dtype, matrix.device)
+    flat = matrix.flatten(-2)
+    # (m_ii + m_ii) · ½ is m_ii exactly, so one expression serves the diagonal and the off-diagonal sums
+    return (flat.index_select(-1, first) + flat.index_select(-1, second)) * scale
 
 
 def ellipsoid_to_quadric(center: Tensor, semiaxes: Tensor, rotation: Tensor) -> Tensor:
@@ -241,13 +279,18 @@ def is_ellipsoid(coefficients: Tensor, eps: float = 1e-10) -> Tensor:
     scaled to unit norm first, so the test is independent of their scale and sign; ``eps`` guards against
     calling a numerically degenerate quadric an ellipsoid.
     """
-    dim = dim_from_coefficients(coefficients)
     unit = coefficients / coefficients.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(coefficients.dtype).tiny)
-    i1, i2, i3, i4 = quadric_invariants(unit)
     finite = torch.isfinite(coefficients).all(-1)
-    if dim == 3:
-        return finite & (i2 > eps) & (i1 * i3 > eps) & (i4 < -eps)
-    return finite & (i3 > eps) & (i1 * i4 < -eps)
+    return ellipsoid_from_invariants(quadric_invariants(unit), finite, dim_from_coefficients(coefficients), eps)
+
+
+def ellipsoid_from_invariants(invariants: tuple[Tensor, ...], finite: Tensor, dim: int, eps: float = 1e-10) -> Tensor:
+    """`is_ellipsoid`'s test on the invariants ``(I1, I2, I3, I4, ...)`` of unit-norm coefficients (for a caller
+    that needs them anyway); ``finite``: where the coefficients were finite."""
+    i1, i2, i3, i4 = invariants[:4]
+    if dim == 2:
+        return finite & (i3 > eps) & (i1 * i4 < -eps)
+    return finite & (i2 > eps) & (i1 * i3 > eps) & (i4 < -eps)
 
 
 def quadric_volume(coefficients: Tensor) -> Tensor:
