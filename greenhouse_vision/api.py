@@ -451,8 +451,9 @@ def _accepted(fitter: str, kwargs: dict) -> dict:
 
 
 class _EnsembleModel(Model):
-    """``"ensemble"``: its members' calibrated estimates weighted by inverse variance, with the ensemble's own
-    calibrated interval (as ``gv-evaluate --methods ensemble``)."""
+    """``"ensemble"``: its members' calibrated estimates weighted by inverse variance (and their errors'
+    correlation, where the calibration has it), with the ensemble's own calibrated interval (as ``gv-evaluate
+    --methods ensemble``)."""
 
     def __init__(self, calibration, members: dict, flag_width: float = 1.0, **kwargs):
         if calibration is None:
@@ -490,7 +491,7 @@ class _EnsembleModel(Model):
             centers.append(member["log_center"])
             sigmas.append(member["sigma"])
         centers, sigmas = np.stack(centers, 1), np.stack(sigmas, 1)
-        center, sigma, spread = combine(centers, sigmas)
+        center, sigma, spread = combine(centers, sigmas, self.calibration.report.get("correlation"))
         count = np.isfinite(centers).sum(1)
         base = [crop_features(crop, float("nan")) for crop in crops]
         table = {k: np.array([b[k] for b in base]) for k in ("log_distance", "log_points")}

@@ -110,6 +110,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         "feature your runtime does not give); names as in docs/methods/uncertainty.md",
     )
     uncertainty.add_argument(
+        "--independent-members",
+        action="store_true",
+        help="--calibrate's ensemble weighs its members by their σ alone, as if their errors were independent "
+        "(default: by σ and the correlation of their errors on the calibration crops)",
+    )
+    uncertainty.add_argument(
         "--flag-width",
         type=float,
         default=1.0,
@@ -286,7 +292,8 @@ def _write_calibration(rows, args, extra) -> dict:
     from greenhouse_vision.uncertainty import save_calibrations
 
     ignore = [name.strip() for name in (args.ignore_features or "").split(",") if name.strip()]
-    calibrations = calibrate(rows, location=args.bias_model, ignore=ignore)
+    correlated = not getattr(args, "independent_members", False)
+    calibrations = calibrate(rows, location=args.bias_model, ignore=ignore, correlated=correlated)
     save_calibrations(calibrations, args.calibrate, {**extra, "methods": args.methods})
     for name, calibration in calibrations.items():
         report = calibration.report

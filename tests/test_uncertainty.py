@@ -15,6 +15,7 @@ from greenhouse_vision.uncertainty import (
     crop_features,
     fit_calibration,
     load_calibrations,
+    member_correlation,
     regressor_features,
     save_calibrations,
 )
@@ -165,3 +166,52 @@ def test_calibration_file_round_trip_and_errors(tmp_path):
         load_calibrations(tmp_path / "other.json")
     with pytest.raises(ValueError, match="unknown calibration keys"):
         Calibration.from_dict({**calibration.to_dict(), "temperature": 1.0})
+
+
+def test_combine_with_a_correlation_counts_alike_members_as_less_than_two():
+    centers = np.array([[1.0, 1.2, 3.0], [1.0, np.nan, 3.0], [np.nan, np.nan, np.nan]])
+    sigmas = np.ones((3, 3))
+    independent, sigma_independent, _ = combine(centers, sigmas)
+    assert independent[0] == pytest.approx(5.2 / 3)
+    # the first two err together (ρ = 0.8): GLS weights Σ⁻¹1 / 1ᵀΣ⁻¹1 from the 3×3 correlation
+    correlation = np.array([[1.0, 0.8, 0.0], [0.8, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    center, sigma, spread = combine(centers, sigmas, correlation)
+    raw = np.linalg.solve(correlation, np.ones(3))
+    weights = raw / raw.sum()
+    assert center[0] == pytest.approx(weights @ centers[0]) and weights[2] > 1 / 3  # the independent one counts more
+    assert sigma[0] == pytest.approx(1 / math.sqrt(raw.sum())) and sigma[0] > sigma_independent[0]
+    assert spread[0] == pytest.approx(math.sqrt(weights @ (centers[0] - center[0]) ** 2))
+    # a crop without the second member: the 2×2 block of the rest, here independent
+    assert center[1] == pytest.approx(2.0) and sigma[1] == pytest.approx(1 / math.sqrt(2))
+    assert np.isnan(center[2]) and np.isnan(sigma[2])
+    # the identity is the independent combination
+    same, same_sigma, _ = combine(centers, sigmas, np.eye(3))
+    np.testing.assert_allclose(same[:2], independent[:2])
+    np.testing.assert_allclose(same_sigma[:2], sigma_independent[:2])
+
+
+def test_combine_with_a_correlation_never_weighs_a_member_below_zero():
+    # a worse member that errs with a better one would get a negative GLS weight: it gets 0 instead
+    centers, sigmas = np.array([[1.0, 2.0]]), np.array([[0.5, 1.0]])
+    correlation = np.array([[1.0, 0.9], [0.9, 1.0]])
+    assert (np.linalg.solve(correlation * np.outer(sigmas[0], sigmas[0]), np.ones(2)) < 0).any()
+    center, sigma, spread = combine(centers, sigmas, correlation)
+    assert center[0] == pytest.approx(1.0) and sigma[0] == pytest.approx(0.5) and spread[0] == 0.0
+    with pytest.raises(ValueError, match=r"correlation of shape \(3, 3\) for 2 members"):
+        combine(centers, sigmas, np.eye(3))
+
+
+def test_member_correlation_finds_members_that_err_together():
+    rng = np.random.default_rng(0)
+    shared, own = rng.normal(size=(2000, 1)), rng.normal(size=(2000, 3))
+    log_true = rng.normal(size=2000)
+    errors = np.concatenate([shared + 0.5 * own[:, :1], shared + 0.5 * own[:, 1:2], own[:, 2:]], axis=1)
+    sigmas = np.array([0.1, 0.2, 0.3])
+    centers = log_true[:, None] + sigmas * errors
+    centers[:5, 0] = np.nan  # crops without every member are left out
+    correlation = member_correlation(centers, np.broadcast_to(sigmas, centers.shape), log_true, shrink=0.0)
+    assert correlation[0, 1] == pytest.approx(0.8, abs=0.03)  # 1 / (1 + 0.25)
+    assert abs(correlation[0, 2]) < 0.05 and np.allclose(np.diag(correlation), 1.0)
+    shrunk = member_correlation(centers, np.broadcast_to(sigmas, centers.shape), log_true, shrink=0.5)
+    assert shrunk[0, 1] == pytest.approx(correlation[0, 1] / 2, abs=1e-9)
+    np.testing.assert_array_equal(member_correlation(centers[:20], sigmas * np.ones((20, 3)), log_true[:20]), np.eye(3))

@@ -21,6 +21,7 @@ from greenhouse_vision.uncertainty import (
     combine,
     ensemble_features,
     fit_calibration,
+    member_correlation,
 )
 from greenhouse_vision.uncertainty import DISTANCE_BINS as INTERVAL_BINS
 
@@ -68,6 +69,7 @@ def calibrate(
     ensemble: bool = True,
     folds: int = 5,
     ignore: Sequence[str] = (),
+    correlated: bool = True,
 ) -> dict[str, Calibration]:
     """One calibration per method of ``rows`` (found crops with a known volume), plus ``ensemble``'s over the
     methods calibrated when ``ensemble`` and there are at least two. A method with too few answers is left out
@@ -76,7 +78,8 @@ def calibrate(
 
     The ensemble is calibrated on member intervals from ``folds``-fold cross-fitting (each crop's member intervals
     from calibrations that did not see it), so its own calibration does not learn from members' in-sample
-    optimism.
+    optimism. ``correlated``: the ensemble weighs its members by the correlation of their out-of-fold errors as
+    well as by their σ (stored in its calibration; `greenhouse_vision.uncertainty.combine`); False: as independent.
     """
     available = {k[2:] for r in rows for k in r if k.startswith("u_")}
     unknown = sorted(set(ignore) - available)
@@ -98,10 +101,16 @@ def calibrate(
         members = list(calibrations)
         out_of_fold = {m: _cross_fitted(grouped[m], coverage, location, folds, ignore) for m in members}
         table = _member_table({m: grouped[m] for m in members}, out_of_fold)
-        center, sigma, spread, count, base, true = _combined(table, members)
+        correlation = None
+        if correlated:  # how alike the members' out-of-fold errors are, for the combination's weights
+            centers, sigmas, _, true = _member_arrays(table, members)
+            correlation = member_correlation(centers, sigmas, np.log(true))
+        center, sigma, spread, count, base, true = _combined(table, members, correlation)
         features = ensemble_features(sigma, spread, count, base)
         calibration = fit_calibration(ENSEMBLE, center, np.log(true), features, coverage, location="constant")
         calibration.report["members"] = members
+        if correlation is not None:
+            calibration.report["correlation"] = np.round(correlation, 6).tolist()
         calibrations[ENSEMBLE] = calibration
     return calibrations
 
@@ -144,18 +153,25 @@ def _member_table(grouped: dict[str, list[dict]], predictions: dict[str, list[di
     return table
 
 
-def _combined(table: dict[int, dict], members: Sequence[str]):
+def _member_arrays(table: dict[int, dict], members: Sequence[str]):
+    """Per crop (sorted by index): the members' calibrated log-centres and σ ``(M, K)`` (NaN where one did not
+    answer), a row of the crop, and its true volume."""
     keys = sorted(table)
     centers = np.array([[table[k].get(m, {}).get("log_center", math.nan) for m in members] for k in keys])
     sigmas = np.array([[table[k].get(m, {}).get("sigma", math.nan) for m in members] for k in keys])
-    center, sigma, spread = combine(centers, sigmas)
-    count = np.isfinite(centers).sum(1)
     bases = [table[k]["base"] for k in keys]
+    true = np.array([b["true_volume_cm3"] for b in bases], dtype=np.float64)
+    return centers, sigmas, bases, true
+
+
+def _combined(table: dict[int, dict], members: Sequence[str], correlation=None):
+    centers, sigmas, bases, true = _member_arrays(table, members)
+    center, sigma, spread = combine(centers, sigmas, correlation)
+    count = np.isfinite(centers).sum(1)
     base = {
         "log_distance": np.log(np.maximum([b["distance_m"] for b in bases], 0.05)),
         "log_points": np.log(np.maximum([b["num_points"] for b in bases], 1)),
     }
-    true = np.array([b["true_volume_cm3"] for b in bases], dtype=np.float64)
     return center, sigma, spread, count, base, true
 
 
@@ -193,8 +209,9 @@ def _interval_columns(row: dict, predicted: dict, flag_width: float) -> None:
 
 
 def ensemble_rows(rows: list[dict], calibrations: dict[str, Calibration], flag_width: float = FLAG_WIDTH) -> list[dict]:
-    """The ``ensemble`` method's rows: per crop, its members' calibrated log-volumes weighted by inverse variance,
-    with the ensemble's own calibrated interval. Needs ``calibrations[ENSEMBLE]`` and its members' rows."""
+    """The ``ensemble`` method's rows: per crop, its members' calibrated log-volumes weighted by inverse variance
+    (and by their errors' correlation where the calibration has one), with the ensemble's own calibrated
+    interval. Needs ``calibrations[ENSEMBLE]`` and its members' rows."""
     if ENSEMBLE not in calibrations:
         raise ValueError(
             "this calibration has no ensemble (calibrate at least two methods together, e.g. "
@@ -212,7 +229,8 @@ def ensemble_rows(rows: list[dict], calibrations: dict[str, Calibration], flag_w
         predicted = _predict(calibrations[method], log_predicted, _features(mine))
         predictions[method] = [{k: float(v[i]) for k, v in predicted.items()} for i in range(len(mine))]
     table = _member_table({m: grouped[m] for m in members}, predictions)
-    center, sigma, spread, count, base, true = _combined(table, members)
+    correlation = calibrations[ENSEMBLE].report.get("correlation")  # absent: calibrated as independent
+    center, sigma, spread, count, base, true = _combined(table, members, correlation)
     own = _predict(calibrations[ENSEMBLE], center, ensemble_features(sigma, spread, count, base))
     seconds: dict[int, float] = {}  # each crop's members' time together
     for method in members:

@@ -19,9 +19,10 @@ from greenhouse_vision.trainers.calibration import (
 from greenhouse_vision.trainers.evaluation import summarize
 
 
-def _rows(count: int, seed: int, fail_every: int = 0) -> list[dict]:
+def _rows(count: int, seed: int, fail_every: int = 0, twin: bool = False) -> list[dict]:
     """Method "near" has a log-error σ of 0.03 at 0.3 m growing to 0.5 at 1.3 m and a −10 % bias; "far" has a
-    flat σ of 0.15. Every ``fail_every``-th crop "near" finds nothing."""
+    flat σ of 0.15. Every ``fail_every``-th crop "near" finds nothing. ``twin``: a third method "twin", as good as
+    "near" whose error is mostly near's own (correlation 0.9: a second regressor trained alike)."""
     rng = np.random.default_rng(seed)
     rows = []
     for index in range(count):
@@ -30,9 +31,13 @@ def _rows(count: int, seed: int, fail_every: int = 0) -> list[dict]:
         points = int(rng.integers(200, 2000))
         sigmas = {"near": 0.03 * math.exp(2.8 * (distance - 0.3)), "far": 0.15}
         bias = {"near": -0.1, "far": 0.0}
+        errors = {"near": rng.normal(), "far": rng.normal()}
+        if twin:
+            sigmas["twin"], bias["twin"] = sigmas["near"], -0.1
+            errors["twin"] = 0.9 * errors["near"] + math.sqrt(1 - 0.9**2) * rng.normal()
         for method, sigma in sigmas.items():
             failed = method == "near" and fail_every and index % fail_every == 0
-            volume = math.nan if failed else true * math.exp(bias[method] + sigma * rng.normal())
+            volume = math.nan if failed else true * math.exp(bias[method] + sigma * errors[method])
             row = {
                 "index": index,
                 "file": None,
@@ -209,3 +214,22 @@ def test_ignored_features_are_left_out_as_if_the_rows_never_had_them():
     assert "log_points" in calibrate(rows)["near"].features and "log_points" not in ablated["near"].features
     with pytest.raises(ValueError, match=r"unknown uncertainty features \['log_pionts'\] to ignore"):
         calibrate(rows, ignore=["log_pionts"])
+
+
+def test_the_ensemble_counts_two_members_that_err_together_as_less_than_two():
+    rows = _rows(4000, seed=5, twin=True)
+    correlated, independent = calibrate(rows), calibrate(rows, correlated=False)
+    members = correlated[ENSEMBLE].report["members"]
+    correlation = np.array(correlated[ENSEMBLE].report["correlation"])
+    near, twin, far = (members.index(m) for m in ("near", "twin", "far"))
+    assert correlation[near, twin] == pytest.approx(0.9 * 0.9, abs=0.03)  # 0.9, shrunk by a tenth towards I
+    assert abs(correlation[near, far]) < 0.05
+    assert "correlation" not in independent[ENSEMBLE].report
+    test = _rows(3000, seed=6, twin=True)
+    mrve = {}
+    for name, calibration in (("correlated", correlated), ("independent", independent)):
+        scored = [dict(r) for r in test]
+        apply_calibrations(scored, calibration)
+        mrve[name] = summarize(ensemble_rows(scored, calibration))[ENSEMBLE]["mrve"]
+    # as independent, "near" and "twin" outvote "far" where both are poor; weighed by their correlation, not
+    assert mrve["correlated"] < 0.985 * mrve["independent"], mrve  # 0.073 against 0.075 here
