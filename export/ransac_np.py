@@ -24,6 +24,7 @@ Its random minimal samples come from numpy's generator, so a crop's fit is not t
 
 from __future__ import annotations
 
+import copy
 import math
 import zlib
 from dataclasses import dataclass, field
@@ -94,6 +95,7 @@ DEFAULTS = {
     "depth_noise": 0.0,
     "fruit": "any",
     "min_explained": 0.3,
+    "relaxed_axis_ratio": 2.5,
     "segment_candidates": 3,
     "score_points": 512,
     "rescale": 2.0,
@@ -194,6 +196,14 @@ class RansacNumpy:
             return fit
         components = central_components(points, finite, candidates=self.segment_candidates)  # (k, N)
         fit = self._fit(points, components[0], seed)
+        relax = bool(self.relaxed_axis_ratio) and self.relaxed_axis_ratio > self.max_axis_ratio
+        if relax and not fit.found and fit.status != STATUS_TOO_FEW:
+            relaxed = copy.copy(self)  # the central component once more, looser (as the torch fitter)
+            relaxed.max_axis_ratio = self.relaxed_axis_ratio
+            relaxed.filters = (float(self.relaxed_axis_ratio), *self.filters[1:])
+            other = relaxed._fit(points, components[0], seed)
+            if other.found:
+                fit = other
         for candidate in range(1, len(components)):
             if fit.found or not components[candidate].any() or fit.status == STATUS_TOO_FEW:
                 break

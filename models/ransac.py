@@ -9,6 +9,7 @@ Local optimisation (LO-RANSAC) refits the best few hypotheses on their inliers. 
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import fields, replace
 
@@ -114,6 +115,9 @@ class RansacEllipsoid(nn.Module):
             ``EXPLAINED_WITHIN`` thresholds of it is rejected (``status``: explains too little).
         segment_candidates: central components tried per crop, most central first, until one gives a plausible
             fit.
+        relaxed_axis_ratio: when segmenting and the most central component gives no fit, it is fitted once more
+            with this ``max_axis_ratio`` before the next component is tried (None, or not above max_axis_ratio:
+            straight to the next).
         score_points: clouds with more valid points score hypotheses and run LO on an even subset of this many
             (the refit and the inliers use every point); None scores every point.
         rescale: after the search, LO again with the threshold at ``rescale`` × the winner's robust residual
@@ -141,6 +145,7 @@ class RansacEllipsoid(nn.Module):
         depth_noise: float = 0.0,
         fruit: str | None = "any",
         min_explained: float = 0.3,
+        relaxed_axis_ratio: float | None = 2.5,
         segment_candidates: int = 3,
         score_points: int | None = 512,
         rescale: float | None = 2.0,
@@ -191,6 +196,7 @@ class RansacEllipsoid(nn.Module):
         if not 0 <= min_explained < 1:
             raise ValueError(f"min_explained must be in [0, 1), got {min_explained!r}")
         self.min_explained = float(min_explained)
+        self.relaxed_axis_ratio = None if relaxed_axis_ratio is None else float(relaxed_axis_ratio)
         if not isinstance(segment_candidates, int) or segment_candidates < 1:
             raise ValueError(f"segment_candidates must be a positive integer, got {segment_candidates!r}")
         self.segment_candidates = segment_candidates
@@ -245,6 +251,17 @@ class RansacEllipsoid(nn.Module):
         # is a leaf or the board and gives no plausible fruit
         components = central_components(points, mask, candidates=self.segment_candidates)  # (B, k, N)
         fit = self._fit(points, components[:, 0], generator, seeds)
+        if self.relaxed_axis_ratio and self.relaxed_axis_ratio > self.max_axis_ratio:
+            # a partial, noisy view of an oblate fruit often has no hypothesis within max_axis_ratio, and the next
+            # component (a leaf, a neighbour) then answers with a wrong fruit: the central one first, looser
+            retry = ~fit.found & (fit.status != STATUS_TOO_FEW)
+            if bool(retry.any()):
+                rows = retry.nonzero().flatten()
+                relaxed = copy.copy(self)  # the same fitter but for the ratio bound (no state to share)
+                relaxed.max_axis_ratio = self.relaxed_axis_ratio
+                row_seeds = None if seeds is None else seeds[rows]
+                other = relaxed._fit(points[rows], components[rows, 0], generator, row_seeds)
+                fit = _replace_rows(fit, rows, other, other.found)
         for candidate in range(1, components.shape[1]):
             retry = ~fit.found & components[:, candidate].any(1) & (fit.status != STATUS_TOO_FEW)
             if not bool(retry.any()):

@@ -226,3 +226,25 @@ def test_failures_say_why():
         RansacNumpy(fruit="melon")
     with pytest.raises(ValueError, match="ellipsoids only"):
         RansacNumpy(dim=2)
+
+
+def test_when_the_central_component_gives_no_fit_it_is_tried_looser_first(monkeypatch):
+    """As the torch fitter: the central component once more at relaxed_axis_ratio before the next component."""
+    crop = _cluttered(np.random.default_rng(5))
+    calls, real_fit = [], RansacNumpy._fit
+
+    def strict_fails_on_the_first(self, points, mask, seed):
+        fit = real_fit(self, points, mask, seed)
+        first = bool(mask[:260].mean() > 0.9)  # the fruit's points come first in the crop
+        calls.append(("fruit" if first else "other", self.max_axis_ratio, self.filters[0]))
+        if first and self.max_axis_ratio == 2.0:
+            fit.found, fit.status = False, ransac_np.STATUS_NO_ELLIPSOID
+        return fit
+
+    monkeypatch.setattr(RansacNumpy, "_fit", strict_fails_on_the_first)
+    fit = RansacNumpy().fit(crop, seed=1)
+    assert calls == [("fruit", 2.0, 2.0), ("fruit", 2.5, 2.5)] and fit.found
+    assert fit.volume == pytest.approx(4 / 3 * math.pi * 0.035 * 0.03 * 0.028, rel=0.15)
+    calls.clear()
+    RansacNumpy(relaxed_axis_ratio=None).fit(crop, seed=1)
+    assert calls[0] == ("fruit", 2.0, 2.0) and calls[1][0] == "other" and {c[1] for c in calls} == {2.0}

@@ -524,3 +524,32 @@ def test_float32_crops_get_the_float64_fit():
     assert single.found.item() and double.found.item() and single.volume.dtype == torch.float32
     assert float(single.semiaxes.max()) <= 0.08
     assert single.volume.item() == pytest.approx(double.volume.item(), rel=1e-3)
+
+
+def test_when_the_central_component_gives_no_fit_it_is_tried_looser_before_the_next(monkeypatch):
+    """The fruit (the central component) finds nothing within max_axis_ratio (forced here, as noise and a partial
+    view do to oblate fruit): it is fitted again at relaxed_axis_ratio, and only then the board; without the
+    relaxed retry the board comes next (and gives nothing)."""
+    points = _board_and_fruit(5)
+    calls, real_fit = [], RansacEllipsoid._fit
+
+    def strict_fails_on_the_fruit(self, points, mask, generator, seeds):
+        fit = real_fit(self, points, mask, generator, seeds)
+        on_fruit = bool(mask[0, 600:].float().mean() > 0.9)
+        calls.append(("fruit" if on_fruit else "board", self.max_axis_ratio))
+        if on_fruit and self.max_axis_ratio == 2.0:
+            fit.found = torch.zeros_like(fit.found)
+            fit.status = torch.full_like(fit.status, ransac_module.STATUS_NO_ELLIPSOID)
+        return fit
+
+    monkeypatch.setattr(RansacEllipsoid, "_fit", strict_fails_on_the_fruit)
+    fit = RansacEllipsoid()(points, seeds=torch.arange(1))
+    assert calls == [("fruit", 2.0), ("fruit", 2.5)]
+    assert fit.found.item() and _relative(fit.volume, torch.tensor(4 / 3 * math.pi * 0.03 * 0.028 * 0.025)) < 0.03
+    calls.clear()
+    fit = RansacEllipsoid(relaxed_axis_ratio=None)(points, seeds=torch.arange(1))
+    assert calls[:2] == [("fruit", 2.0), ("board", 2.0)] and {ratio for _, ratio in calls} == {2.0}
+    assert not fit.found.item()
+    calls.clear()
+    RansacEllipsoid(max_axis_ratio=3.0)(points, seeds=torch.arange(1))  # 2.5 is no looser than 3: no retry
+    assert calls == [("fruit", 3.0)]
