@@ -9,6 +9,9 @@ the comparison holds the members' answers fixed (a fresh gv-evaluate run draws n
     .venv/bin/python benchmarks/ensemble_weights.py cal_rows.csv realistic.csv [more test csv ...] \\
         [--members ransac+pointnet2_long,ransac+pointnet2+pointnet2_long]
 
+A member evaluated in a run of its own (same sets, seeds and counts, so the same crops) joins with ``+``:
+``cal_rows.csv+cal_hybrid.csv realistic.csv+realistic_hybrid.csv``.
+
 Per test file and member set: each member's MRVE, the ensemble's MRVE with both weightings, its gain over the
 best single member, the 90 % coverage and the MRVE per distance bin (< 0.6 / 0.6–0.9 / ≥ 0.9 m); then the
 correlation the calibration found between the members' standardised errors.
@@ -38,8 +41,16 @@ BINS = ((0.0, 0.6), (0.6, 0.9), (0.9, math.inf))
 TEXT = ("method", "fruit", "object_id")  # the columns that stay strings; empty cells of others are NaN
 
 
-def read_rows(path: str) -> list[dict]:
-    """`gv-evaluate --csv` rows back as evaluation rows (numbers, booleans, the crop index as int)."""
+def read_rows(paths: str) -> list[dict]:
+    """`gv-evaluate --csv` rows back as evaluation rows (numbers, booleans, the crop index as int); ``paths`` may
+    join several files of the same crops with ``+`` (members evaluated in separate runs)."""
+    rows = []
+    for path in paths.split("+"):
+        rows += _read_one(path)
+    return rows
+
+
+def _read_one(path: str) -> list[dict]:
     rows = []
     with open(path, newline="") as handle:
         for raw in csv.DictReader(handle):
@@ -101,7 +112,7 @@ def main(argv=None) -> None:
             coverage = uncertainty_summary(out["correlated"])[ENSEMBLE]["coverage"]
             gain = _mrve(out["correlated"]) / singles[best] - 1
             print(
-                f"| {Path(path).name} | {'+'.join(members)} | "
+                f"| {' + '.join(Path(p).name for p in path.split('+'))} | {'+'.join(members)} | "
                 + ", ".join(f"{m} {v:.4f}" for m, v in singles.items())
                 + f" | {_mrve(out['independent']):.4f} | **{_mrve(out['correlated']):.4f}** | {gain:+.1%} | "
                 f"{coverage:.3f} | {_bins(out['correlated'])} | {_bins([r for r in test if r['method'] == best])} |"
