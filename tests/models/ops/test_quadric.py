@@ -146,6 +146,7 @@ def test_invariants_are_rotation_invariant(generator):
 @pytest.mark.parametrize("dim", [2, 3])
 def test_closed_forms_match_their_naive_twins(dim, generator):
     from greenhouse_vision.models.ops.quadric import (
+        eigenvalue_range_from_invariants,
         gradient_norm_quadric_naive,
         quadric_volume_naive,
         shape_eigenvalue_range,
@@ -166,6 +167,11 @@ def test_closed_forms_match_their_naive_twins(dim, generator):
         torch.testing.assert_close(fast, naive, rtol=1e-9, atol=1e-12)
     for fast, naive in zip(shape_eigenvalue_range(coefficients), shape_eigenvalue_range_naive(coefficients)):
         torch.testing.assert_close(fast, naive, rtol=1e-7, atol=1e-9)
+    # the axis filter's range from I1, I2, I3 (the characteristic polynomial): the same eigenvalues, spheres too
+    trace, minors, det, _, _ = shape_invariants(coefficients)
+    from_invariants = eigenvalue_range_from_invariants(trace, minors, det, dim)
+    for fast, naive in zip(from_invariants, shape_eigenvalue_range_naive(coefficients)):
+        torch.testing.assert_close(fast, naive, rtol=1e-6, atol=1e-7)
     torch.testing.assert_close(quadric_volume(coefficients), quadric_volume_naive(coefficients), equal_nan=True)
     assert torch.isfinite(quadric_volume(coefficients[:6])).all() and torch.isnan(quadric_volume(coefficients)).any()
     assert torch.isfinite(quadric_volume(coefficients[-3:])).all()
