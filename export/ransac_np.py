@@ -66,6 +66,9 @@ FIT_STATUS = (
 )
 STATUS_FOUND, STATUS_TOO_FEW, STATUS_NO_ELLIPSOID, STATUS_UNEXPLAINED = range(len(FIT_STATUS))
 
+# models.ransac.RESTART_STRIDE (a test holds the two equal)
+RESTART_STRIDE = 0x9E3779B97F4A7C15 >> 2
+
 # models.ransac.FRUIT_SEMIAXES (a test holds the two equal)
 FRUIT_SEMIAXES = {
     "any": (0.006, 0.08),
@@ -99,6 +102,7 @@ DEFAULTS = {
     "segment_candidates": 3,
     "score_points": 512,
     "rescale": 2.0,
+    "restarts": 1,
 }
 
 # hypotheses per chunk at most: the adaptive stop usually comes after a few dozen, and numpy gains nothing from
@@ -161,8 +165,9 @@ class RansacNumpy:
             raise ValueError(f"scoring must be 'marginal' or 'count', got {merged['scoring']!r}")
         if merged["fruit"] is not None and merged["fruit"] not in FRUIT_SEMIAXES:
             raise ValueError(f"fruit must be one of {sorted(FRUIT_SEMIAXES)} or None, got {merged['fruit']!r}")
-        if not isinstance(merged["num_hypotheses"], int) or merged["num_hypotheses"] < 1:
-            raise ValueError(f"num_hypotheses must be a positive integer, got {merged['num_hypotheses']!r}")
+        for name in ("num_hypotheses", "restarts"):
+            if not isinstance(merged[name], int) or isinstance(merged[name], bool) or merged[name] < 1:
+                raise ValueError(f"{name} must be a positive integer, got {merged[name]!r}")
         self.settings = dict(merged)  # as given (the fruit's bounds below are filled in on the attributes only)
         if merged["fruit"] is not None:
             low, high = FRUIT_SEMIAXES[merged["fruit"]]
@@ -184,17 +189,35 @@ class RansacNumpy:
         return [self.fit(crop, crop_seed(crop, seed)) for crop in crops]
 
     def fit(self, points: np.ndarray, seed: int = 0) -> FitNumpy:
-        """Fit one crop: ``points (N, 3)`` metres (non-finite rows are dropped and counted)."""
+        """Fit one crop: ``points (N, 3)`` metres (non-finite rows are dropped and counted). With ``restarts``
+        above 1, the median-volume fit of that many complete fits (the torch fitter's rule: restart r from seed
+        ``(seed + r·RESTART_STRIDE) mod 2⁶³``, the lower median of the found ones, restart 0 when none is)."""
         points = np.asarray(points, dtype=np.float64)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"points must have shape (N, 3), got {points.shape}")
         finite = np.isfinite(points).all(-1)
+        components = None
+        if self.segment:  # deterministic: once, whatever the restarts
+            components = central_components(points, finite, candidates=self.segment_candidates)  # (k, N)
+        if self.restarts == 1:
+            return self._fit_once(points, finite, seed, components)
+        fits = [
+            self._fit_once(points, finite, (int(seed) + r * RESTART_STRIDE) % 2**63, components)
+            for r in range(self.restarts)
+        ]
+        found = sorted((f.volume, r) for r, f in enumerate(fits) if f.found)  # ties: the earlier restart
+        fit = fits[found[(len(found) - 1) // 2][1]] if found else fits[0]
+        fit.num_hypotheses = sum(f.num_hypotheses for f in fits)
+        fit.num_valid_hypotheses = sum(f.num_valid_hypotheses for f in fits)
+        return fit
+
+    def _fit_once(self, points: np.ndarray, finite: np.ndarray, seed: int, components) -> FitNumpy:
+        """One complete fit of a crop: the central component, looser, then the next ones (``components``)."""
         dropped = int((~finite).sum())
-        if not self.segment:
+        if components is None:
             fit = self._fit(points, finite, seed)
             fit.num_dropped_points = dropped
             return fit
-        components = central_components(points, finite, candidates=self.segment_candidates)  # (k, N)
         fit = self._fit(points, components[0], seed)
         relax = bool(self.relaxed_axis_ratio) and self.relaxed_axis_ratio > self.max_axis_ratio
         if relax and not fit.found and fit.status != STATUS_TOO_FEW:

@@ -127,7 +127,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--scoring``, ``--no-segment`` and ``--fruit``: the hard fitter's options (read back by `ransac_options`)."""
+    """``--scoring``, ``--no-segment``, ``--fruit`` and ``--restarts``: the hard fitter's options (read back by
+    `ransac_options`)."""
     parser.add_argument(
         "--scoring",
         choices=("marginal", "count"),
@@ -147,6 +148,22 @@ def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("any", "tomato", "tangerine", "apple", "none"),
         help="ransac's semi-axis bounds from this fruit's plausible sizes (default any; none: no bounds)",
     )
+    parser.add_argument(
+        "--restarts",
+        type=_positive_int,
+        help="ransac answers with the median-volume fit of this many independent fits per crop (default 1; 3 "
+        "cuts its error on noisy far crops by about a sixth, at about 3x the time)",
+    )
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
 
 
 def ransac_options(args: argparse.Namespace) -> dict:
@@ -156,6 +173,8 @@ def ransac_options(args: argparse.Namespace) -> dict:
         options["scoring"] = args.scoring
     if args.fruit:
         options["fruit"] = None if args.fruit == "none" else args.fruit
+    if getattr(args, "restarts", None):
+        options["restarts"] = args.restarts
     return options
 
 

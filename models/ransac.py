@@ -59,6 +59,10 @@ SCORINGS = ("count", "marginal")
 # is never below RESCALE_FLOOR metres.
 EXPLAINED_WITHIN = 2.0
 RESCALE_FLOOR = 0.0005
+# restart r of a crop draws its samples from (seed + r·RESTART_STRIDE) mod 2⁶³: a large odd constant, so that the
+# restarts of crops with nearby seeds do not share streams
+RESTART_STRIDE = 0x9E3779B97F4A7C15 >> 2
+_SEED_MASK = 2**63 - 1
 
 # The thesis's fitter as written: count scoring at a fixed threshold on every point of the crop, no size prior
 # (what `ransac_naive` and the soft fitter's hard limit are tested against; `RansacEllipsoid(**CLASSIC)`).
@@ -122,6 +126,11 @@ class RansacEllipsoid(nn.Module):
             (the refit and the inliers use every point); None scores every point.
         rescale: after the search, LO again with the threshold at ``rescale`` × the winner's robust residual
             standard deviation (1.4826 × median |r|, within ``[RESCALE_FLOOR, threshold]``); None skips it.
+        restarts: complete fits per crop (segmentation shared; each from its own seed, ``(seed + r·RESTART_STRIDE)
+            mod 2⁶³``, restart 0 being the single fit), answered by the one of the median volume among those that
+            found one (the lower median of an even count; restart 0 when none did). On noisy partial views many
+            shells score alike and one fit's volume moves by 6–9 % from seed to seed; the median of 3 removes much
+            of that, at about 3× the time (docs/results.md).
     """
 
     def __init__(
@@ -149,6 +158,7 @@ class RansacEllipsoid(nn.Module):
         segment_candidates: int = 3,
         score_points: int | None = 512,
         rescale: float | None = 2.0,
+        restarts: int = 1,
     ):
         super().__init__()
         if not isinstance(num_hypotheses, int) or num_hypotheses < 1:
@@ -205,6 +215,9 @@ class RansacEllipsoid(nn.Module):
         self.score_points = score_points
         check_positive("rescale", rescale, allow_none=True)
         self.rescale = rescale
+        if not isinstance(restarts, int) or isinstance(restarts, bool) or restarts < 1:
+            raise ValueError(f"restarts must be a positive integer, got {restarts!r}")
+        self.restarts = restarts
 
     @property
     def marginal(self) -> bool:
@@ -243,13 +256,42 @@ class RansacEllipsoid(nn.Module):
             points, no ellipsoid that passes the filters, or (segmenting) no fit that explains ``min_explained``
             of its component.
         """
-        if not (self.segment and self.dim == 3):
-            return self._fit(points, mask, generator, seeds)
+        segmenting = self.segment and self.dim == 3
+        if self.restarts == 1:
+            return (
+                self._forward_once(points, mask, generator, seeds)
+                if segmenting
+                else self._fit(points, mask, generator, seeds)
+            )
+        mask = check_points(points, mask, self.dim)
+        count, batch = self.restarts, points.shape[0]
+        repeat = lambda tensor: tensor.repeat_interleave(count, 0)  # noqa: E731
+        restart_seeds = None
+        if seeds is not None:  # restart r from (seed + r·stride) mod 2⁶³ (int64 wraps; the mask keeps the residue)
+            offsets = RESTART_STRIDE * torch.arange(count, dtype=torch.long, device=points.device)
+            restart_seeds = ((seeds.long().view(-1, 1) + offsets) & _SEED_MASK).flatten()
+        if segmenting:  # the segmentation is deterministic: once per crop, whatever the restarts
+            components = central_components(points, mask, candidates=self.segment_candidates)
+            fits = self._forward_once(repeat(points), repeat(mask), generator, restart_seeds, repeat(components))
+        else:
+            fits = self._fit(repeat(points), repeat(mask), generator, restart_seeds)
+        volume = torch.where(fits.found, fits.volume.double(), torch.inf).view(batch, count)
+        found = fits.found.view(batch, count).sum(1)
+        ranked = volume.argsort(dim=1, stable=True)  # found fits by volume, then the rest (restart order)
+        median = ranked.gather(1, ((found - 1).clamp_min(0) // 2).view(-1, 1))[:, 0]  # restart 0 if none found
+        fit = fits[torch.arange(batch, device=points.device) * count + median]
+        fit.num_hypotheses = fits.num_hypotheses.view(batch, count).sum(1)  # every restart's draws
+        fit.num_valid_hypotheses = fits.num_valid_hypotheses.view(batch, count).sum(1)
+        return fit
+
+    def _forward_once(self, points, mask, generator, seeds, components=None) -> EllipsoidFit:
+        """One segmented fit per crop (``components``: `central_components`' masks when already computed)."""
         mask = check_points(points, mask, self.dim)
         dropped = (mask & ~torch.isfinite(points).all(-1)).sum(1)
         # the fruit's own points of a crop cut from a detector box; the next central component where the first
         # is a leaf or the board and gives no plausible fruit
-        components = central_components(points, mask, candidates=self.segment_candidates)  # (B, k, N)
+        if components is None:
+            components = central_components(points, mask, candidates=self.segment_candidates)  # (B, k, N)
         fit = self._fit(points, components[:, 0], generator, seeds)
         if self.relaxed_axis_ratio and self.relaxed_axis_ratio > self.max_axis_ratio:
             # a partial, noisy view of an oblate fruit often has no hypothesis within max_axis_ratio, and the next

@@ -152,13 +152,19 @@ def test_median_ratio_is_predicted_over_true_on_found_labelled_crops():
 def test_ransac_flags_reach_the_fitter():
     from greenhouse_vision.trainers.evaluation import build_methods
 
-    args = evaluate.parse_args(["--synthetic", "realistic", "--no-segment", "--scoring", "count", "--fruit", "none"])
+    argv = ["--synthetic", "realistic", "--no-segment", "--scoring", "count", "--fruit", "none", "--restarts", "3"]
+    args = evaluate.parse_args(argv)
     assert args.segment is False and args.scoring == "count" and args.fruit == "none"
+    assert evaluate.ransac_options(args) == {"segment": False, "scoring": "count", "fruit": None, "restarts": 3}
+    assert build_methods("ransac", ransac={"restarts": 3}, backend="numpy")["ransac"].fitter.restarts == 3
     assert evaluate.parse_args(["--synthetic", "realistic"]).segment is True  # segmenting is the default
     fitter = build_methods("ransac,llsq", threshold=0.001, ransac={"segment": False, "scoring": "count", "fruit": None})
     ransac = fitter["ransac"]
     assert (ransac.segment, ransac.scoring, ransac.threshold, ransac.max_semiaxis) == (False, "count", 0.001, None)
     assert build_methods("ransac")["ransac"].segment and build_methods("ransac")["ransac"].scoring == "marginal"
+    for bad in ("0", "two"):
+        with pytest.raises(SystemExit):
+            evaluate.parse_args(["--synthetic", "realistic", "--restarts", bad])
 
 
 def test_calibrate_then_evaluate_the_ensemble(tmp_path, capsys):

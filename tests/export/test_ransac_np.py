@@ -56,11 +56,12 @@ def crops():
 
 
 def _shared_samples(monkeypatch):
-    """Torch's sampler replaced by the twin's (one cloud per call, its seed), so both fit the same samples."""
+    """Torch's sampler replaced by the twin's (each cloud from its own seed), so both fit the same samples."""
 
     def sampler(mask, count, size, generator=None, seeds=None):
-        assert mask.shape[0] == 1 and size == 9
-        return torch.from_numpy(ransac_np._default_sampler(mask[0].numpy(), count, int(seeds[0])))[None]
+        assert size == 9 and seeds is not None and len(seeds) == mask.shape[0]
+        rows = [ransac_np._default_sampler(m.numpy(), count, int(s)) for m, s in zip(mask, seeds)]
+        return torch.from_numpy(np.stack(rows))
 
     monkeypatch.setattr(torch_ransac, "sample_subsets", sampler)
 
@@ -69,6 +70,7 @@ def test_defaults_are_the_torch_fitters():
     signature = inspect.signature(torch_ransac.RansacEllipsoid.__init__).parameters
     assert {k: p.default for k, p in signature.items() if k != "self"} == DEFAULTS
     assert ransac_np.FRUIT_SEMIAXES == torch_ransac.FRUIT_SEMIAXES
+    assert ransac_np.RESTART_STRIDE == torch_ransac.RESTART_STRIDE
     assert ransac_np.FIT_STATUS == FIT_STATUS
     assert (ransac_np.EXPLAINED_WITHIN, ransac_np.RESCALE_FLOOR) == (
         torch_ransac.EXPLAINED_WITHIN,
@@ -116,6 +118,8 @@ SETTINGS = [
     {"confidence": None, "num_hypotheses": 150},
     {"fruit": "tangerine", "lo_candidates": 2, "lo_iterations": 1, "segment_candidates": 1},
     {"max_axis_ratio": 1.3, "min_explained": 0.0},
+    {"restarts": 3},
+    {"restarts": 2, "segment": False},
 ]
 
 

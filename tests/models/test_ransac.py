@@ -157,6 +157,9 @@ def test_nan_points_are_dropped_and_counted(generator):
         ({"confidence": 1.5}, "confidence must be in"),
         ({"max_axis_ratio": 0}, "max_axis_ratio must be"),
         ({"dim": 4}, "dim must be 2 or 3"),
+        ({"restarts": 0}, "restarts must be a positive integer"),
+        ({"restarts": 1.5}, "restarts must be a positive integer"),
+        ({"restarts": True}, "restarts must be a positive integer"),
     ],
 )
 def test_bad_arguments(kwargs, message):
@@ -553,3 +556,65 @@ def test_when_the_central_component_gives_no_fit_it_is_tried_looser_before_the_n
     calls.clear()
     RansacEllipsoid(max_axis_ratio=3.0)(points, seeds=torch.arange(1))  # 2.5 is no looser than 3: no retry
     assert calls == [("fruit", 3.0)]
+
+
+def _restart_crops():
+    from greenhouse_vision.datasets import collate_crops
+    from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+    from greenhouse_vision.trainers.evaluation import crop_seed
+
+    crops = [generate_crop(named_set(name), 1, i) for name in ("realistic", "realsense_clutter") for i in range(5)]
+    batch = collate_crops(crops, dtype=torch.float64)
+    return batch["points"], batch["mask"], torch.tensor([crop_seed(c) for c in crops])
+
+
+def test_restarts_answer_with_the_median_volume_of_independent_searches():
+    """restarts=3 is three single searches from seeds s, s + stride, s + 2·stride (mod 2⁶³), answered by the one
+    of the median volume: the same ellipsoid, inliers and status as that search alone."""
+    points, mask, seeds = _restart_crops()
+    stride = ransac_module.RESTART_STRIDE
+    single = RansacEllipsoid()
+    runs = [single(points, mask, seeds=torch.tensor([(int(s) + r * stride) % 2**63 for s in seeds])) for r in range(3)]
+    got = RansacEllipsoid(restarts=3)(points, mask, seeds=seeds)
+    picked_other_than_first = 0
+    for i in range(len(seeds)):
+        found = sorted((float(run.volume[i]), r) for r, run in enumerate(runs) if bool(run.found[i]))
+        r = found[(len(found) - 1) // 2][1] if found else 0
+        picked_other_than_first += r != 0
+        expected = runs[r]
+        assert bool(got.found[i]) == bool(expected.found[i]) and int(got.status[i]) == int(expected.status[i])
+        assert float(got.volume[i]) == pytest.approx(float(expected.volume[i]), rel=1e-12, nan_ok=True)
+        assert torch.equal(got.inliers[i], expected.inliers[i])
+        torch.testing.assert_close(got.center[i], expected.center[i], equal_nan=True)
+        assert int(got.num_hypotheses[i]) == sum(int(run.num_hypotheses[i]) for run in runs)
+    assert picked_other_than_first > 0  # the restarts changed some answers: not the single search in disguise
+    assert torch.equal(RansacEllipsoid(restarts=1)(points, mask, seeds=seeds).volume, runs[0].volume)
+
+
+def test_restarts_take_the_lower_median_of_the_found_and_restart_zero_when_none(monkeypatch):
+    points, mask, seeds = _restart_crops()
+    points, mask, seeds = points[:3], mask[:3], seeds[:3]
+    search = RansacEllipsoid._fit
+    # per crop, the three restarts' (volume, found): all found; one not found (lower median of two); none found
+    plan = torch.tensor([[3.0, 1.0, 2.0], [5.0, 9.0, 4.0], [7.0, 8.0, 6.0]], dtype=torch.float64)
+    found = torch.tensor([[True, True, True], [False, True, True], [False, False, False]])
+
+    def fake(self, points, mask, generator, seeds):
+        fit = search(self, points, mask, generator, seeds)
+        fit.volume, fit.found = plan.flatten().to(fit.volume.dtype), found.flatten()
+        return fit
+
+    monkeypatch.setattr(RansacEllipsoid, "_fit", fake)
+    got = RansacEllipsoid(restarts=3, segment=False)(points, mask, seeds=seeds)
+    assert got.volume.tolist() == [2.0, 4.0, 7.0]
+    assert got.found.tolist() == [True, True, False]
+
+
+def test_restarted_fits_do_not_depend_on_the_batch():
+    points, mask, seeds = _restart_crops()
+    fitter = RansacEllipsoid(restarts=3)
+    together = fitter(points, mask, seeds=seeds)
+    for i in (0, 6, 9):
+        alone = fitter(points[i : i + 1], mask[i : i + 1], seeds=seeds[i : i + 1])
+        assert float(alone.volume[0]) == pytest.approx(float(together.volume[i]), rel=1e-9, nan_ok=True)
+        assert int(alone.num_hypotheses[0]) == int(together.num_hypotheses[i])

@@ -1,0 +1,95 @@
+"""The hard fitter's options against each other on the named synthetic sets, several seeds, and crop folders.
+
+    python benchmarks/fitter_options.py [--options '{}' --options '{"relaxed_axis_ratio": null}' ...]
+        [--sets realsense_clutter,realistic] [--seeds 0,1,2] [--count 500] [--crops DIR ...]
+
+Each ``--options`` is a JSON object of `RansacEllipsoid` keyword arguments (``{}``: the defaults). Every option set
+fits the same crops with the same per-crop seeds as ``gv-evaluate`` (so the defaults' row of a set and seed is
+``gv-evaluate --synthetic SET --data-seed SEED --count N --methods ransac``), in batches of 25 (a crop's fit does
+not depend on its batch). Printed per set and seed: MRVE (a crop without a fit counts as 1), the median
+predicted/true of the found crops, the found rate and the crops above 3× their true volume. Accuracy only: no
+timing, so it may run beside other work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from greenhouse_vision.datasets.crops import collate_crops, load_crops  # noqa: E402
+from greenhouse_vision.datasets.synthetic import generate_crop, named_set  # noqa: E402
+from greenhouse_vision.models.ransac import RansacEllipsoid  # noqa: E402
+from greenhouse_vision.trainers.evaluation import crop_seed  # noqa: E402
+
+BATCH = 25
+
+
+def score(fitter: RansacEllipsoid, crops) -> dict:
+    """MRVE, median ratio, found rate and crops above 3× of ``fitter`` on ``crops`` (each with its true volume)."""
+    true = np.array([c.volume for c in crops], dtype=np.float64)
+    volumes, found = [], []
+    for start in range(0, len(crops), BATCH):
+        chunk = crops[start : start + BATCH]
+        batch = collate_crops(chunk)
+        fit = fitter(batch["points"], batch["mask"], seeds=torch.tensor([crop_seed(c) for c in chunk]))
+        volumes.append(fit.volume.double().numpy())
+        found.append(fit.found.numpy())
+    volume, hit = np.concatenate(volumes), np.concatenate(found)
+    rve = np.where(hit, np.abs(volume - true) / true, 1.0)
+    ratio = volume[hit] / true[hit]
+    return {
+        "mrve": float(rve.mean()),
+        "median_ratio": float(np.median(ratio)) if len(ratio) else float("nan"),
+        "found": float(hit.mean()),
+        "above_3x": int((ratio > 3).sum()),
+    }
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--options", action="append", help="JSON keyword arguments of RansacEllipsoid (repeat)")
+    parser.add_argument(
+        "--sets", default="realsense_clutter,realistic,realistic_masked", help="named sets, comma-separated"
+    )
+    parser.add_argument("--seeds", default="0", help="data seeds, comma-separated")
+    parser.add_argument("--count", type=int, default=500, help="crops per set and seed")
+    parser.add_argument("--crops", action="append", default=[], help="a folder of labelled crops (repeat)")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    options = [json.loads(text) for text in (args.options or ["{}"])]
+    for option in options:
+        if not isinstance(option, dict):
+            parser.error(f"--options must be JSON objects, got {option!r}")
+    fitters = [RansacEllipsoid(**option) for option in options]  # bad keywords fail before any fitting
+    cases = []
+    for folder in args.crops:
+        crops, _ = load_crops(folder)
+        labelled = [c for c in crops if c.volume is not None and c.volume > 0]
+        if not labelled:
+            parser.error(f"{folder} has no crops with a true volume")
+        cases.append((folder, "–", labelled))
+    for name in [s for s in args.sets.split(",") if s]:
+        for seed in [int(s) for s in args.seeds.split(",") if s]:
+            cases.append((name, str(seed), [generate_crop(named_set(name), seed, i) for i in range(args.count)]))
+    print("| crops | seed | options | MRVE | median predicted/true | found | crops > 3× |")
+    print("|---|---|---|---|---|---|---|")
+    for name, seed, crops in cases:
+        for option, fitter in zip(options, fitters):
+            row = score(fitter, crops)
+            print(
+                f"| {name} ({len(crops)}) | {seed} | `{json.dumps(option)}` | {row['mrve']:.4f} | "
+                f"{row['median_ratio']:.3f} | {row['found']:.3f} | {row['above_3x']} |",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
