@@ -398,6 +398,10 @@ def load(
     text = str(model)
     if text == "ensemble":
         return _EnsembleModel(calibration, members or {}, flag_width, **kwargs)
+    if calibration is not None and text in _fitter_names():
+        # a fitter fits as it did when calibrated (the file's settings), unless told otherwise here
+        stored = (_read_calibrations(calibration, with_extra=True)[1].get("fitter_settings") or {}).get(text) or {}
+        kwargs = {**_accepted(text, {**stored, **kwargs}), **kwargs}
     built = _build(text, **kwargs)
     if calibration is not None:
         from greenhouse_vision.uncertainty import choose_calibration
@@ -428,10 +432,12 @@ def _build(text: str, **kwargs) -> Model:
     )
 
 
-def _read_calibrations(calibration) -> dict:
+def _read_calibrations(calibration, with_extra: bool = False):
+    """The file's ``{method: Calibration}`` (and, ``with_extra``, its other keys)."""
     from greenhouse_vision.uncertainty import load_calibrations
 
-    return load_calibrations(calibration)[0]
+    calibrations, extra = load_calibrations(calibration)
+    return (calibrations, extra) if with_extra else calibrations
 
 
 def _accepted(fitter: str, kwargs: dict) -> dict:
@@ -459,9 +465,11 @@ class _EnsembleModel(Model):
         if calibration is None:
             raise ValueError("the ensemble weighs its members by calibrated errors: load('ensemble', calibration=FILE)")
         super().__init__("ensemble")
-        calibrations = _read_calibrations(calibration)
+        calibrations, stored = _read_calibrations(calibration, with_extra=True)
         if "ensemble" not in calibrations:
             raise ValueError(f"{calibration} has no ensemble: calibrate two or more methods together")
+        # a fitter member fits as it did when calibrated (the file's settings), unless told otherwise here
+        fitter_settings = stored.get("fitter_settings") or {}
         self.calibration = calibrations["ensemble"]
         self.flag_width = flag_width
         self.members = {}
@@ -471,7 +479,8 @@ class _EnsembleModel(Model):
                 is_onnx = Path(str(members[name])).suffix.lower() == ".onnx"
                 self.members[name] = _build(str(members[name]), **(runtime if is_onnx else {}))
             elif name in _fitter_names():  # the fitter settings each fitter takes
-                self.members[name] = _build(name, **_accepted(name, kwargs))
+                settings = {**(fitter_settings.get(name) or {}), **kwargs}
+                self.members[name] = _build(name, **_accepted(name, settings))
             else:
                 raise ValueError(f"the ensemble's member {name!r} is a trained model: pass members={{{name!r}: PATH}}")
             self.members[name].calibration = calibrations[name]

@@ -313,7 +313,14 @@ def _write_calibration(rows, args, extra) -> dict:
     ignore = [name.strip() for name in (args.ignore_features or "").split(",") if name.strip()]
     correlated = not getattr(args, "independent_members", False)
     calibrations = calibrate(rows, location=args.bias_model, ignore=ignore, correlated=correlated)
-    save_calibrations(calibrations, args.calibrate, {**extra, "methods": args.methods})
+    # the fitter's settings, so that an ensemble loaded from this file fits its crops as they were calibrated
+    settings = ransac_options(args)
+    if args.threshold is not None:
+        settings["threshold"] = args.threshold
+    if args.iterations is not None:
+        settings["num_hypotheses"] = args.iterations
+    extra = {**extra, "methods": args.methods, "fitter_settings": {"ransac": settings}}
+    save_calibrations(calibrations, args.calibrate, extra)
     for name, calibration in calibrations.items():
         report = calibration.report
         print(

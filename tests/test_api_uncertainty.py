@@ -124,3 +124,23 @@ def test_the_numpy_backend_is_the_torch_fitter_on_the_same_samples(setup, monkey
         load("direct", backend="numpy")
     with pytest.raises(ValueError, match="backend must be one of"):
         load("ransac", backend="jax")
+
+
+def test_a_fitter_from_a_calibration_file_fits_as_it_was_calibrated(setup, tmp_path):
+    """gv-evaluate stores the fitter's settings beside the calibration; load() takes them (unless told otherwise),
+    so the intervals belong to the fitter they were measured for."""
+    import json
+
+    path, crops, _ = setup
+    data = json.loads(path.read_text())
+    data["fitter_settings"] = {"ransac": {"restarts": 3, "num_hypotheses": 200, "fruit": "tomato"}}
+    stored = tmp_path / "with_settings.json"
+    stored.write_text(json.dumps(data))
+    alone = load("ransac", calibration=stored)
+    assert (alone.fitter.restarts, alone.fitter.num_hypotheses, alone.fitter.fruit) == (3, 200, "tomato")
+    assert load("ransac", calibration=stored, restarts=1).fitter.restarts == 1  # an argument wins
+    member = load(ENSEMBLE, calibration=stored).members["ransac"]
+    assert (member.fitter.restarts, member.fitter.num_hypotheses) == (3, 200)
+    assert load("ransac", calibration=stored, backend="numpy").fitter.restarts == 3  # the robot's twin too
+    assert load(ENSEMBLE, calibration=path).members["ransac"].fitter.restarts == 1  # an older file: defaults
+    assert load("direct", calibration=stored).calibration.method == "direct"  # other fitters are untouched

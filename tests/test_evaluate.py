@@ -175,6 +175,7 @@ def test_calibrate_then_evaluate_the_ensemble(tmp_path, capsys):
     assert "calibrated ransac on" in printed and "calibrated ensemble on" in printed
     saved = json.loads(calibration.read_text())
     assert set(saved["calibrations"]) == {"ransac", "direct", "ensemble"} and saved["methods"] == "ransac,direct"
+    assert saved["fitter_settings"] == {"ransac": {"segment": True, "num_hypotheses": 200}}  # how ransac was run
     out_json, out_csv, plot = tmp_path / "out.json", tmp_path / "rows.csv", tmp_path / "reliability.png"
     code = evaluate.main(
         [
