@@ -152,7 +152,7 @@ def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
         "--restarts",
         type=_positive_int,
         help="ransac answers with the median-volume fit of this many independent fits per crop (default 1; 3 "
-        "cuts its error on noisy far crops by about a sixth, at about 3x the time)",
+        "cut its error on noisy realistic crops by 5-21 %%, at 1.4-3.6x the time)",
     )
 
 

@@ -130,7 +130,7 @@ class RansacEllipsoid(nn.Module):
             mod 2⁶³``, restart 0 being the single fit), answered by the one of the median volume among those that
             found one (the lower median of an even count; restart 0 when none did). On noisy partial views many
             shells score alike and one fit's volume moves by 6–9 % from seed to seed; the median of 3 removes much
-            of that, at about 3× the time (docs/results.md).
+            of that, at 1.4–3.6× the time (docs/results.md).
     """
 
     def __init__(
