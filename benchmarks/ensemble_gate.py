@@ -25,7 +25,7 @@ from collections import defaultdict
 import numpy as np
 from scipy.optimize import minimize
 
-FITTER_FEATURES = ("u_inlier_ratio", "u_residual", "u_coverage", "u_depth_fill", "u_elongation")
+FITTER_FEATURES = ("u_inlier_ratio", "u_residual", "u_coverage", "u_depth_fill", "u_elongation", "u_crop_extent")
 REGRESSOR_FEATURES = ("u_log_distance", "u_log_points", "u_log_volume", "u_log_scale")  # log_scale: with the head
 
 

@@ -50,7 +50,9 @@ __all__ = [
     "RansacNumpy",
     "central_components",
     "crop_seed",
+    "crop_window",
     "even_subset",
+    "silhouette_widths",
 ]
 
 _SAMPLE = 9
@@ -103,7 +105,10 @@ DEFAULTS = {
     "score_points": 512,
     "rescale": 2.0,
     "restarts": 1,
+    "max_crop_extent": 1.3,
 }
+MIN_DEPTH = 0.05  # models.ops.hypotheses.MIN_DEPTH
+WINDOW_TAIL = 0.01  # models.ops.hypotheses.WINDOW_TAIL
 
 # hypotheses per chunk at most: the adaptive stop usually comes after a few dozen, and numpy gains nothing from
 # solving the other 900 (the stop, and so the fit, are the same whatever the chunking)
@@ -196,13 +201,15 @@ class RansacNumpy:
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"points must have shape (N, 3), got {points.shape}")
         finite = np.isfinite(points).all(-1)
+        window = crop_window(points, finite) if self.max_crop_extent is not None else None
+        window = window if window is not None and np.isfinite(window).all() else None
         components = None
         if self.segment:  # deterministic: once, whatever the restarts
             components = central_components(points, finite, candidates=self.segment_candidates)  # (k, N)
         if self.restarts == 1:
-            return self._fit_once(points, finite, seed, components)
+            return self._fit_once(points, finite, seed, components, window)
         fits = [
-            self._fit_once(points, finite, (int(seed) + r * RESTART_STRIDE) % 2**63, components)
+            self._fit_once(points, finite, (int(seed) + r * RESTART_STRIDE) % 2**63, components, window)
             for r in range(self.restarts)
         ]
         found = sorted((f.volume, r) for r, f in enumerate(fits) if f.found)  # ties: the earlier restart
@@ -211,26 +218,27 @@ class RansacNumpy:
         fit.num_valid_hypotheses = sum(f.num_valid_hypotheses for f in fits)
         return fit
 
-    def _fit_once(self, points: np.ndarray, finite: np.ndarray, seed: int, components) -> FitNumpy:
-        """One complete fit of a crop: the central component, looser, then the next ones (``components``)."""
+    def _fit_once(self, points: np.ndarray, finite: np.ndarray, seed: int, components, window) -> FitNumpy:
+        """One complete fit of a crop: the central component, looser, then the next ones (``components``);
+        ``window``: the crop's angular window (`crop_window`) for the extent bound, or None."""
         dropped = int((~finite).sum())
         if components is None:
-            fit = self._fit(points, finite, seed)
+            fit = self._fit(points, finite, seed, window)
             fit.num_dropped_points = dropped
             return fit
-        fit = self._fit(points, components[0], seed)
+        fit = self._fit(points, components[0], seed, window)
         relax = bool(self.relaxed_axis_ratio) and self.relaxed_axis_ratio > self.max_axis_ratio
         if relax and not fit.found and fit.status != STATUS_TOO_FEW:
             relaxed = copy.copy(self)  # the central component once more, looser (as the torch fitter)
             relaxed.max_axis_ratio = self.relaxed_axis_ratio
             relaxed.filters = (float(self.relaxed_axis_ratio), *self.filters[1:])
-            other = relaxed._fit(points, components[0], seed)
+            other = relaxed._fit(points, components[0], seed, window)
             if other.found:
                 fit = other
         for candidate in range(1, len(components)):
             if fit.found or not components[candidate].any() or fit.status == STATUS_TOO_FEW:
                 break
-            other = self._fit(points, components[candidate], seed)
+            other = self._fit(points, components[candidate], seed, window)
             if other.found:
                 fit = other
         fit.num_dropped_points = dropped
@@ -254,7 +262,7 @@ class RansacNumpy:
         z = _lower_median(points[mask, 2])
         return float(self.threshold) + self.depth_noise * (0.0 if math.isnan(z) else z) ** 2
 
-    def _fit(self, points: np.ndarray, mask: np.ndarray, seed: int) -> FitNumpy:
+    def _fit(self, points: np.ndarray, mask: np.ndarray, seed: int, window: np.ndarray | None = None) -> FitNumpy:
         mask = mask & np.isfinite(points).all(-1)
         num_valid = int(mask.sum())
         clean = np.where(mask[:, None], points, 0.0)
@@ -275,7 +283,7 @@ class RansacNumpy:
             order = np.argsort(~thin, kind="stable")[: self.score_points]
             scored = _monomials(np.where(thin[order, None], normalized[order], 1e3))
             scored_valid = int(thin.sum())
-        context = (np.array([spread]), np.array([scale]))
+        context = (np.array([spread]), np.array([scale]), centroid, window)
         key, coeffs, valid_count, used = self._search(
             design, subsets, scored, scored_valid, threshold_sq, enough, context
         )
@@ -302,7 +310,7 @@ class RansacNumpy:
         if self.segment and self.min_explained > 0 and found and not explained:
             status, found = STATUS_UNEXPLAINED, False
         fit = _ellipsoid(coeffs[0], centroid, scale, inliers, found and bool(_is_ellipsoid(coeffs[0])))
-        if fit.found and not self._plausible(fit.semiaxes):
+        if fit.found and not (self._plausible(fit.semiaxes) and self._inside(fit, window)):
             fit = _ellipsoid(coeffs[0], centroid, scale, inliers, False)
         fit.status = STATUS_FOUND if fit.found else status
         fit.num_hypotheses, fit.num_valid_hypotheses = used, valid_count
@@ -317,6 +325,13 @@ class RansacNumpy:
             ok = ok and largest <= 1.01 * self.max_semiaxis
         return bool(ok)
 
+    def _inside(self, fit: FitNumpy, window: np.ndarray | None) -> bool:
+        """The fitted silhouette within the extent bound, 1 % slack (`RansacEllipsoid._inside`)."""
+        if window is None:
+            return True
+        widths = silhouette_widths(fit.center, fit.semiaxes, fit.rotation)
+        return bool((widths <= 1.01 * self.max_crop_extent * window).all())
+
     def _rescaled(self, design, coeffs, threshold_sq, mask, scale) -> float:
         """``(k·σ̂)²`` within ``[RESCALE_FLOOR, τ]`` (normalised units): σ̂ = 1.4826 × the median |r| of the
         winner's points within τ."""
@@ -328,8 +343,11 @@ class RansacNumpy:
         return tau**2
 
     def _filter(self, coeffs: np.ndarray, context) -> np.ndarray:
-        spread, scale = context
-        return _axis_filter(coeffs[None], spread, scale, *self.filters)[0]
+        spread, scale, centroid, window = context
+        valid = _axis_filter(coeffs[None], spread, scale, *self.filters)[0]
+        if window is not None:
+            valid = valid & _extent_filter(coeffs, centroid, float(scale[0]), window, self.max_crop_extent)
+        return valid
 
     def _search(self, design, subsets, scored, scored_valid, threshold_sq, enough, context):
         """Solve, filter and score the minimal samples chunk by chunk until the adaptive stop; the
@@ -476,6 +494,54 @@ def _spread(normalized: np.ndarray, mask: np.ndarray) -> float:
         return 0.0
     inside = normalized[mask]
     return float((inside.max(0) - inside.min(0)).max())
+
+
+def crop_window(points: np.ndarray, finite: np.ndarray, tail: float = WINDOW_TAIL) -> np.ndarray:
+    """`models.ops.hypotheses.crop_window` for one crop: its points' ``tail``–``1 − tail`` range of ``x/z`` and
+    ``y/z``, ``(2,)``; inf where the crop is not in front of a camera (``tail`` depth quantile within
+    `MIN_DEPTH`) or has no finite point."""
+    spots = points[finite]
+    if not len(spots):
+        return np.full(2, np.inf)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        angles = spots[:, :2] / spots[:, 2:]
+        low, high = np.quantile(angles, [tail, 1 - tail], axis=0)
+    width = high - low
+    if not np.quantile(spots[:, 2], tail) > MIN_DEPTH or not np.isfinite(width).all():
+        return np.full(2, np.inf)
+    return width
+
+
+def _extent_filter(coeffs: np.ndarray, centroid, scale: float, window: np.ndarray, max_extent: float) -> np.ndarray:
+    """`models.ops.hypotheses.extent_filter` for one cloud's hypotheses ``(H, 10)`` (normalised frame): the
+    silhouette, seen from the origin, within ``max_extent`` × ``window``; ``(H,)`` bool."""
+    sign = np.where(coeffs[:, :3].sum(-1) < 0, -1.0, 1.0)  # tr A ≥ 0
+    a11, a22, a33, d, e, f, g, h, i, j = (coeffs * sign[:, None]).T
+    shape = np.stack([np.stack([a11, d / 2, e / 2], -1), np.stack([d / 2, a22, f / 2], -1),
+                      np.stack([e / 2, f / 2, a33], -1)], -2)  # fmt: skip
+    half_linear = np.stack([g / 2, h / 2, i / 2], -1)  # (H, 3)
+    adjugate = np.cross(shape[:, [1, 2, 0]], shape[:, [2, 0, 1]])  # row i: row i+1 × row i+2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        det = (shape[:, 0] * adjugate[:, 0]).sum(-1)
+        center = -(adjugate * half_linear[:, None, :]).sum(-1) / det[:, None]
+        radius_sq = -(j + (half_linear * center).sum(-1))
+        minors = np.diagonal(adjugate, axis1=-2, axis2=-1)  # (H, 3): the principal 2×2 minors
+        real = (shape[:, 0, 0] > 0) & (minors[:, 2] > 0) & (det > 0) & (radius_sq > 0)
+        half_sq = radius_sq[:, None] * minors[:, :2] / det[:, None]
+        metric = centroid + scale * center  # (H, 3)
+        width = 2 * scale * np.sqrt(np.maximum(half_sq, 0)) / metric[:, 2:]
+        return real & (width <= max_extent * window).all(-1) & (metric[:, 2] > MIN_DEPTH)
+
+
+def silhouette_widths(center: np.ndarray, semiaxes: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """`models.ransac.silhouette_widths` for one fit: its angular width and height from the origin, ``(2,)``
+    (inf where the centre is within `MIN_DEPTH` or there is no fit)."""
+    half = np.sqrt(((rotation * semiaxes) ** 2).sum(-1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        widths = 2 * half[:2] / center[2]
+    if not (center[2] > MIN_DEPTH and np.isfinite(widths).all()):
+        return np.full(2, np.inf)
+    return widths
 
 
 def _lower_median(values: np.ndarray) -> float:

@@ -127,8 +127,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--scoring``, ``--no-segment``, ``--fruit`` and ``--restarts``: the hard fitter's options (read back by
-    `ransac_options`)."""
+    """``--scoring``, ``--no-segment``, ``--fruit``, ``--restarts`` and ``--max-crop-extent``: the hard fitter's
+    options (read back by `ransac_options`)."""
     parser.add_argument(
         "--scoring",
         choices=("marginal", "count"),
@@ -154,6 +154,14 @@ def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
         help="ransac answers with the median-volume fit of this many independent fits per crop (default 1; 3 "
         "cut its error on noisy realistic crops by 5-21 %%, at 1.4-3.6x the time)",
     )
+    parser.add_argument(
+        "--max-crop-extent",
+        type=_extent,
+        metavar="FACTOR",
+        help="ransac drops ellipsoids wider or taller than FACTOR x the crop's angular extent, as seen from the "
+        "camera (default 1.3: a fruit does not reach far past its box); 'none' for crops that are not camera "
+        "views of the whole fruit",
+    )
 
 
 def _positive_int(text: str) -> int:
@@ -166,6 +174,18 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _extent(text: str) -> float | str:
+    if text.lower() == "none":
+        return "none"
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got {text!r}")
+    return value
+
+
 def ransac_options(args: argparse.Namespace) -> dict:
     """`RansacEllipsoid` keyword arguments from the flags of `add_ransac_arguments`."""
     options = {"segment": args.segment}
@@ -175,6 +195,9 @@ def ransac_options(args: argparse.Namespace) -> dict:
         options["fruit"] = None if args.fruit == "none" else args.fruit
     if getattr(args, "restarts", None):
         options["restarts"] = args.restarts
+    extent = getattr(args, "max_crop_extent", None)
+    if extent is not None:
+        options["max_crop_extent"] = None if extent == "none" else extent
     return options
 
 

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from greenhouse_vision.export.ransac_np import crop_window, silhouette_widths
+
 __all__ = [
     "COVERAGE",
     "DISTANCE_BINS",
@@ -84,7 +86,10 @@ def crop_features(
         ellipsoid, ``inlier_ratio``, ``residual`` (RMS of |x|−1 over the inliers in the ellipsoid's unit-sphere
         frame), ``coverage`` (1 − the length of the inliers' mean direction from the centre: 0 for one spot, 0.5
         for a uniformly seen hemisphere, 1 all round), ``depth_fill`` (the inliers' depth range over the
-        ellipsoid's) and ``elongation`` (log of the longest over the shortest semi-axis). NaN where undefined.
+        ellipsoid's), ``elongation`` (log of the longest over the shortest semi-axis) and ``crop_extent`` (log of
+        the larger of the fit's angular width and height over the crop's own, its points' 1–99 % range of x/z
+        and y/z: a fit reaching beyond the box it was cut from is suspect; 0 for a crop not in a camera frame).
+        NaN where undefined.
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     finite = np.isfinite(points).all(1)
@@ -130,7 +135,7 @@ def regressor_features(crops: Sequence[np.ndarray], outputs: Mapping[str, np.nda
 
 
 def _ellipsoid_features(points, center, semiaxes, rotation, inliers) -> dict[str, float]:
-    names = ("inlier_ratio", "residual", "coverage", "depth_fill", "elongation")
+    names = ("inlier_ratio", "residual", "coverage", "depth_fill", "elongation", "crop_extent")
     center, semiaxes, rotation = (np.asarray(a, dtype=np.float64) for a in (center, semiaxes, rotation))
     if not (np.isfinite(center).all() and np.isfinite(semiaxes).all() and np.isfinite(rotation).all()):
         return dict.fromkeys(names, float("nan"))
@@ -151,7 +156,19 @@ def _ellipsoid_features(points, center, semiaxes, rotation, inliers) -> dict[str
         "coverage": 1.0 - float(np.linalg.norm(directions.mean(0))),
         "depth_fill": float(np.ptp(chosen[:, 2])) / (2 * half_depth),
         "elongation": math.log(semiaxes.max() / semiaxes.min()),
+        "crop_extent": _crop_extent(points, center, semiaxes, rotation),
     }
+
+
+def _crop_extent(points, center, semiaxes, rotation) -> float:
+    """log of the larger ratio of the fit's angular width or height to the crop's (`RansacEllipsoid`'s extent
+    bound, `export.ransac_np.crop_window`); 0 where the crop or the fit has no angular extent (not in a camera
+    frame)."""
+    window = crop_window(points, np.ones(len(points), bool))
+    widths = silhouette_widths(center, semiaxes, rotation)
+    if not (np.isfinite(window).all() and np.isfinite(widths).all() and (window > 0).all()):
+        return 0.0
+    return math.log(float((widths / window).max()))
 
 
 @dataclass

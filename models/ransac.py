@@ -36,8 +36,10 @@ from greenhouse_vision.models.ops import (
     sample_subsets,
 )
 from greenhouse_vision.models.ops.hypotheses import (
+    MIN_DEPTH,
     axis_filter,
     cloud_spread,
+    crop_window,
     far_design,
     inlier_mask,
     refit_weights,
@@ -73,6 +75,7 @@ CLASSIC = {
     "score_points": None,
     "min_explained": 0.0,
     "rescale": None,
+    "max_crop_extent": None,
 }
 
 # Semi-axis bounds (metres) of the fruit a fitter may return: generous ranges of what is grown, so that a fit never
@@ -126,6 +129,11 @@ class RansacEllipsoid(nn.Module):
             (the refit and the inliers use every point); None scores every point.
         rescale: after the search, LO again with the threshold at ``rescale`` × the winner's robust residual
             standard deviation (1.4826 × median |r|, within ``[RESCALE_FLOOR, threshold]``); None skips it.
+        max_crop_extent: an ellipsoid whose silhouette, seen from the camera at the origin, is wider or taller than
+            this many times the crop's angular extent (its points' 1–99 % range of x/z and y/z: the box or mask it
+            was cut from) is not a hypothesis: a fit that spans the fruit and its neighbour, or a leaf's wide shell,
+            is dropped before scoring (not after: the search then finds the fruit). None: no such bound; crops not
+            in a camera frame (1 % depth quantile within 5 cm) get none either.
         restarts: complete fits per crop (segmentation shared; each from its own seed, ``(seed + r·RESTART_STRIDE)
             mod 2⁶³``, restart 0 being the single fit), answered by the one of the median volume among those that
             found one (the lower median of an even count; restart 0 when none did). On noisy partial views many
@@ -159,6 +167,7 @@ class RansacEllipsoid(nn.Module):
         score_points: int | None = 512,
         rescale: float | None = 2.0,
         restarts: int = 1,
+        max_crop_extent: float | None = 1.3,
     ):
         super().__init__()
         if not isinstance(num_hypotheses, int) or num_hypotheses < 1:
@@ -218,6 +227,8 @@ class RansacEllipsoid(nn.Module):
         if not isinstance(restarts, int) or isinstance(restarts, bool) or restarts < 1:
             raise ValueError(f"restarts must be a positive integer, got {restarts!r}")
         self.restarts = restarts
+        check_positive("max_crop_extent", max_crop_extent, allow_none=True)
+        self.max_crop_extent = None if max_crop_extent is None or dim != 3 else float(max_crop_extent)
 
     @property
     def marginal(self) -> bool:
@@ -229,9 +240,21 @@ class RansacEllipsoid(nn.Module):
             f"residual={self.residual!r}, confidence={self.confidence}, lo={self.local_optimization}"
         )
 
-    def _filter(self, coefficients: Tensor, spread: Tensor, prepared: PreparedPoints) -> Tensor:
+    def _filter(self, coefficients: Tensor, limits: tuple, prepared: PreparedPoints) -> Tensor:
+        """``(B, H)``: the hypotheses within the shape and size bounds and (``limits = (spread, window)``, window
+        not None) the extent bound."""
+        spread, window = limits
         bounds = (self.max_axis_ratio, self.max_axis_factor, self.min_semiaxis, self.max_semiaxis)
-        return axis_filter(coefficients, spread, prepared.scale, *bounds)
+        extent = None if window is None else (prepared.centroid, window, self.max_crop_extent)
+        return axis_filter(coefficients, spread, prepared.scale, *bounds, extent=extent)
+
+    def _window(self, points: Tensor, mask: Tensor) -> Tensor | None:
+        """Each crop's angular window ``(B, 2)`` for the extent bound (None when there is none, or no crop of the
+        batch is in a camera frame: nothing to compute per hypothesis)."""
+        if self.max_crop_extent is None:
+            return None
+        window = crop_window(points, mask)
+        return window if bool(torch.isfinite(window).all(-1).any()) else None
 
     @torch.no_grad()
     def forward(
@@ -257,13 +280,13 @@ class RansacEllipsoid(nn.Module):
             of its component.
         """
         segmenting = self.segment and self.dim == 3
-        if self.restarts == 1:
-            return (
-                self._forward_once(points, mask, generator, seeds)
-                if segmenting
-                else self._fit(points, mask, generator, seeds)
-            )
         mask = check_points(points, mask, self.dim)
+        window = self._window(points, mask)  # the whole crop's, whatever component is fitted
+        if self.restarts == 1:
+            if not segmenting:
+                return self._fit(points, mask, generator, seeds, window)
+            components = central_components(points, mask, candidates=self.segment_candidates)  # (B, k, N)
+            return self._forward_once(points, mask, generator, seeds, components, window)
         count, batch = self.restarts, points.shape[0]
         repeat = lambda tensor: tensor.repeat_interleave(count, 0)  # noqa: E731
         restart_seeds = None
@@ -272,9 +295,11 @@ class RansacEllipsoid(nn.Module):
             restart_seeds = ((seeds.long().view(-1, 1) + offsets) & _SEED_MASK).flatten()
         if segmenting:  # the segmentation is deterministic: once per crop, whatever the restarts
             components = central_components(points, mask, candidates=self.segment_candidates)
-            fits = self._forward_once(repeat(points), repeat(mask), generator, restart_seeds, repeat(components))
+            fits = self._forward_once(
+                repeat(points), repeat(mask), generator, restart_seeds, repeat(components), _rows(window, None, count)
+            )
         else:
-            fits = self._fit(repeat(points), repeat(mask), generator, restart_seeds)
+            fits = self._fit(repeat(points), repeat(mask), generator, restart_seeds, _rows(window, None, count))
         volume = torch.where(fits.found, fits.volume.double(), torch.inf).view(batch, count)
         found = fits.found.view(batch, count).sum(1)
         ranked = volume.argsort(dim=1, stable=True)  # found fits by volume, then the rest (restart order)
@@ -284,15 +309,12 @@ class RansacEllipsoid(nn.Module):
         fit.num_valid_hypotheses = fits.num_valid_hypotheses.view(batch, count).sum(1)
         return fit
 
-    def _forward_once(self, points, mask, generator, seeds, components=None) -> EllipsoidFit:
-        """One segmented fit per crop (``components``: `central_components`' masks when already computed)."""
-        mask = check_points(points, mask, self.dim)
+    def _forward_once(self, points, mask, generator, seeds, components, window) -> EllipsoidFit:
+        """One segmented fit per crop: ``components`` are `central_components`' masks ``(B, k, N)`` (the fruit's
+        own points of a crop cut from a detector box, then the next central components where the first is a leaf
+        or the board and gives no plausible fruit), ``window`` the crops' angular windows or None."""
         dropped = (mask & ~torch.isfinite(points).all(-1)).sum(1)
-        # the fruit's own points of a crop cut from a detector box; the next central component where the first
-        # is a leaf or the board and gives no plausible fruit
-        if components is None:
-            components = central_components(points, mask, candidates=self.segment_candidates)  # (B, k, N)
-        fit = self._fit(points, components[:, 0], generator, seeds)
+        fit = self._fit(points, components[:, 0], generator, seeds, window)
         if self.relaxed_axis_ratio and self.relaxed_axis_ratio > self.max_axis_ratio:
             # a partial, noisy view of an oblate fruit often has no hypothesis within max_axis_ratio, and the next
             # component (a leaf, a neighbour) then answers with a wrong fruit: the central one first, looser
@@ -302,16 +324,15 @@ class RansacEllipsoid(nn.Module):
                 relaxed = copy.copy(self)  # the same fitter but for the ratio bound (no state to share)
                 relaxed.max_axis_ratio = self.relaxed_axis_ratio
                 row_seeds = None if seeds is None else seeds[rows]
-                other = relaxed._fit(points[rows], components[rows, 0], generator, row_seeds)
+                other = relaxed._fit(points[rows], components[rows, 0], generator, row_seeds, _rows(window, rows))
                 fit = _replace_rows(fit, rows, other, other.found)
         for candidate in range(1, components.shape[1]):
             retry = ~fit.found & components[:, candidate].any(1) & (fit.status != STATUS_TOO_FEW)
             if not bool(retry.any()):
                 break
             rows = retry.nonzero().flatten()
-            other = self._fit(
-                points[rows], components[rows, candidate], generator, None if seeds is None else seeds[rows]
-            )
+            row_seeds = None if seeds is None else seeds[rows]
+            other = self._fit(points[rows], components[rows, candidate], generator, row_seeds, _rows(window, rows))
             fit = _replace_rows(fit, rows, other, other.found)
         fit.num_dropped_points = dropped
         # inliers among all the crop's points, not only the component the fit was made on
@@ -323,8 +344,9 @@ class RansacEllipsoid(nn.Module):
         fit.num_inliers = fit.inliers.sum(-1)
         return fit
 
-    def _fit(self, points, mask, generator, seeds) -> EllipsoidFit:
-        """One fit per cloud of the points in ``mask``."""
+    def _fit(self, points, mask, generator, seeds, window=None) -> EllipsoidFit:
+        """One fit per cloud of the points in ``mask`` (``window``: the crops' angular windows ``(B, 2)`` for the
+        extent bound, or None)."""
         prepared = prepare_points(points, mask, self.dim, self.sample_size)
         design = far_design(prepared.normalized, prepared.mask)  # (B, N, P)
         batch, num_points, num_coeffs = design.shape
@@ -339,12 +361,13 @@ class RansacEllipsoid(nn.Module):
             order = torch.argsort((~thin).to(torch.int8), dim=1, stable=True)[:, : self.score_points]
             picked = prepared.normalized.gather(1, order.unsqueeze(-1).expand(-1, -1, self.dim))
             scored, scored_valid = far_design(picked, thin.gather(1, order)), thin.sum(1)
+        limits = (spread, window)
         best_key, best_coeffs, num_valid, used = self._search(
-            design, prepared, spread, threshold_sq, subsets, scored, scored_valid
+            design, prepared, limits, threshold_sq, subsets, scored, scored_valid
         )
         key, coeffs = best_key, best_coeffs.double()
         if self.local_optimization:  # on the scoring subset too; the final refit below sees every point
-            key, coeffs = self._optimize(scored, prepared, spread, threshold_sq, key, coeffs, self.lo_iterations)
+            key, coeffs = self._optimize(scored, prepared, limits, threshold_sq, key, coeffs, self.lo_iterations)
         top = key.argmax(1)
         key = key.gather(1, top.view(-1, 1))
         coeffs = coeffs.gather(1, top.view(-1, 1, 1).expand(-1, 1, num_coeffs))  # (B, 1, P)
@@ -352,12 +375,12 @@ class RansacEllipsoid(nn.Module):
             rescored, _ = score_hypotheses(design, coeffs, threshold_sq, self.residual, marginal=self.marginal)
             key = torch.where(torch.isfinite(key), rescored, key)
         if self.refit:
-            key, coeffs = self._optimize(design, prepared, spread, threshold_sq, key, coeffs, 1)
+            key, coeffs = self._optimize(design, prepared, limits, threshold_sq, key, coeffs, 1)
         if self.rescale:  # LO again at the noise scale the winner's own residuals show
             scale_sq = self._rescaled(design, coeffs, threshold_sq, prepared)  # (k·σ̂)², k = rescale
             rescored, _ = score_hypotheses(design, coeffs, scale_sq, self.residual, marginal=self.marginal)
             key = torch.where(torch.isfinite(key), rescored, key)  # a cloud without a hypothesis stays without one
-            key, coeffs = self._optimize(design, prepared, spread, scale_sq, key, coeffs, self.lo_iterations)
+            key, coeffs = self._optimize(design, prepared, limits, scale_sq, key, coeffs, self.lo_iterations)
         inliers = inlier_mask(design, coeffs, threshold_sq, self.residual)[:, 0] & prepared.mask
         found = torch.isfinite(key[:, 0]) & prepared.enough & (inliers.sum(-1) >= self.sample_size)
         status = torch.where(prepared.enough, STATUS_NO_ELLIPSOID, STATUS_TOO_FEW)
@@ -370,7 +393,7 @@ class RansacEllipsoid(nn.Module):
         # then held to the filters once more in metres
         exact = replace(prepared, centroid=prepared.centroid.double(), scale=prepared.scale.double())
         fit = fit_from_normalized(coeffs[:, 0].double(), exact, inliers, found, used, num_valid)
-        implausible = fit.found & ~self._plausible(fit.semiaxes)
+        implausible = fit.found & ~(self._plausible(fit.semiaxes) & self._inside(fit, window))
         if bool(implausible.any()):  # rare: those rows become not found (NaN fields), the rest stay
             fit = fit_from_normalized(coeffs[:, 0].double(), exact, inliers, fit.found & ~implausible, used, num_valid)
         fit.status = torch.where(fit.found, STATUS_FOUND, status).long()
@@ -386,6 +409,14 @@ class RansacEllipsoid(nn.Module):
         if self.max_semiaxis is not None:
             ok = ok & (largest <= 1.01 * self.max_semiaxis)
         return ok
+
+    def _inside(self, fit: EllipsoidFit, window: Tensor | None) -> Tensor:
+        """``(B,)``: the fitted silhouette within the extent bound (1 % slack, as `_plausible`); all True without
+        a window."""
+        if window is None:
+            return torch.ones(fit.found.shape, dtype=torch.bool, device=fit.found.device)
+        inside = (silhouette_widths(fit) <= 1.01 * self.max_crop_extent * window).all(-1)
+        return inside | torch.isinf(window).any(-1)
 
     def _rescaled(self, design: Tensor, coeffs: Tensor, threshold_sq: Tensor, prepared: PreparedPoints) -> Tensor:
         """``(k·σ̂)²`` per cloud, within ``[RESCALE_FLOOR, τ]``: σ̂ = 1.4826 × the median |r| of the winner's points
@@ -406,7 +437,7 @@ class RansacEllipsoid(nn.Module):
         z = torch.where(mask, points[..., 2].to(tau.dtype), torch.nan).nanmedian(1).values
         return tau + self.depth_noise * z.nan_to_num(0.0).square()
 
-    def _search(self, design, prepared, spread, threshold_sq, subsets, scored, scored_valid):
+    def _search(self, design, prepared, limits, threshold_sq, subsets, scored, scored_valid):
         """The hypothesis loop: solve, filter and score chunk by chunk with each cloud's own adaptive stop.
 
         Minimal samples come from ``design``; hypotheses are scored against ``scored`` (the same, or the monomials
@@ -429,7 +460,7 @@ class RansacEllipsoid(nn.Module):
             width_chunk = index.shape[1]
             rows = design.gather(1, index.reshape(batch, -1, 1).expand(-1, -1, num_coeffs))
             coeffs, ok = solve_minimal(rows.view(batch, width_chunk, self.sample_size, num_coeffs))
-            valid = ok & self._filter(coeffs, spread, prepared) & prepared.enough.unsqueeze(-1)  # (B, Hc)
+            valid = ok & self._filter(coeffs, limits, prepared) & prepared.enough.unsqueeze(-1)
             key = torch.full(valid.shape, -torch.inf, dtype=torch.float64, device=design.device)
             support = key.clone() if self.marginal else key  # what the adaptive stop counts
             width = int(valid.sum(1).max())
@@ -472,17 +503,35 @@ class RansacEllipsoid(nn.Module):
         required = math.log(1 - self.confidence) / torch.log1p(-clean.clamp(max=1 - 1e-12))
         return torch.where(clean > 0, required, torch.full_like(required, math.inf))
 
-    def _optimize(self, design, prepared, spread, threshold_sq, key, coeffs, iterations):
+    def _optimize(self, design, prepared, limits, threshold_sq, key, coeffs, iterations):
         """LO step: Sampson-weighted refits on each candidate's inliers, kept where the score improves."""
         for _ in range(iterations):
             weights = refit_weights(design, coeffs, threshold_sq, self.residual, self.marginal)
             refit, ok = weighted_refit(design, weights)
-            ok = ok & self._filter(refit, spread, prepared) & torch.isfinite(key)
+            ok = ok & self._filter(refit, limits, prepared) & torch.isfinite(key)
             new_key, _ = score_hypotheses(design, refit, threshold_sq, self.residual, marginal=self.marginal)
             better = ok & (new_key >= key)
             key = torch.where(better, new_key, key)
             coeffs = torch.where(better.unsqueeze(-1), refit, coeffs)
         return key, coeffs
+
+
+def silhouette_widths(fit: EllipsoidFit) -> Tensor:
+    """``(B, 2)``: each fitted ellipsoid's angular width and height seen from the camera at the origin (its
+    silhouette's x and y extents over its centre's depth; inf where the centre is within `MIN_DEPTH` or there is
+    no fit)."""
+    rotation, semiaxes, center = fit.rotation.double(), fit.semiaxes.double(), fit.center.double()
+    half = (rotation * semiaxes.unsqueeze(-2)).square().sum(-1).sqrt()  # (B, 3): √Σₖ (Rᵢₖ aₖ)²
+    widths = 2 * half[:, :2] / center[:, 2:]
+    usable = (center[:, 2] > MIN_DEPTH) & torch.isfinite(widths).all(-1)
+    return torch.where(usable.unsqueeze(-1), widths, torch.inf)
+
+
+def _rows(window: Tensor | None, rows: Tensor | None, repeats: int = 1) -> Tensor | None:
+    """``window`` at ``rows`` (or each row ``repeats`` times), None staying None."""
+    if window is None:
+        return None
+    return window.repeat_interleave(repeats, 0) if rows is None else window[rows]
 
 
 def _replace_rows(fit: EllipsoidFit, rows: Tensor, other: EllipsoidFit, take: Tensor) -> EllipsoidFit:

@@ -165,6 +165,15 @@ def test_ransac_flags_reach_the_fitter():
     for bad in ("0", "two"):
         with pytest.raises(SystemExit):
             evaluate.parse_args(["--synthetic", "realistic", "--restarts", bad])
+    extent = evaluate.parse_args(["--synthetic", "realistic", "--max-crop-extent", "1.6"])
+    assert evaluate.ransac_options(extent) == {"segment": True, "max_crop_extent": 1.6}
+    unbounded = evaluate.ransac_options(evaluate.parse_args(["--synthetic", "realistic", "--max-crop-extent", "None"]))
+    assert unbounded["max_crop_extent"] is None
+    assert build_methods("ransac", ransac=unbounded)["ransac"].max_crop_extent is None
+    assert "max_crop_extent" not in evaluate.ransac_options(evaluate.parse_args(["--synthetic", "realistic"]))
+    for bad in ("0", "-1", "wide"):
+        with pytest.raises(SystemExit):
+            evaluate.parse_args(["--synthetic", "realistic", "--max-crop-extent", bad])
 
 
 def test_calibrate_then_evaluate_the_ensemble(tmp_path, capsys):

@@ -42,6 +42,14 @@ def test_features_of_a_whole_and_a_half_ellipsoid():
     assert seen["coverage"] == pytest.approx(0.5, abs=0.03)  # a uniform hemisphere's mean direction has length 1/2
     assert full["depth_fill"] == pytest.approx(1.0, abs=0.01) and seen["depth_fill"] == pytest.approx(0.5, abs=0.01)
     assert full["elongation"] == pytest.approx(math.log(2))
+    # the fit against the crop's angular window: the whole crop spans it (1–99 %), a strip half as wide does not
+    assert full["crop_extent"] == pytest.approx(-math.log(0.98), abs=0.01)
+    strip = whole[np.abs(whole[:, 0]) <= 0.02]
+    assert crop_features(strip, volume, center, semiaxes, rotation)["crop_extent"] == pytest.approx(
+        math.log(2), abs=0.05
+    )
+    centred = crop_features(whole - center, volume, center - center, semiaxes, rotation)  # not a camera frame
+    assert centred["crop_extent"] == 0.0
     assert full["log_distance"] == pytest.approx(math.log(0.8), abs=0.01)
     assert full["log_points"] == pytest.approx(math.log(4000))
     assert full["log_volume"] == pytest.approx(math.log(volume * 1e6))

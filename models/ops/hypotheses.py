@@ -26,6 +26,9 @@ __all__ = [
     "axis_filter",
     "axis_filter_naive",
     "cloud_spread",
+    "crop_window",
+    "extent_filter",
+    "extent_filter_naive",
     "far_design",
     "inlier_mask",
     "refit_weights",
@@ -47,6 +50,7 @@ def axis_filter(
     max_axis_factor: float,
     min_semiaxis: float | None,
     max_semiaxis: float | None,
+    extent: tuple[Tensor, Tensor, float] | None = None,
 ) -> Tensor:
     """Real ellipsoids whose semi-axes pass the thesis's filters (closed forms: no LU or eigensolver; float64).
 
@@ -54,21 +58,15 @@ def axis_filter(
         coefficients: ``(B, H, P)`` in the normalised frame.
         spread: ``(B,)`` largest bounding-box side of the normalised cloud.
         scale: ``(B,)`` metres per normalised unit, for the optional metric size bounds.
+        extent: ``(centroid (B, 3), window (B, 2), max_extent)``: also `extent_filter`'s bound (ellipsoids only),
+            from the same invariants.
 
     Returns:
         ``(B, H)`` bool.
     """
     dim = dim_from_coefficients(coefficients)
-    # one set of invariants, in float64, serves the ellipsoid test, the centre's value and the eigenvalue range:
-    # those of the unit-norm coefficients (the semi-axes do not depend on the scale), signed so that tr A ≥ 0.
-    # A non-finite coefficient makes the unit-norm ones NaN, so every test below fails for it.
-    coefficients = coefficients.double()
-    norm = coefficients.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(coefficients.dtype).tiny)
-    sign = torch.where(coefficients[..., :dim].sum(-1, keepdim=True) < 0, -norm, norm)
-    invariants = shape_invariants(coefficients / sign)
-    valid = ellipsoid_from_invariants(invariants, True, dim)  # is_ellipsoid
-    trace, minors, det_shape, det_form = invariants[:4]
-    radius_sq = -det_form / torch.where(valid, det_shape, torch.ones_like(det_shape))  # -f(centre)
+    unit, invariants, valid, radius_sq = _unit_invariants(coefficients, dim)
+    trace, minors, det_shape = invariants[:3]
     low, high = eigenvalue_range_from_invariants(trace, minors, det_shape, dim)
     largest = (radius_sq / low).clamp_min(0).sqrt()
     smallest = (radius_sq / high).clamp_min(0).sqrt()
@@ -77,7 +75,82 @@ def axis_filter(
         valid = valid & (smallest * scale.unsqueeze(-1) >= min_semiaxis)
     if max_semiaxis is not None:
         valid = valid & (largest * scale.unsqueeze(-1) <= max_semiaxis)
+    if extent is not None and dim == 3:
+        valid = valid & _silhouette_fits(unit, invariants, radius_sq, scale, *extent)
     return valid & torch.isfinite(largest)
+
+
+def _unit_invariants(coefficients: Tensor, dim: int):
+    """One set of invariants, in float64, for the ellipsoid test, the centre's value, the eigenvalue range and the
+    silhouette: those of the unit-norm coefficients (the semi-axes do not depend on the scale), signed so that
+    tr A ≥ 0. A non-finite coefficient makes the unit-norm ones NaN, so every test fails for it. Returns the unit
+    coefficients, `shape_invariants`, the ellipsoid test and −f(centre)."""
+    coefficients = coefficients.double()
+    norm = coefficients.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(coefficients.dtype).tiny)
+    sign = torch.where(coefficients[..., :dim].sum(-1, keepdim=True) < 0, -norm, norm)
+    unit = coefficients / sign
+    invariants = shape_invariants(unit)
+    valid = ellipsoid_from_invariants(invariants, True, dim)  # is_ellipsoid
+    det_shape, det_form = invariants[2:4]
+    radius_sq = -det_form / torch.where(valid, det_shape, torch.ones_like(det_shape))  # -f(centre)
+    return unit, invariants, valid, radius_sq
+
+
+def _silhouette_fits(unit, invariants, radius_sq, scale, centroid, window, max_extent) -> Tensor:
+    """``(B, H)``: the ellipsoids' silhouettes within ``max_extent`` × ``window`` (see `extent_filter`; all True
+    for a cloud whose window is inf). The half-extent² along x is r²·(A⁻¹)ₓₓ = r²·adj(A)ₓₓ / det A and the centre
+    −adj(A)(b/2) / det A, both from `shape_invariants` of the unit coefficients."""
+    det_shape, adj_p = invariants[2], invariants[4]
+    # adj(A)ₓₓ = a_yy a_zz − a_yz², adj(A)_yy = a_xx a_zz − a_xz² (coefficient order x², y², z², xy, xz, yz, ...)
+    minors = unit[..., [1, 0]] * unit[..., [2, 2]] - (unit[..., [5, 4]] / 2).square()  # (B, H, 2)
+    half_sq = radius_sq.unsqueeze(-1) * minors / det_shape.unsqueeze(-1)
+    depth = centroid[:, 2:3].double() - scale.double().unsqueeze(-1) * adj_p[..., 2] / det_shape  # (B, H) metres
+    width = (2 * scale.double().view(-1, 1, 1)) * half_sq.clamp_min(0).sqrt() / depth.unsqueeze(-1)
+    fits = (width <= max_extent * window.unsqueeze(1)).all(-1) & (depth > MIN_DEPTH) & (radius_sq > 0)
+    return fits | torch.isinf(window).any(-1, keepdim=True)
+
+
+# A crop is in a camera's frame (and its angular window means something) when its 1 % depth quantile is beyond this;
+# an ellipsoid's centre nearer than it has no angular extent (metres).
+MIN_DEPTH = 0.05
+WINDOW_TAIL = 0.01  # the crop's angular window spans its points' 1–99 % range
+
+
+def crop_window(points: Tensor, mask: Tensor, tail: float = WINDOW_TAIL) -> Tensor:
+    """Each crop's angular extent as the camera saw it: the ``tail``–``1 − tail`` range of its points' ``x/z`` and
+    ``y/z`` (a detector's box or mask, less a few flying pixels), ``(B, 2)`` float64; inf where the crop is not in
+    front of a camera (its ``tail`` depth quantile within `MIN_DEPTH`, e.g. an object-centred frame) or has no
+    valid point."""
+    valid = mask & torch.isfinite(points).all(-1)
+    spots = points.double()
+    depth = torch.where(valid, spots[..., 2], torch.nan)  # (B, N)
+    angles = spots[..., :2] / depth.unsqueeze(-1)  # (B, N, 2); NaN off the mask
+    levels = torch.tensor([tail, 1 - tail], dtype=torch.float64, device=points.device)
+    low, high = angles.transpose(1, 2).nanquantile(levels, dim=-1)  # each (B, 2)
+    near = depth.nanquantile(tail, dim=-1)  # (B,)
+    usable = (near > MIN_DEPTH) & torch.isfinite(high - low).all(-1)
+    return torch.where(usable.unsqueeze(-1), high - low, torch.inf)
+
+
+def extent_filter(coefficients: Tensor, centroid: Tensor, scale: Tensor, window: Tensor, max_extent: float) -> Tensor:
+    """Ellipsoids whose silhouette, seen from the camera at the origin, is at most ``max_extent`` × the crop's
+    angular window wide and tall: the box (or mask) a crop was cut from bounds the fruit, so a hypothesis spanning
+    the fruit and its neighbour, or a leaf's wide shell, is not one. float64, closed forms (`axis_filter` takes the
+    same bound as its ``extent``, from the invariants it computes anyway).
+
+    Args:
+        coefficients: ``(B, H, P)`` ellipsoids in the normalised frame (``P = 10``).
+        centroid, scale: ``(B, 3)``, ``(B,)``: the normalisation (metres = centroid + scale · normalised).
+        window: ``(B, 2)`` the crops' angular widths (`crop_window`; inf: no bound).
+        max_extent: the factor.
+
+    Returns:
+        ``(B, H)`` bool (every hypothesis of a cloud whose window is inf passes; a hypothesis that is not an
+        ellipsoid, or whose centre is within `MIN_DEPTH` of the camera, fails where the window is finite).
+    """
+    unit, invariants, valid, radius_sq = _unit_invariants(coefficients, 3)
+    fits = _silhouette_fits(unit, invariants, radius_sq, scale, centroid, window, max_extent)
+    return (valid & fits) | torch.isinf(window).any(-1, keepdim=True)
 
 
 def squared_residuals(design: Tensor, coefficients: Tensor, residual: str, min_gradient_sq: float = 0.0) -> Tensor:
@@ -329,6 +402,37 @@ def axis_filter_naive(
             ok = ok and (min_semiaxis is None or smallest * float(scale[b]) >= min_semiaxis)
             ok = ok and (max_semiaxis is None or largest * float(scale[b]) <= max_semiaxis)
             valid[b, h] = ok
+    return valid
+
+
+def extent_filter_naive(
+    coefficients: Tensor, centroid: Tensor, scale: Tensor, window: Tensor, max_extent: float
+) -> Tensor:
+    """`extent_filter` one hypothesis at a time: centre by a solve, the silhouette's half-widths from the
+    semi-axes and axes of an eigen-decomposition (``√Σₖ (aₖ Rᵢₖ)²``), in metres."""
+    valid = torch.zeros(coefficients.shape[:2], dtype=torch.bool)
+    for b in range(coefficients.shape[0]):
+        if torch.isinf(window[b]).any():
+            valid[b] = True
+            continue
+        for h in range(coefficients.shape[1]):
+            matrix = coefficients_to_matrix(coefficients[b, h].double())
+            if torch.trace(matrix[:3, :3]) < 0:
+                matrix = -matrix
+            eigenvalues, axes = torch.linalg.eigh(matrix[:3, :3])
+            if eigenvalues[0] <= 0:
+                continue
+            center = -torch.linalg.solve(matrix[:3, :3], matrix[:3, 3])
+            radius_sq = -(matrix[3, 3] + matrix[:3, 3] @ center)
+            if radius_sq <= 0:
+                continue
+            semiaxes = float(scale[b]) * (radius_sq / eigenvalues).sqrt()
+            metric = centroid[b].double() + float(scale[b]) * center
+            if metric[2] <= MIN_DEPTH:
+                continue
+            half = ((axes * semiaxes).square().sum(-1)).sqrt()  # (3,): the silhouette's half-extent per axis
+            widths = 2 * half[:2] / metric[2]
+            valid[b, h] = bool((widths <= max_extent * window[b]).all())
     return valid
 
 

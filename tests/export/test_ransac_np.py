@@ -120,6 +120,8 @@ SETTINGS = [
     {"max_axis_ratio": 1.3, "min_explained": 0.0},
     {"restarts": 3},
     {"restarts": 2, "segment": False},
+    {"max_crop_extent": 1.0},  # tight enough to drop many hypotheses of these crops
+    {"max_crop_extent": None},
 ]
 
 
@@ -237,8 +239,8 @@ def test_when_the_central_component_gives_no_fit_it_is_tried_looser_first(monkey
     crop = _cluttered(np.random.default_rng(5))
     calls, real_fit = [], RansacNumpy._fit
 
-    def strict_fails_on_the_first(self, points, mask, seed):
-        fit = real_fit(self, points, mask, seed)
+    def strict_fails_on_the_first(self, points, mask, seed, window=None):
+        fit = real_fit(self, points, mask, seed, window)
         first = bool(mask[:260].mean() > 0.9)  # the fruit's points come first in the crop
         calls.append(("fruit" if first else "other", self.max_axis_ratio, self.filters[0]))
         if first and self.max_axis_ratio == 2.0:

@@ -7,8 +7,9 @@ import torch
 from greenhouse_vision.models import build_model
 from greenhouse_vision.models import ransac as ransac_module
 from greenhouse_vision.models.ops import sample_subsets
+from greenhouse_vision.models.ops.hypotheses import crop_window
 from greenhouse_vision.models.ops.segment import central_components
-from greenhouse_vision.models.ransac import CLASSIC, RansacEllipse, RansacEllipsoid, ransac_naive
+from greenhouse_vision.models.ransac import CLASSIC, RansacEllipse, RansacEllipsoid, ransac_naive, silhouette_widths
 from greenhouse_vision.trainers.fit_study import search_threshold
 from tests.conftest import random_ellipsoids, surface_points
 
@@ -31,7 +32,10 @@ def test_known_answer_noiseless_full_and_partial(generator):
     center, semiaxes, rotation = random_ellipsoids(4, 3, generator)
     for cap in (None, 0.2):  # whole surface, then a partial view
         points = surface_points(center, semiaxes, rotation, 300, generator, cap=cap)
-        fit = RansacEllipsoid(num_hypotheses=200, threshold=1e-5)(points, generator=generator)
+        # a cap in the ellipsoid's own frame is not what a camera sees (its silhouette can be half the fruit's):
+        # no extent bound for it
+        extent = 1.3 if cap is None else None
+        fit = RansacEllipsoid(num_hypotheses=200, threshold=1e-5, max_crop_extent=extent)(points, generator=generator)
         assert fit.found.all()
         assert _relative(fit.semiaxes, semiaxes) < 1e-6
         assert (fit.center - center).abs().max() < 1e-6 * semiaxes.max()
@@ -536,8 +540,8 @@ def test_when_the_central_component_gives_no_fit_it_is_tried_looser_before_the_n
     points = _board_and_fruit(5)
     calls, real_fit = [], RansacEllipsoid._fit
 
-    def strict_fails_on_the_fruit(self, points, mask, generator, seeds):
-        fit = real_fit(self, points, mask, generator, seeds)
+    def strict_fails_on_the_fruit(self, points, mask, generator, seeds, window=None):
+        fit = real_fit(self, points, mask, generator, seeds, window)
         on_fruit = bool(mask[0, 600:].float().mean() > 0.9)
         calls.append(("fruit" if on_fruit else "board", self.max_axis_ratio))
         if on_fruit and self.max_axis_ratio == 2.0:
@@ -599,8 +603,8 @@ def test_restarts_take_the_lower_median_of_the_found_and_restart_zero_when_none(
     plan = torch.tensor([[3.0, 1.0, 2.0], [5.0, 9.0, 4.0], [7.0, 8.0, 6.0]], dtype=torch.float64)
     found = torch.tensor([[True, True, True], [False, True, True], [False, False, False]])
 
-    def fake(self, points, mask, generator, seeds):
-        fit = search(self, points, mask, generator, seeds)
+    def fake(self, points, mask, generator, seeds, window=None):
+        fit = search(self, points, mask, generator, seeds, window)
         fit.volume, fit.found = plan.flatten().to(fit.volume.dtype), found.flatten()
         return fit
 
@@ -618,3 +622,43 @@ def test_restarted_fits_do_not_depend_on_the_batch():
         alone = fitter(points[i : i + 1], mask[i : i + 1], seeds=seeds[i : i + 1])
         assert float(alone.volume[0]) == pytest.approx(float(together.volume[i]), rel=1e-9, nan_ok=True)
         assert int(alone.num_hypotheses[0]) == int(together.num_hypotheses[i])
+
+
+def _central_patch(seed: int, half: float = 0.018) -> torch.Tensor:
+    """The camera-facing points of a 3 cm sphere 1 m away that lie within ``half`` metres of its axis laterally:
+    a crop whose window is narrower than the fruit (``2·half`` against 6 cm; noise 0.05 mm)."""
+    rng = np.random.default_rng(seed)
+    direction = rng.normal(size=(4000, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    direction[:, 2] = -np.abs(direction[:, 2])
+    points = np.array([0.0, 0.0, 1.0]) + 0.03 * direction + rng.normal(0, 5e-5, (4000, 3))
+    keep = (np.abs(points[:, :2]) <= half).all(1)
+    return torch.from_numpy(points[keep][:400])[None]
+
+
+@pytest.mark.parametrize("settings", [{}, {"segment": False}, {"restarts": 3}])
+def test_no_fit_is_wider_than_the_extent_bound_allows(settings):
+    """The 6 cm sphere seen through a 3.6 cm window is 1.7× the crop: at the default bound (1.3×) no such fit is
+    returned, whatever the path (segmented, not, restarts); with a looser bound or none it is found."""
+    points = _central_patch(0)
+    window = crop_window(points, torch.ones(points.shape[:2], dtype=torch.bool))
+    true = 4 / 3 * math.pi * 0.03**3
+    fit = RansacEllipsoid(**settings)(points, seeds=torch.arange(1))
+    if fit.found.item():  # a smaller shell may fit the patch; never one wider than the bound
+        assert (silhouette_widths(fit) <= 1.3 * 1.01 * window).all()
+        assert fit.volume.item() < 0.5 * true
+    else:
+        assert fit.status.item() == ransac_module.STATUS_NO_ELLIPSOID
+    for extent in (2.2, None):
+        loose = RansacEllipsoid(**settings, max_crop_extent=extent)(points, seeds=torch.arange(1))
+        assert loose.found.item() and abs(loose.volume.item() / true - 1) < 0.05, extent
+
+
+def test_the_extent_bound_needs_a_camera_frame():
+    """The same patch in an object-centred frame (z about 0) has no angular window: no bound, the sphere is found."""
+    points = _central_patch(1) - torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    assert torch.isinf(crop_window(points, torch.ones(points.shape[:2], dtype=torch.bool))).all()
+    fit = RansacEllipsoid()(points, seeds=torch.arange(1))
+    assert fit.found.item() and abs(fit.volume.item() / (4 / 3 * math.pi * 0.03**3) - 1) < 0.05
+    with pytest.raises(ValueError, match="max_crop_extent"):
+        RansacEllipsoid(max_crop_extent=0)

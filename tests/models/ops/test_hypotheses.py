@@ -9,6 +9,9 @@ from greenhouse_vision.models.ops.hypotheses import (
     axis_filter,
     axis_filter_naive,
     cloud_spread,
+    crop_window,
+    extent_filter,
+    extent_filter_naive,
     far_design,
     inlier_mask,
     refit_weights,
@@ -61,6 +64,66 @@ def test_axis_filter_matches_eigen_decompositions(hypotheses, bounds):
     fast, naive = axis_filter(*args), axis_filter_naive(*args)
     assert torch.equal(fast & ok, naive & ok)
     assert 0 < int((fast & ok).sum()) < int(ok.sum())  # the filter both keeps and drops some here
+
+
+@pytest.mark.parametrize("factor", [1.0, 1.6])
+def test_extent_filter_matches_eigen_decompositions(hypotheses, factor):
+    prepared, _, _, coefficients, ok = hypotheses
+    window = torch.tensor([[0.05, 0.04], [0.06, 0.07]], dtype=torch.float64)
+    fast = extent_filter(coefficients, prepared.centroid, prepared.scale, window, factor)
+    naive = extent_filter_naive(coefficients, prepared.centroid, prepared.scale, window, factor)
+    assert torch.equal(fast & ok, naive & ok)
+    assert 0 < int((fast & ok).sum()) < int(ok.sum())  # it both keeps and drops some here
+    # the fitter's path: the same bound inside the axis filter, from its invariants
+    spread = cloud_spread(prepared.normalized, prepared.mask)
+    plain = axis_filter(coefficients, spread, prepared.scale, 2.0, 5.0, None, None)
+    fused = axis_filter(coefficients, spread, prepared.scale, 2.0, 5.0, None, None, (prepared.centroid, window, factor))
+    assert torch.equal(fused, plain & fast) and int(fused.sum()) < int(plain.sum())
+    # a crop not in a camera frame (inf window) bounds nothing
+    open_window = torch.tensor([[0.05, 0.04], [torch.inf, torch.inf]], dtype=torch.float64)
+    fast = extent_filter(coefficients, prepared.centroid, prepared.scale, open_window, factor)
+    assert fast[1].all() and torch.equal(fast[0], extent_filter_naive(coefficients, prepared.centroid,
+        prepared.scale, open_window, factor)[0])  # fmt: skip
+
+
+def test_extent_filter_known_widths():
+    """A sphere of radius r centred at depth z is 2r/z wide and tall; any scaling or sign of its coefficients and
+    any normalisation give the same answer."""
+    from greenhouse_vision.models.ops.quadric import ellipsoid_to_quadric
+
+    center = torch.tensor([[0.1, -0.05, 1.0]], dtype=torch.float64)
+    quadric = ellipsoid_to_quadric(center, torch.full((1, 3), 0.03, dtype=torch.float64), torch.eye(3)[None].double())
+    centroid, scale = (
+        torch.tensor([[0.09, -0.04, 0.98]], dtype=torch.float64),
+        torch.tensor([0.02], dtype=torch.float64),
+    )
+    # the same sphere in the frame x' = (x − centroid) / scale: substitute x = centroid + scale·x'
+    shift = (center - centroid) / scale
+    normalised = ellipsoid_to_quadric(
+        shift, torch.full((1, 3), 0.03 / 0.02, dtype=torch.float64), torch.eye(3)[None].double()
+    )
+    assert quadric.shape == normalised.shape
+    coefficients = torch.stack([normalised, -3.0 * normalised], 1)  # (1, 2, 10): the sign and scale do not matter
+    window = torch.tensor([[0.05, 0.05]], dtype=torch.float64)  # the sphere is 0.06 wide: 1.2 × the window
+    assert extent_filter(coefficients, centroid, scale, window, 1.21).all()
+    assert not extent_filter(coefficients, centroid, scale, window, 1.19).any()
+    behind = extent_filter(coefficients, torch.tensor([[0.0, 0.0, -0.98]], dtype=torch.float64), scale, window, 9.0)
+    assert not behind.any()  # a centre behind the camera has no silhouette to bound
+
+
+def test_crop_window_is_the_angular_range_and_inf_off_camera():
+    xs = torch.linspace(-0.05, 0.05, 101, dtype=torch.float64)
+    grid = torch.cartesian_prod(xs, xs * 0.5)  # x/z in ±0.05, y/z in ±0.025 at z = 2
+    points = torch.cat([2 * grid, torch.full((len(grid), 1), 2.0, dtype=torch.float64)], -1)[None]
+    mask = torch.ones(points.shape[:2], dtype=torch.bool)
+    window = crop_window(points, mask)
+    torch.testing.assert_close(window, torch.tensor([[0.098, 0.049]], dtype=torch.float64))  # the 1–99 % range
+    centred = points - torch.tensor([0.0, 0.0, 2.0], dtype=torch.float64)  # an object-centred frame: z ≈ 0
+    assert torch.isinf(crop_window(centred, mask)).all()
+    assert torch.isinf(crop_window(points, torch.zeros_like(mask))).all()  # no valid point
+    with_nan = points.clone()
+    with_nan[0, ::3] = torch.nan  # non-finite points are ignored, not propagated
+    assert torch.isfinite(crop_window(with_nan, mask)).all()
 
 
 @pytest.mark.parametrize("residual", ["sampson", "algebraic"])
