@@ -345,8 +345,8 @@ class RansacNumpy:
     def _filter(self, coeffs: np.ndarray, context) -> np.ndarray:
         spread, scale, centroid, window = context
         valid = _axis_filter(coeffs[None], spread, scale, *self.filters)[0]
-        if window is not None:
-            valid = valid & _extent_filter(coeffs, centroid, float(scale[0]), window, self.max_crop_extent)
+        if window is not None and valid.any():  # on the few that pass the shape and size filters
+            valid[valid] = _extent_filter(coeffs[valid], centroid, float(scale[0]), window, self.max_crop_extent)
         return valid
 
     def _search(self, design, subsets, scored, scored_valid, threshold_sq, enough, context):
@@ -514,23 +514,28 @@ def crop_window(points: np.ndarray, finite: np.ndarray, tail: float = WINDOW_TAI
 
 def _extent_filter(coeffs: np.ndarray, centroid, scale: float, window: np.ndarray, max_extent: float) -> np.ndarray:
     """`models.ops.hypotheses.extent_filter` for one cloud's hypotheses ``(H, 10)`` (normalised frame): the
-    silhouette, seen from the origin, within ``max_extent`` × ``window``; ``(H,)`` bool."""
+    silhouette, seen from the origin, within ``max_extent`` × ``window``; ``(H,)`` bool. Scalar formulas on
+    ``(H,)`` columns (the adjugate's entries written out: no 3×3 arrays for a few dozen hypotheses)."""
     sign = np.where(coeffs[:, :3].sum(-1) < 0, -1.0, 1.0)  # tr A ≥ 0
-    a11, a22, a33, d, e, f, g, h, i, j = (coeffs * sign[:, None]).T
-    shape = np.stack([np.stack([a11, d / 2, e / 2], -1), np.stack([d / 2, a22, f / 2], -1),
-                      np.stack([e / 2, f / 2, a33], -1)], -2)  # fmt: skip
-    half_linear = np.stack([g / 2, h / 2, i / 2], -1)  # (H, 3)
-    adjugate = np.cross(shape[:, [1, 2, 0]], shape[:, [2, 0, 1]])  # row i: row i+1 × row i+2
-    with np.errstate(invalid="ignore", divide="ignore"):
-        det = (shape[:, 0] * adjugate[:, 0]).sum(-1)
-        center = -(adjugate * half_linear[:, None, :]).sum(-1) / det[:, None]
-        radius_sq = -(j + (half_linear * center).sum(-1))
-        minors = np.diagonal(adjugate, axis1=-2, axis2=-1)  # (H, 3): the principal 2×2 minors
-        real = (shape[:, 0, 0] > 0) & (minors[:, 2] > 0) & (det > 0) & (radius_sq > 0)
-        half_sq = radius_sq[:, None] * minors[:, :2] / det[:, None]
-        metric = centroid + scale * center  # (H, 3)
-        width = 2 * scale * np.sqrt(np.maximum(half_sq, 0)) / metric[:, 2:]
-        return real & (width <= max_extent * window).all(-1) & (metric[:, 2] > MIN_DEPTH)
+    a, b, c, d, e, f, g, h, i, j = (coeffs * sign[:, None]).T
+    d, e, f, g, h, i = d / 2, e / 2, f / 2, g / 2, h / 2, i / 2  # the symmetric matrix's entries, b/2
+    adj_xx, adj_yy, adj_zz = b * c - f * f, a * c - e * e, a * b - d * d
+    adj_xy, adj_xz, adj_yz = e * f - d * c, d * f - b * e, d * e - a * f
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        det = a * adj_xx + d * adj_xy + e * adj_xz
+        center_x = -(adj_xx * g + adj_xy * h + adj_xz * i) / det
+        center_y = -(adj_xy * g + adj_yy * h + adj_yz * i) / det
+        center_z = -(adj_xz * g + adj_yz * h + adj_zz * i) / det
+        radius_sq = -(j + g * center_x + h * center_y + i * center_z)
+        real = (a > 0) & (adj_zz > 0) & (det > 0) & (radius_sq > 0)
+        depth = centroid[2] + scale * center_z
+        # compared squared, as the torch op: (2·scale·half / depth)² ≤ (max_extent·window)²
+        limit = (max_extent * window / (2 * scale)) ** 2
+        depth_sq = depth * depth
+        inside = (adj_xx * (radius_sq / det) <= limit[0] * depth_sq) & (
+            adj_yy * (radius_sq / det) <= limit[1] * depth_sq
+        )
+    return real & inside & (depth > MIN_DEPTH)
 
 
 def silhouette_widths(center: np.ndarray, semiaxes: np.ndarray, rotation: np.ndarray) -> np.ndarray:

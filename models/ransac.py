@@ -44,6 +44,7 @@ from greenhouse_vision.models.ops.hypotheses import (
     inlier_mask,
     refit_weights,
     score_hypotheses,
+    silhouette_bound,
     squared_residuals,
     weighted_refit,
 )
@@ -241,11 +242,10 @@ class RansacEllipsoid(nn.Module):
         )
 
     def _filter(self, coefficients: Tensor, limits: tuple, prepared: PreparedPoints) -> Tensor:
-        """``(B, H)``: the hypotheses within the shape and size bounds and (``limits = (spread, window)``, window
-        not None) the extent bound."""
-        spread, window = limits
+        """``(B, H)``: the hypotheses within the shape and size bounds and (``limits = (spread, extent)``, extent
+        not None: `silhouette_bound`) the extent bound."""
+        spread, extent = limits
         bounds = (self.max_axis_ratio, self.max_axis_factor, self.min_semiaxis, self.max_semiaxis)
-        extent = None if window is None else (prepared.centroid, window, self.max_crop_extent)
         return axis_filter(coefficients, spread, prepared.scale, *bounds, extent=extent)
 
     def _window(self, points: Tensor, mask: Tensor) -> Tensor | None:
@@ -361,7 +361,12 @@ class RansacEllipsoid(nn.Module):
             order = torch.argsort((~thin).to(torch.int8), dim=1, stable=True)[:, : self.score_points]
             picked = prepared.normalized.gather(1, order.unsqueeze(-1).expand(-1, -1, self.dim))
             scored, scored_valid = far_design(picked, thin.gather(1, order)), thin.sum(1)
-        limits = (spread, window)
+        extent = (
+            None
+            if window is None
+            else silhouette_bound(prepared.centroid, prepared.scale, window, self.max_crop_extent)
+        )
+        limits = (spread, extent)
         best_key, best_coeffs, num_valid, used = self._search(
             design, prepared, limits, threshold_sq, subsets, scored, scored_valid
         )

@@ -7,6 +7,7 @@ eigen-decompositions where the fast op uses closed-form invariants) that the tes
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -35,6 +36,7 @@ __all__ = [
     "sampson_weights",
     "score_hypotheses",
     "score_hypotheses_naive",
+    "silhouette_bound",
     "squared_residuals",
     "squared_residuals_naive",
     "weighted_refit",
@@ -58,8 +60,8 @@ def axis_filter(
         coefficients: ``(B, H, P)`` in the normalised frame.
         spread: ``(B,)`` largest bounding-box side of the normalised cloud.
         scale: ``(B,)`` metres per normalised unit, for the optional metric size bounds.
-        extent: ``(centroid (B, 3), window (B, 2), max_extent)``: also `extent_filter`'s bound (ellipsoids only),
-            from the same invariants.
+        extent: `silhouette_bound`'s tensors: also `extent_filter`'s bound (ellipsoids only), from the same
+            invariants.
 
     Returns:
         ``(B, H)`` bool.
@@ -76,7 +78,7 @@ def axis_filter(
     if max_semiaxis is not None:
         valid = valid & (largest * scale.unsqueeze(-1) <= max_semiaxis)
     if extent is not None and dim == 3:
-        valid = valid & _silhouette_fits(unit, invariants, radius_sq, scale, *extent)
+        valid = valid & _silhouette_fits(unit, invariants, radius_sq, extent)
     return valid & torch.isfinite(largest)
 
 
@@ -96,18 +98,33 @@ def _unit_invariants(coefficients: Tensor, dim: int):
     return unit, invariants, valid, radius_sq
 
 
-def _silhouette_fits(unit, invariants, radius_sq, scale, centroid, window, max_extent) -> Tensor:
-    """``(B, H)``: the ellipsoids' silhouettes within ``max_extent`` × ``window`` (see `extent_filter`; all True
-    for a cloud whose window is inf). The half-extent² along x is r²·(A⁻¹)ₓₓ = r²·adj(A)ₓₓ / det A and the centre
-    −adj(A)(b/2) / det A, both from `shape_invariants` of the unit coefficients."""
+def silhouette_bound(centroid: Tensor, scale: Tensor, window: Tensor, max_extent: float) -> tuple[Tensor, ...]:
+    """`extent_filter`'s bound in the normalised frame, computed once per fit for `axis_filter`'s ``extent``:
+    the centroid's depth ``(B, 1)``, the scale ``(B, 1)``, ``(max_extent·window / 2·scale)²`` ``(B, 1, 2)`` and
+    whether the cloud has no window ``(B, 1)``."""
+    scale = scale.double().unsqueeze(-1)
+    limit = (max_extent * window.double() / (2 * scale)).square().unsqueeze(1)
+    return centroid[:, 2:3].double(), scale, limit, torch.isinf(window).any(-1, keepdim=True)
+
+
+@functools.lru_cache(maxsize=8)
+def _minor_index(device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+    """adj(A)ₓₓ = a_yy a_zz − a_yz², adj(A)_yy = a_xx a_zz − a_xz² (coefficients x², y², z², xy, xz, yz, ...)."""
+    return tuple(torch.tensor(index, device=device) for index in ([1, 0], [2, 2], [5, 4]))
+
+
+def _silhouette_fits(unit, invariants, radius_sq, bound) -> Tensor:
+    """``(B, H)``: the ellipsoids' silhouettes within the bound (`silhouette_bound`; all True for a cloud without
+    a window). The half-extent² along x is r²·(A⁻¹)ₓₓ = r²·adj(A)ₓₓ / det A and the centre −adj(A)(b/2) / det A,
+    both from `shape_invariants` of the unit coefficients; compared squared: (2·scale·half / depth)² ≤ limit²."""
+    depth0, scale, limit, unbounded = bound
     det_shape, adj_p = invariants[2], invariants[4]
-    # adj(A)ₓₓ = a_yy a_zz − a_yz², adj(A)_yy = a_xx a_zz − a_xz² (coefficient order x², y², z², xy, xz, yz, ...)
-    minors = unit[..., [1, 0]] * unit[..., [2, 2]] - (unit[..., [5, 4]] / 2).square()  # (B, H, 2)
-    half_sq = radius_sq.unsqueeze(-1) * minors / det_shape.unsqueeze(-1)
-    depth = centroid[:, 2:3].double() - scale.double().unsqueeze(-1) * adj_p[..., 2] / det_shape  # (B, H) metres
-    width = (2 * scale.double().view(-1, 1, 1)) * half_sq.clamp_min(0).sqrt() / depth.unsqueeze(-1)
-    fits = (width <= max_extent * window.unsqueeze(1)).all(-1) & (depth > MIN_DEPTH) & (radius_sq > 0)
-    return fits | torch.isinf(window).any(-1, keepdim=True)
+    first, second, cross = _minor_index(unit.device)
+    minors = unit.index_select(-1, first) * unit.index_select(-1, second) - 0.25 * unit.index_select(-1, cross).square()
+    half_sq = minors * (radius_sq / det_shape).unsqueeze(-1)  # (B, H, 2), normalised units²
+    depth = depth0 - scale * adj_p[..., 2] / det_shape  # (B, H): the centre's depth, metres
+    fits = (half_sq <= limit * depth.square().unsqueeze(-1)).all(-1) & (depth > MIN_DEPTH)
+    return fits | unbounded
 
 
 # A crop is in a camera's frame (and its angular window means something) when its 1 % depth quantile is beyond this;
@@ -149,7 +166,7 @@ def extent_filter(coefficients: Tensor, centroid: Tensor, scale: Tensor, window:
         ellipsoid, or whose centre is within `MIN_DEPTH` of the camera, fails where the window is finite).
     """
     unit, invariants, valid, radius_sq = _unit_invariants(coefficients, 3)
-    fits = _silhouette_fits(unit, invariants, radius_sq, scale, centroid, window, max_extent)
+    fits = _silhouette_fits(unit, invariants, radius_sq, silhouette_bound(centroid, scale, window, max_extent))
     return (valid & fits) | torch.isinf(window).any(-1, keepdim=True)
 
 

@@ -18,6 +18,7 @@ from greenhouse_vision.models.ops.hypotheses import (
     sampson_weights,
     score_hypotheses,
     score_hypotheses_naive,
+    silhouette_bound,
     squared_residuals,
     squared_residuals_naive,
     weighted_refit,
@@ -77,7 +78,8 @@ def test_extent_filter_matches_eigen_decompositions(hypotheses, factor):
     # the fitter's path: the same bound inside the axis filter, from its invariants
     spread = cloud_spread(prepared.normalized, prepared.mask)
     plain = axis_filter(coefficients, spread, prepared.scale, 2.0, 5.0, None, None)
-    fused = axis_filter(coefficients, spread, prepared.scale, 2.0, 5.0, None, None, (prepared.centroid, window, factor))
+    bound = silhouette_bound(prepared.centroid, prepared.scale, window, factor)
+    fused = axis_filter(coefficients, spread, prepared.scale, 2.0, 5.0, None, None, bound)
     assert torch.equal(fused, plain & fast) and int(fused.sum()) < int(plain.sum())
     # a crop not in a camera frame (inf window) bounds nothing
     open_window = torch.tensor([[0.05, 0.04], [torch.inf, torch.inf]], dtype=torch.float64)
