@@ -27,7 +27,9 @@ __all__ = [
 
 MIN_POINTS = 9  # a quadric needs nine points; fewer carry too little shape for any method
 # A fruit crop's median side (over x, y, z) lies within these bounds in metres: outside them it is in other units.
-PLAUSIBLE_EXTENT_M = (0.005, 0.5)
+# A box crop holds the background behind the fruit too, and that can span half a metre (a realistic crop at 0.6 m
+# did); a fruit in millimetres spans tens of "metres".
+PLAUSIBLE_EXTENT_M = (0.005, 1.0)
 
 
 def read_image(path: str | Path) -> np.ndarray:

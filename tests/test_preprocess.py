@@ -108,6 +108,8 @@ def test_edges_a_mutation_probe_found():
     )
     assert units_problem(crop(0.05)) is None and units_problem(crop(high)) is None and units_problem(crop(low)) is None
     assert "look like millimetres" in units_problem(crop(60.0))
+    # a box crop with the background behind its fruit can span 0.6 m: not a unit problem; 1.2 m is one
+    assert units_problem(crop(0.6)) is None and "millimetres" in units_problem(crop(1.2))
     assert "micrometres or worse" in units_problem(crop(600_000.0))
     assert "kilometres" in units_problem(crop(1e-6))
     message = units_problem(crop(0.001))
@@ -146,7 +148,7 @@ def test_units_at_their_exact_bounds_and_odd_inputs():
     # two points repeated: the 5–95 % side is exactly the spacing (x and y exact; z a rounding below)
     cube = lambda side: np.repeat(np.array([[0, 0, 1.0], [side, side, 1.0 + side]]), 20, axis=0)
     assert units_problem(cube(high)) is None and units_problem(cube(low)) is None  # the bounds are plausible
-    assert "millimetres" in units_problem(cube(1.0))  # a metre-wide "fruit"
+    assert "millimetres" in units_problem(cube(1.01))  # a metre-wide "fruit"
     assert units_problem(np.full((30, 3), 0.7)) is None  # all points identical: nothing to judge, no message
     # millimetres up to a 500 m extent, then micrometres
     for side, unit in ((600.0, "millimetres"), (499_700.0, "millimetres"), (500_000.0, "micrometres")):
