@@ -46,6 +46,7 @@ __all__ = [
 ]
 
 STEM = 5
+BOXES = ("whole", "visible")  # what a crop's detector box bounds: SceneConfig.box
 # The D435's depth stream at 848×480 (Intel's recommended depth resolution; 87° × 58° field of view).
 D435_DEPTH = Camera(width=848, height=480, hfov_deg=87.0, vfov_deg=58.0)
 
@@ -62,6 +63,9 @@ class SceneConfig:
             neighbouring fruit at the side, a stem at the fruit's stem end, a board or canopy behind.
         box_jitter: σ of each box edge's shift as a fraction of the box's size (a detector's localisation error).
         box_margin: the box grows by this fraction of its size on each side before the jitter.
+        box: ``"whole"``: the box bounds the fruit's whole silhouette (occluders do not shrink it: a detector
+            trained on whole-fruit annotations); ``"visible"``: only its visible pixels (one trained on boxes of the
+            visible part), so a fruit half behind a leaf gets a box half its width.
         mask: probability that the crop is an instance mask's (the pixels an instance-segmentation model marks as
             this fruit) rather than the whole box; the mask is the fruit's visible pixels grown or shrunk by
             ``mask_dilation`` pixels (a segmenter's boundary error), so mixed pixels at its rim stay in.
@@ -77,6 +81,7 @@ class SceneConfig:
     background: float = 0.6
     box_jitter: float = 0.04
     box_margin: float = 0.05
+    box: str = "whole"
     mask: float = 0.0
     mask_dilation: tuple[int, int] = (-1, 2)
     max_points: int | None = None
@@ -91,6 +96,8 @@ class SceneConfig:
             raise ValueError(f"distance must be a range beyond 0.2 m, got {self.distance}")
         if self.deformation < 0 or self.box_jitter < 0:
             raise ValueError("deformation and box_jitter must be ≥ 0")
+        if self.box not in BOXES:
+            raise ValueError(f"box must be one of {list(BOXES)}, got {self.box!r}")
 
     def scaled(self, **artefacts: float) -> SceneConfig:
         """The named scene artefacts (keys of `SCENE_ARTEFACTS`) × their factor (probabilities capped at 1)."""
@@ -270,8 +277,11 @@ def render_realistic(
     cos = _incidence(points_clean, label)
     measured, code = measure_depth(clean, label == FRUIT, cos, sensor, camera.fx, rng)
 
-    # The detector's box: the fruit's whole silhouette (occluders do not shrink it), edges jittered.
+    # The detector's box: the fruit's whole silhouette (occluders do not shrink it) or its visible pixels, edges
+    # jittered.
     silhouette = np.isfinite(fruit_t.numpy().reshape(h, w))
+    if scene.box == "visible" and (silhouette & (label == FRUIT)).any():
+        silhouette = silhouette & (label == FRUIT)
     rows, cols = np.nonzero(silhouette)
     if len(rows) == 0:
         rows, cols = np.array([h // 2]), np.array([w // 2])

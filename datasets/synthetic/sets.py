@@ -51,6 +51,7 @@ class SyntheticSpec:
         outlier_fraction: share of uniform outliers in the final crop.
         background, leaf, neighbour, dropout: ray-cast clutter (see `RaycastConfig`).
         mask: ``realistic`` only: probability of an instance-mask crop instead of a box crop.
+        box: ``realistic`` only: what the box bounds, ``"whole"`` fruit or its ``"visible"`` part (`SceneConfig.box`).
     """
 
     name: str
@@ -66,6 +67,7 @@ class SyntheticSpec:
     dropout: float = 0.0
     distance: tuple[float, float] = (0.5, 1.5)
     mask: float = 0.0
+    box: str = "whole"
 
     def __post_init__(self):
         if self.generator not in GENERATORS:
@@ -109,6 +111,10 @@ REALSENSE_SETS = {
 REALISTIC_SETS = {
     "realistic": SyntheticSpec("realistic", "realistic", num_points=None, distance=(0.3, 1.3)),
     "realistic_masked": SyntheticSpec("realistic_masked", "realistic", num_points=None, distance=(0.3, 1.3), mask=1.0),
+    # the same scenes with boxes around the fruit's visible part only (what many detectors are trained to draw)
+    "realistic_visible_box": SyntheticSpec(
+        "realistic_visible_box", "realistic", num_points=None, distance=(0.3, 1.3), box="visible"
+    ),
 }
 NAMED_SETS = {**THESIS_SETS, **REALSENSE_SETS, **REALISTIC_SETS}
 
@@ -150,7 +156,9 @@ def generate_crop(spec: SyntheticSpec, seed: int, index: int, camera: Camera = C
     generator = _crop_generator(seed, index)
     fruit = spec.fruits[int(torch.randint(len(spec.fruits), (), generator=generator))]
     if spec.generator == "realistic":
-        scene = SceneConfig(fruit=fruit, distance=spec.distance, mask=spec.mask, max_points=spec.num_points)
+        scene = SceneConfig(
+            fruit=fruit, distance=spec.distance, mask=spec.mask, box=spec.box, max_points=spec.num_points
+        )
         return rendered_to_crop(
             render_realistic(scene, generator=generator, camera=D435_DEPTH), f"{spec.name}-{index:06d}"
         )

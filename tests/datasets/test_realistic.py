@@ -271,3 +271,23 @@ def test_speckle_pixels_are_coded_and_wrong_within_their_range():
     assert (code == SPECKLE).all()
     assert (measured >= 0.8 / 1.6 - 1e-9).all() and (measured <= 0.8 / 0.6 + 1e-9).all()
     assert float(np.abs(measured - 0.8).mean()) > 0.05  # wrong matches, not noise
+
+
+def test_a_visible_part_box_lies_within_the_whole_fruits_box():
+    """``box="visible"`` bounds the fruit's visible pixels: the same scene's box shrinks where a leaf hides part of
+    the fruit, and never grows; an unknown kind is refused."""
+    shrunk = 0
+    for seed in range(12):
+        whole = render_realistic(SceneConfig(leaf=1.0, box_jitter=0.0), generator=torch.Generator().manual_seed(seed))
+        seen = render_realistic(
+            SceneConfig(leaf=1.0, box_jitter=0.0, box="visible"), generator=torch.Generator().manual_seed(seed)
+        )
+        (u0, v0, u1, v1), (a0, b0, a1, b1) = whole["box"].tolist(), seen["box"].tolist()
+        assert u0 <= a0 <= a1 <= u1 and v0 <= b0 <= b1 <= v1, seed
+        shrunk += (a1 - a0) * (b1 - b0) < (u1 - u0) * (v1 - v0)
+        assert float(seen["volume"]) == float(whole["volume"])  # the same fruit, only the box differs
+    assert shrunk >= 2  # a leaf in front hides part of the fruit in some of these scenes
+    crop = generate_crop(named_set("realistic_visible_box"), 0, 3)
+    assert crop.volume == generate_crop(named_set("realistic"), 0, 3).volume
+    with pytest.raises(ValueError, match="box must be one of"):
+        SceneConfig(box="amodal")
