@@ -52,7 +52,7 @@ def axis_filter(
     max_axis_factor: float,
     min_semiaxis: float | None,
     max_semiaxis: float | None,
-    extent: tuple[Tensor, Tensor, float] | None = None,
+    extent: tuple[Tensor, ...] | None = None,
 ) -> Tensor:
     """Real ellipsoids whose semi-axes pass the thesis's filters (closed forms: no LU or eigensolver; float64).
 

@@ -289,5 +289,12 @@ def test_a_visible_part_box_lies_within_the_whole_fruits_box():
     assert shrunk >= 2  # a leaf in front hides part of the fruit in some of these scenes
     crop = generate_crop(named_set("realistic_visible_box"), 0, 3)
     assert crop.volume == generate_crop(named_set("realistic"), 0, 3).volume
+    # the named set reaches the scene: its box is smaller than the whole fruit's where a leaf hides an edge
+    sizes = [
+        (len(generate_crop(named_set("realistic_visible_box"), 0, i).points),
+         len(generate_crop(named_set("realistic"), 0, i).points))
+        for i in (14, 15)
+    ]  # fmt: skip
+    assert sizes[0][0] == sizes[0][1] and sizes[1][0] < sizes[1][1]
     with pytest.raises(ValueError, match="box must be one of"):
         SceneConfig(box="amodal")

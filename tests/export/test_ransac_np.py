@@ -254,3 +254,29 @@ def test_when_the_central_component_gives_no_fit_it_is_tried_looser_first(monkey
     calls.clear()
     RansacNumpy(relaxed_axis_ratio=None).fit(crop, seed=1)
     assert calls[0] == ("fruit", 2.0, 2.0) and calls[1][0] == "other" and {c[1] for c in calls} == {2.0}
+
+
+def test_the_extent_bounds_pieces_are_the_torch_fitters(crops):
+    """The crop's angular window and a fit's silhouette widths, twin against torch, and known widths."""
+    from types import SimpleNamespace
+
+    from greenhouse_vision.models.ops.hypotheses import crop_window as torch_window
+
+    for crop in [*crops[:5], crops[0] - np.array([0.0, 0.0, 0.7])]:  # the last in an object-centred frame
+        finite = np.isfinite(crop).all(1)
+        expected = torch_window(torch.from_numpy(crop)[None], torch.from_numpy(finite)[None])[0].numpy()
+        assert np.array_equal(ransac_np.crop_window(crop, finite), expected)
+    assert np.isinf(ransac_np.crop_window(crops[0] - np.array([0.0, 0.0, 0.7]), np.ones(len(crops[0]), bool))).all()
+    # an ellipsoid 2 m away, semi-axes 40 / 30 / 20 mm along z / x / y (the rotation's columns; not symmetric, so a
+    # transposed rotation would show): 2 · 30 mm / 2 m = 0.03 wide, 2 · 20 mm / 2 m = 0.02 tall
+    rotation = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+    center, semiaxes = np.array([0.1, 0.0, 2.0]), np.array([0.04, 0.03, 0.02])
+    assert ransac_np.silhouette_widths(center, semiaxes, rotation) == pytest.approx([0.03, 0.02])
+    fit = SimpleNamespace(
+        center=torch.from_numpy(center)[None], semiaxes=torch.from_numpy(semiaxes)[None],
+        rotation=torch.from_numpy(rotation)[None],
+    )  # fmt: skip
+    assert torch_ransac.silhouette_widths(fit)[0].numpy() == pytest.approx([0.03, 0.02])
+    behind = SimpleNamespace(center=-fit.center, semiaxes=fit.semiaxes, rotation=fit.rotation)
+    assert torch.isinf(torch_ransac.silhouette_widths(behind)).all()
+    assert np.isinf(ransac_np.silhouette_widths(-center, semiaxes, rotation)).all()
