@@ -242,12 +242,18 @@ def test_runtime_parity_with_torch_fails_when_preprocessing_is_perturbed(mildew_
     path = export_onnx(exportable, tmp_path / "sharp.onnx").path
     classifier = MildewClassifier(path, providers=["cpu"])
     paths = [r.path for r in records]
-    tolerance = 5e-4  # the sharp head amplifies float32 noise; a perturbation must move P(mildew) 10× further
-    np.testing.assert_allclose(classifier.predict(paths), want, atol=tolerance)
+    # The sharp head amplifies float32 noise, by how much depends on the (not bit-reproducible) training run: the
+    # runtime-vs-torch gap was 1e-5 to 1.4e-3 over four runs, a perturbation's 0.008 to 0.29. So parity within
+    # 2e-3, and each perturbation at least that far off and 5× further than this run's own gap.
+    tolerance = 2e-3
+    gap = np.abs(classifier.predict(paths) - want).max()
+    assert gap <= tolerance, gap
     classifier.preprocessing = {**preprocessing, "mean": preprocessing["std"], "std": preprocessing["mean"]}
-    assert np.abs(classifier.predict(paths) - want).max() > 10 * tolerance  # swapped mean and std: parity fails
+    swapped = np.abs(classifier.predict(paths) - want).max()
+    assert swapped > max(tolerance, 5 * gap), (swapped, gap)  # swapped mean and std: parity fails
     classifier.preprocessing = preprocessing
     from greenhouse_vision.preprocess import read_image
 
     bgr = [read_image(p)[..., ::-1].copy() for p in paths]
-    assert np.abs(classifier.predict(bgr) - want).max() > 10 * tolerance  # BGR order: parity fails
+    reordered = np.abs(classifier.predict(bgr) - want).max()
+    assert reordered > max(tolerance, 5 * gap), (reordered, gap)  # BGR order: parity fails
