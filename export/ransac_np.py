@@ -404,6 +404,8 @@ class RansacNumpy:
             ok = ok & self._filter(refit, context) & np.isfinite(key)
             new_key, _ = _score(design, refit, threshold_sq, self.residual, self.marginal)
             better = ok & (new_key >= key)
+            if not better.any():  # nothing moved: every later round would repeat this one exactly
+                break
             key = np.where(better, new_key, key)
             coeffs = np.where(better[:, None], refit, coeffs)
         return key, coeffs

@@ -516,6 +516,8 @@ class RansacEllipsoid(nn.Module):
             ok = ok & self._filter(refit, limits, prepared) & torch.isfinite(key)
             new_key, _ = score_hypotheses(design, refit, threshold_sq, self.residual, marginal=self.marginal)
             better = ok & (new_key >= key)
+            if not bool(better.any()):  # nothing moved: every later round would repeat this one exactly
+                break
             key = torch.where(better, new_key, key)
             coeffs = torch.where(better.unsqueeze(-1), refit, coeffs)
         return key, coeffs

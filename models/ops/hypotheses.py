@@ -243,7 +243,8 @@ def score_hypotheses(
     scaled.clamp_max_(1.0)  # s = min(r²/τ², 1)
     if marginal:
         # ∫₀^τ min(r²/t², 1) dt/τ = 2u − u² for u = |r|/τ < 1 (1 beyond): the key is Σ 1 − that = Σ (1 − u)²
-        outliers = (scaled == 1.0).sum(-1).double()
+        # int32 accumulation: summing a (B, H, N) bool as int64 allocates an int64 copy, 10× the whole pass
+        outliers = (scaled == 1.0).sum(-1, dtype=torch.int32).double()
         key = scaled.sqrt_().sub_(1.0).square_().sum(-1).double()
         return key, (num_points - outliers).long()
     total = scaled.sum(-1).double()

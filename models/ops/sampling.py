@@ -58,21 +58,17 @@ def sample_subsets(
             ],
             dim=1,
         )  # (K, B, H)
-    positions = torch.empty(batch, num_subsets, subset_size, dtype=torch.long, device=device)
-    for j in range(subset_size):
-        upper = (count - subset_size + j).view(batch, 1)  # (B, 1): draw from [0, upper]
-        if seeds is None:
-            uniform = torch.rand(batch, num_subsets, generator=generator, device=device, dtype=torch.float64)
-        else:
-            uniform = uniforms[j]
-        draw = (uniform * (upper + 1)).long().minimum(upper)
-        if j:
-            seen = (positions[..., :j] == draw.unsqueeze(-1)).any(-1)
-            draw = torch.where(seen, upper.expand_as(draw), draw)
-        positions[..., j] = draw
+    else:  # one call draws what K calls of (B, H) would, in the same order
+        uniforms = torch.rand(subset_size, batch, num_subsets, generator=generator, device=device, dtype=torch.float64)
+    # draw j is uniform in [0, upper_j], upper_j = n − K + j (every j at once: the loop below only resolves repeats)
+    upper = (count - subset_size).view(1, batch, 1) + torch.arange(subset_size, device=device).view(-1, 1, 1)
+    draws = (uniforms * (upper + 1)).long().minimum(upper)  # (K, B, H)
+    for j in range(1, subset_size):  # Floyd: a position already taken becomes upper_j, which none can hold yet
+        seen = (draws[:j] == draws[j]).any(0)
+        draws[j] = torch.where(seen, upper[j], draws[j])
     valid_count = mask.sum(1).view(batch, 1, 1)
-    positions = torch.minimum(positions, (valid_count - 1).clamp_min(0))
-    return order.gather(1, positions.view(batch, -1)).view(batch, num_subsets, subset_size)
+    positions = torch.minimum(draws.permute(1, 2, 0), (valid_count - 1).clamp_min(0))
+    return order.gather(1, positions.reshape(batch, -1)).view(batch, num_subsets, subset_size)
 
 
 def even_subset(mask: Tensor, max_points: int) -> Tensor:

@@ -29,6 +29,30 @@ def _link_radius_sq(points: Tensor, valid: Tensor, radius_factor: float) -> tupl
     return d2, spacing.nan_to_num(0.0) * radius_factor**2
 
 
+# the (B, rows, M) distance block `_nearest` takes at a time: small enough to stay in cache (one block of every
+# point at once is 4·B·N·M bytes: 112 MB for 14 crops of 7 800 points, and four passes over it cost 5× the math)
+NEAREST_BLOCK = 1 << 20
+
+
+def _nearest(points: Tensor, spots: Tensor) -> tuple[Tensor, Tensor]:
+    """Each point's distance to its nearest spot and that spot's index, ``(B, N)`` each: ``torch.cdist(points,
+    spots).min(-1)`` to the bit (the same ``|a|² + |b|² − 2ab`` product, clamped at 0; the root taken of the
+    minimum alone), block by block of rows."""
+    batch, count, _ = points.shape
+    norm, spot_norm = points.square().sum(-1, keepdim=True), spots.square().sum(-1, keepdim=True)
+    left = torch.cat([points.mul(-2), norm, torch.ones_like(norm)], -1)  # (B, N, 5)
+    right = torch.cat([spots, torch.ones_like(spot_norm), spot_norm], -1).transpose(1, 2)  # (B, 5, M)
+    rows = max(1, NEAREST_BLOCK // max(1, batch * spots.shape[1]))
+    block = points.new_empty(batch, min(rows, count), spots.shape[1])
+    value = points.new_empty(batch, count)
+    index = torch.empty(batch, count, dtype=torch.long, device=points.device)
+    for start in range(0, count, rows):
+        stop = min(count, start + rows)
+        product = torch.bmm(left[:, start:stop], right, out=block[:, : stop - start])
+        torch.min(product, -1, out=(value[:, start:stop], index[:, start:stop]))
+    return value.clamp_min_(0).sqrt_(), index
+
+
 def _pick(labels: Tensor, valid: Tensor, points: Tensor, central_fraction: float, candidates: int = 1) -> Tensor:
     """Per cloud, the ``candidates`` components with the most points within ``central_fraction`` of the crop's
     lateral half-size of its centre (ties: the bigger first; the biggest overall when none has such a point), as
@@ -137,7 +161,7 @@ def central_components(
         )  # (B, k, M)
         in_subset = thin.gather(1, order)  # (B, M): padding of the subset moved far away instead of masked
         spots = torch.where(in_subset.unsqueeze(-1), subset.float(), torch.full_like(subset, 1e6, dtype=torch.float32))
-        distance, nearest = torch.cdist(points.float(), spots).min(-1)  # (B, N): each point's nearest subset point
+        distance, nearest = _nearest(torch.nan_to_num(points.float()), spots)  # (B, N): its nearest subset point
         _, radius_sq = _link_radius_sq(subset, in_subset, radius_factor)
         close = distance.square() <= radius_sq.unsqueeze(1)
         joined = kept.gather(2, nearest.unsqueeze(1).expand(-1, kept.shape[1], -1))  # (B, k, N)

@@ -662,3 +662,38 @@ def test_the_extent_bound_needs_a_camera_frame():
     assert fit.found.item() and abs(fit.volume.item() / (4 / 3 * math.pi * 0.03**3) - 1) < 0.05
     with pytest.raises(ValueError, match="max_crop_extent"):
         RansacEllipsoid(max_crop_extent=0)
+
+
+def test_local_optimisation_that_stops_once_nothing_moves_gives_the_fit_of_every_round(monkeypatch):
+    """LO ends at the first round in which no candidate improves (every later round would repeat it): the fits are
+    those of running every round, and some fits do stop early."""
+    from greenhouse_vision.datasets import collate_crops
+    from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+
+    def every_round(self, design, prepared, limits, threshold_sq, key, coeffs, iterations):
+        rounds.append(iterations)
+        for _ in range(iterations):
+            weights = ransac_module.refit_weights(design, coeffs, threshold_sq, self.residual, self.marginal)
+            refit, ok = ransac_module.weighted_refit(design, weights)
+            ok = ok & self._filter(refit, limits, prepared) & torch.isfinite(key)
+            score = ransac_module.score_hypotheses
+            new_key, _ = score(design, refit, threshold_sq, self.residual, marginal=self.marginal)
+            better = ok & (new_key >= key)
+            key = torch.where(better, new_key, key)
+            coeffs = torch.where(better.unsqueeze(-1), refit, coeffs)
+        return key, coeffs
+
+    refits = []
+    original = ransac_module.weighted_refit
+    monkeypatch.setattr(ransac_module, "weighted_refit", lambda *args: refits.append(1) or original(*args))
+    batches = [collate_crops([generate_crop(named_set("realsense_clutter"), 0, i)]) for i in range(4)]
+    fitter = RansacEllipsoid(lo_iterations=6)
+    fits = lambda: [fitter(b["points"], b["mask"], seeds=torch.tensor([i])) for i, b in enumerate(batches)]  # noqa: E731
+    fast = fits()
+    fast_refits, rounds = len(refits), []
+    monkeypatch.setattr(RansacEllipsoid, "_optimize", every_round)
+    slow = fits()
+    assert fast_refits < sum(rounds)  # some LO stopped before its last round
+    for one, other in zip(fast, slow):
+        torch.testing.assert_close(one.coefficients, other.coefficients, rtol=0, atol=0, equal_nan=True)
+        assert torch.equal(one.status, other.status) and torch.equal(one.inliers, other.inliers)

@@ -245,3 +245,24 @@ def test_components_with_as_many_central_points_come_bigger_first_in_either_orde
             torch.from_numpy(numpy_components(points[0].numpy(), candidates=2)),
         ):
             assert torch.equal(masks[0], is_back) and torch.equal(masks[1], ~is_back)
+
+
+@pytest.mark.parametrize("block", [None, 700, 1])
+def test_nearest_spot_block_by_block_is_cdist(monkeypatch, block):
+    """The join of a large crop's points to its subset: `_nearest` is ``cdist(...).min(-1)`` (the same indices;
+    the same values to the bit at the default block, where the product has cdist's shape per row, and to float32
+    rounding in blocks of one row or of rows that do not divide the count)."""
+    from greenhouse_vision.models.ops import segment
+
+    if block is not None:
+        monkeypatch.setattr(segment, "NEAREST_BLOCK", block)
+    generator = torch.Generator().manual_seed(14)
+    points = torch.randn(3, 333, 3, generator=generator)
+    spots = torch.cat([points[:, ::7], torch.full((3, 2, 3), 1e6)], dim=1)  # some exact hits, padding far away
+    expected = torch.cdist(points, spots).min(-1)
+    value, index = segment._nearest(points, spots)
+    assert torch.equal(index, expected.indices) and (index[:, ::7] == torch.arange(48)).all()
+    if block is None:
+        assert torch.equal(value, expected.values)
+    else:
+        torch.testing.assert_close(value, expected.values, rtol=1e-5, atol=5e-3)  # √ of a cancelled 0
