@@ -106,6 +106,7 @@ DEFAULTS = {
     "rescale": 2.0,
     "restarts": 1,
     "max_crop_extent": 1.3,
+    "rescale_window": 3.0,
 }
 MIN_DEPTH = 0.05  # models.ops.hypotheses.MIN_DEPTH
 WINDOW_TAIL = 0.01  # models.ops.hypotheses.WINDOW_TAIL
@@ -173,6 +174,9 @@ class RansacNumpy:
         for name in ("num_hypotheses", "restarts"):
             if not isinstance(merged[name], int) or isinstance(merged[name], bool) or merged[name] < 1:
                 raise ValueError(f"{name} must be a positive integer, got {merged[name]!r}")
+        window = merged["rescale_window"]
+        if not isinstance(window, (int, float)) or not math.isfinite(window) or window < 1:
+            raise ValueError(f"rescale_window must be a number ≥ 1, got {window!r}")
         self.settings = dict(merged)  # as given (the fruit's bounds below are filled in on the attributes only)
         if merged["fruit"] is not None:
             low, high = FRUIT_SEMIAXES[merged["fruit"]]
@@ -334,12 +338,19 @@ class RansacNumpy:
 
     def _rescaled(self, design, coeffs, threshold_sq, mask, scale) -> float:
         """``(k·σ̂)²`` within ``[RESCALE_FLOOR, τ]`` (normalised units): σ̂ = 1.4826 × the median |r| of the
-        winner's points within τ."""
+        winner's points within τ; where k·σ̂ reaches τ, of those within w·τ and within ``[RESCALE_FLOOR, w·τ]``
+        (w = ``rescale_window``)."""
         residual = _squared_residuals(design, coeffs, self.residual)[0]
-        near = mask & (residual < threshold_sq)
-        sigma = 1.4826 * _lower_median(np.sqrt(residual[near]))
-        sigma = 0.0 if math.isnan(sigma) else sigma
-        tau = min(max(self.rescale * sigma, RESCALE_FLOOR / scale), math.sqrt(threshold_sq))
+
+        def robust_sigma(window_sq: float) -> float:
+            sigma = 1.4826 * _lower_median(np.sqrt(residual[mask & (residual < window_sq)]))
+            return 0.0 if math.isnan(sigma) else sigma
+
+        sigma, window_sq = robust_sigma(threshold_sq), threshold_sq
+        if self.rescale_window > 1 and self.rescale * sigma >= math.sqrt(threshold_sq):
+            window_sq = threshold_sq * self.rescale_window**2
+            sigma = robust_sigma(window_sq)
+        tau = min(max(self.rescale * sigma, RESCALE_FLOOR / scale), math.sqrt(window_sq))
         return tau**2
 
     def _filter(self, coeffs: np.ndarray, context) -> np.ndarray:

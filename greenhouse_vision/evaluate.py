@@ -127,8 +127,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--scoring``, ``--no-segment``, ``--fruit``, ``--restarts`` and ``--max-crop-extent``: the hard fitter's
-    options (read back by `ransac_options`)."""
+    """``--scoring``, ``--no-segment``, ``--fruit``, ``--restarts``, ``--max-crop-extent`` and
+    ``--rescale-window``: the hard fitter's options (read back by `ransac_options`)."""
     parser.add_argument(
         "--scoring",
         choices=("marginal", "count"),
@@ -162,6 +162,13 @@ def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
         "camera (default 1.3: a fruit does not reach far past its box); 'none' for crops that are not camera "
         "views of the whole fruit",
     )
+    parser.add_argument(
+        "--rescale-window",
+        type=_window,
+        metavar="FACTOR",
+        help="where a crop's noise is wider than --threshold lets it show, ransac reads it again within FACTOR x "
+        "the threshold and refines at that noise (default 3; 1: never)",
+    )
 
 
 def _positive_int(text: str) -> int:
@@ -186,6 +193,16 @@ def _extent(text: str) -> float | str:
     return value
 
 
+def _window(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {text!r}") from None
+    if not 1 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {text!r}")
+    return value
+
+
 def ransac_options(args: argparse.Namespace) -> dict:
     """`RansacEllipsoid` keyword arguments from the flags of `add_ransac_arguments`."""
     options = {"segment": args.segment}
@@ -198,6 +215,8 @@ def ransac_options(args: argparse.Namespace) -> dict:
     extent = getattr(args, "max_crop_extent", None)
     if extent is not None:
         options["max_crop_extent"] = None if extent == "none" else extent
+    if getattr(args, "rescale_window", None) is not None:
+        options["rescale_window"] = args.rescale_window
     return options
 
 
@@ -336,8 +355,11 @@ def _write_calibration(rows, args, extra) -> dict:
     ignore = [name.strip() for name in (args.ignore_features or "").split(",") if name.strip()]
     correlated = not getattr(args, "independent_members", False)
     calibrations = calibrate(rows, location=args.bias_model, ignore=ignore, correlated=correlated)
-    # the fitter's settings, so that an ensemble loaded from this file fits its crops as they were calibrated
-    settings = ransac_options(args)
+    # every one of the fitter's settings, so that an ensemble loaded from this file fits its crops as they were
+    # calibrated, whatever later versions take as their defaults
+    from greenhouse_vision.export.ransac_np import DEFAULTS
+
+    settings = {**DEFAULTS, **ransac_options(args)}
     if args.threshold is not None:
         settings["threshold"] = args.threshold
     if args.iterations is not None:

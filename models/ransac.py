@@ -129,7 +129,12 @@ class RansacEllipsoid(nn.Module):
         score_points: clouds with more valid points score hypotheses and run LO on an even subset of this many
             (the refit and the inliers use every point); None scores every point.
         rescale: after the search, LO again with the threshold at ``rescale`` × the winner's robust residual
-            standard deviation (1.4826 × median |r|, within ``[RESCALE_FLOOR, threshold]``); None skips it.
+            standard deviation σ̂ (1.4826 × the median |r| of its points within ``threshold``), within
+            ``[RESCALE_FLOOR, threshold]``; None skips it.
+        rescale_window: where ``rescale`` × σ̂ reaches ``threshold`` (the crop's noise is wider than the threshold
+            lets it show: a far crop of a D435), σ̂ is read again from the points within ``rescale_window`` ×
+            ``threshold`` and the bound may grow to that; 1: never. A crop whose noise fits the threshold is fitted
+            as before; a noisy one is refined at its own noise instead of a bound that cuts it.
         max_crop_extent: an ellipsoid whose silhouette, seen from the camera at the origin, is wider or taller than
             this many times the crop's angular extent (its points' 1–99 % range of x/z and y/z: the box or mask it
             was cut from) is not a hypothesis: a fit that spans the fruit and its neighbour, or a leaf's wide shell,
@@ -169,6 +174,7 @@ class RansacEllipsoid(nn.Module):
         rescale: float | None = 2.0,
         restarts: int = 1,
         max_crop_extent: float | None = 1.3,
+        rescale_window: float = 3.0,
     ):
         super().__init__()
         if not isinstance(num_hypotheses, int) or num_hypotheses < 1:
@@ -230,6 +236,9 @@ class RansacEllipsoid(nn.Module):
         self.restarts = restarts
         check_positive("max_crop_extent", max_crop_extent, allow_none=True)
         self.max_crop_extent = None if max_crop_extent is None or dim != 3 else float(max_crop_extent)
+        if not isinstance(rescale_window, (int, float)) or not math.isfinite(rescale_window) or rescale_window < 1:
+            raise ValueError(f"rescale_window must be a number ≥ 1, got {rescale_window!r}")
+        self.rescale_window = float(rescale_window)
 
     @property
     def marginal(self) -> bool:
@@ -425,12 +434,22 @@ class RansacEllipsoid(nn.Module):
 
     def _rescaled(self, design: Tensor, coeffs: Tensor, threshold_sq: Tensor, prepared: PreparedPoints) -> Tensor:
         """``(k·σ̂)²`` per cloud, within ``[RESCALE_FLOOR, τ]``: σ̂ = 1.4826 × the median |r| of the winner's points
-        within τ (a robust standard deviation of the noise about it), k = ``rescale``."""
+        within τ (a robust standard deviation of the noise about it), k = ``rescale``; where k·σ̂ reaches τ, σ̂ of
+        the points within w·τ and the bound within ``[RESCALE_FLOOR, w·τ]``, w = ``rescale_window``."""
         residual = squared_residuals(design, coeffs.to(design.dtype), self.residual)[:, 0]  # (B, N)
-        near = prepared.mask & (residual < threshold_sq.unsqueeze(-1).to(residual.dtype))
-        sigma = 1.4826 * torch.where(near, residual.sqrt(), torch.nan).nanmedian(1).values.nan_to_num(0.0)
+
+        def robust_sigma(window_sq: Tensor) -> Tensor:  # 1.4826 × the median |r| of the points within the window
+            near = prepared.mask & (residual < window_sq.unsqueeze(-1).to(residual.dtype))
+            return 1.4826 * torch.where(near, residual.sqrt(), torch.nan).nanmedian(1).values.nan_to_num(0.0)
+
+        sigma, window_sq = robust_sigma(threshold_sq), threshold_sq
+        if self.rescale_window > 1:  # k·σ̂ reaching τ: the noise is wider than τ lets it show; read it again wider
+            wide_sq = threshold_sq * self.rescale_window**2
+            wider = self.rescale * sigma >= threshold_sq.sqrt().to(sigma.dtype)
+            sigma = torch.where(wider, robust_sigma(wide_sq), sigma)
+            window_sq = torch.where(wider, wide_sq, threshold_sq)
         low = (RESCALE_FLOOR / prepared.scale).to(sigma.dtype)
-        tau = torch.minimum(torch.maximum(self.rescale * sigma, low), threshold_sq.sqrt().to(sigma.dtype))
+        tau = torch.minimum(torch.maximum(self.rescale * sigma, low), window_sq.sqrt().to(sigma.dtype))
         return tau.square().to(threshold_sq.dtype)
 
     def _thresholds(self, points: Tensor, mask: Tensor) -> Tensor:

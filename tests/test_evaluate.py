@@ -174,6 +174,13 @@ def test_ransac_flags_reach_the_fitter():
     for bad in ("0", "-1", "wide"):
         with pytest.raises(SystemExit):
             evaluate.parse_args(["--synthetic", "realistic", "--max-crop-extent", bad])
+    window = evaluate.ransac_options(evaluate.parse_args(["--synthetic", "realistic", "--rescale-window", "1"]))
+    assert window == {"segment": True, "rescale_window": 1.0}
+    assert build_methods("ransac", ransac=window, backend="numpy")["ransac"].fitter.rescale_window == 1.0
+    assert build_methods("ransac", ransac={"rescale_window": 2.0})["ransac"].rescale_window == 2.0
+    for bad in ("0.5", "inf", "wide"):
+        with pytest.raises(SystemExit):
+            evaluate.parse_args(["--synthetic", "realistic", "--rescale-window", bad])
 
 
 def test_calibrate_then_evaluate_the_ensemble(tmp_path, capsys):
@@ -184,7 +191,10 @@ def test_calibrate_then_evaluate_the_ensemble(tmp_path, capsys):
     assert "calibrated ransac on" in printed and "calibrated ensemble on" in printed
     saved = json.loads(calibration.read_text())
     assert set(saved["calibrations"]) == {"ransac", "direct", "ensemble"} and saved["methods"] == "ransac,direct"
-    assert saved["fitter_settings"] == {"ransac": {"segment": True, "num_hypotheses": 200}}  # how ransac was run
+    from greenhouse_vision.export.ransac_np import DEFAULTS
+
+    # how ransac was run, every setting (a later default must not change what this file describes)
+    assert saved["fitter_settings"] == {"ransac": {**DEFAULTS, "segment": True, "num_hypotheses": 200}}
     out_json, out_csv, plot = tmp_path / "out.json", tmp_path / "rows.csv", tmp_path / "reliability.png"
     code = evaluate.main(
         [

@@ -122,6 +122,8 @@ SETTINGS = [
     {"restarts": 2, "segment": False},
     {"max_crop_extent": 1.0},  # tight enough to drop many hypotheses of these crops
     {"max_crop_extent": None},
+    {"rescale_window": 1.0},  # never read the noise wider than τ (the default does, where k·σ̂ reaches τ)
+    {"rescale_window": 1.5, "threshold": 0.0015},  # a tight τ: most crops read their noise wider
 ]
 
 

@@ -164,6 +164,8 @@ def test_nan_points_are_dropped_and_counted(generator):
         ({"restarts": 0}, "restarts must be a positive integer"),
         ({"restarts": 1.5}, "restarts must be a positive integer"),
         ({"restarts": True}, "restarts must be a positive integer"),
+        ({"rescale_window": 0.5}, "rescale_window must be a number ≥ 1"),
+        ({"rescale_window": float("nan")}, "rescale_window must be a number ≥ 1"),
     ],
 )
 def test_bad_arguments(kwargs, message):
@@ -697,3 +699,41 @@ def test_local_optimisation_that_stops_once_nothing_moves_gives_the_fit_of_every
     for one, other in zip(fast, slow):
         torch.testing.assert_close(one.coefficients, other.coefficients, rtol=0, atol=0, equal_nan=True)
         assert torch.equal(one.status, other.status) and torch.equal(one.inliers, other.inliers)
+
+
+@pytest.mark.parametrize(
+    "offsets, window, expected",
+    [
+        ({0.002: 40, 0.005: 60}, 1.0, 0.003),
+        ({0.002: 40, 0.005: 60}, 3.0, 0.009),
+        ({0.002: 40, 0.005: 60}, 5.0, 2 * 1.4826 * 0.005),
+        ({0.001: 30, 0.0025: 25, 0.005: 45}, 3.0, 2 * 1.4826 * 0.001),
+    ],
+)
+def test_the_noise_scale_after_the_search_is_read_wider_only_where_the_threshold_cuts_it(offsets, window, expected):
+    """The rescaled LO's bound is k·σ̂ (σ̂ = 1.4826 × the median |r| of the winner's points within τ), kept within
+    [floor, τ]; where k·σ̂ reaches τ, σ̂ is read again within w·τ and the bound kept within [floor, w·τ]. Points at
+    given distances off a unit sphere, τ = 3 mm, k = 2. 2 mm (40) and 5 mm (60): within τ the median is 2 mm and
+    k·σ̂ = 5.9 mm reaches τ; within 3τ the median is 5 mm and k·σ̂ = 14.8 mm is cut to 9 mm; within 5τ it stands.
+    1 mm (30), 2.5 mm (25), 5 mm (45): within τ the median is 1 mm, k·σ̂ = 3.0 mm < τ, so nothing is read wider
+    (within 3τ the median would be 2.5 mm). The numpy twin reads the same."""
+    from types import SimpleNamespace
+
+    from greenhouse_vision.export.ransac_np import RansacNumpy
+    from greenhouse_vision.models.ops.quadric import monomials
+
+    generator = torch.Generator().manual_seed(21)
+    distance = torch.tensor([d for d, count in offsets.items() for _ in range(count)], dtype=torch.float64)
+    distance = distance * torch.where(torch.arange(100) % 2 == 0, 1.0, -1.0).double()  # inside and outside
+    direction = torch.nn.functional.normalize(torch.randn(100, 3, generator=generator, dtype=torch.float64), dim=-1)
+    # a Sampson residual of d for a point at radius r: (r² − 1) / 2r = d  ⇒  r = d + √(d² + 1)
+    points = direction * (distance + (distance.square() + 1).sqrt()).unsqueeze(-1)
+    design = monomials(points)[None]
+    sphere = torch.tensor([[[1.0, 1, 1, 0, 0, 0, 0, 0, 0, -1]]], dtype=torch.float64)
+    threshold_sq = torch.tensor([0.003**2], dtype=torch.float64)
+    prepared = SimpleNamespace(mask=torch.ones(1, 100, dtype=torch.bool), scale=torch.ones(1, dtype=torch.float64))
+    fitter = RansacEllipsoid(rescale_window=window)
+    assert math.sqrt(float(fitter._rescaled(design, sphere, threshold_sq, prepared))) == pytest.approx(expected)
+    twin = RansacNumpy(rescale_window=window)
+    got = twin._rescaled(design[0].numpy(), sphere[0].numpy(), 0.003**2, np.ones(100, dtype=bool), 1.0)
+    assert math.sqrt(got) == pytest.approx(expected)
