@@ -227,13 +227,31 @@ def read_frame_folder(
         yield RGBDFrame(_read_png(path, False), _read_png(depths[stem], True), camera, scale, stem)
 
 
+# Open3D plays a bag back on a thread of its own: on a loaded machine it can report the end of the file before it
+# has handed out a single frame. An open that gives none is retried this many times in all.
+BAG_OPEN_ATTEMPTS = 3
+
+
 def read_bag(path: str | Path, depth_scale: float | None = None) -> Iterator[RGBDFrame]:
-    """Frames of a RealSense ``.bag`` through Open3D (depth aligned to colour); needs libusb-1.0-0."""
+    """Frames of a RealSense ``.bag`` through Open3D (depth aligned to colour); needs libusb-1.0-0. An open that
+    yields no frame is retried (`BAG_OPEN_ATTEMPTS` in all) before the bag is called empty."""
     import open3d as o3d
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"bag file {path} does not exist")
+    for _ in range(BAG_OPEN_ATTEMPTS):
+        frames = _bag_frames(o3d, path, depth_scale)
+        first = next(frames, None)  # a bag Open3D cannot read, or without depth, raises here at once
+        if first is not None:
+            yield first
+            yield from frames
+            return
+    raise ValueError(f"{path}: no frame with depth could be read (opened {BAG_OPEN_ATTEMPTS} times)")
+
+
+def _bag_frames(o3d, path: Path, depth_scale: float | None) -> Iterator[RGBDFrame]:
+    """One pass of Open3D's reader over the bag (none where it reaches the end before a frame)."""
     reader = o3d.t.io.RSBagReader()
     if not reader.open(str(path)):
         raise ValueError(f"{path}: Open3D cannot open it as a RealSense bag")
@@ -254,8 +272,6 @@ def read_bag(path: str | Path, depth_scale: float | None = None) -> Iterator[RGB
             rgbd = reader.next_frame()
             depth = np.asarray(rgbd.depth.to_legacy()).squeeze()
             if depth.size == 0:  # the reader hands out an empty frame when it reaches the end
-                if index == 0:
-                    raise ValueError(f"{path}: no frame with depth could be read")
                 break
             color = np.asarray(rgbd.color.to_legacy())
             yield RGBDFrame(color, depth.astype(np.uint16), camera, scale, f"{index:06d}")

@@ -264,6 +264,66 @@ def test_bad_bag_files(tmp_path, monkeypatch):
         list(read_bag(junk))
 
 
+def test_a_bag_whose_playback_ends_before_its_first_frame_is_opened_again(monkeypatch):
+    """Open3D plays a bag back on its own thread and, on a loaded machine, can reach the end before a frame: such
+    an open is retried; a bag that never gives a frame is called empty after `BAG_OPEN_ATTEMPTS` opens."""
+    import open3d as o3d
+
+    from greenhouse_vision.datasets import rgbd
+
+    opens = []
+
+    class Image:
+        def __init__(self, array):
+            self.array = array
+
+        def to_legacy(self):
+            return self.array
+
+    class Late:  # no frame on the first `late` opens, then two
+        late = 1
+        metadata = type(
+            "Metadata",
+            (),
+            {
+                "depth_format": "Z16",
+                "width": 4,
+                "height": 3,
+                "depth_scale": 1000.0,
+                "intrinsics": type(
+                    "K", (), {"get_focal_length": lambda self: (5.0, 5.0), "get_principal_point": lambda self: (2, 1)}
+                )(),
+            },
+        )()
+
+        def open(self, path):
+            opens.append(path)
+            self.left = 0 if len(opens) <= Late.late else 2
+            return True
+
+        def is_eof(self):
+            return False
+
+        def next_frame(self):
+            depth = np.full((3, 4, 1), 800, np.uint16) if self.left else np.zeros((0,), np.uint16)
+            self.left -= 1
+            return type("RGBD", (), {"depth": Image(depth), "color": Image(np.zeros((3, 4, 3), np.uint8))})()
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(o3d.t.io, "RSBagReader", Late)
+    bag = FIXTURES / "tiny.bag"
+    frames = list(read_bag(bag))
+    assert len(opens) == 2 and [f.frame_id for f in frames] == ["000000", "000001"]
+    assert frames[0].depth.shape == (3, 4) and frames[0].intrinsics.fx == 5.0
+    opens.clear()
+    Late.late = rgbd.BAG_OPEN_ATTEMPTS
+    with pytest.raises(ValueError, match=f"no frame with depth could be read \\(opened {rgbd.BAG_OPEN_ATTEMPTS} times"):
+        list(read_bag(bag))
+    assert len(opens) == rgbd.BAG_OPEN_ATTEMPTS
+
+
 def test_real_bag_recording():
     """A 64×48 RealSense recording (scripts/make_test_bag.py): a red 16×16 square at 0.8 m before a 1.2 m board."""
     frames = list(read_bag(FIXTURES / "tiny.bag"))
