@@ -443,10 +443,10 @@ class RansacEllipsoid(nn.Module):
             return 1.4826 * torch.where(near, residual.sqrt(), torch.nan).nanmedian(1).values.nan_to_num(0.0)
 
         sigma, window_sq = robust_sigma(threshold_sq), threshold_sq
-        if self.rescale_window > 1:  # k·σ̂ reaching τ: the noise is wider than τ lets it show; read it again wider
+        wider = self.rescale * sigma >= threshold_sq.sqrt().to(sigma.dtype)
+        if self.rescale_window > 1 and bool(wider.any()):  # k·σ̂ reaching τ: the noise is wider than τ shows
             wide_sq = threshold_sq * self.rescale_window**2
-            wider = self.rescale * sigma >= threshold_sq.sqrt().to(sigma.dtype)
-            sigma = torch.where(wider, robust_sigma(wide_sq), sigma)
+            sigma = torch.where(wider, robust_sigma(wide_sq), sigma)  # read again, wider, for those crops
             window_sq = torch.where(wider, wide_sq, threshold_sq)
         low = (RESCALE_FLOOR / prepared.scale).to(sigma.dtype)
         tau = torch.minimum(torch.maximum(self.rescale * sigma, low), window_sq.sqrt().to(sigma.dtype))
