@@ -400,8 +400,10 @@ def load(
         return _EnsembleModel(calibration, members or {}, flag_width, **kwargs)
     if calibration is not None and text in _fitter_names():
         # a fitter fits as it did when calibrated (the file's settings), unless told otherwise here
-        stored = (_read_calibrations(calibration, with_extra=True)[1].get("fitter_settings") or {}).get(text) or {}
+        calibrations, extra = _read_calibrations(calibration, with_extra=True)
+        stored = (extra.get("fitter_settings") or {}).get(text) or {}
         kwargs = {**_accepted(text, {**stored, **kwargs}), **kwargs}
+        _warn_settings(calibration, calibrations, extra, text, kwargs)
     built = _build(text, **kwargs)
     if calibration is not None:
         from greenhouse_vision.uncertainty import choose_calibration
@@ -438,6 +440,19 @@ def _read_calibrations(calibration, with_extra: bool = False):
 
     calibrations, extra = load_calibrations(calibration)
     return (calibrations, extra) if with_extra else calibrations
+
+
+def _warn_settings(path, calibrations: dict, extra: dict, fitter: str, kwargs: dict) -> None:
+    """Warn where the file's ``fitter`` calibration may describe other settings than ``kwargs`` fit with."""
+    import warnings
+
+    from greenhouse_vision.uncertainty import FITTER_DEFAULTS, fitter_settings_notes
+
+    if fitter != "ransac":  # the hard fitter's settings are the ones a calibration file stores
+        return
+    used = {**FITTER_DEFAULTS, **{k: v for k, v in kwargs.items() if k in FITTER_DEFAULTS}}
+    for note in fitter_settings_notes(path, calibrations, extra, used, fitters=(fitter,)):
+        warnings.warn(note, UserWarning, stacklevel=4)
 
 
 def _accepted(fitter: str, kwargs: dict) -> dict:
@@ -480,6 +495,7 @@ class _EnsembleModel(Model):
                 self.members[name] = _build(str(members[name]), **(runtime if is_onnx else {}))
             elif name in _fitter_names():  # the fitter settings each fitter takes
                 settings = {**(fitter_settings.get(name) or {}), **kwargs}
+                _warn_settings(calibration, calibrations, stored, name, settings)
                 self.members[name] = _build(name, **_accepted(name, settings))
             else:
                 raise ValueError(f"the ensemble's member {name!r} is a trained model: pass members={{{name!r}: PATH}}")

@@ -342,10 +342,28 @@ def _read_calibration(args, names: list[str]) -> dict:
         if ENSEMBLE in names:
             raise ValueError("the ensemble weighs its members by calibrated errors: give --calibration FILE.json")
         return {}
-    calibrations, _ = load_calibrations(args.calibration)
+    calibrations, extra = load_calibrations(args.calibration)
     if ENSEMBLE in names and ENSEMBLE not in calibrations:
         raise ValueError(f"{args.calibration} has no ensemble: calibrate two or more methods together")
+    fitting = set(_labels(names)) | set(calibrations[ENSEMBLE].report["members"] if ENSEMBLE in names else ())
+    if "ransac" in fitting:
+        from greenhouse_vision.uncertainty import fitter_settings_notes
+
+        for note in fitter_settings_notes(args.calibration, calibrations, extra, _fitter_settings(args)):
+            logging.warning("%s", note)
     return calibrations
+
+
+def _fitter_settings(args) -> dict:
+    """Every setting of the hard fitter this run fits with (the defaults, then the flags)."""
+    from greenhouse_vision.export.ransac_np import DEFAULTS
+
+    settings = {**DEFAULTS, **ransac_options(args)}
+    if args.threshold is not None:
+        settings["threshold"] = args.threshold
+    if args.iterations is not None:
+        settings["num_hypotheses"] = args.iterations
+    return settings
 
 
 def _write_calibration(rows, args, extra) -> dict:
@@ -357,14 +375,7 @@ def _write_calibration(rows, args, extra) -> dict:
     calibrations = calibrate(rows, location=args.bias_model, ignore=ignore, correlated=correlated)
     # every one of the fitter's settings, so that an ensemble loaded from this file fits its crops as they were
     # calibrated, whatever later versions take as their defaults
-    from greenhouse_vision.export.ransac_np import DEFAULTS
-
-    settings = {**DEFAULTS, **ransac_options(args)}
-    if args.threshold is not None:
-        settings["threshold"] = args.threshold
-    if args.iterations is not None:
-        settings["num_hypotheses"] = args.iterations
-    extra = {**extra, "methods": args.methods, "fitter_settings": {"ransac": settings}}
+    extra = {**extra, "methods": args.methods, "fitter_settings": {"ransac": _fitter_settings(args)}}
     save_calibrations(calibrations, args.calibrate, extra)
     for name, calibration in calibrations.items():
         report = calibration.report

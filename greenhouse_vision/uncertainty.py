@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from greenhouse_vision.export.ransac_np import DEFAULTS as FITTER_DEFAULTS
 from greenhouse_vision.export.ransac_np import crop_window, silhouette_widths
 
 __all__ = [
@@ -46,6 +47,7 @@ __all__ = [
     "intervals",
     "save_calibrations",
     "load_calibrations",
+    "fitter_settings_notes",
 ]
 
 COVERAGE = 0.9  # the intervals' nominal coverage
@@ -552,6 +554,49 @@ def choose_calibration(
     if len(others) != 1:
         raise ValueError(f"which of {where}'s calibrations {sorted(calibrations)} is {model}'s? name one (method)")
     return calibrations[others[0]]
+
+
+def fitter_settings_notes(
+    where, calibrations: Mapping, extra: Mapping, used: Mapping | None = None, fitters: Sequence[str] = ("ransac",)
+) -> list[str]:
+    """Why a calibration file's fitter intervals may not describe the fitter about to use them, one line each.
+
+    ``where`` names the file, ``calibrations`` / ``extra`` are `load_calibrations`' answer, ``used`` is the settings
+    the fitter will run with (the keys of `export.ransac_np.DEFAULTS`; None: the file's own, today's defaults where it
+    has none). A file written before the fitter's settings were stored has none; one written before a setting
+    existed lacks it, and its fitter then runs with today's default for it, which may not be what was calibrated.
+    """
+    stored_all = extra.get("fitter_settings") or {}
+    notes = []
+    for name in fitters:
+        if name not in calibrations:
+            continue
+        stored = stored_all.get(name)
+        redo = f"re-calibrate it (gv-evaluate ... --methods {name},... --calibrate FILE)"
+        if stored is None:
+            notes.append(
+                f"{where}: its {name!r} calibration does not record the fitter settings it was made with (written "
+                f"before they were stored); the fitter runs with today's defaults, which may not be those: {redo}"
+            )
+            continue
+        effective = {**FITTER_DEFAULTS, **stored} if used is None else dict(used)
+        missing = [key for key in FITTER_DEFAULTS if key not in stored]
+        if missing:
+            values = ", ".join(f"{key}={effective.get(key)!r}" for key in missing)
+            notes.append(
+                f"{where}: its {name!r} calibration records no {', '.join(missing)} (written before the setting "
+                f"existed); the fitter runs with {values}, which may not be what was calibrated: {redo}"
+            )
+        changed = [key for key in stored if key in effective and key not in missing and effective[key] != stored[key]]
+        if changed:
+            notes.append(
+                f"{where}: its {name!r} calibration was made with "
+                + ", ".join(f"{key}={stored[key]!r}" for key in changed)
+                + "; this fit uses "
+                + ", ".join(f"{key}={effective[key]!r}" for key in changed)
+                + ": its intervals describe the other fitter"
+            )
+    return notes
 
 
 def save_calibrations(calibrations: Mapping[str, Calibration], path: str | Path, extra: dict | None = None) -> Path:

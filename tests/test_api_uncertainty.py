@@ -10,7 +10,11 @@ from greenhouse_vision import load
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
 from greenhouse_vision.trainers.calibration import ENSEMBLE, apply_calibrations, calibrate, ensemble_rows
 from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops
-from greenhouse_vision.uncertainty import save_calibrations
+from greenhouse_vision.uncertainty import FITTER_DEFAULTS, fitter_settings_notes, save_calibrations
+
+# the fixture's file stores no fitter settings (as files before they were stored): load() says so, each time;
+# the test of that warning reads it, the others need not
+pytestmark = pytest.mark.filterwarnings("ignore:.*'ransac' calibration:UserWarning")
 
 
 @pytest.fixture(scope="module")
@@ -144,3 +148,40 @@ def test_a_fitter_from_a_calibration_file_fits_as_it_was_calibrated(setup, tmp_p
     assert load("ransac", calibration=stored, backend="numpy").fitter.restarts == 3  # the robot's twin too
     assert load(ENSEMBLE, calibration=path).members["ransac"].fitter.restarts == 1  # an older file: defaults
     assert load("direct", calibration=stored).calibration.method == "direct"  # other fitters are untouched
+
+
+def test_a_calibration_that_may_describe_another_fitter_is_said_to(setup, tmp_path):
+    """A file written before the fitter's settings were stored, or before one of them existed, or a fit told to
+    differ from the calibrated one: load() warns, naming the setting and the value the fitter runs with."""
+    import json
+    import warnings
+
+    path, crops, _ = setup
+    with pytest.warns(UserWarning, match="does not record the fitter settings"):  # the fixture's file: none stored
+        load("ransac", calibration=path)
+    data = json.loads(path.read_text())
+    older = {key: value for key, value in FITTER_DEFAULTS.items() if key != "rescale_window"}
+    data["fitter_settings"] = {"ransac": {**older, "num_hypotheses": 200}}
+    partial = tmp_path / "partial.json"
+    partial.write_text(json.dumps(data))
+    with pytest.warns(UserWarning, match=r"records no rescale_window .* runs with rescale_window=3\.0"):
+        load(ENSEMBLE, calibration=partial)
+    data["fitter_settings"]["ransac"]["rescale_window"] = 3.0
+    full = tmp_path / "full.json"
+    full.write_text(json.dumps(data))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # every setting recorded and used as stored: silent
+        assert load("ransac", calibration=full).fitter.num_hypotheses == 200
+        load(ENSEMBLE, calibration=full)
+    with pytest.warns(UserWarning, match="made with num_hypotheses=200; this fit uses num_hypotheses=100"):
+        load("ransac", calibration=full, num_hypotheses=100)
+
+
+def test_fitter_settings_notes_only_speak_of_calibrated_fitters():
+    stored = {"fitter_settings": {"ransac": dict(FITTER_DEFAULTS)}}
+    assert fitter_settings_notes("f.json", {"direct": None}, {}) == []  # no hard-fitter calibration: nothing
+    assert fitter_settings_notes("f.json", {"ransac": None}, stored) == []
+    assert fitter_settings_notes("f.json", {"ransac": None}, stored, {**FITTER_DEFAULTS, "restarts": 3}) == [
+        "f.json: its 'ransac' calibration was made with restarts=1; this fit uses restarts=3: its intervals "
+        "describe the other fitter"
+    ]

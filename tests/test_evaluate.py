@@ -183,7 +183,7 @@ def test_ransac_flags_reach_the_fitter():
             evaluate.parse_args(["--synthetic", "realistic", "--rescale-window", bad])
 
 
-def test_calibrate_then_evaluate_the_ensemble(tmp_path, capsys):
+def test_calibrate_then_evaluate_the_ensemble(tmp_path, capsys, caplog):
     calibration = tmp_path / "cal.json"
     common = ["--synthetic", "noisy_segment", "--count", "60", "--iterations", "200", "--no-progress"]
     assert evaluate.main([*common, "--methods", "ransac,direct", "--calibrate", str(calibration)]) == 0
@@ -224,6 +224,11 @@ def test_calibrate_then_evaluate_the_ensemble(tmp_path, capsys):
     ensemble = [r for r in rows if r["method"] == "ensemble"]
     assert len(ensemble) == 60 and all(float(r["lower_cm3"]) <= float(r["upper_cm3"]) for r in ensemble)
     assert plot.stat().st_size > 0
+    assert "calibration was made with" not in caplog.text  # the same fitter as calibrated: nothing to say
+    # a run whose fitter differs from the calibrated one is told so, naming the setting both ways
+    few = ["--synthetic", "noisy_segment", "--count", "2", "--iterations", "200", "--no-progress"]
+    assert evaluate.main([*few, "--methods", "ransac", "--calibration", str(calibration), "--rescale-window", "1"]) == 0
+    assert "was made with rescale_window=3.0; this fit uses rescale_window=1.0" in caplog.text
 
 
 def test_uncertainty_flags_refuse_what_cannot_work(tmp_path, capsys):
