@@ -1,14 +1,16 @@
 """The hard fitter's options against each other on the named synthetic sets, several seeds, and crop folders.
 
     python benchmarks/fitter_options.py [--options '{}' --options '{"relaxed_axis_ratio": null}' ...]
-        [--sets realsense_clutter,realistic] [--seeds 0,1,2] [--count 500] [--crops DIR ...]
+        [--sets realsense_clutter,realistic] [--seeds 0,1,2] [--count 500] [--crops DIR ...] [--fit-seeds 0,1,2]
 
 Each ``--options`` is a JSON object of `RansacEllipsoid` keyword arguments (``{}``: the defaults). Every option set
 fits the same crops with the same per-crop seeds as ``gv-evaluate`` (so the defaults' row of a set and seed is
 ``gv-evaluate --synthetic SET --data-seed SEED --count N --methods ransac``), in batches of 25 (a crop's fit does
 not depend on its batch). Printed per set and seed: MRVE (a crop without a fit counts as 1), the median
-predicted/true of the found crops, the found rate and the crops above 3× their true volume. Accuracy only: no
-timing, so it may run beside other work.
+predicted/true of the found crops, the found rate and the crops above 3× their true volume. ``--fit-seeds`` fits
+the same crops again with other random samples (``gv-evaluate --seed``): a small set (a folder of 70 crops of 14
+fruit) is compared over several, with a mean row per option. Accuracy only: no timing, so it may run beside other
+work.
 """
 
 from __future__ import annotations
@@ -31,14 +33,14 @@ from greenhouse_vision.trainers.evaluation import crop_seed  # noqa: E402
 BATCH = 25
 
 
-def score(fitter: RansacEllipsoid, crops) -> dict:
+def score(fitter: RansacEllipsoid, crops, fit_seed: int = 0) -> dict:
     """MRVE, median ratio, found rate and crops above 3× of ``fitter`` on ``crops`` (each with its true volume)."""
     true = np.array([c.volume for c in crops], dtype=np.float64)
     volumes, found = [], []
     for start in range(0, len(crops), BATCH):
         chunk = crops[start : start + BATCH]
         batch = collate_crops(chunk)
-        fit = fitter(batch["points"], batch["mask"], seeds=torch.tensor([crop_seed(c) for c in chunk]))
+        fit = fitter(batch["points"], batch["mask"], seeds=torch.tensor([crop_seed(c, fit_seed) for c in chunk]))
         volumes.append(fit.volume.double().numpy())
         found.append(fit.found.numpy())
     volume, hit = np.concatenate(volumes), np.concatenate(found)
@@ -61,6 +63,7 @@ def main(argv=None) -> None:
     parser.add_argument("--seeds", default="0", help="data seeds, comma-separated")
     parser.add_argument("--count", type=int, default=500, help="crops per set and seed")
     parser.add_argument("--crops", action="append", default=[], help="a folder of labelled crops (repeat)")
+    parser.add_argument("--fit-seeds", default="0", help="the fitter's seeds (gv-evaluate --seed), comma-separated")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -79,16 +82,25 @@ def main(argv=None) -> None:
     for name in [s for s in args.sets.split(",") if s]:
         for seed in [int(s) for s in args.seeds.split(",") if s]:
             cases.append((name, str(seed), [generate_crop(named_set(name), seed, i) for i in range(args.count)]))
-    print("| crops | seed | options | MRVE | median predicted/true | found | crops > 3× |")
-    print("|---|---|---|---|---|---|---|")
+    fit_seeds = [int(s) for s in args.fit_seeds.split(",") if s]
+    print("| crops | seed | fit seed | options | MRVE | median predicted/true | found | crops > 3× |")
+    print("|---|---|---|---|---|---|---|---|")
     for name, seed, crops in cases:
         for option, fitter in zip(options, fitters):
-            row = score(fitter, crops)
-            print(
-                f"| {name} ({len(crops)}) | {seed} | `{json.dumps(option)}` | {row['mrve']:.4f} | "
-                f"{row['median_ratio']:.3f} | {row['found']:.3f} | {row['above_3x']} |",
-                flush=True,
-            )
+            rows = []
+            for fit_seed in fit_seeds:
+                rows.append(score(fitter, crops, fit_seed))
+                print(_line(name, len(crops), seed, str(fit_seed), option, rows[-1]), flush=True)
+            if len(rows) > 1:
+                mean = {key: float(np.mean([r[key] for r in rows])) for key in rows[0]}
+                print(_line(name, len(crops), seed, "mean", option, mean), flush=True)
+
+
+def _line(name, count, seed, fit_seed, option, row) -> str:
+    return (
+        f"| {name} ({count}) | {seed} | {fit_seed} | `{json.dumps(option)}` | {row['mrve']:.4f} | "
+        f"{row['median_ratio']:.3f} | {row['found']:.3f} | {row['above_3x']:g} |"
+    )
 
 
 if __name__ == "__main__":

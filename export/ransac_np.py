@@ -175,7 +175,7 @@ class RansacNumpy:
             if not isinstance(merged[name], int) or isinstance(merged[name], bool) or merged[name] < 1:
                 raise ValueError(f"{name} must be a positive integer, got {merged[name]!r}")
         window = merged["rescale_window"]
-        if not isinstance(window, (int, float)) or not math.isfinite(window) or window < 1:
+        if not isinstance(window, (int, float)) or isinstance(window, bool) or not math.isfinite(window) or window < 1:
             raise ValueError(f"rescale_window must be a number ≥ 1, got {window!r}")
         self.settings = dict(merged)  # as given (the fruit's bounds below are filled in on the attributes only)
         if merged["fruit"] is not None:

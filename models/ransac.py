@@ -236,7 +236,12 @@ class RansacEllipsoid(nn.Module):
         self.restarts = restarts
         check_positive("max_crop_extent", max_crop_extent, allow_none=True)
         self.max_crop_extent = None if max_crop_extent is None or dim != 3 else float(max_crop_extent)
-        if not isinstance(rescale_window, (int, float)) or not math.isfinite(rescale_window) or rescale_window < 1:
+        if (
+            not isinstance(rescale_window, (int, float))
+            or isinstance(rescale_window, bool)
+            or not math.isfinite(rescale_window)
+            or rescale_window < 1
+        ):
             raise ValueError(f"rescale_window must be a number ≥ 1, got {rescale_window!r}")
         self.rescale_window = float(rescale_window)
 

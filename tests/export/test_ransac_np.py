@@ -234,6 +234,11 @@ def test_failures_say_why():
         RansacNumpy(fruit="melon")
     with pytest.raises(ValueError, match="ellipsoids only"):
         RansacNumpy(dim=2)
+    for bad in (0.5, float("inf"), True):  # as the torch fitter: a number ≥ 1, not a bool
+        with pytest.raises(ValueError, match="rescale_window must be a number ≥ 1"):
+            RansacNumpy(rescale_window=bad)
+    with pytest.raises(ValueError, match="restarts must be a positive integer"):
+        RansacNumpy(restarts=True)
 
 
 def test_when_the_central_component_gives_no_fit_it_is_tried_looser_first(monkeypatch):

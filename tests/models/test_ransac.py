@@ -166,6 +166,7 @@ def test_nan_points_are_dropped_and_counted(generator):
         ({"restarts": True}, "restarts must be a positive integer"),
         ({"rescale_window": 0.5}, "rescale_window must be a number ≥ 1"),
         ({"rescale_window": float("nan")}, "rescale_window must be a number ≥ 1"),
+        ({"rescale_window": True}, "rescale_window must be a number ≥ 1"),
     ],
 )
 def test_bad_arguments(kwargs, message):
