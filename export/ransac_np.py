@@ -107,6 +107,8 @@ DEFAULTS = {
     "restarts": 1,
     "max_crop_extent": 1.3,
     "rescale_window": 3.0,
+    "grazing": 1.0,
+    "lateral_noise": 0.5,
 }
 MIN_DEPTH = 0.05  # models.ops.hypotheses.MIN_DEPTH
 WINDOW_TAIL = 0.01  # models.ops.hypotheses.WINDOW_TAIL
@@ -177,6 +179,10 @@ class RansacNumpy:
         window = merged["rescale_window"]
         if not isinstance(window, (int, float)) or isinstance(window, bool) or not math.isfinite(window) or window < 1:
             raise ValueError(f"rescale_window must be a number ≥ 1, got {window!r}")
+        for name in ("grazing", "lateral_noise"):
+            value = merged[name]
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value <= 1:
+                raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
         self.settings = dict(merged)  # as given (the fruit's bounds below are filled in on the attributes only)
         if merged["fruit"] is not None:
             low, high = FRUIT_SEMIAXES[merged["fruit"]]
@@ -250,7 +256,8 @@ class RansacNumpy:
         if fit.found:
             design = _monomials(np.where(finite[:, None], points, 0.0))
             metric = _metric_quadric(fit.center, fit.semiaxes, fit.rotation)
-            residual_sq = _squared_residuals(design, metric[None], self.residual)[0]
+            ray = self._ray(points, finite, np.zeros(3))  # the camera frame: the camera at 0
+            residual_sq = _squared_residuals(design, metric[None], self.residual, ray)[0]
             tau = self._threshold(points, components[0] & finite)
             fit.inliers = finite & (residual_sq < tau**2)
         else:
@@ -287,7 +294,8 @@ class RansacNumpy:
             order = np.argsort(~thin, kind="stable")[: self.score_points]
             scored = _monomials(np.where(thin[order, None], normalized[order], 1e3))
             scored_valid = int(thin.sum())
-        context = (np.array([spread]), np.array([scale]), centroid, window)
+        ray = self._ray(points, mask, -centroid / scale)  # the camera in the normalised frame
+        context = (np.array([spread]), np.array([scale]), centroid, window, ray)
         key, coeffs, valid_count, used = self._search(
             design, subsets, scored, scored_valid, threshold_sq, enough, context
         )
@@ -296,16 +304,16 @@ class RansacNumpy:
         top = int(np.argmax(key))
         key, coeffs = key[top : top + 1], coeffs[top : top + 1]
         if scored is not design:
-            rescored, _ = _score(design, coeffs, threshold_sq, self.residual, self.marginal)
+            rescored, _ = _score(design, coeffs, threshold_sq, self.residual, self.marginal, ray)
             key = np.where(np.isfinite(key), rescored, key)
         if self.refit:
             key, coeffs = self._optimize(design, threshold_sq, key, coeffs, 1, context)
         if self.rescale:
-            scale_sq = self._rescaled(design, coeffs, threshold_sq, mask, scale)
-            rescored, _ = _score(design, coeffs, scale_sq, self.residual, self.marginal)
+            scale_sq = self._rescaled(design, coeffs, threshold_sq, mask, scale, ray)
+            rescored, _ = _score(design, coeffs, scale_sq, self.residual, self.marginal, ray)
             key = np.where(np.isfinite(key), rescored, key)  # a cloud without a hypothesis stays without one
             key, coeffs = self._optimize(design, scale_sq, key, coeffs, self.lo_iterations, context)
-        residual_sq = _squared_residuals(design, coeffs, self.residual)[0]
+        residual_sq = _squared_residuals(design, coeffs, self.residual, ray)[0]
         inliers = (residual_sq < threshold_sq) & mask
         found = bool(np.isfinite(key[0])) and enough and int(inliers.sum()) >= _SAMPLE
         status = STATUS_NO_ELLIPSOID if enough else STATUS_TOO_FEW
@@ -336,11 +344,18 @@ class RansacNumpy:
         widths = silhouette_widths(fit.center, fit.semiaxes, fit.rotation)
         return bool((widths <= 1.01 * self.max_crop_extent * window).all())
 
-    def _rescaled(self, design, coeffs, threshold_sq, mask, scale) -> float:
+    def _ray(self, points: np.ndarray, mask: np.ndarray, origin: np.ndarray):
+        """``(origin, grazing, lateral)`` for the ray-noise residual (`models.ops.hypotheses.RayNoise`), or None:
+        at ``grazing`` 1, or for a crop not in a camera frame (`crop_window`)."""
+        if self.grazing >= 1 or not np.isfinite(crop_window(points, mask)).all():
+            return None
+        return np.asarray(origin, dtype=np.float64), float(self.grazing), float(self.lateral_noise)
+
+    def _rescaled(self, design, coeffs, threshold_sq, mask, scale, ray=None) -> float:
         """``(k·σ̂)²`` within ``[RESCALE_FLOOR, τ]`` (normalised units): σ̂ = 1.4826 × the median |r| of the
         winner's points within τ; where k·σ̂ reaches τ, of those within w·τ and within ``[RESCALE_FLOOR, w·τ]``
         (w = ``rescale_window``)."""
-        residual = _squared_residuals(design, coeffs, self.residual)[0]
+        residual = _squared_residuals(design, coeffs, self.residual, ray)[0]
 
         def robust_sigma(window_sq: float) -> float:
             sigma = 1.4826 * _lower_median(np.sqrt(residual[mask & (residual < window_sq)]))
@@ -354,7 +369,7 @@ class RansacNumpy:
         return tau**2
 
     def _filter(self, coeffs: np.ndarray, context) -> np.ndarray:
-        spread, scale, centroid, window = context
+        spread, scale, centroid, window, _ = context
         valid = _axis_filter(coeffs[None], spread, scale, *self.filters)[0]
         if window is not None and valid.any():  # on the few that pass the shape and size filters
             valid[valid] = _extent_filter(coeffs[valid], centroid, float(scale[0]), window, self.max_crop_extent)
@@ -378,7 +393,7 @@ class RansacNumpy:
             key = np.full(width, -np.inf)
             support = key.copy()
             if valid.any():
-                value, count = _score(scored, coeffs[valid], threshold_sq, self.residual, self.marginal)
+                value, count = _score(scored, coeffs[valid], threshold_sq, self.residual, self.marginal, context[-1])
                 key[valid] = value
                 support[valid] = count if self.marginal else value
             use = np.ones(width, bool)
@@ -410,10 +425,11 @@ class RansacNumpy:
     def _optimize(self, design, threshold_sq, key, coeffs, iterations, context):
         """LO: Sampson-weighted refits on each candidate's inliers, kept where the score does not drop."""
         for _ in range(iterations):
-            weights = _refit_weights(design, coeffs, threshold_sq, self.residual, self.marginal)  # (L, N)
+            ray = context[-1]
+            weights = _refit_weights(design, coeffs, threshold_sq, self.residual, self.marginal, ray)  # (L, N)
             refit, ok = _refit(design, weights)
             ok = ok & self._filter(refit, context) & np.isfinite(key)
-            new_key, _ = _score(design, refit, threshold_sq, self.residual, self.marginal)
+            new_key, _ = _score(design, refit, threshold_sq, self.residual, self.marginal, ray)
             better = ok & (new_key >= key)
             if not better.any():  # nothing moved: every later round would repeat this one exactly
                 break
@@ -429,27 +445,53 @@ def _default_sampler(mask: np.ndarray, count: int, seed: int) -> np.ndarray:
     return sample_subsets(mask[None], count, np.random.default_rng(seed))[0]
 
 
-def _values(design: np.ndarray, coeffs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``f`` and ``‖∇f‖²`` ``(H, N)`` of hypotheses ``(H, 10)`` at ``design (N, 10)``, one product."""
-    values = np.concatenate([coeffs, _gradient_quadric(coeffs)]) @ design.T
-    return values[: len(coeffs)], values[len(coeffs) :]
+def _values(design: np.ndarray, coeffs: np.ndarray, ray=None) -> tuple[np.ndarray, np.ndarray]:
+    """``f`` and ``‖∇f‖²`` ``(H, N)`` of hypotheses ``(H, 10)`` at ``design (N, 10)``, one product; with ``ray``
+    (`RansacNumpy._ray`) the ray noise's denominator instead of ``‖∇f‖²`` (`models.ops.hypotheses.RayNoise`)."""
+    count = len(coeffs)
+    if ray is None:
+        values = np.concatenate([coeffs, _gradient_quadric(coeffs)]) @ design.T
+        return values[:count], values[count:]
+    origin, grazing, lateral = ray
+    projection, distance = _ray_quadrics(coeffs, origin)
+    values = np.concatenate([coeffs, _gradient_quadric(coeffs), projection, distance[None]]) @ design.T
+    grad_sq, along, distance_sq = values[count : 2 * count], values[2 * count : 3 * count], values[3 * count :]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        cos = np.minimum(np.abs(along) / np.sqrt(np.maximum(grad_sq * distance_sq, _TINY)), 1.0)
+    normal = cos + grazing * (1 - cos)
+    return values[:count], grad_sq * (normal**2 + lateral**2) / (1 + lateral**2)
 
 
-def _squared_residuals(design: np.ndarray, coeffs: np.ndarray, residual: str) -> np.ndarray:
+def _ray_quadrics(coeffs: np.ndarray, origin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`models.ops.hypotheses._ray_quadrics` for one cloud: ``∇f(x)·(x − o)`` ``(H, 10)`` and ``‖x − o‖²`` ``(10,)``."""
+    a11, a22, a33, d, e, f, g, h, i, _ = coeffs.T
+    ox, oy, oz = origin
+    linear = [
+        g - (2 * a11 * ox + d * oy + e * oz),
+        h - (d * ox + 2 * a22 * oy + f * oz),
+        i - (e * ox + f * oy + 2 * a33 * oz),
+    ]
+    constant = -(g * ox + h * oy + i * oz)
+    projection = np.concatenate([2 * coeffs[:, :6], np.stack([*linear, constant], -1)], -1)
+    distance = np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0, -2 * ox, -2 * oy, -2 * oz, ox * ox + oy * oy + oz * oz])
+    return projection, distance
+
+
+def _squared_residuals(design: np.ndarray, coeffs: np.ndarray, residual: str, ray=None) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         if residual == "sampson":
-            value, grad_sq = _values(design, coeffs)
+            value, grad_sq = _values(design, coeffs, ray)
             return value**2 / np.maximum(grad_sq, _TINY)
         unit = coeffs / np.maximum(np.linalg.norm(coeffs, axis=-1, keepdims=True), _TINY)
         return (unit @ design.T) ** 2
 
 
-def _score(design, coeffs, threshold_sq: float, residual: str, marginal: bool):
+def _score(design, coeffs, threshold_sq: float, residual: str, marginal: bool, ray=None):
     """`score_hypotheses` for one cloud: ``key (H,)`` and ``count (H,)`` (points with ``|r| < τ``)."""
     num_points = len(design)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         if residual == "sampson":
-            value, grad_sq = _values(design, coeffs)
+            value, grad_sq = _values(design, coeffs, ray)
             scaled = np.minimum(value**2 / (grad_sq * threshold_sq), 1.0)
         else:
             unit = coeffs / (
@@ -466,9 +508,9 @@ def _score(design, coeffs, threshold_sq: float, residual: str, marginal: bool):
         return count - (total - outliers) / num_points, count
 
 
-def _refit_weights(design, coeffs, threshold_sq: float, residual: str, marginal: bool) -> np.ndarray:
+def _refit_weights(design, coeffs, threshold_sq: float, residual: str, marginal: bool, ray=None) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        value, grad_sq = _values(design, coeffs)
+        value, grad_sq = _values(design, coeffs, ray if residual == "sampson" else None)
         if residual == "sampson":
             residual_sq = value**2 / np.maximum(grad_sq, _TINY)
         else:

@@ -127,8 +127,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--scoring``, ``--no-segment``, ``--fruit``, ``--restarts``, ``--max-crop-extent`` and
-    ``--rescale-window``: the hard fitter's options (read back by `ransac_options`)."""
+    """``--scoring``, ``--no-segment``, ``--fruit``, ``--restarts``, ``--max-crop-extent``, ``--rescale-window``
+    and ``--grazing``: the hard fitter's options (read back by `ransac_options`)."""
     parser.add_argument(
         "--scoring",
         choices=("marginal", "count"),
@@ -169,6 +169,14 @@ def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
         help="where a crop's noise is wider than --threshold lets it show, ransac reads it again within FACTOR x "
         "the threshold and refines at that noise (default 3; 1: never)",
     )
+    parser.add_argument(
+        "--grazing",
+        type=_unit_interval,
+        metavar="G",
+        help="ransac's noise model: the depth error along each ray grows as 1 + G (1/cos - 1) with the incidence "
+        "angle (default 1: the Sampson distance; 0: a depth image whose error does not grow at the silhouette, "
+        "where it then runs along the skin)",
+    )
 
 
 def _positive_int(text: str) -> int:
@@ -190,6 +198,16 @@ def _extent(text: str) -> float | str:
         raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got {text!r}") from None
     if not value > 0:
         raise argparse.ArgumentTypeError(f"expected a positive number or 'none', got {text!r}")
+    return value
+
+
+def _unit_interval(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
     return value
 
 
@@ -217,6 +235,8 @@ def ransac_options(args: argparse.Namespace) -> dict:
         options["max_crop_extent"] = None if extent == "none" else extent
     if getattr(args, "rescale_window", None) is not None:
         options["rescale_window"] = args.rescale_window
+    if getattr(args, "grazing", None) is not None:
+        options["grazing"] = args.grazing
     return options
 
 

@@ -94,6 +94,7 @@ class PreparedPoints:
     num_valid: Tensor  # (B,)
     num_dropped: Tensor  # (B,) NaN/inf points removed
     enough: Tensor  # (B,) at least min_points valid points
+    ray: object = None  # the fitter's `models.ops.hypotheses.RayNoise` in this frame, or None (isotropic noise)
 
 
 def check_points(points: Tensor, mask: Tensor | None, dim: int) -> Tensor:

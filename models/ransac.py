@@ -42,6 +42,7 @@ from greenhouse_vision.models.ops.hypotheses import (
     crop_window,
     far_design,
     inlier_mask,
+    ray_noise,
     refit_weights,
     score_hypotheses,
     silhouette_bound,
@@ -140,6 +141,13 @@ class RansacEllipsoid(nn.Module):
             was cut from) is not a hypothesis: a fit that spans the fruit and its neighbour, or a leaf's wide shell,
             is dropped before scoring (not after: the search then finds the fruit). None: no such bound; crops not
             in a camera frame (1 % depth quantile within 5 cm) get none either.
+        grazing: the noise model of the residual, for crops in a camera frame: the depth error along each point's
+            ray grows as ``1 + grazing · (1/cos θ − 1)`` with the incidence θ (`models.ops.hypotheses.RayNoise`).
+            1 (default): its component along the skin's normal is the same everywhere, and the residual is the
+            Sampson distance; 0: a depth image whose error does not grow at grazing incidence, so at the
+            silhouette it runs along the skin, where the Sampson distance would take it for a deeper shell
+            (docs/results.md, "What biases a clean fit"). Which one a camera has is for its own crops to say.
+        lateral_noise: the error across a ray over the one along it (λ of `RayNoise`), with ``grazing`` < 1.
         restarts: complete fits per crop (segmentation shared; each from its own seed, ``(seed + r·RESTART_STRIDE)
             mod 2⁶³``, restart 0 being the single fit), answered by the one of the median volume among those that
             found one (the lower median of an even count; restart 0 when none did). On noisy partial views many
@@ -175,6 +183,8 @@ class RansacEllipsoid(nn.Module):
         restarts: int = 1,
         max_crop_extent: float | None = 1.3,
         rescale_window: float = 3.0,
+        grazing: float = 1.0,
+        lateral_noise: float = 0.5,
     ):
         super().__init__()
         if not isinstance(num_hypotheses, int) or num_hypotheses < 1:
@@ -244,6 +254,10 @@ class RansacEllipsoid(nn.Module):
         ):
             raise ValueError(f"rescale_window must be a number ≥ 1, got {rescale_window!r}")
         self.rescale_window = float(rescale_window)
+        for name, value in (("grazing", grazing), ("lateral_noise", lateral_noise)):
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value <= 1:
+                raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
+        self.grazing, self.lateral_noise = float(grazing), float(lateral_noise)
 
     @property
     def marginal(self) -> bool:
@@ -352,7 +366,9 @@ class RansacEllipsoid(nn.Module):
         # inliers among all the crop's points, not only the component the fit was made on
         valid = mask & torch.isfinite(points).all(-1)
         design = monomials(torch.where(valid.unsqueeze(-1), points, torch.zeros_like(points)).double())
-        residual_sq = squared_residuals(design, fit.coefficients.double().nan_to_num(0.0).unsqueeze(1), self.residual)
+        ray = self._ray(points, valid, torch.zeros_like(points[:, 0]))  # the camera frame: the camera at 0
+        coefficients = fit.coefficients.double().nan_to_num(0.0).unsqueeze(1)
+        residual_sq = squared_residuals(design, coefficients, self.residual, ray=ray)
         tau = self._thresholds(points, components[:, 0] & valid)
         fit.inliers = valid & fit.found.unsqueeze(-1) & (residual_sq[:, 0] < tau.square().unsqueeze(-1))
         fit.num_inliers = fit.inliers.sum(-1)
@@ -362,6 +378,9 @@ class RansacEllipsoid(nn.Module):
         """One fit per cloud of the points in ``mask`` (``window``: the crops' angular windows ``(B, 2)`` for the
         extent bound, or None)."""
         prepared = prepare_points(points, mask, self.dim, self.sample_size)
+        if self.grazing < 1:  # the camera, at the origin of the crop's frame, in the normalised frame
+            origin = -prepared.centroid / prepared.scale.unsqueeze(-1).to(prepared.centroid.dtype)
+            prepared = replace(prepared, ray=self._ray(points, prepared.mask, origin))
         design = far_design(prepared.normalized, prepared.mask)  # (B, N, P)
         batch, num_points, num_coeffs = design.shape
         threshold_sq = (self._thresholds(points, prepared.mask) / prepared.scale).square().to(design.dtype)  # (B,)
@@ -391,19 +410,24 @@ class RansacEllipsoid(nn.Module):
         key = key.gather(1, top.view(-1, 1))
         coeffs = coeffs.gather(1, top.view(-1, 1, 1).expand(-1, 1, num_coeffs))  # (B, 1, P)
         if scored is not design:  # the winner's score on every point, for the refit to beat
-            rescored, _ = score_hypotheses(design, coeffs, threshold_sq, self.residual, marginal=self.marginal)
+            rescored, _ = score_hypotheses(
+                design, coeffs, threshold_sq, self.residual, marginal=self.marginal, ray=prepared.ray
+            )
             key = torch.where(torch.isfinite(key), rescored, key)
         if self.refit:
             key, coeffs = self._optimize(design, prepared, limits, threshold_sq, key, coeffs, 1)
         if self.rescale:  # LO again at the noise scale the winner's own residuals show
             scale_sq = self._rescaled(design, coeffs, threshold_sq, prepared)  # (k·σ̂)², k = rescale
-            rescored, _ = score_hypotheses(design, coeffs, scale_sq, self.residual, marginal=self.marginal)
+            rescored, _ = score_hypotheses(
+                design, coeffs, scale_sq, self.residual, marginal=self.marginal, ray=prepared.ray
+            )
             key = torch.where(torch.isfinite(key), rescored, key)  # a cloud without a hypothesis stays without one
             key, coeffs = self._optimize(design, prepared, limits, scale_sq, key, coeffs, self.lo_iterations)
-        inliers = inlier_mask(design, coeffs, threshold_sq, self.residual)[:, 0] & prepared.mask
+        inliers = inlier_mask(design, coeffs, threshold_sq, self.residual, prepared.ray)[:, 0] & prepared.mask
         found = torch.isfinite(key[:, 0]) & prepared.enough & (inliers.sum(-1) >= self.sample_size)
         status = torch.where(prepared.enough, STATUS_NO_ELLIPSOID, STATUS_TOO_FEW)
-        near = inlier_mask(design, coeffs, EXPLAINED_WITHIN**2 * threshold_sq, self.residual)[:, 0] & prepared.mask
+        near = inlier_mask(design, coeffs, EXPLAINED_WITHIN**2 * threshold_sq, self.residual, prepared.ray)[:, 0]
+        near = near & prepared.mask
         explained = near.sum(-1) >= self.min_explained * prepared.num_valid
         if self.segment and self.min_explained > 0:
             status = torch.where(found & ~explained, STATUS_UNEXPLAINED, status)
@@ -441,7 +465,7 @@ class RansacEllipsoid(nn.Module):
         """``(k·σ̂)²`` per cloud, within ``[RESCALE_FLOOR, τ]``: σ̂ = 1.4826 × the median |r| of the winner's points
         within τ (a robust standard deviation of the noise about it), k = ``rescale``; where k·σ̂ reaches τ, σ̂ of
         the points within w·τ and the bound within ``[RESCALE_FLOOR, w·τ]``, w = ``rescale_window``."""
-        residual = squared_residuals(design, coeffs.to(design.dtype), self.residual)[:, 0]  # (B, N)
+        residual = squared_residuals(design, coeffs.to(design.dtype), self.residual, ray=prepared.ray)[:, 0]  # (B, N)
 
         def robust_sigma(window_sq: Tensor) -> Tensor:  # 1.4826 × the median |r| of the points within the window
             near = prepared.mask & (residual < window_sq.unsqueeze(-1).to(residual.dtype))
@@ -456,6 +480,14 @@ class RansacEllipsoid(nn.Module):
         low = (RESCALE_FLOOR / prepared.scale).to(sigma.dtype)
         tau = torch.minimum(torch.maximum(self.rescale * sigma, low), window_sq.sqrt().to(sigma.dtype))
         return tau.square().to(threshold_sq.dtype)
+
+    def _ray(self, points: Tensor, mask: Tensor, origin: Tensor):
+        """The depth camera's noise model (`RayNoise`) with the camera at ``origin (B, d)`` of the frame the residuals
+        are computed in, for the crops in a camera frame (as `crop_window` tells them); None at ``grazing`` 1."""
+        if self.grazing >= 1 or self.dim != 3:
+            return None
+        in_camera = torch.isfinite(crop_window(points, mask)).all(-1)
+        return ray_noise(origin, in_camera, self.grazing, self.lateral_noise)
 
     def _thresholds(self, points: Tensor, mask: Tensor) -> Tensor:
         """Each cloud's threshold in metres ``(B,)``: ``threshold + depth_noise · z²`` at the median depth z of its
@@ -497,7 +529,9 @@ class RansacEllipsoid(nn.Module):
                 # Score only the surviving hypotheses: gather the valid ones of every cloud to the front.
                 order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :width]
                 gathered = coeffs.gather(1, order.unsqueeze(-1).expand(-1, -1, num_coeffs))
-                value, count = score_hypotheses(scored, gathered, threshold_sq, self.residual, buffer, self.marginal)
+                value, count = score_hypotheses(
+                    scored, gathered, threshold_sq, self.residual, buffer, self.marginal, prepared.ray
+                )
                 kept = valid.gather(1, order)
                 value = torch.where(kept, value, torch.full_like(value, -torch.inf))
                 key.scatter_(1, order, value)  # back in drawing order (invalid ones stay −inf)
@@ -535,10 +569,12 @@ class RansacEllipsoid(nn.Module):
     def _optimize(self, design, prepared, limits, threshold_sq, key, coeffs, iterations):
         """LO step: Sampson-weighted refits on each candidate's inliers, kept where the score improves."""
         for _ in range(iterations):
-            weights = refit_weights(design, coeffs, threshold_sq, self.residual, self.marginal)
+            weights = refit_weights(design, coeffs, threshold_sq, self.residual, self.marginal, prepared.ray)
             refit, ok = weighted_refit(design, weights)
             ok = ok & self._filter(refit, limits, prepared) & torch.isfinite(key)
-            new_key, _ = score_hypotheses(design, refit, threshold_sq, self.residual, marginal=self.marginal)
+            new_key, _ = score_hypotheses(
+                design, refit, threshold_sq, self.residual, marginal=self.marginal, ray=prepared.ray
+            )
             better = ok & (new_key >= key)
             if not bool(better.any()):  # nothing moved: every later round would repeat this one exactly
                 break

@@ -181,6 +181,13 @@ def test_ransac_flags_reach_the_fitter():
     for bad in ("0.5", "inf", "wide"):
         with pytest.raises(SystemExit):
             evaluate.parse_args(["--synthetic", "realistic", "--rescale-window", bad])
+    grazing = evaluate.ransac_options(evaluate.parse_args(["--synthetic", "realistic", "--grazing", "0"]))
+    assert grazing == {"segment": True, "grazing": 0.0}
+    assert build_methods("ransac", ransac=grazing, backend="numpy")["ransac"].fitter.grazing == 0.0
+    assert build_methods("ransac", ransac=grazing)["ransac"].grazing == 0.0
+    for bad in ("-0.1", "1.5", "nan", "steep"):
+        with pytest.raises(SystemExit):
+            evaluate.parse_args(["--synthetic", "realistic", "--grazing", bad])
 
 
 def test_calibrate_then_evaluate_the_ensemble(tmp_path, capsys, caplog):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -32,6 +33,8 @@ __all__ = [
     "extent_filter_naive",
     "far_design",
     "inlier_mask",
+    "RayNoise",
+    "ray_noise",
     "refit_weights",
     "sampson_weights",
     "score_hypotheses",
@@ -170,7 +173,72 @@ def extent_filter(coefficients: Tensor, centroid: Tensor, scale: Tensor, window:
     return (valid & fits) | torch.isinf(window).any(-1, keepdim=True)
 
 
-def squared_residuals(design: Tensor, coefficients: Tensor, residual: str, min_gradient_sq: float = 0.0) -> Tensor:
+class RayNoise(NamedTuple):
+    """A depth camera's noise for the residuals: along each point's ray from the camera, growing at grazing angles.
+
+    ``origin (B, d)``: the camera centre in the frame of the design's points (``−centroid / scale`` in the
+    normalised frame, zeros in the camera's own); ``use (B,)``: the clouds in a camera frame (the others keep the
+    Sampson distance); ``grazing`` g: the ray error grows as ``1 + g (1/cos θ − 1)`` with the incidence θ (1: its
+    component along the normal is the same everywhere, and the residual is the Sampson distance); ``lateral`` λ:
+    the error across the ray over the one along it. The residual is the Mahalanobis distance to first order,
+    ``r² = f² (1 + λ²) / (‖∇f‖² ((cos θ + g (1 − cos θ))² + λ²))``: the Sampson distance where the ray meets the
+    surface head on, larger where it grazes it (a small step of the surface there is a long step along the ray).
+    """
+
+    origin: Tensor
+    use: Tensor
+    grazing: float
+    lateral: float
+
+
+def ray_noise(origin: Tensor, use: Tensor, grazing: float, lateral: float) -> RayNoise | None:
+    """A `RayNoise`, or None where it is the Sampson distance anyway (``grazing`` 1 or no cloud in a camera frame)."""
+    if grazing >= 1.0 or not bool(use.any()):
+        return None
+    return RayNoise(origin, use, float(grazing), float(lateral))
+
+
+def _ray_quadrics(coefficients: Tensor, origin: Tensor) -> tuple[Tensor, Tensor]:
+    """Coefficients of ``∇f(x)·(x − o)`` ``(B, H, 10)`` and of ``‖x − o‖²`` ``(B, 1, 10)``, both quadrics in x:
+    with ``f = xᵀAx + bᵀx + c``, ``∇f·(x − o) = 2xᵀAx + (b − 2Ao)ᵀx − bᵀo`` (ellipsoids only)."""
+    o = origin.to(coefficients.dtype).unsqueeze(1)  # (B, 1, 3)
+    a11, a22, a33, d, e, f, g, h, i, _ = coefficients.unbind(-1)
+    ox, oy, oz = o.unbind(-1)
+    linear = [
+        g - (2 * a11 * ox + d * oy + e * oz),
+        h - (d * ox + 2 * a22 * oy + f * oz),
+        i - (e * ox + f * oy + 2 * a33 * oz),
+    ]
+    constant = -(g * ox + h * oy + i * oz)
+    projection = torch.cat([2 * coefficients[..., :6], torch.stack([*linear, constant], dim=-1)], dim=-1)
+    ones = torch.ones_like(o)
+    distance = torch.cat([ones, torch.zeros_like(o), -2 * o, o.square().sum(-1, keepdim=True)], dim=-1)
+    return projection, distance
+
+
+def _ray_denominator(grad_sq: Tensor, projection: Tensor, distance_sq: Tensor, ray: RayNoise) -> Tensor:
+    """``‖∇f‖² ((cos θ + g (1 − cos θ))² + λ²) / (1 + λ²)`` (``(B, H, N)``), ``‖∇f‖²`` for clouds not in use."""
+    tiny = torch.finfo(grad_sq.dtype).tiny
+    cos = (projection.abs() / (grad_sq * distance_sq).clamp_min(tiny).sqrt()).clamp_max(1.0)
+    normal = cos + ray.grazing * (1 - cos)
+    lateral_sq = ray.lateral**2
+    denominator = grad_sq * (normal.square() + lateral_sq) / (1 + lateral_sq)
+    return torch.where(ray.use.view(-1, 1, 1), denominator, grad_sq)
+
+
+def _ray_terms(design: Tensor, coefficients: Tensor, ray: RayNoise) -> tuple[Tensor, Tensor]:
+    """``f`` and the ray-noise denominator ``(B, H, N)`` of every hypothesis at every point."""
+    num = coefficients.shape[1]
+    projection, distance = _ray_quadrics(coefficients, ray.origin)
+    stacked = torch.cat([coefficients, gradient_norm_quadric(coefficients), projection, distance], dim=1)
+    values = stacked @ design.transpose(1, 2)  # (B, 3H + 1, N)
+    value, grad_sq, along = values[:, :num], values[:, num : 2 * num], values[:, 2 * num : 3 * num]
+    return value, _ray_denominator(grad_sq, along, values[:, 3 * num :], ray)
+
+
+def squared_residuals(
+    design: Tensor, coefficients: Tensor, residual: str, min_gradient_sq: float = 0.0, ray: RayNoise | None = None
+) -> Tensor:
     """Squared residuals of all points to all hypotheses from one matrix product.
 
     Args:
@@ -178,11 +246,15 @@ def squared_residuals(design: Tensor, coefficients: Tensor, residual: str, min_g
         coefficients: ``(B, H, P)``.
         residual: ``"sampson"`` (``f²/‖∇f‖²``) or ``"algebraic"`` (``f²`` for unit-norm coefficients).
         min_gradient_sq: floor of ``‖∇f‖²`` (the differentiable mode needs one well above 0 for finite gradients).
+        ray: a depth camera's noise (`RayNoise`) for the Sampson residual; None: isotropic.
 
     Returns:
         ``(B, H, N)``.
     """
     num_hypotheses = coefficients.shape[1]
+    if residual == "sampson" and ray is not None:
+        value, denominator = _ray_terms(design, coefficients, ray)
+        return value.square() / denominator.clamp_min(max(min_gradient_sq, torch.finfo(value.dtype).tiny))
     if residual == "sampson":
         stacked = torch.cat([coefficients, gradient_norm_quadric(coefficients)], dim=1)  # (B, 2H, P)
         values = stacked @ design.transpose(1, 2)  # (B, 2H, N)
@@ -199,6 +271,7 @@ def score_hypotheses(
     residual: str,
     buffer: Tensor | None = None,
     marginal: bool = False,
+    ray: RayNoise | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Inlier count of every hypothesis and the score that breaks its ties by residual sum.
 
@@ -215,6 +288,7 @@ def score_hypotheses(
             key is MSAC's score averaged over a uniform prior on the threshold in ``(0, τ]`` (σ-consensus in the
             spirit of MAGSAC, in closed form): a point at ``u = |r|/τ < 1`` adds ``(1 − u)²``, so points near the
             surface count most whatever the noise, and no point beyond ``τ`` counts.
+        ray: a depth camera's noise (`RayNoise`) for the Sampson residual; None: isotropic.
 
     Returns:
         ``key (B, H)`` float64 = count − Σ_inliers (r²/τ²) / N, so ordering by key is ordering by count, then
@@ -224,6 +298,10 @@ def score_hypotheses(
     num_hypotheses = coefficients.shape[1]
     coefficients = coefficients.to(design.dtype)
     tiny = torch.finfo(design.dtype).tiny
+    if residual == "sampson" and ray is not None:  # the ray terms need a product of their own per hypothesis
+        value, denominator = _ray_terms(design, coefficients, ray)
+        scaled = value.square_().div_(denominator.mul_(threshold_sq.view(-1, 1, 1).to(design.dtype)))
+        return _keys(scaled.clamp_max_(1.0), num_points, marginal)
     if residual == "sampson":
         gradient = gradient_norm_quadric(coefficients) * threshold_sq.view(-1, 1, 1).to(design.dtype)
         stacked = torch.cat([coefficients, gradient], dim=1)  # (B, 2H, P)
@@ -241,6 +319,11 @@ def score_hypotheses(
     if residual == "sampson":
         scaled.div_(values[:, num_hypotheses:])
     scaled.clamp_max_(1.0)  # s = min(r²/τ², 1)
+    return _keys(scaled, num_points, marginal)
+
+
+def _keys(scaled: Tensor, num_points: int, marginal: bool) -> tuple[Tensor, Tensor]:
+    """`score_hypotheses`' keys and counts from ``s = min(r²/τ², 1)`` ``(B, H, N)`` (overwritten)."""
     if marginal:
         # ∫₀^τ min(r²/t², 1) dt/τ = 2u − u² for u = |r|/τ < 1 (1 beyond): the key is Σ 1 − that = Σ (1 − u)²
         # int32 accumulation: summing a (B, H, N) bool as int64 allocates an int64 copy, 10× the whole pass
@@ -254,20 +337,33 @@ def score_hypotheses(
     return key, count.long()
 
 
-def inlier_mask(design: Tensor, coefficients: Tensor, threshold_sq: Tensor, residual: str) -> Tensor:
+def inlier_mask(
+    design: Tensor, coefficients: Tensor, threshold_sq: Tensor, residual: str, ray: RayNoise | None = None
+) -> Tensor:
     """``(B, H, N)`` bool: residual below the threshold (padding, placed far away, never is)."""
-    residual_sq = squared_residuals(design, coefficients.to(design.dtype), residual)
+    residual_sq = squared_residuals(design, coefficients.to(design.dtype), residual, ray=ray)
     return residual_sq < threshold_sq.view(-1, 1, 1).to(design.dtype)
 
 
-def refit_weights(design: Tensor, coefficients: Tensor, threshold_sq: Tensor, residual: str, marginal: bool) -> Tensor:
+def refit_weights(
+    design: Tensor,
+    coefficients: Tensor,
+    threshold_sq: Tensor,
+    residual: str,
+    marginal: bool,
+    ray: RayNoise | None = None,
+) -> Tensor:
     """`sampson_weights` of each candidate's inliers ``(B, L, N)`` from one product: inliers are the points with
-    ``r² < τ²``, or (``marginal``) every point weighted by its share ``(1 − |r|/τ)₊`` of the marginal score."""
+    ``r² < τ²``, or (``marginal``) every point weighted by its share ``(1 − |r|/τ)₊`` of the marginal score. With
+    ``ray`` the weights divide by the ray noise's denominator instead of ``‖∇f‖²``."""
     coefficients = coefficients.to(design.dtype)
     num = coefficients.shape[1]
-    values = torch.cat([coefficients, gradient_norm_quadric(coefficients)], dim=1) @ design.transpose(1, 2)
-    value, grad_sq = values[:, :num], values[:, num:]
     tiny = torch.finfo(design.dtype).tiny
+    if residual == "sampson" and ray is not None:
+        value, grad_sq = _ray_terms(design, coefficients, ray)  # grad_sq: the denominator, as it is used below
+    else:
+        values = torch.cat([coefficients, gradient_norm_quadric(coefficients)], dim=1) @ design.transpose(1, 2)
+        value, grad_sq = values[:, :num], values[:, num:]
     if residual == "sampson":
         residual_sq = value.square() / grad_sq.clamp_min(tiny)
     else:
@@ -354,14 +450,30 @@ def _sampson_sq_naive(coefficients: Tensor, points: Tensor, dim: int) -> Tensor:
     return value.square() / gradient.square().sum(1).clamp_min(torch.finfo(points.dtype).tiny)
 
 
-def squared_residuals_naive(design: Tensor, coefficients: Tensor, residual: str) -> Tensor:
+def _ray_sq_naive(coefficients: Tensor, points: Tensor, origin: Tensor, grazing: float, lateral: float) -> Tensor:
+    """`RayNoise`'s residual of one quadric at ``points (N, 3)`` as written: the unit ray ``u`` from ``origin``,
+    ``cos θ = |∇f·u| / ‖∇f‖``, ``r² = f² (1 + λ²) / (‖∇f‖² ((cos θ + g (1 − cos θ))² + λ²))``."""
+    matrix = coefficients_to_matrix(coefficients)
+    homogeneous = torch.cat([points, torch.ones_like(points[:, :1])], dim=1)
+    value = ((homogeneous @ matrix) * homogeneous).sum(1)
+    gradient = 2 * homogeneous @ matrix[:, :3]
+    ray = torch.nn.functional.normalize(points - origin, dim=1)
+    grad_norm = gradient.norm(dim=1)
+    cos = ((gradient * ray).sum(1).abs() / grad_norm).clamp_max(1.0)
+    normal = cos + grazing * (1 - cos)
+    return value.square() * (1 + lateral**2) / (grad_norm.square() * (normal.square() + lateral**2))
+
+
+def squared_residuals_naive(design: Tensor, coefficients: Tensor, residual: str, ray: RayNoise | None = None) -> Tensor:
     """`squared_residuals` one hypothesis at a time, from the points and the quadric's matrix."""
     points, dim = _points_of(design)
     out = torch.empty(coefficients.shape[:2] + design.shape[1:2], dtype=design.dtype)
     for b in range(coefficients.shape[0]):
         for h in range(coefficients.shape[1]):
             theta = coefficients[b, h].to(design.dtype)
-            if residual == "sampson":
+            if residual == "sampson" and ray is not None and bool(ray.use[b]):
+                out[b, h] = _ray_sq_naive(theta, points[b], ray.origin[b].to(design.dtype), ray.grazing, ray.lateral)
+            elif residual == "sampson":
                 out[b, h] = _sampson_sq_naive(theta, points[b], dim)
             else:
                 out[b, h] = (design[b] @ (theta / theta.norm())).square()
@@ -369,11 +481,16 @@ def squared_residuals_naive(design: Tensor, coefficients: Tensor, residual: str)
 
 
 def score_hypotheses_naive(
-    design: Tensor, coefficients: Tensor, threshold_sq: Tensor, residual: str, marginal: bool = False
+    design: Tensor,
+    coefficients: Tensor,
+    threshold_sq: Tensor,
+    residual: str,
+    marginal: bool = False,
+    ray: RayNoise | None = None,
 ) -> tuple[Tensor, Tensor]:
     """`score_hypotheses` as written in the thesis: count the inliers, break ties by their residual sum
     (``marginal``: Σ over the inliers of (1 − |r|/τ)²)."""
-    residual_sq = squared_residuals_naive(design, coefficients, residual)
+    residual_sq = squared_residuals_naive(design, coefficients, residual, ray)
     keys = torch.empty(coefficients.shape[:2], dtype=torch.float64)
     counts = torch.empty(coefficients.shape[:2], dtype=torch.long)
     num_points = design.shape[1]

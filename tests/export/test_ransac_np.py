@@ -124,6 +124,8 @@ SETTINGS = [
     {"max_crop_extent": None},
     {"rescale_window": 1.0},  # never read the noise wider than τ (the default does, where k·σ̂ reaches τ)
     {"rescale_window": 1.5, "threshold": 0.0015},  # a tight τ: most crops read their noise wider
+    {"grazing": 0.0},  # a depth image's noise along the rays (the residual's ray terms)
+    {"grazing": 0.5, "lateral_noise": 0.1, "scoring": "count", "residual": "algebraic"},
 ]
 
 

@@ -167,6 +167,9 @@ def test_nan_points_are_dropped_and_counted(generator):
         ({"rescale_window": 0.5}, "rescale_window must be a number ≥ 1"),
         ({"rescale_window": float("nan")}, "rescale_window must be a number ≥ 1"),
         ({"rescale_window": True}, "rescale_window must be a number ≥ 1"),
+        ({"grazing": -0.1}, r"grazing must be a number in \[0, 1\]"),
+        ({"grazing": True}, r"grazing must be a number in \[0, 1\]"),
+        ({"lateral_noise": 2.0}, r"lateral_noise must be a number in \[0, 1\]"),
     ],
 )
 def test_bad_arguments(kwargs, message):
@@ -732,9 +735,46 @@ def test_the_noise_scale_after_the_search_is_read_wider_only_where_the_threshold
     design = monomials(points)[None]
     sphere = torch.tensor([[[1.0, 1, 1, 0, 0, 0, 0, 0, 0, -1]]], dtype=torch.float64)
     threshold_sq = torch.tensor([0.003**2], dtype=torch.float64)
-    prepared = SimpleNamespace(mask=torch.ones(1, 100, dtype=torch.bool), scale=torch.ones(1, dtype=torch.float64))
+    prepared = SimpleNamespace(
+        mask=torch.ones(1, 100, dtype=torch.bool), scale=torch.ones(1, dtype=torch.float64), ray=None
+    )
     fitter = RansacEllipsoid(rescale_window=window)
     assert math.sqrt(float(fitter._rescaled(design, sphere, threshold_sq, prepared))) == pytest.approx(expected)
     twin = RansacNumpy(rescale_window=window)
     got = twin._rescaled(design[0].numpy(), sphere[0].numpy(), 0.003**2, np.ones(100, dtype=bool), 1.0)
     assert math.sqrt(got) == pytest.approx(expected)
+
+
+def _depth_image_crop(semiaxes, rng, sigma=0.0015, distance=1.0, focal=450.0):
+    """An axis-aligned ellipsoid ``distance`` m down the optical axis as a depth camera sees it: every pixel's ray
+    that meets it, its depth off by N(0, σ z²), so each point moves along its own ray."""
+    semiaxes = np.asarray(semiaxes)
+    center = np.array([0.0, 0.0, distance])
+    half = int(semiaxes.max() / distance * focal) + 2
+    u = np.arange(-half, half + 1) / focal
+    uu, vv = np.meshgrid(u, u)
+    rays = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], 1)
+    inverse = 1 / semiaxes**2
+    a, b = (rays**2 * inverse).sum(1), -2 * (rays * center * inverse).sum(1)
+    disc = b * b - 4 * a * ((center**2 * inverse).sum() - 1)
+    hit = disc > 0
+    depth = (-b[hit] - np.sqrt(disc[hit])) / (2 * a[hit])
+    return rays[hit] * (depth + rng.normal(0, sigma * depth**2, depth.shape))[:, None]
+
+
+def test_a_depth_images_noise_model_fits_its_crops_closer():
+    """Depth-image noise runs along the rays, so at the silhouette it runs along the skin: the Sampson distance takes
+    those points for a deeper shell (volumes too large), the ray-noise residual (grazing 0) weighs each point by how
+    far along its ray it is off, and its fits are closer (30 crops; on 200: MRVE 0.055 → 0.045, docs/results.md)."""
+    rng = np.random.default_rng(0)
+    shapes = [rng.permutation([0.03, 0.029, 0.024]) for _ in range(30)]
+    crops = [torch.from_numpy(_depth_image_crop(s, rng)) for s in shapes]
+    errors, medians = {}, {}
+    for grazing in (1.0, 0.0):
+        fitter = RansacEllipsoid(grazing=grazing)
+        fits = [fitter(c[None], seeds=torch.tensor([i])) for i, c in enumerate(crops)]
+        assert all(bool(f.found[0]) for f in fits)
+        ratio = np.array([float(f.volume[0]) / (4 / 3 * math.pi * np.prod(s)) for f, s in zip(fits, shapes)])
+        errors[grazing], medians[grazing] = np.abs(ratio - 1).mean(), np.median(ratio)
+    assert medians[1.0] > 1.03  # the Sampson distance's deeper shell
+    assert errors[0.0] < 0.9 * errors[1.0]

@@ -6,6 +6,7 @@ import torch
 from greenhouse_vision.models.ellipsoid import prepare_points
 from greenhouse_vision.models.ops import monomials, sample_subsets
 from greenhouse_vision.models.ops.hypotheses import (
+    RayNoise,
     axis_filter,
     axis_filter_naive,
     cloud_spread,
@@ -14,6 +15,7 @@ from greenhouse_vision.models.ops.hypotheses import (
     extent_filter_naive,
     far_design,
     inlier_mask,
+    ray_noise,
     refit_weights,
     sampson_weights,
     score_hypotheses,
@@ -284,3 +286,63 @@ def test_scoring_into_a_given_buffer_of_any_size(hypotheses):
         buffer = torch.full((size,), float("nan"), dtype=design.dtype)
         got = score_hypotheses(design, coefficients, tau_sq, "sampson", buffer=buffer)
         assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+
+
+# a camera 12 normalised units in front of the clouds (about 0.6 m for a fruit crop), a little off their axis
+_ORIGIN = torch.tensor([[0.3, -0.2, -12.0], [-0.5, 0.1, -10.0]], dtype=torch.float64)
+
+
+@pytest.mark.parametrize(("grazing", "lateral", "use"), [(0.0, 0.25, (True, True)), (0.4, 0.1, (True, False))])
+def test_ray_noise_residuals_and_scores_match_the_plain_formulas(hypotheses, grazing, lateral, use):
+    """The depth camera's residual from one product (its ray terms as quadrics) against the formula per point; a
+    cloud not in use keeps the Sampson distance."""
+    prepared, design, _, coefficients, _ = hypotheses
+    ray = RayNoise(_ORIGIN, torch.tensor(use), grazing, lateral)
+    plain = monomials(prepared.normalized)
+    fast = squared_residuals(plain, coefficients, "sampson", ray=ray)
+    torch.testing.assert_close(
+        fast, squared_residuals_naive(plain, coefficients, "sampson", ray), rtol=1e-9, atol=1e-14
+    )
+    if not use[1]:
+        torch.testing.assert_close(fast[1], squared_residuals(plain, coefficients, "sampson")[1], rtol=1e-12, atol=0)
+    assert not torch.allclose(fast[0], squared_residuals(plain, coefficients, "sampson")[0])
+    threshold_sq = torch.full((2,), 0.02**2, dtype=torch.float64)
+    masked = torch.where(prepared.mask.unsqueeze(-1), plain, far_design(prepared.normalized, prepared.mask))
+    for marginal in (False, True):
+        key, count = score_hypotheses(design, coefficients, threshold_sq, "sampson", marginal=marginal, ray=ray)
+        expected_key, expected_count = score_hypotheses_naive(
+            masked, coefficients, threshold_sq, "sampson", marginal, ray
+        )
+        assert torch.equal(count, expected_count) and int(count.max()) > 30
+        torch.testing.assert_close(key, expected_key, rtol=1e-9, atol=1e-9)
+    inliers = inlier_mask(design, coefficients, threshold_sq, "sampson", ray)
+    assert torch.equal(inliers.sum(-1), count) and not inliers[1, :, 100:].any()  # padding is never an inlier
+    # the refit weights: each point's marginal share over the ray denominator f² / r²
+    weights = refit_weights(design, coefficients[:, :4], threshold_sq, "sampson", True, ray)
+    residual_sq = squared_residuals(design, coefficients[:, :4], "sampson", ray=ray)
+    value_sq = (coefficients[:, :4] @ design.transpose(1, 2)).square()
+    share = (1 - (residual_sq / threshold_sq.view(-1, 1, 1)).clamp_max(1).sqrt()) * residual_sq / value_sq
+    rows = prepared.mask.unsqueeze(1) & (share > 0)
+    torch.testing.assert_close(weights[rows], share[rows], rtol=1e-7, atol=0)  # (the 1e-3 floor is not reached)
+
+
+def test_ray_noise_known_answers():
+    """A sphere of radius 1 at z = 10 seen from the origin: at the apex the ray meets the skin head on (the Sampson
+    distance); at the silhouette it grazes it, and a depth image's noise (g = 0) scales the residual by
+    √(1 + λ²) / λ; with g = 1 the residual is the Sampson distance everywhere."""
+    sphere = torch.tensor([[[1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -20.0, 99.0]]], dtype=torch.float64)
+    rim = torch.tensor([0.1, 0.0, 0.99**0.5]) * 99.0**0.5  # where a ray from the origin touches the sphere
+    center = torch.tensor([0.0, 0.0, 10.0])
+    outside = center + 1.001 * (rim - center)  # off the skin along its normal, its ray still (nearly) tangent
+    points = torch.stack([torch.tensor([0.0, 0.0, 8.99]), outside], dim=0).double()[None]
+    design = monomials(points)
+    sampson = squared_residuals(design, sphere, "sampson")[0, 0]
+    origin, lateral = torch.zeros(1, 3, dtype=torch.float64), 0.25
+    depth_image = squared_residuals(design, sphere, "sampson", ray=RayNoise(origin, torch.tensor([True]), 0.0, lateral))
+    torch.testing.assert_close(depth_image[0, 0, 0], sampson[0], rtol=1e-12, atol=0)  # head on
+    expected_rim = sampson[1] * (1 + lateral**2) / lateral**2  # the point's ray is tangent to the sphere
+    torch.testing.assert_close(depth_image[0, 0, 1], expected_rim, rtol=1e-3, atol=0)
+    flat = squared_residuals(design, sphere, "sampson", ray=RayNoise(origin, torch.tensor([True]), 1.0, lateral))
+    torch.testing.assert_close(flat[0, 0], sampson, rtol=1e-12, atol=0)
+    assert ray_noise(origin, torch.tensor([True]), 1.0, lateral) is None  # g = 1: the Sampson path itself
+    assert ray_noise(origin, torch.tensor([False]), 0.0, lateral) is None  # no cloud in a camera frame
