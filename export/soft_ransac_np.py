@@ -17,7 +17,7 @@ the torch code. Where each piece comes from:
 | `_monomials`                          | `models.ops.quadric.monomials`                                   |
 | `_solve` (minimal samples)            | `models.ops.minimal.solve_minimal_differentiable` (forward)      |
 | `_invariants`, `_is_ellipsoid`        | `models.ops.quadric.shape_invariants`, `is_ellipsoid`            |
-| `_eigenvalue_range`                   | `models.ops.quadric.shape_eigenvalue_range`                      |
+| `_eigenvalue_range_from_invariants`   | `models.ops.quadric.eigenvalue_range_from_invariants`            |
 | `_axis_filter`                        | `models.ops.hypotheses.axis_filter`                              |
 | `_gradient_quadric`                   | `models.ops.quadric.gradient_norm_quadric`                       |
 | `_values`                             | the paired products in `models.ops.soft_score`                   |
@@ -80,9 +80,14 @@ def _det_sym3(a11, a22, a33, a12, a13, a23):
     return a11 * (a22 * a33 - a23 * a23) - a12 * (a12 * a33 - a13 * a23) + a13 * (a12 * a23 - a13 * a22)
 
 
+def _columns(c: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The ten coefficients of ``c (..., 10)`` as views (``np.moveaxis(c, -1, 0)`` unpacked, without its cost)."""
+    return tuple(c[..., k] for k in range(c.shape[-1]))
+
+
 def _invariants(c: np.ndarray):
     """``I1, I2, I3 = det A, I4 = det M`` of coefficients ``(..., 10)`` (closed forms, as the torch ops)."""
-    a11, a22, a33, d, e, f, g, h, i, j = np.moveaxis(c, -1, 0)
+    a11, a22, a33, d, e, f, g, h, i, j = _columns(c)
     a12, a13, a23, p1, p2, p3 = d / 2, e / 2, f / 2, g / 2, h / 2, i / 2
     adj11, adj22, adj33 = a22 * a33 - a23 * a23, a11 * a33 - a13 * a13, a11 * a22 - a12 * a12
     adj12, adj13, adj23 = a13 * a23 - a12 * a33, a12 * a23 - a13 * a22, a12 * a13 - a11 * a23
@@ -107,25 +112,18 @@ def _is_ellipsoid(c: np.ndarray, eps: float = 1e-10) -> np.ndarray:
         return np.isfinite(c).all(-1) & (i2 > eps) & (i1 * i3 > eps) & (i4 < -eps)
 
 
-def _eigenvalue_range(c: np.ndarray):
-    a11, a22, a33 = c[..., 0], c[..., 1], c[..., 2]
-    a12, a13, a23 = c[..., 3] / 2, c[..., 4] / 2, c[..., 5] / 2
-    q = (a11 + a22 + a33) / 3
-    off = a12 * a12 + a13 * a13 + a23 * a23
-    p = np.sqrt(np.maximum(((a11 - q) ** 2 + (a22 - q) ** 2 + (a33 - q) ** 2 + 2 * off) / 6, _TINY))
-    with np.errstate(divide="ignore", invalid="ignore", under="ignore"):  # a sphere: p³ underflows, r is 0/0
-        r = _det_sym3(a11 - q, a22 - q, a33 - q, a12, a13, a23) / (2 * p**3)
-    phi = np.arccos(np.clip(np.nan_to_num(r, nan=0.0), -1, 1)) / 3  # any angle gives the eigenvalue q then
-    return q + 2 * p * np.cos(phi + 2 * math.pi / 3), q + 2 * p * np.cos(phi)
-
-
 def _axis_filter(c, spread, scale, max_ratio, max_factor, min_semiaxis, max_semiaxis) -> np.ndarray:
+    """`models.ops.hypotheses.axis_filter` as it computes it: one set of invariants of the unit-norm coefficients
+    signed so that tr A ≥ 0, for the ellipsoid test, −f(centre) and the eigenvalue range (non-finite coefficients
+    make them NaN, and every test fails)."""
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        valid = _is_ellipsoid(c)
-        oriented = _oriented(c)
-        _, _, det_shape, det_form = _invariants(oriented)
+        norm = np.maximum(np.linalg.norm(c, axis=-1, keepdims=True), _TINY)
+        unit = c / np.where(c[..., :3].sum(-1, keepdims=True) < 0, -norm, norm)
+        trace, minors, det_shape, det_form = _invariants(unit)
+        eps = 1e-10
+        valid = (minors > eps) & (trace * det_shape > eps) & (det_form < -eps)
         radius_sq = -det_form / np.where(valid, det_shape, 1.0)
-        low, high = _eigenvalue_range(oriented)
+        low, high = _eigenvalue_range_from_invariants(trace, minors, det_shape)
         largest = np.sqrt(np.maximum(radius_sq / low, 0))
         smallest = np.sqrt(np.maximum(radius_sq / high, 0))
         valid &= (largest <= max_ratio * smallest) & (largest <= max_factor * spread[:, None])
@@ -136,6 +134,17 @@ def _axis_filter(c, spread, scale, max_ratio, max_factor, min_semiaxis, max_semi
         return valid & np.isfinite(largest)
 
 
+def _eigenvalue_range_from_invariants(trace, minors, det):
+    """`models.ops.quadric.eigenvalue_range_from_invariants` (3D): the smallest and largest root of
+    ``λ³ − I1 λ² + I2 λ − I3`` by the trigonometric method."""
+    q = trace / 3
+    p = np.sqrt(np.maximum((trace * trace - 3 * minors) / 9, _TINY))
+    with np.errstate(divide="ignore", invalid="ignore", under="ignore"):  # a sphere: p³ underflows, r is 0/0
+        r = (det + q * (2 * q * q - minors)) / (2 * p**3)
+    phi = np.arccos(np.clip(np.where(np.isnan(r), 0.0, r), -1, 1)) / 3  # (nan_to_num's result, at a tenth the cost)
+    return q + 2 * p * np.cos(phi + 2 * math.pi / 3), q + 2 * p * np.cos(phi)
+
+
 def _volume(c: np.ndarray) -> np.ndarray:
     _, _, det_shape, det_form = _invariants(_oriented(c))
     valid = (det_shape > 0) & (-det_form > 0)
@@ -144,23 +153,19 @@ def _volume(c: np.ndarray) -> np.ndarray:
     return np.where(valid, volume, np.nan)
 
 
+# `_gradient_quadric`'s layouts: which coefficient fills each entry of G = [2A, b] (3 × 4) and its factor, and which
+# entry of GᵀG (4 × 4, flattened) gives each coefficient of ‖∇f‖² and its factor
+_G_INDEX = np.array([0, 3, 4, 6, 3, 1, 5, 7, 4, 5, 2, 8])
+_G_SCALE = np.array([2.0, 1, 1, 1, 1, 2, 1, 1, 1, 1, 2, 1])
+_M_INDEX = np.array([0, 5, 10, 1, 2, 6, 3, 7, 11, 15])
+_M_SCALE = np.array([1.0, 1, 1, 2, 2, 2, 2, 2, 2, 1])
+
+
 def _gradient_quadric(c: np.ndarray) -> np.ndarray:
     """Coefficients of ‖∇f‖² (``[x;1]ᵀ GᵀG [x;1]`` with G = [2A, b])."""
-    a11, a22, a33, d, e, f, g, h, i, _ = np.moveaxis(c, -1, 0)
-    rows = np.stack(
-        [
-            np.stack([2 * a11, d, e, g], -1),
-            np.stack([d, 2 * a22, f, h], -1),
-            np.stack([e, f, 2 * a33, i], -1),
-        ],
-        -2,
-    )  # (..., 3, 4) = [2A, b]
+    rows = (c[..., _G_INDEX] * _G_SCALE).reshape(*c.shape[:-1], 3, 4)  # (..., 3, 4) = [2A, b]
     m = np.swapaxes(rows, -1, -2) @ rows  # (..., 4, 4)
-    return np.stack(
-        [m[..., 0, 0], m[..., 1, 1], m[..., 2, 2], 2 * m[..., 0, 1], 2 * m[..., 0, 2], 2 * m[..., 1, 2],
-         2 * m[..., 0, 3], 2 * m[..., 1, 3], 2 * m[..., 2, 3], m[..., 3, 3]],
-        -1,
-    )  # fmt: skip
+    return m.reshape(*c.shape[:-1], 16)[..., _M_INDEX] * _M_SCALE
 
 
 def _values(design: np.ndarray, c: np.ndarray):
@@ -308,7 +313,7 @@ class SoftRansacNumpy:
 def _semiaxes(c: np.ndarray) -> np.ndarray:
     """Semi-axes ``(B, 3)`` descending of quadrics ``(B, 10)`` in their own units (NaN where not ellipsoids)."""
     c = _oriented(c)
-    a11, a22, a33, d, e, f, g, h, i, j = np.moveaxis(c, -1, 0)
+    a11, a22, a33, d, e, f, g, h, i, j = _columns(c)
     shape = np.stack([np.stack([a11, d / 2, e / 2], -1), np.stack([d / 2, a22, f / 2], -1),
                       np.stack([e / 2, f / 2, a33], -1)], -2)  # fmt: skip
     half = np.stack([g / 2, h / 2, i / 2], -1)

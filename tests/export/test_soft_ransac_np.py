@@ -93,7 +93,7 @@ def test_numpy_fitter_rejects_zero_weights():
 def test_numpy_eigenvalue_range_of_spheres_and_ellipsoids():
     import warnings
 
-    from greenhouse_vision.export.soft_ransac_np import _eigenvalue_range
+    from greenhouse_vision.export.soft_ransac_np import _eigenvalue_range_from_invariants, _invariants
     from greenhouse_vision.models.ops.quadric import shape_eigenvalue_range
 
     rng = np.random.default_rng(0)
@@ -102,7 +102,8 @@ def test_numpy_eigenvalue_range_of_spheres_and_ellipsoids():
     coefficients[5:, -1] = -1.0
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no RuntimeWarning for the spheres' 0/0
-        low, high = _eigenvalue_range(coefficients)
+        trace, minors, det, _ = _invariants(coefficients)
+        low, high = _eigenvalue_range_from_invariants(trace, minors, det)
     want_low, want_high = shape_eigenvalue_range(torch.from_numpy(coefficients))
     np.testing.assert_allclose(low, want_low.numpy(), rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(high, want_high.numpy(), rtol=1e-9, atol=1e-12)
