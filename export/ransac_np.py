@@ -700,6 +700,15 @@ def central_components(
 ) -> np.ndarray:
     """`models.ops.segment.central_components` for one crop ``(N, 3)``: masks ``(candidates, N)`` of the connected
     components with the most points near its lateral centre, most first (all-False rows where it has fewer)."""
+    return _central_components(
+        points, mask, radius_factor, central_fraction, neighbours, max_rounds, max_points, candidates
+    )[0]
+
+
+def _central_components(
+    points, mask, radius_factor, central_fraction, neighbours, max_rounds, max_points, candidates
+) -> tuple[np.ndarray, float]:
+    """`central_components` and the link radius² it used (so that a subset's caller need not compute it again)."""
     points = np.asarray(points, dtype=np.float64)
     valid = np.ones(len(points), bool) if mask is None else np.asarray(mask, bool).copy()
     valid &= np.isfinite(points).all(-1)
@@ -708,15 +717,14 @@ def central_components(
         thin = even_subset(valid, max_points)
         order = np.argsort(~thin, kind="stable")[:max_points]
         subset, in_subset = points[order], thin[order]
-        kept = central_components(
-            subset, in_subset, radius_factor, central_fraction, neighbours, max_rounds, candidates=candidates
+        kept, radius_sq = _central_components(
+            subset, in_subset, radius_factor, central_fraction, neighbours, max_rounds, max_points, candidates
         )
         spots = np.where(in_subset[:, None], np.nan_to_num(subset), 1e6)
         d2 = _cdist_sq(np.nan_to_num(points), spots)
         nearest = d2.argmin(-1)
-        _, radius_sq = _link_radius_sq(subset, in_subset, radius_factor)
         close = d2[np.arange(count), nearest] <= radius_sq
-        return (valid & close)[None] & kept[:, nearest]
+        return (valid & close)[None] & kept[:, nearest], radius_sq
     d2, radius_sq = _link_radius_sq(points, valid, radius_factor)
     k = min(neighbours, count - 1) if count > 1 else 1
     if count <= 1:
@@ -735,7 +743,7 @@ def central_components(
         if np.array_equal(updated, labels):
             break
         labels = updated
-    return _pick(labels, valid, points, central_fraction, candidates)
+    return _pick(labels, valid, points, central_fraction, candidates), radius_sq
 
 
 def _pick(labels, valid, points, central_fraction: float, candidates: int) -> np.ndarray:
