@@ -52,6 +52,7 @@ def crops():
         _surface(rng, 8),  # too few points
         _surface(rng, 300, noise=0.012),  # so noisy that only 2τ, not τ, explains enough of it
         np.column_stack([rng.uniform(-0.05, 0.05, (200, 2)), np.full(200, 0.8)]),  # a flat board: no ellipsoid
+        _surface(rng, 300, noise=0.001, depth=0.0),  # an object-centred frame: no camera, no ray-noise residual
     ]
 
 
@@ -125,7 +126,8 @@ SETTINGS = [
     {"rescale_window": 1.0},  # never read the noise wider than τ (the default does, where k·σ̂ reaches τ)
     {"rescale_window": 1.5, "threshold": 0.0015},  # a tight τ: most crops read their noise wider
     {"grazing": 0.0},  # a depth image's noise along the rays (the residual's ray terms)
-    {"grazing": 0.5, "lateral_noise": 0.1, "scoring": "count", "residual": "algebraic"},
+    {"grazing": 0.5, "lateral_noise": 0.1, "scoring": "count"},
+    {"grazing": 0.0, "residual": "algebraic"},  # the ray noise is the Sampson residual's: algebraic ignores it
 ]
 
 
