@@ -38,6 +38,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--truth", help="for an RGB-D capture: CSV object_id,volume_cm3 (adds errors to the table)")
     parser.add_argument("--depth-scale", type=float, help="for a PNG capture: depth units per metre (RealSense: 1000)")
     parser.add_argument("--threshold", type=float, help="a fitter's inlier threshold in metres")
+    from greenhouse_vision.evaluate import add_ransac_arguments
+
+    fitter = parser.add_argument_group("ransac (for --model ransac, or an ensemble's ransac member)")
+    add_ransac_arguments(fitter)
     parser.add_argument(
         "--calibration",
         metavar="FILE.json",
@@ -59,6 +63,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser.parse_args(argv)
+
+
+def _fitter_options(args) -> dict:
+    """The ransac flags the user gave (not their defaults: a calibration's stored settings then stand), for a
+    fitter or the ensemble; a clear error for a trained model, which has no such settings."""
+    from greenhouse_vision.evaluate import ransac_options
+
+    options = ransac_options(args)
+    if options.get("segment") is True:  # the default, not a choice: leave it to the calibration or the fitter
+        del options["segment"]
+    if options and Path(args.model).suffix.lower() in (".ckpt", ".pt", ".pth", ".onnx"):
+        flags = ", ".join("--" + name.replace("_", "-") for name in options)
+        raise ValueError(f"{flags}: settings of the ransac fitter, not of {args.model} (use --model ransac|ensemble)")
+    return options
 
 
 def _is_capture(path: Path) -> bool:
@@ -213,6 +231,7 @@ def main(argv=None) -> int:
             kwargs.update(calibration=args.calibration, method=args.calibration_method, flag_width=args.flag_width)
         if args.member:
             kwargs["members"] = dict(_member(text) for text in args.member)
+        kwargs.update(_fitter_options(args))
         model = load(args.model, **kwargs)
         sources, captures = [], []
         for source in map(Path, args.sources):

@@ -102,6 +102,29 @@ def test_cli_on_an_rgbd_capture_gives_a_yield_table(tmp_path, capsys):
     assert "total" in capsys.readouterr().out.lower()
 
 
+def test_cli_takes_the_fitters_flags(crop_folder, tmp_path, monkeypatch, capsys):
+    """gv-predict has gv-evaluate's ransac flags; only the ones given reach load() (so a calibration's stored
+    settings stand for the rest), and a trained model refuses them in one line."""
+    from greenhouse_vision import api
+
+    parse = predict_cli.parse_args
+    assert predict_cli._fitter_options(parse(["--model", "ransac", "x"])) == {}
+    given = parse(["--model", "ransac", "x", "--fruit", "tomato", "--restarts", "2", "--grazing", "0", "--no-segment"])
+    assert predict_cli._fitter_options(given) == {"fruit": "tomato", "restarts": 2, "grazing": 0.0, "segment": False}
+    seen = {}
+    real_load = api.load
+
+    def spy(model, **kwargs):
+        seen.update(kwargs)
+        return real_load(model, **kwargs)
+
+    monkeypatch.setattr(api, "load", spy)
+    args = ["--model", "ransac", str(crop_folder), "--fruit", "tomato", "--out", str(tmp_path / "o"), "--no-progress"]
+    assert predict_cli.main(args) == 0 and seen == {"fruit": "tomato"}
+    code = predict_cli.main(["--model", str(tmp_path / "m.onnx"), str(crop_folder), "--fruit", "apple"])
+    assert code == 2 and "--fruit: settings of the ransac fitter" in capsys.readouterr().err
+
+
 def test_cli_user_errors_are_one_line_and_exit_2(crop_folder, tmp_path, capsys):
     cases = [
         (["--model", "ransca", str(crop_folder)], "did you mean 'ransac'"),
