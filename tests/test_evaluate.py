@@ -174,20 +174,25 @@ def test_ransac_flags_reach_the_fitter():
     for bad in ("0", "-1", "wide"):
         with pytest.raises(SystemExit):
             evaluate.parse_args(["--synthetic", "realistic", "--max-crop-extent", bad])
-    window = evaluate.ransac_options(evaluate.parse_args(["--synthetic", "realistic", "--rescale-window", "1"]))
-    assert window == {"segment": True, "rescale_window": 1.0}
-    assert build_methods("ransac", ransac=window, backend="numpy")["ransac"].fitter.rescale_window == 1.0
-    assert build_methods("ransac", ransac={"rescale_window": 2.0})["ransac"].rescale_window == 2.0
-    for bad in ("0.5", "inf", "wide"):
+
+
+@pytest.mark.parametrize(
+    ("flag", "text", "key", "bad"),
+    [
+        ("--rescale-window", "1", "rescale_window", ("0.5", "inf", "wide")),
+        ("--grazing", "0", "grazing", ("-0.1", "1.5", "nan", "steep")),
+    ],
+)
+def test_bounded_ransac_flags_reach_both_fitters_and_refuse_what_is_out_of_range(flag, text, key, bad):
+    from greenhouse_vision.trainers.evaluation import build_methods
+
+    options = evaluate.ransac_options(evaluate.parse_args(["--synthetic", "realistic", flag, text]))
+    assert options == {"segment": True, key: float(text)}
+    assert getattr(build_methods("ransac", ransac=options, backend="numpy")["ransac"].fitter, key) == float(text)
+    assert getattr(build_methods("ransac", ransac=options)["ransac"], key) == float(text)
+    for value in bad:
         with pytest.raises(SystemExit):
-            evaluate.parse_args(["--synthetic", "realistic", "--rescale-window", bad])
-    grazing = evaluate.ransac_options(evaluate.parse_args(["--synthetic", "realistic", "--grazing", "0"]))
-    assert grazing == {"segment": True, "grazing": 0.0}
-    assert build_methods("ransac", ransac=grazing, backend="numpy")["ransac"].fitter.grazing == 0.0
-    assert build_methods("ransac", ransac=grazing)["ransac"].grazing == 0.0
-    for bad in ("-0.1", "1.5", "nan", "steep"):
-        with pytest.raises(SystemExit):
-            evaluate.parse_args(["--synthetic", "realistic", "--grazing", bad])
+            evaluate.parse_args(["--synthetic", "realistic", flag, value])
 
 
 def test_calibrate_then_evaluate_the_ensemble(tmp_path, capsys, caplog):
