@@ -556,6 +556,20 @@ def choose_calibration(
     return calibrations[others[0]]
 
 
+# settings added to the fitter over time, with the value that reproduces the fitter from before each existed: a file
+# that lacks one describes that fitter, and a fit at that value needs no warning (``lateral_noise`` only acts with
+# ``grazing`` below 1)
+_BEFORE_THEY_EXISTED = {"grazing": 1.0, "rescale_window": 1.0, "max_crop_extent": None, "restarts": 1}
+
+
+def _absent_matters(key: str, effective: Mapping) -> bool:
+    if key in _BEFORE_THEY_EXISTED:
+        return effective.get(key) != _BEFORE_THEY_EXISTED[key]
+    if key == "lateral_noise":
+        return effective.get("grazing", 1.0) < 1.0
+    return True
+
+
 def fitter_settings_notes(
     where, calibrations: Mapping, extra: Mapping, used: Mapping | None = None, fitters: Sequence[str] = ("ransac",)
 ) -> list[str]:
@@ -564,7 +578,8 @@ def fitter_settings_notes(
     ``where`` names the file, ``calibrations`` / ``extra`` are `load_calibrations`' answer, ``used`` is the settings
     the fitter will run with (the keys of `export.ransac_np.DEFAULTS`; None: the file's own, today's defaults where it
     has none). A file written before the fitter's settings were stored has none; one written before a setting
-    existed lacks it, and its fitter then runs with today's default for it, which may not be what was calibrated.
+    existed lacks it, and its fitter then runs with today's default for it, which may not be what was calibrated
+    (silent where that value is the one that reproduces the fitter from before the setting existed: ``grazing=1``).
     """
     stored_all = extra.get("fitter_settings") or {}
     notes = []
@@ -580,14 +595,15 @@ def fitter_settings_notes(
             )
             continue
         effective = {**FITTER_DEFAULTS, **stored} if used is None else dict(used)
-        missing = [key for key in FITTER_DEFAULTS if key not in stored]
+        absent = [key for key in FITTER_DEFAULTS if key not in stored]
+        missing = [key for key in absent if _absent_matters(key, effective)]
         if missing:
             values = ", ".join(f"{key}={effective.get(key)!r}" for key in missing)
             notes.append(
                 f"{where}: its {name!r} calibration records no {', '.join(missing)} (written before the setting "
                 f"existed); the fitter runs with {values}, which may not be what was calibrated: {redo}"
             )
-        changed = [key for key in stored if key in effective and key not in missing and effective[key] != stored[key]]
+        changed = [key for key in stored if key in effective and key not in absent and effective[key] != stored[key]]
         if changed:
             notes.append(
                 f"{where}: its {name!r} calibration was made with "

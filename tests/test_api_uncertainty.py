@@ -178,6 +178,17 @@ def test_a_calibration_that_may_describe_another_fitter_is_said_to(setup, tmp_pa
 
 
 def test_fitter_settings_notes_only_speak_of_calibrated_fitters():
+    # a file from before grazing existed describes the fitter that grazing=1 reproduces: silent at 1, not at 0
+    before = {key: value for key, value in FITTER_DEFAULTS.items() if key not in ("grazing", "lateral_noise")}
+    older = {"fitter_settings": {"ransac": before}}
+    assert fitter_settings_notes("f.json", {"ransac": None}, older) == []
+    (note,) = fitter_settings_notes("f.json", {"ransac": None}, older, {**FITTER_DEFAULTS, "grazing": 0.0})
+    assert "records no grazing, lateral_noise" in note and "grazing=0.0, lateral_noise=0.5" in note
+    # before rescale_window existed the fitter read its noise within τ only: a fit at 1 is that fitter, at 3 not
+    windowless = {"fitter_settings": {"ransac": {k: v for k, v in FITTER_DEFAULTS.items() if k != "rescale_window"}}}
+    at_one = {**FITTER_DEFAULTS, "rescale_window": 1.0}
+    assert fitter_settings_notes("f.json", {"ransac": None}, windowless, at_one) == []
+    assert "records no rescale_window" in fitter_settings_notes("f.json", {"ransac": None}, windowless)[0]
     stored = {"fitter_settings": {"ransac": dict(FITTER_DEFAULTS)}}
     assert fitter_settings_notes("f.json", {"direct": None}, {}) == []  # no hard-fitter calibration: nothing
     assert fitter_settings_notes("f.json", {"ransac": None}, stored) == []
