@@ -424,8 +424,8 @@ class RansacNumpy:
 
     def _optimize(self, design, threshold_sq, key, coeffs, iterations, context):
         """LO: Sampson-weighted refits on each candidate's inliers, kept where the score does not drop."""
+        ray = context[-1]
         for _ in range(iterations):
-            ray = context[-1]
             weights = _refit_weights(design, coeffs, threshold_sq, self.residual, self.marginal, ray)  # (L, N)
             refit, ok = _refit(design, weights)
             ok = ok & self._filter(refit, context) & np.isfinite(key)

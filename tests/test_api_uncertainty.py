@@ -189,6 +189,10 @@ def test_fitter_settings_notes_only_speak_of_calibrated_fitters():
     at_one = {**FITTER_DEFAULTS, "rescale_window": 1.0}
     assert fitter_settings_notes("f.json", {"ransac": None}, windowless, at_one) == []
     assert "records no rescale_window" in fitter_settings_notes("f.json", {"ransac": None}, windowless)[0]
+    # before them: no crop-extent bound (today's 1.3 is another fitter) and one restart (today's default too)
+    unbounded = {k: v for k, v in FITTER_DEFAULTS.items() if k not in ("max_crop_extent", "restarts")}
+    (note,) = fitter_settings_notes("f.json", {"ransac": None}, {"fitter_settings": {"ransac": unbounded}})
+    assert "records no max_crop_extent (" in note and "max_crop_extent=1.3" in note and "restarts" not in note
     stored = {"fitter_settings": {"ransac": dict(FITTER_DEFAULTS)}}
     assert fitter_settings_notes("f.json", {"direct": None}, {}) == []  # no hard-fitter calibration: nothing
     assert fitter_settings_notes("f.json", {"ransac": None}, stored) == []

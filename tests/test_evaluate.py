@@ -177,13 +177,13 @@ def test_ransac_flags_reach_the_fitter():
 
 
 @pytest.mark.parametrize(
-    ("flag", "text", "key", "bad"),
+    ("flag", "text", "key", "bad", "expected"),
     [
-        ("--rescale-window", "1", "rescale_window", ("0.5", "inf", "wide")),
-        ("--grazing", "0", "grazing", ("-0.1", "1.5", "nan", "steep")),
+        ("--rescale-window", "1", "rescale_window", ("0.5", "inf", "wide"), "expected a number >= 1"),
+        ("--grazing", "0", "grazing", ("-0.1", "1.5", "nan", "steep"), "expected a number in [0, 1]"),
     ],
 )
-def test_bounded_ransac_flags_reach_both_fitters_and_refuse_what_is_out_of_range(flag, text, key, bad):
+def test_bounded_ransac_flags_reach_both_fitters_and_refuse_out_of_range(flag, text, key, bad, expected, capsys):
     from greenhouse_vision.trainers.evaluation import build_methods
 
     options = evaluate.ransac_options(evaluate.parse_args(["--synthetic", "realistic", flag, text]))
@@ -193,6 +193,7 @@ def test_bounded_ransac_flags_reach_both_fitters_and_refuse_what_is_out_of_range
     for value in bad:
         with pytest.raises(SystemExit):
             evaluate.parse_args(["--synthetic", "realistic", flag, value])
+        assert f"{expected}, got '{value}'" in capsys.readouterr().err
 
 
 def test_calibrate_then_evaluate_the_ensemble(tmp_path, capsys, caplog):
