@@ -4,11 +4,12 @@
 
 At small batches the fitter is bound by operator dispatch, not arithmetic: each eager torch call costs a fixed
 few microseconds whatever its size, and a fit issues thousands. This prints, for each batch size, the time of each
-stage (the crop's segmentation, the hypothesis search, the local optimisation rounds, the rest: refit, rescale,
-filters, the inliers), best of ``--repeats`` after a warm-up, and, from one profiled run, how many aten operators
-each stage dispatches (``top level``: called from Python, the ones whose overhead is paid one by one; ``all``:
-with those they call). The host's cost of one trivial operator times the top-level count is the dispatch floor:
-the time a fit would take if all its arithmetic were free. Time on an idle machine (``--threads``, default 2).
+stage (the crop's segmentation, the hypothesis search, the local optimisation rounds, the geometric refinement, the
+round-fruit prior, the rest: refit, rescale, filters, the inliers), best of ``--repeats`` after a warm-up, and,
+from one profiled run, how many aten operators each stage dispatches (``top level``: called from Python, the ones
+whose overhead is paid one by one; ``all``: with those they call). The host's cost of one trivial operator times
+the top-level count is the dispatch floor: the time a fit would take if all its arithmetic were free. Time on an
+idle machine (``--threads``, default 2).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from greenhouse_vision.datasets.synthetic import generate_crop, named_set  # noq
 from greenhouse_vision.models.ransac import RansacEllipsoid  # noqa: E402
 from greenhouse_vision.trainers.evaluation import crop_seed  # noqa: E402
 
-STAGES = ("segmentation", "search", "local optimisation")
+STAGES = ("segmentation", "search", "local optimisation", "geometric refinement", "roundness prior")
 
 
 class StageClock:
@@ -45,6 +46,8 @@ class StageClock:
         ransac_module.central_components = self._wrap(self._original, "segmentation")
         fitter._search = self._wrap(fitter._search, "search")
         fitter._optimize = self._wrap(fitter._optimize, "local optimisation")
+        fitter._geometric = self._wrap(fitter._geometric, "geometric refinement")
+        fitter._round = self._wrap(fitter._round, "roundness prior")
 
     def _wrap(self, function, stage: str):
         def timed(*args, **kwargs):

@@ -110,6 +110,8 @@ DEFAULTS = {
     "grazing": 1.0,
     "lateral_noise": 0.5,
     "geometric": True,
+    "roundness": 0.1,
+    "roundness_noise": 4.0,
 }
 MIN_DEPTH = 0.05  # models.ops.hypotheses.MIN_DEPTH
 GEOMETRIC_POINTS = 2048  # models.ransac.GEOMETRIC_POINTS
@@ -187,6 +189,13 @@ class RansacNumpy:
                 raise ValueError(f"{name} must be a number in [0, 1], got {value!r}")
         if not isinstance(merged["geometric"], bool):
             raise ValueError(f"geometric must be True or False, got {merged['geometric']!r}")
+        for name, allow_none in (("roundness", True), ("roundness_noise", False)):
+            value = merged[name]
+            if value is None and allow_none:
+                continue
+            number = isinstance(value, (int, float)) and not isinstance(value, bool)
+            if not (number and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {value!r}")
         self.settings = dict(merged)  # as given (the fruit's bounds below are filled in on the attributes only)
         if merged["fruit"] is not None:
             low, high = FRUIT_SEMIAXES[merged["fruit"]]
@@ -274,17 +283,25 @@ class RansacNumpy:
         return fit
 
     def _polish(self, fit: FitNumpy, points: np.ndarray, finite: np.ndarray, window) -> FitNumpy:
-        """`RansacEllipsoid._geometric`: the robust geometric refinement on the crop's inliers, where
-        ``geometric`` is set; the fit unchanged where it found nothing or the refined one fails a filter."""
-        if not (self.geometric and self.residual == "sampson" and fit.found):
-            return fit
+        """`RansacEllipsoid._polish`: the robust geometric refinement on the crop's inliers where ``geometric`` is
+        set, then the round-fruit prior along the line of sight where ``roundness`` is; at each step the fit stays
+        as it was where it found nothing or the new one fails a filter."""
+        if self.geometric and self.residual == "sampson":
+            fit = self._geometric(fit, points, finite, window)
+        if self.roundness is not None:
+            fit = self._round(fit, points, finite, window)
+        return fit
+
+    def _inlier_frame(self, fit: FitNumpy, points: np.ndarray, finite: np.ndarray):
+        """`RansacEllipsoid._inlier_frame` for one crop: ``(normalized, design, start, centroid, scale)``, or None
+        where there are too few inliers."""
         use = fit.inliers & finite
         if int(use.sum()) > GEOMETRIC_POINTS:
             use = even_subset(use, GEOMETRIC_POINTS)
         chosen = points[use]
         count = len(chosen)
         if count < _SAMPLE:
-            return fit
+            return None
         centroid = chosen.sum(0) / count
         scale = math.sqrt(float(((chosen - centroid) ** 2).sum()) / count)
         scale = scale if scale > 0 else 1.0
@@ -295,21 +312,47 @@ class RansacNumpy:
         transform[3, 3] = 1.0
         metric = _matrix(_metric_quadric(fit.center, fit.semiaxes, fit.rotation))
         start = _coefficients(transform.T @ metric @ transform)
-        design = _monomials(normalized)
-        residual = np.sqrt(_squared_residuals(design, start[None], "sampson")[0])
-        sigma = 1.4826 * _lower_median(residual)
-        refined, ok = geometric_refine(normalized, design, start, (2 * sigma) ** 2)
-        if not ok:
-            return fit
+        return normalized, _monomials(normalized), start, centroid, scale
+
+    def _accept(self, fit: FitNumpy, coeffs: np.ndarray, normalized, centroid, scale: float, window) -> FitNumpy:
+        """``coeffs`` (the inliers' normalised frame) as the fit where they pass the fitter's filters, else ``fit``."""
+        count = len(normalized)
         context = (np.array([_spread(normalized, np.ones(count, bool))]), np.array([scale]), centroid, window, None)
-        if not self._filter(refined[None], context)[0]:
+        if not self._filter(coeffs[None], context)[0]:
             return fit
-        other = _ellipsoid(refined, centroid, scale, fit.inliers, bool(_is_ellipsoid(refined)))
+        other = _ellipsoid(coeffs, centroid, scale, fit.inliers, bool(_is_ellipsoid(coeffs)))
         if not (other.found and self._plausible(other.semiaxes) and self._inside(other, window)):
             return fit
         other.num_hypotheses, other.num_valid_hypotheses = fit.num_hypotheses, fit.num_valid_hypotheses
         other.num_dropped_points, other.extra = fit.num_dropped_points, fit.extra
         return other
+
+    def _geometric(self, fit: FitNumpy, points: np.ndarray, finite: np.ndarray, window) -> FitNumpy:
+        """`RansacEllipsoid._geometric` for one crop."""
+        frame = self._inlier_frame(fit, points, finite) if fit.found else None
+        if frame is None:
+            return fit
+        normalized, design, start, centroid, scale = frame
+        residual = np.sqrt(_squared_residuals(design, start[None], "sampson")[0])
+        sigma = 1.4826 * _lower_median(residual)
+        refined, ok = geometric_refine(normalized, design, start, (2 * sigma) ** 2)
+        return self._accept(fit, refined, normalized, centroid, scale, window) if ok else fit
+
+    def _round(self, fit: FitNumpy, points: np.ndarray, finite: np.ndarray, window) -> FitNumpy:
+        """`RansacEllipsoid._round` for one crop: only a crop in a camera frame (the camera at the origin)."""
+        if not (fit.found and np.isfinite(crop_window(points, finite)).all()):
+            return fit
+        distance = float(np.linalg.norm(fit.center))
+        frame = self._inlier_frame(fit, points, finite) if distance > 0 else None
+        if frame is None:
+            return fit
+        normalized, design, start, centroid, scale = frame
+        view = fit.center / distance
+        log_scale, ok = roundness_shrink(normalized, design, start, view, self.roundness, self.roundness_noise)
+        if not ok:
+            return fit
+        drawn = scale_along(start, view, log_scale)
+        return self._accept(fit, drawn, normalized, centroid, scale, window)
 
     # ---- one component ------------------------------------------------------------------------------------
 
@@ -755,6 +798,54 @@ def geometric_refine(points, design, start, scale_sq: float, iterations: int = 6
         theta, current, damping = trial, trial_loss, damping / 3
         residual, jacobian = _sampson_jacobian(points, design, theta)
     return theta, True
+
+
+def roundness_shrink(points, design, theta, view, prior: float, noise: float) -> tuple[float, bool]:
+    """`models.ops.hypotheses.roundness_shrink` for one cloud whose points are all the fit's inliers: ``log s``
+    and ``ok``."""
+    if abs(theta[-1]) <= np.finfo(np.float64).eps or len(points) <= len(theta):
+        return 0.0, False
+    theta = -theta / theta[-1]
+    residual, jacobian = _sampson_jacobian(points, design, theta)
+    c_sq = max((2 * 1.4826 * _lower_median(np.abs(residual))) ** 2, _TINY)
+    weights = c_sq**2 / (residual**2 + c_sq) ** 2
+    jac = jacobian[:, :-1]
+    normal = (jac * weights[:, None]).T @ jac
+    variance = float((weights * residual**2).sum()) / max(float(weights.sum()) - 9, 1.0)
+    quadratic = _matrix(theta)[:3, :3]
+    along = float(view @ quadratic @ view)
+    sign, logdet = np.linalg.slogdet(quadratic)
+    if not (sign > 0 and along > 0):
+        return 0.0, False
+    g = 0.25 * logdet - 0.75 * math.log(along)
+    try:
+        slope = 0.25 * np.linalg.inv(quadratic) - 0.75 * np.outer(view, view) / along
+        gradient = np.concatenate([np.diagonal(slope), slope[[0, 0, 1], [1, 2, 2]], np.zeros(3)])
+        spread_sq = noise**2 * variance * float(gradient @ np.linalg.solve(normal, gradient))
+    except np.linalg.LinAlgError:
+        return 0.0, False
+    if not (math.isfinite(spread_sq) and spread_sq >= 0):
+        return 0.0, False
+    weight = prior**2 / (prior**2 + spread_sq)
+    return -(1 - weight) * g, True
+
+
+def scale_along(theta: np.ndarray, view: np.ndarray, log_scale: float) -> np.ndarray:
+    """`models.ops.hypotheses.scale_along` for one quadric: stretched by ``exp(log_scale)`` along ``view`` about
+    its near surface; unit norm."""
+    matrix = _matrix(theta)
+    quadratic, half = matrix[:3, :3], matrix[:3, 3]
+    center = -np.linalg.solve(quadratic, half)
+    depth_sq = -(matrix[3, 3] + half @ center)
+    chord = math.sqrt(max(depth_sq / float(view @ quadratic @ view), 0.0))
+    pivot = center - chord * view
+    inverse = np.eye(3) + (math.exp(-log_scale) - 1) * np.outer(view, view)
+    back = np.zeros((4, 4))
+    back[:3, :3] = inverse
+    back[:3, 3] = (np.eye(3) - inverse) @ pivot
+    back[3, 3] = 1.0
+    out = _coefficients(back.T @ matrix @ back)
+    return out / np.linalg.norm(out)
 
 
 def _metric_quadric(center, semiaxes, rotation) -> np.ndarray:

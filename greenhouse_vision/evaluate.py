@@ -134,7 +134,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
     """``--scoring``, ``--no-segment``, ``--fruit``, ``--restarts``, ``--max-crop-extent``, ``--rescale-window``,
-    ``--grazing`` and ``--no-geometric``: the hard fitter's options (read back by `ransac_options`)."""
+    ``--grazing``, ``--no-geometric``, ``--roundness`` and ``--roundness-noise``: the hard fitter's options (read
+    back by `ransac_options`)."""
     parser.add_argument(
         "--scoring",
         choices=("marginal", "count"),
@@ -191,6 +192,22 @@ def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
         help="ransac without its final robust geometric refinement on the crop's points within the threshold (the "
         "refinement costs 1.3-1.6x the time and gives 5-7 %% lower MRVE on the realistic sets, 3-5 %% higher on "
         "the ray-cast ones; docs/results.md)",
+    )
+    parser.add_argument(
+        "--roundness",
+        type=_extent,
+        metavar="SIGMA",
+        help="ransac's round-fruit prior on the depth a view cannot see: the spread (log) among fruit of the depth "
+        "through the centre over the silhouette's mean radius (default 0.1, tomatoes and tangerines); a far, noisy "
+        "fit is drawn towards the silhouette's sphere by the share its own uncertainty leaves; 'none': the fit's "
+        "own depth",
+    )
+    parser.add_argument(
+        "--roundness-noise",
+        type=_number(lambda value: 0 < value < float("inf"), "a positive number"),
+        metavar="K",
+        help="with --roundness: the factor by which the depth's uncertainty exceeds the fit's covariance "
+        "(correlated stereo errors; default 4)",
     )
 
 
@@ -253,6 +270,11 @@ def ransac_options(args: argparse.Namespace) -> dict:
         options["grazing"] = args.grazing
     if getattr(args, "geometric", None) is False:
         options["geometric"] = False
+    roundness = getattr(args, "roundness", None)
+    if roundness is not None:
+        options["roundness"] = None if roundness == "none" else roundness
+    if getattr(args, "roundness_noise", None) is not None:
+        options["roundness_noise"] = args.roundness_noise
     return options
 
 

@@ -558,13 +558,14 @@ def choose_calibration(
 
 # settings added to the fitter over time, with the value that reproduces the fitter from before each existed: a file
 # that lacks one describes that fitter, and a fit at that value needs no warning (``lateral_noise`` only acts with
-# ``grazing`` below 1)
+# ``grazing`` below 1, ``roundness_noise`` only with a ``roundness``)
 _BEFORE_THEY_EXISTED = {
     "grazing": 1.0,
     "rescale_window": 1.0,
     "max_crop_extent": None,
     "restarts": 1,
     "geometric": False,
+    "roundness": None,
 }
 
 
@@ -573,6 +574,8 @@ def _absent_matters(key: str, effective: Mapping) -> bool:
         return effective.get(key) != _BEFORE_THEY_EXISTED[key]
     if key == "lateral_noise":
         return effective.get("grazing", 1.0) < 1.0
+    if key == "roundness_noise":
+        return effective.get("roundness") is not None
     return True
 
 

@@ -46,6 +46,8 @@ from greenhouse_vision.models.ops.hypotheses import (
     inlier_mask,
     ray_noise,
     refit_weights,
+    roundness_shrink,
+    scale_along,
     score_hypotheses,
     silhouette_bound,
     squared_residuals,
@@ -72,6 +74,8 @@ RESCALE_FLOOR = 0.0005
 # restarts of crops with nearby seeds do not share streams
 RESTART_STRIDE = 0x9E3779B97F4A7C15 >> 2
 _SEED_MASK = 2**63 - 1
+# a stand-in quadric (x² + y² + z² − 1) for the rows a batched step leaves alone
+_UNIT_SPHERE = torch.tensor([1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0], dtype=torch.float64)
 
 # The thesis's fitter as written: count scoring at a fixed threshold on every point of the crop, no size prior
 # (what `ransac_naive` and the soft fitter's hard limit are tested against; `RansacEllipsoid(**CLASSIC)`).
@@ -84,6 +88,7 @@ CLASSIC = {
     "rescale": None,
     "max_crop_extent": None,
     "geometric": False,
+    "roundness": None,
 }
 
 # Semi-axis bounds (metres) of the fruit a fitter may return: generous ranges of what is grown, so that a fit never
@@ -158,6 +163,15 @@ class RansacEllipsoid(nn.Module):
             itself over the fit's inliers within τ, at twice their robust σ (`geometric_refine`): the reweighted
             algebraic refits stop at a shrunken ellipsoid on partial noisy views. Ellipsoids, Sampson residual
             only (the numpy twin has the same step); False: the fit as the local optimisation leaves it.
+        roundness: for crops in a camera frame, the spread (log units) among fruit of the depth through the
+            centre along the line of sight over the silhouette's mean radius (0 for a sphere; 0.1: tomatoes and
+            tangerines, `roundness_shrink`). A partial view pins the silhouette but not that depth: after the
+            refinement each fit is stretched along its line of sight, about its near surface, to the posterior
+            mean of that ratio under this prior and the fit's own uncertainty of it (a precise fit keeps its
+            depth, a far noisy one moves towards the silhouette's sphere). None: the fit's own depth.
+        roundness_noise: how much larger than the fit's Gauss–Newton covariance (every point an independent
+            measurement) the uncertainty of that depth is taken to be: a stereo camera's depth errors are
+            correlated across neighbouring pixels, and a fruit is no exact ellipsoid (docs/methods/ransac.md).
         restarts: complete fits per crop (segmentation shared; each from its own seed, ``(seed + r·RESTART_STRIDE)
             mod 2⁶³``, restart 0 being the single fit), answered by the one of the median volume among those that
             found one (the lower median of an even count; restart 0 when none did). On noisy partial views many
@@ -196,6 +210,8 @@ class RansacEllipsoid(nn.Module):
         grazing: float = 1.0,
         lateral_noise: float = 0.5,
         geometric: bool = True,
+        roundness: float | None = 0.1,
+        roundness_noise: float = 4.0,
     ):
         super().__init__()
         if not isinstance(num_hypotheses, int) or num_hypotheses < 1:
@@ -272,6 +288,10 @@ class RansacEllipsoid(nn.Module):
         if not isinstance(geometric, bool):
             raise ValueError(f"geometric must be True or False, got {geometric!r}")
         self.geometric = geometric
+        check_positive("roundness", roundness, allow_none=True)
+        check_positive("roundness_noise", roundness_noise)
+        self.roundness = None if roundness is None else float(roundness)
+        self.roundness_noise = float(roundness_noise)
 
     @property
     def marginal(self) -> bool:
@@ -505,15 +525,21 @@ class RansacEllipsoid(nn.Module):
         return tau.square().to(threshold_sq.dtype)
 
     def _polish(self, fit: EllipsoidFit, points: Tensor, mask: Tensor, window: Tensor | None) -> EllipsoidFit:
-        """The fit, refined by `_geometric` where ``geometric`` is set (ellipsoids, Sampson residual)."""
-        if not (self.geometric and self.dim == 3 and self.residual == "sampson"):
+        """The fit, refined by `_geometric` where ``geometric`` is set (ellipsoids, Sampson residual), then drawn
+        towards a round fruit along the line of sight by `_round` where ``roundness`` is set (ellipsoids)."""
+        if self.dim != 3:
             return fit
-        return self._geometric(fit, points, mask & torch.isfinite(points).all(-1), window)
+        valid = mask & torch.isfinite(points).all(-1)
+        if self.geometric and self.residual == "sampson":
+            fit = self._geometric(fit, points, valid, window)
+        if self.roundness is not None:
+            fit = self._round(fit, points, valid, window)
+        return fit
 
-    def _geometric(self, fit: EllipsoidFit, points: Tensor, valid: Tensor, window: Tensor | None) -> EllipsoidFit:
-        """`geometric_refine` of each found fit on the crop's points within τ of it (``fit.inliers``: all the crop's,
-        not only the component it was fitted on, whose rim the segmentation may have trimmed), at c = 2σ̂ (σ̂ =
-        1.4826 × their median Sampson |r|); a row keeps its fit unless the refined one passes the same filters."""
+    def _inlier_frame(self, fit: EllipsoidFit, points: Tensor, valid: Tensor):
+        """The fit's inliers within τ (``fit.inliers``: all the crop's, not only the component it was fitted on,
+        whose rim the segmentation may have trimmed; an even subset of `GEOMETRIC_POINTS` in a larger crop) in
+        their own normalised frame: ``(prepared, use, design, start)``, ``start`` the fit's quadric there."""
         use = fit.inliers & valid
         if int(use.sum(1).max()) > GEOMETRIC_POINTS:  # a large crop refines on an even subset of its inliers
             thin = even_subset(use, GEOMETRIC_POINTS)
@@ -529,26 +555,57 @@ class RansacEllipsoid(nn.Module):
         transform[:, 3, 3] = 1.0
         matrix = coefficients_to_matrix(fit.coefficients.double().nan_to_num(0.0))
         start = matrix_to_coefficients(transform.transpose(1, 2) @ matrix @ transform)
-        normalized = prepared.normalized.double()
-        design = monomials(normalized)
-        residual = squared_residuals(design, start.unsqueeze(1), "sampson")[:, 0]
-        sigma = 1.4826 * torch.where(use, residual.sqrt(), torch.nan).nanmedian(1).values.nan_to_num(0.0)
-        refined, ok = geometric_refine(normalized, design, start, use, (2 * sigma).square())
+        prepared = replace(prepared, centroid=prepared.centroid.double(), scale=scale)
+        return prepared, use, monomials(prepared.normalized.double()), start
+
+    def _accept(self, fit: EllipsoidFit, coefficients: Tensor, ok: Tensor, prepared, use, window) -> EllipsoidFit:
+        """``fit`` with the rows where ``ok`` and ``coefficients`` (the inliers' normalised frame) pass the fitter's
+        filters replaced by the ellipsoid of ``coefficients``; the rest as they were."""
         extent = None
         if window is not None:
             extent = silhouette_bound(prepared.centroid, prepared.scale, window, self.max_crop_extent)
         limits = (cloud_spread(prepared.normalized, use), extent)
-        ok = ok & fit.found & prepared.enough & self._filter(refined.unsqueeze(1), limits, prepared)[:, 0]
+        ok = ok & fit.found & prepared.enough & self._filter(coefficients.unsqueeze(1), limits, prepared)[:, 0]
         if not bool(ok.any()):
             return fit
-        exact = replace(prepared, centroid=prepared.centroid.double(), scale=scale)
-        other = fit_from_normalized(refined, exact, fit.inliers, ok, fit.num_hypotheses, fit.num_valid_hypotheses)
+        counts = (fit.num_hypotheses, fit.num_valid_hypotheses)
+        other = fit_from_normalized(coefficients, prepared, fit.inliers, ok, *counts)
         ok = other.found & self._plausible(other.semiaxes) & self._inside(other, window)
         if not bool(ok.any()):
             return fit
         other = other.to(fit.volume.dtype)
         other.status, other.num_dropped_points = fit.status, fit.num_dropped_points
         return _replace_rows(fit, ok.nonzero().flatten(), other[ok], torch.ones(int(ok.sum()), dtype=torch.bool))
+
+    def _geometric(self, fit: EllipsoidFit, points: Tensor, valid: Tensor, window: Tensor | None) -> EllipsoidFit:
+        """`geometric_refine` of each found fit on its `_inlier_frame` at c = 2σ̂ (σ̂ = 1.4826 × their median
+        Sampson |r|); a row keeps its fit unless the refined one passes the same filters."""
+        prepared, use, design, start = self._inlier_frame(fit, points, valid)
+        normalized = prepared.normalized.double()
+        residual = squared_residuals(design, start.unsqueeze(1), "sampson")[:, 0]
+        sigma = 1.4826 * torch.where(use, residual.sqrt(), torch.nan).nanmedian(1).values.nan_to_num(0.0)
+        refined, ok = geometric_refine(normalized, design, start, use, (2 * sigma).square())
+        return self._accept(fit, refined, ok, prepared, use, window)
+
+    def _round(self, fit: EllipsoidFit, points: Tensor, valid: Tensor, window: Tensor | None) -> EllipsoidFit:
+        """`roundness_shrink` of each found fit of a crop in a camera frame (the camera at the origin), on its
+        `_inlier_frame`, applied by `scale_along`; a row keeps its fit unless the drawn one passes the filters."""
+        in_camera = torch.isfinite(crop_window(points, valid)).all(-1) & fit.found
+        if not bool(in_camera.any()):
+            return fit
+        prepared, use, design, start = self._inlier_frame(fit, points, valid)
+        center = fit.center.double().nan_to_num(0.0)
+        distance = center.norm(dim=-1, keepdim=True)
+        in_camera = in_camera & (distance.squeeze(-1) > 0)
+        view = center / distance.clamp_min(torch.finfo(torch.float64).tiny)
+        normalized = prepared.normalized.double()
+        log_scale, ok = roundness_shrink(normalized, design, start, use, view, self.roundness, self.roundness_noise)
+        ok = ok & in_camera
+        keep = ok.unsqueeze(-1)  # the other rows get a unit sphere seen along z, whose algebra stays finite
+        start = torch.where(keep, start, _UNIT_SPHERE.to(start))
+        view = torch.where(keep, view, torch.tensor([0.0, 0.0, 1.0], dtype=view.dtype, device=view.device))
+        drawn = scale_along(start, view, log_scale.where(ok, 0.0))
+        return self._accept(fit, drawn, ok, prepared, use, window)
 
     def _ray(self, points: Tensor, mask: Tensor, origin: Tensor):
         """The depth camera's noise model (`RayNoise`) with the camera at ``origin (B, d)`` of the frame the residuals

@@ -42,10 +42,10 @@ def test_a_calibrated_fitter_gives_gv_evaluates_intervals(setup):
             assert result.lower_cm3 is None and result.flagged is None
             continue
         # the API reads points as float32: the geometric refinement's inliers at τ may then differ by a point
-        # from gv-evaluate's float64 fit
+        # from gv-evaluate's float64 fit, and the σ model (quadratic in the fit's features) doubles that at most
         assert result.volume_cm3 == pytest.approx(row["volume_cm3"], rel=1e-3)
         for key in ("calibrated_cm3", "volume_std_cm3", "lower_cm3", "upper_cm3"):
-            assert getattr(result, key) == pytest.approx(row[key], rel=1e-3), key  # (its features from float32 points)
+            assert getattr(result, key) == pytest.approx(row[key], rel=2e-3), key  # (its features from float32 points)
         assert result.lower_cm3 < result.calibrated_cm3 < result.upper_cm3
         assert result.flagged == row["flagged"]
         assert {"lower_cm3", "upper_cm3", "flagged"} <= set(result.to_dict())
@@ -199,6 +199,13 @@ def test_fitter_settings_notes_only_speak_of_calibrated_fitters():
     unrefined = {"fitter_settings": {"ransac": {k: v for k, v in FITTER_DEFAULTS.items() if k != "geometric"}}}
     assert fitter_settings_notes("f.json", {"ransac": None}, unrefined, {**FITTER_DEFAULTS, "geometric": False}) == []
     assert "records no geometric" in fitter_settings_notes("f.json", {"ransac": None}, unrefined)[0]
+    # before the round-fruit prior the fit kept its own depth: silent without the prior (its noise factor then
+    # does nothing), not with it
+    unround = {k: v for k, v in FITTER_DEFAULTS.items() if k not in ("roundness", "roundness_noise")}
+    unround = {"fitter_settings": {"ransac": unround}}
+    assert fitter_settings_notes("f.json", {"ransac": None}, unround, {**FITTER_DEFAULTS, "roundness": None}) == []
+    (note,) = fitter_settings_notes("f.json", {"ransac": None}, unround)
+    assert "records no roundness, roundness_noise" in note and "roundness=0.1, roundness_noise=4.0" in note
     stored = {"fitter_settings": {"ransac": dict(FITTER_DEFAULTS)}}
     assert fitter_settings_notes("f.json", {"direct": None}, {}) == []  # no hard-fitter calibration: nothing
     assert fitter_settings_notes("f.json", {"ransac": None}, stored) == []

@@ -179,6 +179,17 @@ def test_ransac_flags_reach_the_fitter():
     assert not build_methods("ransac", ransac=plain)["ransac"].geometric
     assert not build_methods("ransac", ransac=plain, backend="numpy")["ransac"].fitter.geometric  # the robot's too
     assert build_methods("ransac")["ransac"].geometric  # the default
+    own = evaluate.ransac_options(evaluate.parse_args(["--synthetic", "realistic", "--roundness", "none"]))
+    assert own == {"segment": True, "roundness": None}
+    assert build_methods("ransac", ransac=own)["ransac"].roundness is None
+    assert build_methods("ransac", ransac=own, backend="numpy")["ransac"].fitter.roundness is None
+    strong = evaluate.parse_args(["--synthetic", "realistic", "--roundness", "0.05", "--roundness-noise", "2"])
+    fitter = build_methods("ransac", ransac=evaluate.ransac_options(strong))["ransac"]
+    assert (fitter.roundness, fitter.roundness_noise) == (0.05, 2.0)
+    assert build_methods("ransac")["ransac"].roundness == 0.1  # the default
+    for flag, bad in (("--roundness", "0"), ("--roundness", "round"), ("--roundness-noise", "-1")):
+        with pytest.raises(SystemExit):
+            evaluate.parse_args(["--synthetic", "realistic", flag, bad])
 
 
 @pytest.mark.parametrize(

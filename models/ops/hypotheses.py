@@ -20,6 +20,7 @@ from greenhouse_vision.models.ops.quadric import (
     eigenvalue_range_from_invariants,
     ellipsoid_from_invariants,
     gradient_norm_quadric,
+    matrix_to_coefficients,
     monomials,
     shape_invariants,
 )
@@ -37,7 +38,9 @@ __all__ = [
     "RayNoise",
     "ray_noise",
     "refit_weights",
+    "roundness_shrink",
     "sampson_weights",
+    "scale_along",
     "score_hypotheses",
     "score_hypotheses_naive",
     "silhouette_bound",
@@ -678,3 +681,82 @@ def geometric_refine(
         damping = torch.where(better, damping / 3, damping * 4)
         residual, jacobian = _sampson_jacobian(points, design, theta)
     return theta, usable
+
+
+def roundness_shrink(
+    points: Tensor, design: Tensor, theta: Tensor, use: Tensor, view: Tensor, prior: float, noise: float
+) -> tuple[Tensor, Tensor]:
+    """The round-fruit prior on the depth a partial view cannot see: how much to scale each fit along its line of
+    sight, ``log s (B,)``, and ``ok (B,)`` (False where the fit or its covariance is unusable: ``log s`` 0 there).
+
+    A camera sees a fruit's near side: its silhouette pins the axes across the view, but the depth through the
+    centre rests on the curvature of a noisy cap. The fit's shape along the view is
+    ``g = log(chord / √(silhouette area / π))`` (the half-chord through the centre along the view over the
+    silhouette's mean radius; 0 for a sphere), ``g = ¼ log det A − ¾ log vᵀAv`` for the quadratic part A and the
+    unit view direction v. Fruit are near-round: ``g ~ N(0, prior²)`` among fruit. The fit measures g with the
+    variance ``noise² · ∇gᵀ Σ ∇g``, Σ the Gauss–Newton covariance of the coefficients (Geman–McClure weights at
+    c = 2σ̂ of the Sampson residuals, residual variance from the weighted residuals), ``noise`` the factor by which
+    a camera's correlated depth errors make that covariance optimistic. The posterior mean of g is ``w·g`` with
+    ``w = prior² / (prior² + noise²·var)``: ``log s = −(1 − w)·g``. A precise fit keeps its depth (w → 1), a far,
+    noisy one moves towards the silhouette's sphere.
+
+    Args:
+        points: ``(B, N, 3)`` normalised points; design: their monomials ``(B, N, 10)``; theta: ``(B, 10)`` the
+            fits in that frame (any scale with constant ≠ 0); use: ``(B, N)`` bool, the fit's inliers.
+        view: ``(B, 3)`` unit line of sight to each fit's centre (the camera at the origin of the crop's frame).
+        prior: the spread of g among fruit (log units). noise: the covariance's correction factor.
+    """
+    dtype = torch.float64
+    points, design, view = points.to(dtype), design.to(dtype), view.to(dtype)
+    constant = theta[:, -1:].to(dtype)
+    usable = (constant.abs() > torch.finfo(dtype).eps).squeeze(-1) & (use.sum(-1) > design.shape[-1])
+    theta = -theta.to(dtype) / constant.where(usable.unsqueeze(-1), 1.0)
+    residual, jacobian = _sampson_jacobian(points, design, theta)
+    absolute = torch.where(use, residual.abs(), torch.nan)
+    c_sq = (2 * 1.4826 * absolute.nanmedian(-1).values.nan_to_num(0.0)).square().clamp_min(torch.finfo(dtype).tiny)
+    weights = use.to(dtype) * c_sq.unsqueeze(-1).square() / (residual.square() + c_sq.unsqueeze(-1)).square()
+    free = design.shape[-1] - 1
+    jac = jacobian[..., :free]
+    normal = (jac * weights.unsqueeze(-1)).transpose(1, 2) @ jac  # (B, 9, 9)
+    dof = (weights.sum(-1) - free).clamp_min(1.0)
+    variance = (weights * residual.square()).sum(-1) / dof
+    quadratic = coefficients_to_matrix(theta)[:, :3, :3]
+    along = (view.unsqueeze(1) @ quadratic @ view.unsqueeze(-1)).view(-1)  # vᵀAv
+    sign, logdet = torch.linalg.slogdet(quadratic)
+    usable = usable & (sign > 0) & (along > 0)
+    safe = torch.where(usable.view(-1, 1, 1), quadratic, torch.eye(3, dtype=dtype, device=points.device))
+    along = torch.where(usable, along, 1.0)
+    g = 0.25 * logdet.where(usable, 0.0) - 0.75 * along.log()
+    inverse, _ = torch.linalg.inv_ex(safe)
+    slope = 0.25 * inverse - 0.75 * view.unsqueeze(-1) * view.unsqueeze(-2) / along.view(-1, 1, 1)  # ∂g/∂A
+    gradient = torch.cat(
+        [slope.diagonal(dim1=-2, dim2=-1), slope[:, [0, 0, 1], [1, 2, 2]], torch.zeros_like(slope[:, 0, :])], -1
+    )  # ∂g/∂θ over the 9 free coefficients: a11 a22 a33, then xy xz yz (A_ij = θ/2, twice), linear terms 0
+    solution, info = torch.linalg.solve_ex(normal, gradient.unsqueeze(-1))
+    spread_sq = noise**2 * variance * (gradient.unsqueeze(1) @ solution).view(-1)
+    usable = usable & (info == 0) & torch.isfinite(spread_sq) & (spread_sq >= 0)
+    weight = prior**2 / (prior**2 + spread_sq.where(usable, 0.0))
+    return torch.where(usable, -(1 - weight) * g, 0.0), usable
+
+
+def scale_along(theta: Tensor, view: Tensor, log_scale: Tensor) -> Tensor:
+    """Quadrics ``theta (B, 10)`` stretched by ``exp(log_scale) (B,)`` along ``view (B, 3)`` (unit) about the point
+    where the line of sight through each centre enters it (the near surface stays where the camera saw it; the
+    silhouette is unchanged and the volume scales by the factor). Ellipsoids in (any scale), unit-norm quadrics out."""
+    dtype = theta.dtype
+    matrix = coefficients_to_matrix(theta)
+    quadratic, half = matrix[:, :3, :3], matrix[:, :3, 3]
+    center = -torch.linalg.solve(quadratic, half.unsqueeze(-1)).squeeze(-1)
+    depth_sq = -(matrix[:, 3, 3] + (half * center).sum(-1))  # −f(centre)
+    along = (view.unsqueeze(1) @ quadratic @ view.unsqueeze(-1)).view(-1)
+    chord = (depth_sq / along).clamp_min(0).sqrt()
+    pivot = center - chord.unsqueeze(-1) * view
+    outer = view.unsqueeze(-1) * view.unsqueeze(-2)
+    eye = torch.eye(3, dtype=dtype, device=theta.device)
+    inverse = eye + (torch.exp(-log_scale).view(-1, 1, 1) - 1) * outer  # S⁻¹
+    back = torch.zeros_like(matrix)  # H⁻¹: x = p + S⁻¹(x' − p)
+    back[:, :3, :3] = inverse
+    back[:, :3, 3] = ((eye - inverse) @ pivot.unsqueeze(-1)).squeeze(-1)
+    back[:, 3, 3] = 1.0
+    out = matrix_to_coefficients(back.transpose(1, 2) @ matrix @ back)
+    return out / out.norm(dim=-1, keepdim=True)

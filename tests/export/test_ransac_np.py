@@ -131,6 +131,9 @@ SETTINGS = [
     {"geometric": True},  # the robust geometric refinement on the crop's inliers
     {"geometric": True, "segment": False, "restarts": 2},
     {"geometric": True, "residual": "algebraic"},  # the refinement is the Sampson distance's: not for algebraic
+    {"roundness": None},  # the fit's own depth along the line of sight
+    {"roundness": 0.03, "roundness_noise": 10.0},  # a strong pull towards the silhouette's sphere
+    {"roundness": 0.1, "geometric": False, "restarts": 2},  # the prior without the refinement, per restart
 ]
 
 
@@ -187,7 +190,8 @@ def test_known_answers_on_its_own():
     rng = np.random.default_rng(5)
     semiaxes = (0.04, 0.032, 0.03)
     crop = _surface(rng, 400, noise=0.001, semiaxes=semiaxes, outliers=0.15)
-    fit = RansacNumpy().fit(crop, seed=3)
+    # the fitter's own depth (the round-fruit prior draws this oblate view, short axis to the camera, 6 % rounder)
+    fit = RansacNumpy(roundness=None).fit(crop, seed=3)
     assert fit.found and fit.reason is None
     assert fit.volume == pytest.approx(4 / 3 * math.pi * np.prod(semiaxes), rel=0.05)
     assert fit.semiaxes == pytest.approx(sorted(semiaxes, reverse=True), rel=0.08)
@@ -198,7 +202,7 @@ def test_known_answers_on_its_own():
     clean = RansacNumpy().fit(_surface(rng, 400, noise=0.0003), seed=1)
     assert clean.found and clean.num_hypotheses < 200
     # the same crop and seed give the same fit; fit_many seeds each crop by its own points
-    again = RansacNumpy().fit(crop, seed=3)
+    again = RansacNumpy(roundness=None).fit(crop, seed=3)
     assert again.volume == fit.volume and np.array_equal(again.inliers, fit.inliers)
     alone = RansacNumpy().fit_many([crop])[0]
     beside = RansacNumpy().fit_many([clean_crop := _surface(rng, 300), crop])[1]

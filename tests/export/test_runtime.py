@@ -243,9 +243,9 @@ def test_runtime_parity_with_torch_fails_when_preprocessing_is_perturbed(mildew_
     classifier = MildewClassifier(path, providers=["cpu"])
     paths = [r.path for r in records]
     # The sharp head amplifies float32 noise, by how much depends on the (not bit-reproducible) training run: the
-    # runtime-vs-torch gap was 1e-5 to 1.4e-3 over four runs, a perturbation's 0.008 to 0.29. So parity within
-    # 2e-3, and each perturbation at least that far off and 5× further than this run's own gap.
-    tolerance = 2e-3
+    # runtime-vs-torch gap was 1e-5 to 2.7e-3 over eight runs, a perturbation's 0.008 to 0.45. So parity within
+    # 5e-3, and each perturbation at least that far off and 5× further than this run's own gap.
+    tolerance = 5e-3
     gap = np.abs(classifier.predict(paths) - want).max()
     assert gap <= tolerance, gap
     classifier.preprocessing = {**preprocessing, "mean": preprocessing["std"], "std": preprocessing["mean"]}

@@ -285,8 +285,8 @@ def test_the_geometric_refinement_keeps_exact_fits_and_grows_shrunken_noisy_ones
 
     center, semiaxes, rotation = random_ellipsoids(3, 3, generator)
     points = surface_points(center, semiaxes, rotation, 300, generator, cap=0.3)
-    plain = RansacEllipsoid(num_hypotheses=200, threshold=1e-5, max_crop_extent=None, geometric=False)
-    polished = RansacEllipsoid(num_hypotheses=200, threshold=1e-5, max_crop_extent=None)
+    plain = RansacEllipsoid(num_hypotheses=200, threshold=1e-5, max_crop_extent=None, geometric=False, roundness=None)
+    polished = RansacEllipsoid(num_hypotheses=200, threshold=1e-5, max_crop_extent=None, roundness=None)
     exact = plain(points, generator=torch.Generator().manual_seed(1))
     refined = polished(points, generator=torch.Generator().manual_seed(1))
     assert refined.found.all() and _relative(refined.volume, exact.volume) < 1e-6  # noiseless: nothing to move
@@ -296,12 +296,52 @@ def test_the_geometric_refinement_keeps_exact_fits_and_grows_shrunken_noisy_ones
     seeds = torch.tensor([crop_seed(c) for c in crops])
     true = torch.tensor([c.volume for c in crops], dtype=torch.float64)
     ratios = {}
-    for label, fitter in (("plain", RansacEllipsoid(geometric=False)), ("geometric", RansacEllipsoid())):
+    fitters = {"plain": RansacEllipsoid(geometric=False, roundness=None), "geometric": RansacEllipsoid(roundness=None)}
+    for label, fitter in fitters.items():
         fit = fitter(batch["points"], batch["mask"], seeds=seeds)
         ratios[label] = (fit.volume[fit.found] / true[fit.found]).median()
     assert ratios["plain"] < ratios["geometric"] <= 1.05
     with pytest.raises(ValueError, match="geometric must be True or False"):
         RansacEllipsoid(geometric="yes")
+
+
+def _shadow(fit) -> torch.Tensor:
+    """Each fit's silhouette seen from the origin: its shape matrix projected across the line of sight, as the 3 × 3
+    operator ``Π M Π`` with ``Π = I − v vᵀ`` (no basis of the plane to choose)."""
+    view = fit.center / fit.center.norm(dim=-1, keepdim=True)
+    shape = fit.rotation @ torch.diag_embed(fit.semiaxes.square()) @ fit.rotation.transpose(1, 2)
+    across = torch.eye(3, dtype=view.dtype) - view.unsqueeze(-1) * view.unsqueeze(-2)
+    return across @ shape @ across
+
+
+def test_the_roundness_prior_draws_far_depths_towards_the_silhouette_and_keeps_the_silhouette():
+    from greenhouse_vision.datasets import collate_crops
+    from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+    from greenhouse_vision.trainers.evaluation import crop_seed
+
+    crops = [generate_crop(named_set("realistic"), 0, i) for i in range(24)]
+    batch = collate_crops(crops, dtype=torch.float64)
+    seeds = torch.tensor([crop_seed(c) for c in crops])
+    true = torch.tensor([c.volume for c in crops], dtype=torch.float64)
+    own = RansacEllipsoid(roundness=None)(batch["points"], batch["mask"], seeds=seeds)
+    drawn = RansacEllipsoid()(batch["points"], batch["mask"], seeds=seeds)
+    assert torch.equal(own.found, drawn.found) and torch.equal(own.inliers, drawn.inliers)
+    found = own.found
+    # the depth alone moves: the silhouette seen from the camera stays (to rounding; the volume moves up to 40 %)
+    assert torch.allclose(_shadow(drawn[found]), _shadow(own[found]), rtol=1e-6, atol=1e-12)
+    error = lambda fit: (fit.volume[found] / true[found] - 1).abs().mean()  # noqa: E731
+    assert error(drawn) < 0.85 * error(own)  # D435-like crops: their depths are the noisiest part of the fit
+    # crops not in a camera frame (centred on the origin) have no line of sight: untouched
+    middle = batch["points"].nan_to_num(0.0).sum(1, keepdim=True) / batch["mask"].sum(1).view(-1, 1, 1)
+    centred = batch["points"] - middle
+    a = RansacEllipsoid(roundness=None, max_crop_extent=None)(centred, batch["mask"], seeds=seeds)
+    b = RansacEllipsoid(max_crop_extent=None)(centred, batch["mask"], seeds=seeds)
+    assert a.found.any() and torch.equal(a.volume.nan_to_num(-1.0), b.volume.nan_to_num(-1.0))
+    for bad in (0.0, -0.1, float("inf"), "0.1"):
+        with pytest.raises(ValueError, match="roundness must be a positive finite number"):
+            RansacEllipsoid(roundness=bad)
+    with pytest.raises(ValueError, match="roundness_noise must be a positive finite number"):
+        RansacEllipsoid(roundness_noise=0)
 
 
 def test_the_geometric_refinement_runs_on_the_crops_inliers_at_twice_their_robust_sigma(monkeypatch):
@@ -317,7 +357,7 @@ def test_the_geometric_refinement_runs_on_the_crops_inliers_at_twice_their_robus
     crops = [generate_crop(named_set("realistic"), 0, i) for i in range(4)]
     batch = collate_crops(crops, dtype=torch.float64)
     seeds = torch.tensor([crop_seed(c) for c in crops])
-    plain = RansacEllipsoid(geometric=False)(batch["points"], batch["mask"], seeds=seeds)
+    plain = RansacEllipsoid(geometric=False, roundness=None)(batch["points"], batch["mask"], seeds=seeds)
     seen = {}
     refine = ransac_module.geometric_refine
 
@@ -326,7 +366,7 @@ def test_the_geometric_refinement_runs_on_the_crops_inliers_at_twice_their_robus
         return refine(points, design, coefficients, use, scale_sq, *args)
 
     monkeypatch.setattr(ransac_module, "geometric_refine", spy)
-    RansacEllipsoid()(batch["points"], batch["mask"], seeds=seeds)
+    RansacEllipsoid(roundness=None)(batch["points"], batch["mask"], seeds=seeds)
     from greenhouse_vision.models.ops.sampling import even_subset
 
     inliers = plain.inliers & plain.found.unsqueeze(-1)
@@ -711,7 +751,8 @@ def test_restarts_take_the_lower_median_of_the_found_and_restart_zero_when_none(
         return fit
 
     monkeypatch.setattr(RansacEllipsoid, "_fit", fake)
-    got = RansacEllipsoid(restarts=3, segment=False, geometric=False)(points, mask, seeds=seeds)
+    # the fits as the search left them (the refinement and the roundness prior would refit the planned volumes)
+    got = RansacEllipsoid(restarts=3, segment=False, geometric=False, roundness=None)(points, mask, seeds=seeds)
     assert got.volume.tolist() == [2.0, 4.0, 7.0]
     assert got.found.tolist() == [True, True, False]
 
@@ -867,7 +908,7 @@ def test_a_depth_images_noise_model_fits_its_crops_closer():
     crops = [torch.from_numpy(_depth_image_crop(s, rng)) for s in shapes]
     errors, medians = {}, {}
     for grazing in (1.0, 0.0):
-        fitter = RansacEllipsoid(grazing=grazing, geometric=False)  # the residual alone, not the refinement
+        fitter = RansacEllipsoid(grazing=grazing, geometric=False, roundness=None)  # the residual alone
         fits = [fitter(c[None], seeds=torch.tensor([i])) for i, c in enumerate(crops)]
         assert all(bool(f.found[0]) for f in fits)
         ratio = np.array([float(f.volume[0]) / (4 / 3 * math.pi * np.prod(s)) for f, s in zip(fits, shapes)])

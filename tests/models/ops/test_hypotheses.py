@@ -1,5 +1,7 @@
 """The fitters' hypothesis ops against their one-hypothesis-at-a-time ``_naive`` twins, on real samples."""
 
+import math
+
 import pytest
 import torch
 
@@ -24,7 +26,9 @@ from greenhouse_vision.models.ops.hypotheses import (
     inlier_mask,
     ray_noise,
     refit_weights,
+    roundness_shrink,
     sampson_weights,
+    scale_along,
     score_hypotheses,
     score_hypotheses_naive,
     silhouette_bound,
@@ -418,3 +422,120 @@ def test_geometric_refinement_refuses_what_it_cannot_refine():
     use[1, 5:] = False  # five points cannot fix nine coefficients
     refined, ok = geometric_refine(points, design, start, use, torch.ones(2, dtype=torch.float64))
     assert not ok.any() and torch.equal(refined, start)
+
+
+def _view_shape(theta, view):
+    """``g = log(chord / √(silhouette area / π))`` of one ellipsoid ``theta (10,)`` seen along ``view``, the long
+    way: centre and shape matrix from the quadric, the chord through the centre along the view, and the area of
+    the shadow's ellipse (the shape matrix projected on the plane across the view)."""
+    a11, a22, a33, d, e, f, g, h, i, j = theta
+    quadratic = torch.stack([torch.stack([a11, d / 2, e / 2]), torch.stack([d / 2, a22, f / 2]),
+                             torch.stack([e / 2, f / 2, a33])])  # fmt: skip
+    half = torch.stack([g, h, i]) / 2
+    center = -torch.linalg.solve(quadratic, half)
+    shape = -(j + half @ center) * torch.linalg.inv(quadratic)  # semi-axes² along its eigenvectors
+    chord = 1 / torch.sqrt(view @ torch.linalg.solve(shape, view))
+    across = torch.linalg.svd(torch.eye(3, dtype=theta.dtype) - torch.outer(view, view))[0][:, :2]
+    area = torch.sqrt(torch.linalg.det(across.T @ shape @ across))
+    return torch.log(chord) - 0.5 * torch.log(area)
+
+
+def _roundness_reference(points, theta, view, prior, noise):
+    """`roundness_shrink` of one cloud by autograd: Sampson residuals and their Jacobian, the weighted normal
+    matrix, and the gradient of `_view_shape`."""
+    theta = -theta / theta[-1]
+    free = theta[:-1].clone()
+
+    def residuals(free):
+        full = torch.cat([free, theta[-1:]])
+        design = monomials(points.unsqueeze(0))[0]
+        return (design @ full) / (design @ gradient_norm_quadric(full.unsqueeze(0))[0]).sqrt()
+
+    r = residuals(free)
+    jac = torch.autograd.functional.jacobian(residuals, free)
+    c_sq = (2 * 1.4826 * r.abs().median()).square()
+    w = c_sq**2 / (r.square() + c_sq).square()
+    normal = (jac * w.unsqueeze(-1)).T @ jac
+    variance = (w * r.square()).sum() / (w.sum() - 9)
+    grad = torch.autograd.functional.jacobian(lambda f: _view_shape(torch.cat([f, theta[-1:]]), view), free)
+    spread_sq = noise**2 * variance * grad @ torch.linalg.solve(normal, grad)
+    weight = prior**2 / (prior**2 + spread_sq)
+    return -(1 - weight) * _view_shape(theta, view)
+
+
+def test_roundness_shrink_is_the_posterior_of_the_view_shape(generator):
+    center, semiaxes, rotation = random_ellipsoids(3, 3, generator)
+    clean = surface_points(center, semiaxes, rotation, 300, generator, cap=0.2)  # the camera-facing part
+    noisy = clean + 0.003 * torch.randn(clean.shape, generator=generator, dtype=clean.dtype)
+    prepared = prepare_points(noisy, None, 3, 9)
+    normalized = prepared.normalized.double()
+    design = monomials(normalized)
+    theta = ellipsoid_to_quadric(
+        (center - prepared.centroid) / prepared.scale.unsqueeze(-1), semiaxes / prepared.scale.unsqueeze(-1), rotation
+    )
+    use = torch.ones(noisy.shape[:2], dtype=torch.bool)
+    view = center / center.norm(dim=-1, keepdim=True)
+    log_scale, ok = roundness_shrink(normalized, design, theta, use, view, 0.1, 4.0)
+    assert ok.all()
+    reference = torch.stack([_roundness_reference(normalized[b], theta[b], view[b], 0.1, 4.0) for b in range(3)])
+    assert torch.allclose(log_scale, reference, rtol=1e-6, atol=1e-9)
+    shapes = torch.stack([_view_shape(-theta[b] / theta[b, -1], view[b]) for b in range(3)])
+    assert (log_scale * shapes < 0).all() and (log_scale.abs() < shapes.abs()).all()  # towards round, not past
+    # a sure prior draws every fit to the silhouette's sphere; a vague one, or noiseless points, leave it
+    sure, _ = roundness_shrink(normalized, design, theta, use, view, 1e-6, 4.0)
+    assert torch.allclose(sure, -shapes, atol=1e-6)
+    vague, _ = roundness_shrink(normalized, design, theta, use, view, 1e3, 4.0)
+    assert vague.abs().max() < 1e-6
+    exact = prepare_points(clean, None, 3, 9)
+    start = ellipsoid_to_quadric(
+        (center - exact.centroid) / exact.scale.unsqueeze(-1), semiaxes / exact.scale.unsqueeze(-1), rotation
+    )
+    kept, ok = roundness_shrink(exact.normalized, monomials(exact.normalized.double()), start, use, view, 0.1, 4.0)
+    assert ok.all() and kept.abs().max() < 1e-6
+
+
+def test_roundness_shrink_knows_the_spheroid_and_refuses_what_it_cannot_measure():
+    # an oblate spheroid (a, a, c) seen along its short axis: g = log(c / a), whatever its size
+    points = torch.randn(1, 50, 3, dtype=torch.float64)
+    a, c = 2.0, 1.5
+    theta = torch.tensor([[1 / a**2, 1 / a**2, 1 / c**2, 0, 0, 0, 0, 0, 0, -1.0]], dtype=torch.float64)
+    view = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+    use = torch.ones(1, 50, dtype=torch.bool)
+    sure, ok = roundness_shrink(points, monomials(points), theta, use, view, 1e-6, 1.0)
+    assert ok.all() and float(sure[0]) == pytest.approx(-math.log(c / a), rel=1e-6)
+    bad = theta.repeat(3, 1)
+    bad[0, -1] = 0.0  # no constant
+    bad[1, 2] = -1.0  # a hyperboloid, no ellipsoid
+    few = use.repeat(3, 1)
+    few[2, 10:] = False  # ten points cannot measure nine coefficients and a residual
+    log_scale, ok = roundness_shrink(points.repeat(3, 1, 1), monomials(points).repeat(3, 1, 1), bad, few,
+                                     view.repeat(3, 1), 0.1, 4.0)  # fmt: skip
+    assert not ok.any() and torch.equal(log_scale, torch.zeros(3, dtype=torch.float64))
+
+
+def test_scale_along_stretches_the_depth_and_keeps_the_silhouette_and_the_near_surface(generator):
+    center, semiaxes, rotation = random_ellipsoids(4, 3, generator)
+    theta = ellipsoid_to_quadric(center, semiaxes, rotation)
+    view = center / center.norm(dim=-1, keepdim=True)
+    log_scale = torch.tensor([0.3, -0.2, 0.0, -0.5], dtype=torch.float64)
+    out = scale_along(theta, view, log_scale)
+    assert torch.allclose(out.norm(dim=-1), torch.ones(4, dtype=torch.float64))
+    assert torch.allclose(quadric_volume(out) / quadric_volume(theta), log_scale.exp(), rtol=1e-9)
+    for b in range(4):
+        before, after = _view_shape(theta[b], view[b]), _view_shape(out[b], view[b])
+        assert float(after - before) == pytest.approx(float(log_scale[b]), abs=1e-9)  # the depth, and only it
+        # the near point of the line of sight through the centre stays on the surface, and stays the nearest
+        shape = torch.linalg.inv(rotation[b] @ torch.diag(semiaxes[b] ** -2) @ rotation[b].T)
+        chord = 1 / torch.sqrt(view[b] @ torch.linalg.solve(shape, view[b]))
+        near = center[b] - chord * view[b]
+        design = monomials(near.view(1, 1, 3))[0]
+        assert float(design @ out[b]) == pytest.approx(0.0, abs=1e-12)
+    # a sphere of radius r, 1 m away along z, stretched by 1.5: semi-axes (r, r, 1.5 r), its front where it was
+    r = 0.03
+    sphere = ellipsoid_to_quadric(torch.tensor([[0.0, 0.0, 1.0]]).double(), torch.full((1, 3), r).double(),
+                                  torch.eye(3).double().unsqueeze(0))  # fmt: skip
+    along_z = torch.tensor([[0.0, 0.0, 1.0]]).double()
+    stretched = scale_along(sphere, along_z, torch.tensor([math.log(1.5)]).double())
+    front = torch.tensor([[0.0, 0.0, 1.0 - r + 1.5 * r]]).double()
+    expected = ellipsoid_to_quadric(front, torch.tensor([[r, r, 1.5 * r]]).double(), torch.eye(3).double().unsqueeze(0))
+    assert torch.allclose(stretched, expected / expected.norm(dim=-1, keepdim=True), atol=1e-9)
