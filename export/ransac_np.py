@@ -111,7 +111,7 @@ DEFAULTS = {
     "lateral_noise": 0.5,
     "geometric": True,
     "roundness": 0.1,
-    "roundness_noise": 4.0,
+    "roundness_noise": 3.0,
 }
 MIN_DEPTH = 0.05  # models.ops.hypotheses.MIN_DEPTH
 GEOMETRIC_POINTS = 2048  # models.ransac.GEOMETRIC_POINTS
@@ -284,12 +284,19 @@ class RansacNumpy:
 
     def _polish(self, fit: FitNumpy, points: np.ndarray, finite: np.ndarray, window) -> FitNumpy:
         """`RansacEllipsoid._polish`: the robust geometric refinement on the crop's inliers where ``geometric`` is
-        set, then the round-fruit prior along the line of sight where ``roundness`` is; at each step the fit stays
-        as it was where it found nothing or the new one fails a filter."""
-        if self.geometric and self.residual == "sampson":
-            fit = self._geometric(fit, points, finite, window)
+        set, then the round-fruit prior along the line of sight where ``roundness`` is, on the same inlier frame;
+        at each step the fit stays as it was where it found nothing or the new one fails a filter."""
+        geometric = self.geometric and self.residual == "sampson"
+        if not (fit.found and (geometric or self.roundness is not None)):
+            return fit
+        frame = self._inlier_frame(fit, points, finite)
+        if frame is None:
+            return fit
+        quadric = frame[2]
+        if geometric:
+            fit, quadric = self._geometric(fit, frame, window)
         if self.roundness is not None:
-            fit = self._round(fit, points, finite, window)
+            fit = self._round(fit, points, finite, window, frame, quadric)
         return fit
 
     def _inlier_frame(self, fit: FitNumpy, points: np.ndarray, finite: np.ndarray):
@@ -314,45 +321,44 @@ class RansacNumpy:
         start = _coefficients(transform.T @ metric @ transform)
         return normalized, _monomials(normalized), start, centroid, scale
 
-    def _accept(self, fit: FitNumpy, coeffs: np.ndarray, normalized, centroid, scale: float, window) -> FitNumpy:
-        """``coeffs`` (the inliers' normalised frame) as the fit where they pass the fitter's filters, else ``fit``."""
+    def _accept(self, fit: FitNumpy, coeffs: np.ndarray, normalized, centroid, scale: float, window):
+        """``(fit, taken)``: the ellipsoid of ``coeffs`` (the inliers' normalised frame) where it passes the fitter's
+        filters, else ``fit`` as it was."""
         count = len(normalized)
         context = (np.array([_spread(normalized, np.ones(count, bool))]), np.array([scale]), centroid, window, None)
         if not self._filter(coeffs[None], context)[0]:
-            return fit
+            return fit, False
         other = _ellipsoid(coeffs, centroid, scale, fit.inliers, bool(_is_ellipsoid(coeffs)))
         if not (other.found and self._plausible(other.semiaxes) and self._inside(other, window)):
-            return fit
+            return fit, False
         other.num_hypotheses, other.num_valid_hypotheses = fit.num_hypotheses, fit.num_valid_hypotheses
         other.num_dropped_points, other.extra = fit.num_dropped_points, fit.extra
-        return other
+        return other, True
 
-    def _geometric(self, fit: FitNumpy, points: np.ndarray, finite: np.ndarray, window) -> FitNumpy:
-        """`RansacEllipsoid._geometric` for one crop."""
-        frame = self._inlier_frame(fit, points, finite) if fit.found else None
-        if frame is None:
-            return fit
+    def _geometric(self, fit: FitNumpy, frame, window) -> tuple[FitNumpy, np.ndarray]:
+        """`RansacEllipsoid._geometric` for one crop: the fit and its quadric in the frame."""
         normalized, design, start, centroid, scale = frame
         residual = np.sqrt(_squared_residuals(design, start[None], "sampson")[0])
         sigma = 1.4826 * _lower_median(residual)
         refined, ok = geometric_refine(normalized, design, start, (2 * sigma) ** 2)
-        return self._accept(fit, refined, normalized, centroid, scale, window) if ok else fit
+        if not ok:
+            return fit, start
+        fit, taken = self._accept(fit, refined, normalized, centroid, scale, window)
+        return fit, refined if taken else start
 
-    def _round(self, fit: FitNumpy, points: np.ndarray, finite: np.ndarray, window) -> FitNumpy:
+    def _round(self, fit: FitNumpy, points: np.ndarray, finite: np.ndarray, window, frame, quadric) -> FitNumpy:
         """`RansacEllipsoid._round` for one crop: only a crop in a camera frame (the camera at the origin)."""
-        if not (fit.found and np.isfinite(crop_window(points, finite)).all()):
-            return fit
         distance = float(np.linalg.norm(fit.center))
-        frame = self._inlier_frame(fit, points, finite) if distance > 0 else None
-        if frame is None:
+        in_camera = window is not None or bool(np.isfinite(crop_window(points, finite)).all())  # window: finite
+        if not (fit.found and distance > 0 and in_camera):
             return fit
-        normalized, design, start, centroid, scale = frame
+        normalized, design, _, centroid, scale = frame
         view = fit.center / distance
-        log_scale, ok = roundness_shrink(normalized, design, start, view, self.roundness, self.roundness_noise)
+        log_scale, ok = roundness_shrink(normalized, design, quadric, view, self.roundness, self.roundness_noise)
         if not ok:
             return fit
-        drawn = scale_along(start, view, log_scale)
-        return self._accept(fit, drawn, normalized, centroid, scale, window)
+        drawn = scale_along(quadric, view, log_scale)
+        return self._accept(fit, drawn, normalized, centroid, scale, window)[0]
 
     # ---- one component ------------------------------------------------------------------------------------
 

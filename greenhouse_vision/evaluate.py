@@ -207,7 +207,7 @@ def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
         type=_number(lambda value: 0 < value < float("inf"), "a positive number"),
         metavar="K",
         help="with --roundness: the factor by which the depth's uncertainty exceeds the fit's covariance "
-        "(correlated stereo errors; default 4)",
+        "(correlated stereo errors; default 3)",
     )
 
 

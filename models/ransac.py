@@ -211,7 +211,7 @@ class RansacEllipsoid(nn.Module):
         lateral_noise: float = 0.5,
         geometric: bool = True,
         roundness: float | None = 0.1,
-        roundness_noise: float = 4.0,
+        roundness_noise: float = 3.0,
     ):
         super().__init__()
         if not isinstance(num_hypotheses, int) or num_hypotheses < 1:
@@ -526,14 +526,18 @@ class RansacEllipsoid(nn.Module):
 
     def _polish(self, fit: EllipsoidFit, points: Tensor, mask: Tensor, window: Tensor | None) -> EllipsoidFit:
         """The fit, refined by `_geometric` where ``geometric`` is set (ellipsoids, Sampson residual), then drawn
-        towards a round fruit along the line of sight by `_round` where ``roundness`` is set (ellipsoids)."""
-        if self.dim != 3:
+        towards a round fruit along the line of sight by `_round` where ``roundness`` is set (ellipsoids); both on
+        the same `_inlier_frame` (the refinement keeps the fit's inliers)."""
+        geometric = self.geometric and self.residual == "sampson"
+        if self.dim != 3 or not (geometric or self.roundness is not None):
             return fit
         valid = mask & torch.isfinite(points).all(-1)
-        if self.geometric and self.residual == "sampson":
-            fit = self._geometric(fit, points, valid, window)
+        frame = self._inlier_frame(fit, points, valid)
+        quadric = frame[3]
+        if geometric:
+            fit, quadric = self._geometric(fit, frame, window)
         if self.roundness is not None:
-            fit = self._round(fit, points, valid, window)
+            fit = self._round(fit, points, valid, window, frame, quadric)
         return fit
 
     def _inlier_frame(self, fit: EllipsoidFit, points: Tensor, valid: Tensor):
@@ -558,54 +562,59 @@ class RansacEllipsoid(nn.Module):
         prepared = replace(prepared, centroid=prepared.centroid.double(), scale=scale)
         return prepared, use, monomials(prepared.normalized.double()), start
 
-    def _accept(self, fit: EllipsoidFit, coefficients: Tensor, ok: Tensor, prepared, use, window) -> EllipsoidFit:
-        """``fit`` with the rows where ``ok`` and ``coefficients`` (the inliers' normalised frame) pass the fitter's
-        filters replaced by the ellipsoid of ``coefficients``; the rest as they were."""
+    def _accept(self, fit: EllipsoidFit, coefficients: Tensor, ok: Tensor, prepared, use, window):
+        """``(fit, taken)``: ``fit`` with the rows where ``ok`` and ``coefficients`` (the inliers' normalised frame)
+        pass the fitter's filters replaced by the ellipsoid of ``coefficients`` (``taken (B,)``); the rest as they
+        were."""
         extent = None
         if window is not None:
             extent = silhouette_bound(prepared.centroid, prepared.scale, window, self.max_crop_extent)
         limits = (cloud_spread(prepared.normalized, use), extent)
         ok = ok & fit.found & prepared.enough & self._filter(coefficients.unsqueeze(1), limits, prepared)[:, 0]
         if not bool(ok.any()):
-            return fit
+            return fit, ok
         counts = (fit.num_hypotheses, fit.num_valid_hypotheses)
         other = fit_from_normalized(coefficients, prepared, fit.inliers, ok, *counts)
         ok = other.found & self._plausible(other.semiaxes) & self._inside(other, window)
         if not bool(ok.any()):
-            return fit
+            return fit, ok
         other = other.to(fit.volume.dtype)
         other.status, other.num_dropped_points = fit.status, fit.num_dropped_points
-        return _replace_rows(fit, ok.nonzero().flatten(), other[ok], torch.ones(int(ok.sum()), dtype=torch.bool))
+        rows = ok.nonzero().flatten()
+        return _replace_rows(fit, rows, other[ok], torch.ones(int(ok.sum()), dtype=torch.bool)), ok
 
-    def _geometric(self, fit: EllipsoidFit, points: Tensor, valid: Tensor, window: Tensor | None) -> EllipsoidFit:
+    def _geometric(self, fit: EllipsoidFit, frame, window: Tensor | None) -> tuple[EllipsoidFit, Tensor]:
         """`geometric_refine` of each found fit on its `_inlier_frame` at c = 2σ̂ (σ̂ = 1.4826 × their median
-        Sampson |r|); a row keeps its fit unless the refined one passes the same filters."""
-        prepared, use, design, start = self._inlier_frame(fit, points, valid)
+        Sampson |r|); a row keeps its fit unless the refined one passes the same filters. Returns the fit and each
+        row's quadric in the frame (the refined one where it was taken)."""
+        prepared, use, design, start = frame
         normalized = prepared.normalized.double()
         residual = squared_residuals(design, start.unsqueeze(1), "sampson")[:, 0]
         sigma = 1.4826 * torch.where(use, residual.sqrt(), torch.nan).nanmedian(1).values.nan_to_num(0.0)
         refined, ok = geometric_refine(normalized, design, start, use, (2 * sigma).square())
-        return self._accept(fit, refined, ok, prepared, use, window)
+        fit, taken = self._accept(fit, refined, ok, prepared, use, window)
+        return fit, torch.where(taken.unsqueeze(-1), refined, start)
 
-    def _round(self, fit: EllipsoidFit, points: Tensor, valid: Tensor, window: Tensor | None) -> EllipsoidFit:
-        """`roundness_shrink` of each found fit of a crop in a camera frame (the camera at the origin), on its
-        `_inlier_frame`, applied by `scale_along`; a row keeps its fit unless the drawn one passes the filters."""
-        in_camera = torch.isfinite(crop_window(points, valid)).all(-1) & fit.found
+    def _round(self, fit: EllipsoidFit, points: Tensor, valid: Tensor, window, frame, quadric: Tensor) -> EllipsoidFit:
+        """`roundness_shrink` of each found fit (``quadric``, in the `_inlier_frame` ``frame``) of a crop in a camera
+        frame (the camera at the origin), applied by `scale_along`; a row keeps its fit unless the drawn one passes
+        the filters."""
+        in_camera = torch.isfinite(window if window is not None else crop_window(points, valid)).all(-1) & fit.found
         if not bool(in_camera.any()):
             return fit
-        prepared, use, design, start = self._inlier_frame(fit, points, valid)
+        prepared, use, design, _ = frame
         center = fit.center.double().nan_to_num(0.0)
         distance = center.norm(dim=-1, keepdim=True)
         in_camera = in_camera & (distance.squeeze(-1) > 0)
         view = center / distance.clamp_min(torch.finfo(torch.float64).tiny)
         normalized = prepared.normalized.double()
-        log_scale, ok = roundness_shrink(normalized, design, start, use, view, self.roundness, self.roundness_noise)
+        log_scale, ok = roundness_shrink(normalized, design, quadric, use, view, self.roundness, self.roundness_noise)
         ok = ok & in_camera
         keep = ok.unsqueeze(-1)  # the other rows get a unit sphere seen along z, whose algebra stays finite
-        start = torch.where(keep, start, _UNIT_SPHERE.to(start))
+        quadric = torch.where(keep, quadric, _UNIT_SPHERE.to(quadric))
         view = torch.where(keep, view, torch.tensor([0.0, 0.0, 1.0], dtype=view.dtype, device=view.device))
-        drawn = scale_along(start, view, log_scale.where(ok, 0.0))
-        return self._accept(fit, drawn, ok, prepared, use, window)
+        drawn = scale_along(quadric, view, log_scale.where(ok, 0.0))
+        return self._accept(fit, drawn, ok, prepared, use, window)[0]
 
     def _ray(self, points: Tensor, mask: Tensor, origin: Tensor):
         """The depth camera's noise model (`RayNoise`) with the camera at ``origin (B, d)`` of the frame the residuals

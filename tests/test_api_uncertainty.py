@@ -205,7 +205,7 @@ def test_fitter_settings_notes_only_speak_of_calibrated_fitters():
     unround = {"fitter_settings": {"ransac": unround}}
     assert fitter_settings_notes("f.json", {"ransac": None}, unround, {**FITTER_DEFAULTS, "roundness": None}) == []
     (note,) = fitter_settings_notes("f.json", {"ransac": None}, unround)
-    assert "records no roundness, roundness_noise" in note and "roundness=0.1, roundness_noise=4.0" in note
+    assert "records no roundness, roundness_noise" in note and "roundness=0.1, roundness_noise=3.0" in note
     stored = {"fitter_settings": {"ransac": dict(FITTER_DEFAULTS)}}
     assert fitter_settings_notes("f.json", {"direct": None}, {}) == []  # no hard-fitter calibration: nothing
     assert fitter_settings_notes("f.json", {"ransac": None}, stored) == []

@@ -190,7 +190,7 @@ def test_known_answers_on_its_own():
     rng = np.random.default_rng(5)
     semiaxes = (0.04, 0.032, 0.03)
     crop = _surface(rng, 400, noise=0.001, semiaxes=semiaxes, outliers=0.15)
-    # the fitter's own depth (the round-fruit prior draws this oblate view, short axis to the camera, 6 % rounder)
+    # the fitter's own depth (the round-fruit prior draws this oblate view, short axis to the camera, 3 % rounder)
     fit = RansacNumpy(roundness=None).fit(crop, seed=3)
     assert fit.found and fit.reason is None
     assert fit.volume == pytest.approx(4 / 3 * math.pi * np.prod(semiaxes), rel=0.05)
