@@ -170,8 +170,9 @@ class RansacEllipsoid(nn.Module):
             mean of that ratio under this prior and the fit's own uncertainty of it (a precise fit keeps its
             depth, a far noisy one moves towards the silhouette's sphere). None: the fit's own depth.
         roundness_noise: how much larger than the fit's Gauss–Newton covariance (every point an independent
-            measurement) the uncertainty of that depth is taken to be: a stereo camera's depth errors are
-            correlated across neighbouring pixels, and a fruit is no exact ellipsoid (docs/methods/ransac.md).
+            measurement) the uncertainty of that depth is taken to be: a D4xx's depth carries error along its rays
+            that the fit absorbs and no residual shows, and a fruit is no exact ellipsoid. A property of the camera:
+            3 (default) for a D4xx, 1 for a depth image with independent per-pixel noise (docs/methods/ransac.md).
         restarts: complete fits per crop (segmentation shared; each from its own seed, ``(seed + r·RESTART_STRIDE)
             mod 2⁶³``, restart 0 being the single fit), answered by the one of the median volume among those that
             found one (the lower median of an even count; restart 0 when none did). On noisy partial views many
