@@ -696,7 +696,8 @@ def roundness_shrink(
     unit view direction v. Fruit are near-round: ``g ~ N(0, prior²)`` among fruit. The fit measures g with the
     variance ``noise² · ∇gᵀ Σ ∇g``, Σ the Gauss–Newton covariance of the coefficients (Geman–McClure weights at
     c = 2σ̂ of the Sampson residuals, residual variance from the weighted residuals), ``noise`` the factor by which
-    a camera's correlated depth errors make that covariance optimistic. The posterior mean of g is ``w·g`` with
+    that covariance understates the error on a camera's crops (error along the rays that the fit absorbs and no
+    residual shows, a fruit that is no exact ellipsoid). The posterior mean of g is ``w·g`` with
     ``w = prior² / (prior² + noise²·var)``: ``log s = −(1 − w)·g``. A precise fit keeps its depth (w → 1), a far,
     noisy one moves towards the silhouette's sphere.
 
