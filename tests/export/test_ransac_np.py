@@ -298,3 +298,20 @@ def test_the_extent_bounds_pieces_are_the_torch_fitters(crops):
     behind = SimpleNamespace(center=-fit.center, semiaxes=fit.semiaxes, rotation=fit.rotation)
     assert torch.isinf(torch_ransac.silhouette_widths(behind)).all()
     assert np.isinf(ransac_np.silhouette_widths(-center, semiaxes, rotation)).all()
+
+
+def test_the_roundness_prior_starts_from_the_fit_the_refinement_kept(crops, monkeypatch):
+    """`RansacEllipsoid`'s rule in the twin: a refinement the filters reject leaves the unrefined fit, and the prior
+    starts from that one (the same fits as without the refinement)."""
+    expected = [RansacNumpy(geometric=False).fit(crop, seed) for seed, crop in enumerate(crops)]
+
+    def rejected(points, design, start, scale_sq, iterations=6):  # a 30× longer first axis: no plausible fruit
+        wrong = -start / start[-1]
+        wrong[0] = wrong[0] / 900
+        return wrong, True
+
+    monkeypatch.setattr(ransac_np, "geometric_refine", rejected)
+    got = [RansacNumpy().fit(crop, seed) for seed, crop in enumerate(crops)]
+    assert any(f.found for f in expected)
+    for a, b in zip(got, expected):
+        assert a.found == b.found and (not a.found or a.volume == pytest.approx(b.volume, rel=1e-9))

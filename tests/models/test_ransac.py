@@ -344,6 +344,29 @@ def test_the_roundness_prior_draws_far_depths_towards_the_silhouette_and_keeps_t
         RansacEllipsoid(roundness_noise=0)
 
 
+def test_the_roundness_prior_starts_from_the_fit_the_refinement_kept(monkeypatch):
+    """Where the refinement's answer fails the filters the fit keeps its unrefined ellipsoid, and the prior must start
+    from that one, not from the rejected quadric: the same fits as without the refinement."""
+    from greenhouse_vision.datasets import collate_crops
+    from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+    from greenhouse_vision.trainers.evaluation import crop_seed
+
+    crops = [generate_crop(named_set("realistic"), 0, i) for i in range(6)]
+    batch = collate_crops(crops, dtype=torch.float64)
+    seeds = torch.tensor([crop_seed(c) for c in crops])
+    expected = RansacEllipsoid(geometric=False)(batch["points"], batch["mask"], seeds=seeds)
+
+    def rejected(points, design, start, use, scale_sq, *args):  # a 30× longer first axis: no plausible fruit
+        wrong = start.clone()
+        wrong[:, 0] = wrong[:, 0] / 900
+        return wrong, torch.ones(len(start), dtype=torch.bool)
+
+    monkeypatch.setattr(ransac_module, "geometric_refine", rejected)
+    got = RansacEllipsoid()(batch["points"], batch["mask"], seeds=seeds)
+    assert expected.found.any() and torch.equal(got.found, expected.found)
+    assert torch.allclose(got.volume[got.found], expected.volume[expected.found], rtol=1e-9)
+
+
 def test_the_geometric_refinement_runs_on_the_crops_inliers_at_twice_their_robust_sigma(monkeypatch):
     """What `_geometric` hands `geometric_refine`: every crop point within τ of the fit (not only the segmented
     component's; an even subset of them beyond GEOMETRIC_POINTS), and c = 2 × 1.4826 × their median Sampson
