@@ -770,6 +770,11 @@ def _sampson_jacobian(points: np.ndarray, design: np.ndarray, theta: np.ndarray)
     return value / norm, (design - (value / grad_sq)[:, None] * q) / norm[:, None]
 
 
+def _geman_mcclure_weights(residual: np.ndarray, c_sq: float) -> np.ndarray:
+    """`models.ops.hypotheses._geman_mcclure_weights` for one cloud whose points all count."""
+    return c_sq**2 / (residual**2 + c_sq) ** 2
+
+
 def geometric_refine(points, design, start, scale_sq: float, iterations: int = 6):
     """`models.ops.hypotheses.geometric_refine` for one cloud whose points are all used: ``(10,)``, ``ok``."""
     if abs(start[-1]) <= np.finfo(np.float64).eps or len(points) < len(start):
@@ -786,7 +791,7 @@ def geometric_refine(points, design, start, scale_sq: float, iterations: int = 6
     residual, jacobian = _sampson_jacobian(points, design, theta)
     current, damping = loss(residual), 1e-3
     for _ in range(iterations):
-        weights = c_sq**2 / (residual**2 + c_sq) ** 2
+        weights = _geman_mcclure_weights(residual, c_sq)
         jac = jacobian[:, :-1]
         weighted = jac * weights[:, None]
         normal = weighted.T @ jac
@@ -814,7 +819,7 @@ def roundness_shrink(points, design, theta, view, prior: float, noise: float) ->
     theta = -theta / theta[-1]
     residual, jacobian = _sampson_jacobian(points, design, theta)
     c_sq = max((2 * 1.4826 * _lower_median(np.abs(residual))) ** 2, _TINY)
-    weights = c_sq**2 / (residual**2 + c_sq) ** 2
+    weights = _geman_mcclure_weights(residual, c_sq)
     jac = jacobian[:, :-1]
     normal = (jac * weights[:, None]).T @ jac
     variance = float((weights * residual**2).sum()) / max(float(weights.sum()) - 9, 1.0)

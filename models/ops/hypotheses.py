@@ -620,6 +620,12 @@ def _sampson_jacobian(points: Tensor, design: Tensor, theta: Tensor) -> tuple[Te
     return residual, jacobian
 
 
+def _geman_mcclure_weights(residual: Tensor, mask: Tensor, c_sq: Tensor) -> Tensor:
+    """The IRLS weights ``c⁴ / (r² + c²)²`` of the Geman–McClure loss ``Σ r²/(r² + c²)`` at the residuals ``(B, N)``,
+    0 off ``mask`` (float, ``(B, N)``); ``c_sq (B, 1)``."""
+    return mask * c_sq.square() / (residual.square() + c_sq).square()
+
+
 def geometric_refine(
     points: Tensor, design: Tensor, coefficients: Tensor, use: Tensor, scale_sq: Tensor, iterations: int = 6
 ) -> tuple[Tensor, Tensor]:
@@ -659,7 +665,7 @@ def geometric_refine(
     free = design.shape[-1] - 1
     eye = torch.eye(free, dtype=dtype, device=design.device)
     for _ in range(iterations):
-        weights = weight_mask * c_sq.square() / (residual.square() + c_sq).square()  # IRLS weights of ρ, (B, N)
+        weights = _geman_mcclure_weights(residual, weight_mask, c_sq)  # (B, N)
         jac = jacobian[..., :free]  # the constant stays at −1
         weighted = jac * weights.unsqueeze(-1)
         normal = weighted.transpose(1, 2) @ jac  # (B, 9, 9)
@@ -715,7 +721,7 @@ def roundness_shrink(
     residual, jacobian = _sampson_jacobian(points, design, theta)
     absolute = torch.where(use, residual.abs(), torch.nan)
     c_sq = (2 * 1.4826 * absolute.nanmedian(-1).values.nan_to_num(0.0)).square().clamp_min(torch.finfo(dtype).tiny)
-    weights = use.to(dtype) * c_sq.unsqueeze(-1).square() / (residual.square() + c_sq.unsqueeze(-1)).square()
+    weights = _geman_mcclure_weights(residual, use.to(dtype), c_sq.unsqueeze(-1))
     free = design.shape[-1] - 1
     jac = jacobian[..., :free]
     normal = (jac * weights.unsqueeze(-1)).transpose(1, 2) @ jac  # (B, 9, 9)

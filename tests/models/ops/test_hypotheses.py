@@ -479,6 +479,13 @@ def test_roundness_shrink_is_the_posterior_of_the_view_shape(generator):
     assert ok.all()
     reference = torch.stack([_roundness_reference(normalized[b], theta[b], view[b], 0.1, 4.0) for b in range(3)])
     assert torch.allclose(log_scale, reference, rtol=1e-6, atol=1e-9)
+    # only the points in ``use`` count (for σ̂, the weights and the covariance): the same answer with far points
+    # appended and left out of ``use``
+    far = 3 * torch.randn(3, 40, 3, generator=generator, dtype=normalized.dtype)
+    padded = torch.cat([normalized, far], 1)
+    inside = torch.cat([use, torch.zeros(3, 40, dtype=torch.bool)], 1)
+    masked, _ = roundness_shrink(padded, monomials(padded), theta, inside, view, 0.1, 4.0)
+    assert torch.allclose(masked, log_scale, rtol=1e-9, atol=1e-12)
     shapes = torch.stack([_view_shape(-theta[b] / theta[b, -1], view[b]) for b in range(3)])
     assert (log_scale * shapes < 0).all() and (log_scale.abs() < shapes.abs()).all()  # towards round, not past
     # a sure prior draws every fit to the silhouette's sphere; a vague one, or noiseless points, leave it
