@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from greenhouse_vision.preprocess import read_image, square_resize
+from greenhouse_vision.preprocess import RESIZE_MODES, read_image, resize_image, resize_mode
 
 __all__ = [
     "IMAGE_SUFFIXES",
@@ -31,7 +31,8 @@ __all__ = [
     "balance",
     "class_counts",
     "read_image",
-    "square_resize",
+    "resize_image",
+    "RESIZE_MODES",
     "check_image_size",
     "LeafImages",
 ]
@@ -236,11 +237,17 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 class LeafImages(torch.utils.data.Dataset):
-    """Samples → ``(image (3, S, S) float, label)``, square-resized, augmented, normalised.
+    """Samples → ``(image (3, S, S) float, label)``, brought to the square by `resize_image` (``resize``: the
+    whole image letterboxed by default), augmented, normalised.
 
     ``standard`` is applied to every training copy and ``strong`` after it where a sample says so; both are
     callables on uint8 RGB arrays (albumentations ``Compose``). A file that fails to decode mid-epoch is
     replaced by the next readable sample with a warning instead of stopping training.
+
+    Albumentations draws from generators of its own, which neither ``seed_everything`` nor a data-loader
+    worker's seeding reaches: the suites are seeded here, from ``seed`` in the main process and from the
+    worker's own seed (the loader's base seed, drawn from the seeded torch generator, plus its id) in a worker,
+    so one seed fixes every augmentation and two workers never repeat each other's draws.
     """
 
     def __init__(
@@ -251,9 +258,14 @@ class LeafImages(torch.utils.data.Dataset):
         strong: Callable | None = None,
         mean: Sequence[float] = IMAGENET_MEAN,
         std: Sequence[float] = IMAGENET_STD,
+        resize: str = "letterbox",
+        seed: int = 0,
     ):
         self.samples = [s if isinstance(s, Sample) else Sample(s) for s in samples]
         self.image_size = check_image_size(image_size)
+        self.resize = resize_mode(resize)
+        self.seed = seed
+        self._seeded_for: tuple | None = None
         self.standard, self.strong = standard, strong
         self.mean = torch.tensor(mean).view(3, 1, 1)
         self.std = torch.tensor(std).view(3, 1, 1)
@@ -262,10 +274,23 @@ class LeafImages(torch.utils.data.Dataset):
         return len(self.samples)
 
     def load(self, index: int) -> np.ndarray:
-        """The square-resized uint8 image of sample ``index`` before augmentation."""
-        return square_resize(read_image(self.samples[index].record.path), self.image_size)
+        """The resized ``(S, S, 3)`` uint8 image of sample ``index`` before augmentation."""
+        return resize_image(read_image(self.samples[index].record.path), self.image_size, self.resize)
+
+    def _seed_augmentations(self) -> None:
+        """Seed the suites once per process: ``seed`` in the main one, the worker's seed in a worker."""
+        info = torch.utils.data.get_worker_info()
+        key = ("main",) if info is None else (info.id, info.seed)
+        if key == self._seeded_for:
+            return
+        seed = self.seed if info is None else info.seed
+        for offset, suite in enumerate((self.standard, self.strong)):
+            if hasattr(suite, "set_random_seed"):
+                suite.set_random_seed((seed + offset) % 2**32)
+        self._seeded_for = key
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, int]:
+        self._seed_augmentations()
         for attempt in range(len(self.samples)):
             current = (index + attempt) % len(self.samples)
             try:

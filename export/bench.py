@@ -195,7 +195,8 @@ _TASKS = {
         batch_key="batch",
         inputs=lambda batch, plan: _frames(batch, plan, seed=batch),
         describe=lambda plan, model: (
-            f"{plan['frame_hw'][1]}×{plan['frame_hw'][0]} frame → {model.image_size}×{model.image_size}"
+            f"{plan['frame_hw'][1]}×{plan['frame_hw'][0]} frame → {model.image_size}×{model.image_size} "
+            f"({model.resize})"
         ),
         feeds=lambda model, frames: {"image": model.prepare(frames)},
         call="run",

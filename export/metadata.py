@@ -9,7 +9,8 @@ Every value is a string; structured values are JSON. Keys:
 ``outputs``         same, for the outputs
 ``preprocessing``   volume: ``num_points``, ``min_points``, ``max_points``, ``centring``, ``subsample``,
                     ``padding`` (``repeat`` or ``mask``, see `preprocess.pad_crops`), ``test_rotations``;
-                    mildew: ``image_size``, ``resize``, ``color``, ``scale``, ``mean``, ``std``, ``layout``
+                    mildew: ``image_size``, ``resize`` (``letterbox``, ``stretch`` or ``centre_crop``; files
+                    from before the mode: centre-crop), ``color``, ``scale``, ``mean``, ``std``, ``layout``
 ``class_names``     mildew: the two class names, index order; volume: ``[]``
 ``units``           e.g. ``{"points": "m", "volume": "m^3", "semiaxes": "m"}``
 ``decision_threshold``  mildew: P(mildew) threshold chosen on validation

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from greenhouse_vision.export import metadata as meta
-from greenhouse_vision.preprocess import MIN_POINTS, normalise_images
+from greenhouse_vision.preprocess import MIN_POINTS, normalise_images, resize_mode
 
 __all__ = [
     "MAX_POINTS",
@@ -286,7 +286,7 @@ def _mildew_exportable(loaded) -> Exportable:
             "outputs": [{"name": "probabilities", "shape": ["B", 2], "dtype": "float32"}],
             "preprocessing": {
                 "image_size": size,
-                "resize": "centre-crop to a square, then resize (OpenCV INTER_AREA shrinking, INTER_LINEAR enlarging)",
+                "resize": resize_mode(hparams.get("resize")),
                 "color": "RGB",
                 "scale": 1 / 255,
                 "mean": list(hparams["mean"]),

@@ -32,7 +32,8 @@ from greenhouse_vision.preprocess import (
     normalise_images,
     pad_crops,
     read_image,
-    square_resize,
+    resize_image,
+    resize_mode,
     units_problem,
 )
 from greenhouse_vision.uncertainty import Calibration, feature_table, regressor_features
@@ -259,6 +260,7 @@ class MildewClassifier(OnnxModel):
         super().__init__(path, providers, threads)
         self.preprocessing = self.metadata["preprocessing"]
         self.image_size = int(self.preprocessing["image_size"])
+        self.resize = resize_mode(self.preprocessing.get("resize"))
         self.class_names = list(self.metadata.get("class_names") or [])
         self.threshold = float(self.metadata.get("decision_threshold", 0.5))
         self.batch_size = batch_size
@@ -266,7 +268,7 @@ class MildewClassifier(OnnxModel):
     def prepare(self, images) -> np.ndarray:
         """Images → the normalised ``(B, 3, S, S)`` float32 batch, exactly as in training."""
         arrays = [_as_rgb(image, i) for i, image in enumerate(_as_list(images))]
-        squares = [square_resize(a, self.image_size) for a in arrays]
+        squares = [resize_image(a, self.image_size, self.resize) for a in arrays]
         return normalise_images(squares, self.preprocessing["mean"], self.preprocessing["std"])
 
     def predict_proba(self, images) -> np.ndarray:

@@ -271,10 +271,11 @@ class _CheckpointModel(Model):
         return _regressor_volumes(self.trained.run_feeds({"points": points, "mask": mask}), crops)
 
     def _p_mildew(self, images):
-        from greenhouse_vision.preprocess import normalise_images, square_resize
+        from greenhouse_vision.preprocess import normalise_images, resize_image, resize_mode
 
         hparams = self.trained.hparams
-        squares = [square_resize(image, int(hparams["image_size"])) for image in images]
+        size, mode = int(hparams["image_size"]), resize_mode(hparams.get("resize"))
+        squares = [resize_image(image, size, mode) for image in images]
         feeds = {"image": normalise_images(squares, hparams["mean"], hparams["std"])}
         return self.trained.run_feeds(feeds)["probabilities"][:, 1]
 

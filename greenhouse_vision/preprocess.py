@@ -14,7 +14,9 @@ import numpy as np
 __all__ = [
     "MIN_POINTS",
     "read_image",
-    "square_resize",
+    "RESIZE_MODES",
+    "resize_mode",
+    "resize_image",
     "normalise_images",
     "check_points",
     "crop_indices",
@@ -42,20 +44,64 @@ def read_image(path: str | Path) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
-def square_resize(image: np.ndarray, size: int) -> np.ndarray:
-    """Centre-crop to a square, then resize to ``size × size`` (area interpolation when shrinking)."""
+RESIZE_MODES = ("letterbox", "stretch", "centre_crop")
+
+
+def resize_mode(value: str | None) -> str:
+    """A checked resize mode; ``None`` and the description older files carry mean ``centre_crop`` (what every
+    model was trained with before the mode existed)."""
+    if value is None or (isinstance(value, str) and value.startswith("centre-crop to a square")):
+        return "centre_crop"
+    if value not in RESIZE_MODES:
+        raise ValueError(f"unknown resize mode {value!r}; valid modes: {list(RESIZE_MODES)}")
+    return value
+
+
+def resize_image(image: np.ndarray, size: int, mode: str = "letterbox") -> np.ndarray:
+    """An ``(H, W, 3)`` uint8 image → ``(size, size, 3)``: the one image preparation of training, evaluation,
+    prediction and the robot's runtime.
+
+    Modes:
+        ``letterbox``: the whole image, aspect kept, scaled so its longer side is ``size`` and centred on black
+        (zero) padding, the fill the augmentation's affine borders use too.
+        ``stretch``: the whole image, resized to the square (aspect changed).
+        ``centre_crop``: the central square only, then resized; a 4:3 photo loses a quarter of its width, a
+        16:9 frame 44 % (the reference thesis's "Resizing" of its 1920×1080 robot frames).
+
+    OpenCV area interpolation when shrinking, bilinear when enlarging.
+
+    Raises:
+        ValueError: not an (H, W, 3) array, an empty image, or an unknown mode.
+    """
     import cv2
 
+    image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3:
         raise ValueError(f"expected an (H, W, 3) RGB image, got shape {image.shape}")
     height, width = image.shape[:2]
-    side = min(height, width)
-    top, left = (height - side) // 2, (width - side) // 2
-    square = image[top : top + side, left : left + side]
-    if side == size:
-        return np.ascontiguousarray(square)
-    interpolation = cv2.INTER_AREA if side > size else cv2.INTER_LINEAR
-    return cv2.resize(square, (size, size), interpolation=interpolation)
+    if height == 0 or width == 0:
+        raise ValueError(f"the image is empty ({height}×{width} pixels)")
+    mode = resize_mode(mode)
+    if mode == "centre_crop":
+        side = min(height, width)
+        top, left = (height - side) // 2, (width - side) // 2
+        image, height, width = image[top : top + side, left : left + side], side, side
+    if mode == "letterbox" and height != width:
+        scale = size / max(height, width)
+        new_height, new_width = max(1, round(height * scale)), max(1, round(width * scale))
+    else:
+        new_height = new_width = size
+    if (new_height, new_width) == (height, width):
+        resized = np.ascontiguousarray(image)
+    else:
+        interpolation = cv2.INTER_AREA if new_height * new_width < height * width else cv2.INTER_LINEAR
+        resized = cv2.resize(image, (new_width, new_height), interpolation=interpolation)
+    if (new_height, new_width) == (size, size):
+        return resized
+    out = np.zeros((size, size, 3), resized.dtype)
+    top, left = (size - new_height) // 2, (size - new_width) // 2
+    out[top : top + new_height, left : left + new_width] = resized
+    return out
 
 
 def normalise_images(images: Sequence[np.ndarray], mean: Sequence[float], std: Sequence[float]) -> np.ndarray:

@@ -12,7 +12,7 @@ from greenhouse_vision.preprocess import (
     pad_crops,
     read_image,
     resample_points,
-    square_resize,
+    resize_image,
     units_problem,
 )
 
@@ -68,16 +68,16 @@ def test_units_problem_bounds():
     assert units_problem(np.zeros((1, 3))) is None  # too few points to judge
 
 
-def test_square_resize_and_normalise_known_pixels(tmp_path):
+def test_centre_crop_resize_and_normalise_known_pixels(tmp_path):
     import cv2
 
     image = np.zeros((4, 8, 3), np.uint8)
     image[:, 2:6] = (10, 20, 30)  # the central square
-    square = square_resize(image, 4)
+    square = resize_image(image, 4, "centre_crop")
     assert square.shape == (4, 4, 3) and (square == (10, 20, 30)).all()  # centre-cropped, no resize needed
-    assert square_resize(image, 2).shape == (2, 2, 3)
+    assert resize_image(image, 2, "centre_crop").shape == (2, 2, 3)
     with pytest.raises(ValueError, match=r"expected an \(H, W, 3\) RGB image"):
-        square_resize(np.zeros((4, 4)), 2)
+        resize_image(np.zeros((4, 4)), 2, "centre_crop")
     out = normalise_images([square], (0.1, 0.2, 0.3), (0.5, 0.25, 0.125))
     expected = [(10 / 255 - 0.1) / 0.5, (20 / 255 - 0.2) / 0.25, (30 / 255 - 0.3) / 0.125]
     np.testing.assert_allclose(out[0, :, 0, 0], expected, rtol=1e-6)  # float32 arithmetic
@@ -89,12 +89,12 @@ def test_square_resize_and_normalise_known_pixels(tmp_path):
 
 
 def test_edges_a_mutation_probe_found():
-    # square_resize: portrait images are cropped top and bottom, and only 3 channels are accepted
+    # centre_crop: portrait images are cropped top and bottom, and only 3 channels are accepted
     portrait = np.zeros((8, 4, 3), np.uint8)
     portrait[2:6] = 200
-    assert (square_resize(portrait, 4) == 200).all()
+    assert (resize_image(portrait, 4, "centre_crop") == 200).all()
     with pytest.raises(ValueError, match="RGB image"):
-        square_resize(np.zeros((4, 4, 4), np.uint8), 2)
+        resize_image(np.zeros((4, 4, 4), np.uint8), 2, "centre_crop")
     # normalise keeps a non-square image's height and width
     assert normalise_images([np.zeros((2, 5, 3), np.uint8)], (0, 0, 0), (1, 1, 1)).shape == (1, 3, 2, 5)
     # check_points: more than the minimum is fine, a fourth coordinate is not
@@ -127,18 +127,18 @@ def test_more_edges_for_the_second_mutation_run():
     # an odd size difference: the crop starts at ⌊(W − H) / 2⌋ (one more column dropped on the right)
     image = np.zeros((3, 6, 3), np.uint8)
     image[:, :, 0] = np.arange(6)
-    square = square_resize(image, 3)
+    square = resize_image(image, 3, "centre_crop")
     assert square[0, :, 0].tolist() == [1, 2, 3]
     tall = np.zeros((6, 3, 3), np.uint8)
     tall[:, :, 1] = np.arange(6)[:, None]
-    assert square_resize(tall, 3)[:, 0, 1].tolist() == [1, 2, 3]
+    assert resize_image(tall, 3, "centre_crop")[:, 0, 1].tolist() == [1, 2, 3]
     # enlarging: linear interpolation of a square (not area), shrinking: area (the mean of each 2×2 block)
     block = np.zeros((4, 4, 3), np.uint8)
     block[:2, :2] = 100
-    assert square_resize(block, 2)[..., 0].tolist() == [[100, 0], [0, 0]]
+    assert resize_image(block, 2, "centre_crop")[..., 0].tolist() == [[100, 0], [0, 0]]
     ramp = np.zeros((2, 2, 3), np.uint8)
     ramp[:, 1] = 200
-    assert square_resize(ramp, 4)[0, :, 0].tolist() == [0, 50, 150, 200]
+    assert resize_image(ramp, 4, "centre_crop")[0, :, 0].tolist() == [0, 50, 150, 200]
     # two points are enough to judge the units
     assert "millimetres" in units_problem(np.array([[0.0, 0.0, 0.0], [40.0, 40.0, 40.0]]))
 
@@ -164,14 +164,14 @@ def test_units_at_their_exact_bounds_and_odd_inputs():
 
 def test_shapes_that_are_not_images_or_crops():
     with pytest.raises(ValueError, match="RGB image"):
-        square_resize(np.zeros((4, 4, 3, 3), np.uint8), 2)
+        resize_image(np.zeros((4, 4, 3, 3), np.uint8), 2, "centre_crop")
     for wrong in (np.zeros(3), np.zeros((20, 3, 3)), np.zeros((2, 3, 3))):
         with pytest.raises(ValueError, match=r"must have shape \(N, 3\)"):
             check_points(wrong)
     # shrinking by 3: area interpolation averages each 3×3 block (linear would sample its centre pixel)
     image = np.zeros((6, 6, 3), np.uint8)
     image[0, 0] = 90
-    assert square_resize(image, 2)[..., 0].tolist() == [[10, 0], [0, 0]]
+    assert resize_image(image, 2, "centre_crop")[..., 0].tolist() == [[10, 0], [0, 0]]
 
 
 def test_what_the_second_runs_last_survivors_asked_for():
@@ -184,4 +184,77 @@ def test_what_the_second_runs_last_survivors_asked_for():
     tiny = np.repeat(np.array([[0, 0, 1.0], [0.001, 0.001, 1.001]]), 20, axis=0)
     assert units_problem(tiny).startswith("median extent 1 mm is smaller")
     with pytest.raises(ValueError, match="RGB image"):
-        square_resize(np.zeros((4, 4, 2), np.uint8), 2)
+        resize_image(np.zeros((4, 4, 2), np.uint8), 2, "centre_crop")
+
+
+def test_letterbox_known_pixels_landscape_portrait_and_wide():
+    landscape = np.full((6, 8, 3), 100, np.uint8)
+    out = resize_image(landscape, 8)  # letterbox by default: scale 1, rows 1–6 hold the photo
+    assert out.shape == (8, 8, 3)
+    assert (out[1:7] == 100).all() and (out[0] == 0).all() and (out[7] == 0).all()
+    portrait = np.full((8, 6, 3), 50, np.uint8)
+    out = resize_image(portrait, 8, "letterbox")
+    assert (out[:, 1:7] == 50).all() and (out[:, 0] == 0).all() and (out[:, 7] == 0).all()
+    wide = np.full((9, 16, 3), 200, np.uint8)  # 16:9: 9 rows centred at ⌊(16 − 9) / 2⌋ = 3
+    out = resize_image(wide, 16, "letterbox")
+    assert (out[3:12] == 200).all() and (out[:3] == 0).all() and (out[12:] == 0).all()
+    # shrinking a 4:3 photo by 2: the area mean of each 2×2 block, 3 rows of 4, the odd pad row at the bottom
+    ramp = np.zeros((6, 8, 3), np.uint8)
+    ramp[:, :, 0] = np.repeat([0, 40, 80, 120], 2) + np.repeat([0, 2, 4], 2)[:, None]
+    out = resize_image(ramp, 4)
+    assert out[:3, :, 0].tolist() == [[0, 40, 80, 120], [2, 42, 82, 122], [4, 44, 84, 124]] and (out[3] == 0).all()
+    square = np.arange(48, dtype=np.uint8).reshape(4, 4, 3)
+    np.testing.assert_array_equal(resize_image(square, 4), square)  # a square photo: the same in every mode
+    np.testing.assert_array_equal(resize_image(square, 4, "stretch"), square)
+
+
+def test_stretch_keeps_every_column_and_mode_errors():
+    image = np.zeros((4, 8, 3), np.uint8)
+    image[:, :2] = 255  # the left quarter
+    out = resize_image(image, 4, "stretch")
+    assert out.shape == (4, 4, 3) and (out[:, 0] == 255).all() and (out[:, 2:] == 0).all()
+    assert (resize_image(image, 4, "centre_crop") == 0).all()  # the centre crop never sees it
+    with pytest.raises(ValueError, match=r"unknown resize mode 'pad'; valid modes: \['letterbox', 'stretch'"):
+        resize_image(image, 4, "pad")
+    with pytest.raises(ValueError, match=r"the image is empty \(0×0 pixels\)"):
+        resize_image(np.zeros((0, 0, 3), np.uint8), 4)
+
+
+def test_older_files_without_a_mode_read_as_centre_crop():
+    from greenhouse_vision.preprocess import resize_mode
+
+    assert resize_mode(None) == "centre_crop"
+    old = "centre-crop to a square, then resize (OpenCV INTER_AREA shrinking, INTER_LINEAR enlarging)"
+    assert resize_mode(old) == "centre_crop"
+    assert [resize_mode(m) for m in ("letterbox", "stretch", "centre_crop")] == ["letterbox", "stretch", "centre_crop"]
+
+
+def _outer_tenth_pixels(height: int, width: int) -> list[tuple[int, int]]:
+    """Pixels of an image's left and right tenths: corners, edge midpoints and the tenths' inner columns."""
+    tenth = max(1, width // 10)
+    columns = (0, tenth - 1, width - tenth, width - 1)
+    return [(row, column) for column in columns for row in (0, height // 2, height - 1)]
+
+
+@pytest.mark.parametrize("height, width", [(240, 320), (180, 320), (320, 240), (1080, 1920)])
+@pytest.mark.parametrize("mode", ["letterbox", "stretch"])
+def test_every_pixel_of_the_outer_tenths_reaches_the_network(height, width, mode):
+    """A spot the size of one network pixel (a single photo pixel at 320 px; at 1920 px one photo pixel is 1/900
+    of a network pixel and rounds away in uint8) anywhere in the outer tenths changes what the network sees."""
+    rng = np.random.default_rng(height + width)
+    image = rng.integers(40, 200, (height, width, 3), dtype=np.uint8)
+    block = -(-max(height, width) // 64) if max(height, width) > 320 else 1
+    reference = resize_image(image, 64, mode)
+
+    def spotted(row, column):
+        changed = image.copy()
+        top, left = min(row, height - block), min(column, width - block)
+        changed[top : top + block, left : left + block] = 255
+        return changed
+
+    for row, column in _outer_tenth_pixels(height, width):
+        assert not np.array_equal(resize_image(spotted(row, column), 64, mode), reference), (mode, row, column)
+    # and the check can fail: a centre crop discards the left tenth of a landscape photo, the top of a portrait one
+    row, column = (height // 2, 0) if width > height else (0, width // 2)
+    centre = resize_image(image, 64, "centre_crop")
+    assert np.array_equal(resize_image(spotted(row, column), 64, "centre_crop"), centre)

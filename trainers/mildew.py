@@ -25,6 +25,7 @@ from greenhouse_vision.datasets.augment import AugmentConfig, standard_suite, st
 from greenhouse_vision.datasets.leaves import (
     IMAGENET_MEAN,
     IMAGENET_STD,
+    RESIZE_MODES,
     VARIANTS,
     LeafImages,
     balance,
@@ -36,6 +37,7 @@ from greenhouse_vision.datasets.leaves import (
 from greenhouse_vision.datasets.synthetic.leaves import SyntheticLeafSpec, write_synthetic_leaves
 from greenhouse_vision.models import build_model, list_models
 from greenhouse_vision.models.checkpoint import load_weights
+from greenhouse_vision.preprocess import resize_mode
 from greenhouse_vision.trainers.checkpoints import model_state_dict
 from greenhouse_vision.trainers.common import CheckpointConfig, OptimConfig, RunConfig, build_optimizer, make_loader
 from greenhouse_vision.trainers.config import to_dict
@@ -73,7 +75,10 @@ class MildewDataConfig:
 
     ``source``: an image folder or ``labels.csv``; empty uses the synthetic leaves. ``classes`` maps folder
     names / labels to ``negative`` and ``positive``. ``consensus``: an optional extra labelled set (e.g. the
-    experts' consensus images) tested separately.
+    experts' consensus images) tested separately. ``resize``: how a photo becomes the network's square
+    (`greenhouse_vision.preprocess.resize_image`): ``letterbox`` (the whole photo, aspect kept, padded),
+    ``stretch`` (the whole photo, aspect changed) or ``centre_crop`` (the central square only: the reference
+    thesis's "Resizing", kept so its tables can be compared).
     """
 
     source: str | None = None
@@ -83,6 +88,7 @@ class MildewDataConfig:
     )
     class_names: tuple[str, str] = ("healthy", "powdery_mildew")
     image_size: int = 1056
+    resize: str = "letterbox"
     variant: str = "augment"
     split: tuple[float, float, float] = (0.75, 0.15, 0.10)
     split_seed: int = 0
@@ -105,6 +111,8 @@ class MildewConfig(RunConfig):
 
     def __post_init__(self):
         check_image_size(self.data.image_size)
+        if self.data.resize not in RESIZE_MODES:
+            raise ValueError(f"unknown data.resize {self.data.resize!r}; valid modes: {list(RESIZE_MODES)}")
         if self.data.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.data.variant!r}; valid variants: {list(VARIANTS)}")
 
@@ -131,6 +139,7 @@ def load(checkpoint: dict, path: str | Path) -> TrainedModel:
     if "decision_threshold" not in hparams:
         threshold = checkpoint["state_dict"].get("decision_threshold")
         hparams["decision_threshold"] = 0.5 if threshold is None else float(threshold)
+    hparams["resize"] = resize_mode(hparams.get("resize"))  # checkpoints from before the mode were centre-cropped
     return _trained(network.eval(), hparams, str(path), trained=True)
 
 
@@ -139,6 +148,7 @@ def untrained(config: MildewConfig) -> TrainedModel:
     hparams = {
         "model": asdict(config.model),
         "image_size": config.data.image_size,
+        "resize": config.data.resize,
         "class_names": config.data.class_names,
         "mean": IMAGENET_MEAN,
         "std": IMAGENET_STD,
@@ -186,12 +196,12 @@ class MildewDataModule(L.LightningDataModule):
         samples = balance(train, c.variant, self.seed, c.strong_copies, c.strong_negative_fraction)
         self.counts = class_counts({"train": train, f"train ({c.variant})": samples, "val": val, "test": test})
         standard, strong = standard_suite(c.augment), strong_suite(c.augment)
-        self.train_set = LeafImages(samples, c.image_size, standard, strong)
-        self.val_set = LeafImages(val, c.image_size)
-        self.test_set = LeafImages(test, c.image_size)
+        self.train_set = LeafImages(samples, c.image_size, standard, strong, resize=c.resize, seed=self.seed)
+        self.val_set = LeafImages(val, c.image_size, resize=c.resize)
+        self.test_set = LeafImages(test, c.image_size, resize=c.resize)
         if c.consensus:
             consensus = index_images(c.consensus, c.classes, verify=c.verify)
-            self.consensus_set = LeafImages(consensus, c.image_size)
+            self.consensus_set = LeafImages(consensus, c.image_size, resize=c.resize)
             self.counts["consensus"] = class_counts({"consensus": consensus})["consensus"]
         self._report()
 
@@ -253,6 +263,7 @@ class MildewTask(L.LightningModule):
         std: tuple = IMAGENET_STD,
         config: dict | None = None,
         decision_threshold: float = 0.5,
+        resize: str = "letterbox",
     ):
         super().__init__()
         self.save_hyperparameters()
@@ -271,6 +282,7 @@ class MildewTask(L.LightningModule):
             model=asdict(config.model),
             optim=asdict(config.optim),
             image_size=config.data.image_size,
+            resize=config.data.resize,
             class_names=tuple(config.data.class_names),
             test_sets=test_sets,
             config=to_dict(config),
@@ -403,7 +415,8 @@ def classify_images(checkpoint: str | Path, source: str | Path, batch_size: int 
     model, hparams = trained.network, trained.hparams
     data = hparams["config"]["data"]
     records = index_images(source, data["classes"], verify=True)
-    dataset = LeafImages(records, hparams["image_size"], mean=hparams["mean"], std=hparams["std"])
+    resize = resize_mode(hparams.get("resize"))  # checkpoints from before the mode were centre-cropped
+    dataset = LeafImages(records, hparams["image_size"], mean=hparams["mean"], std=hparams["std"], resize=resize)
     metrics = _binary_metrics()
     probabilities = []
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size)

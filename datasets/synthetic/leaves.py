@@ -7,6 +7,11 @@ white too). Positive leaves carry 1–8 powdery patches of varying size and dens
 dots. Images are blurred, noised and JPEG-compressed. Each leaf is rendered in ``views_per_leaf`` poses and
 lights; its id is the ``group`` so that a split keeps all views of one leaf together.
 
+Photos are not all square: each view takes one of ``aspects`` (width / height; ``image_size`` is the longer
+side), and in a non-square view the leaf lies, with probability ``border_fraction``, along the long axis with
+its powdery patches (or, on a healthy leaf, its middle) in the outer tenth of the frame — where a centre crop to
+a square would cut them away. Healthy and diseased leaves are placed alike, so the position tells nothing.
+
 Image ``i`` depends only on ``(seed, i)``.
 """
 
@@ -24,7 +29,7 @@ from tqdm import tqdm
 __all__ = ["SyntheticLeafSpec", "render_leaf_image", "write_synthetic_leaves", "CLASS_FOLDERS"]
 
 CLASS_FOLDERS = ("healthy", "powdery_mildew")
-LEAF_GENERATOR_VERSION = 1
+LEAF_GENERATOR_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -36,25 +41,34 @@ class SyntheticLeafSpec:
     positive_fraction: float = 1 / 6  # the reference thesis's frames: 1 133 of 6 817 with mildew
     views_per_leaf: int = 2
     min_patch_density: float = 0.35  # 0 makes some positives nearly invisible
+    aspects: tuple[float, ...] = (1.0, 4 / 3, 16 / 9, 3 / 4)  # width / height, one drawn per view
+    border_fraction: float = 0.5  # non-square views whose leaf (and patches) sit at a short edge
     seed: int = 0
 
+    def __post_init__(self):
+        if not self.aspects or any(not 0.2 <= a <= 5 for a in self.aspects):
+            raise ValueError(f"aspects are width / height ratios in [0.2, 5], got {list(self.aspects)}")
+        if not 0 <= self.border_fraction <= 1:
+            raise ValueError(f"border_fraction is a probability in [0, 1], got {self.border_fraction!r}")
 
-def _smooth_noise(rng: np.random.Generator, size: int, scale: int) -> np.ndarray:
+
+def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], scale: int) -> np.ndarray:
     import cv2
 
-    coarse = rng.random((max(2, size // scale), max(2, size // scale))).astype(np.float32)
-    return cv2.resize(coarse, (size, size), interpolation=cv2.INTER_CUBIC)
+    height, width = shape
+    coarse = rng.random((max(2, height // scale), max(2, width // scale))).astype(np.float32)
+    return cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC)
 
 
-def _background(rng: np.random.Generator, size: int) -> np.ndarray:
+def _background(rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
     kind = rng.integers(3)
     base = [
         np.array([110, 80, 55]),  # soil
         np.array([200, 200, 195]),  # bench / plastic
         np.array([40, 80, 35]),  # foliage
     ][kind] * rng.uniform(0.85, 1.15, 3)
-    noise = _smooth_noise(rng, size, rng.integers(8, 40))[..., None]
-    yy, xx = np.mgrid[0:size, 0:size] / size
+    noise = _smooth_noise(rng, shape, rng.integers(8, 40))[..., None]
+    yy, xx = np.mgrid[0 : shape[0], 0 : shape[1]] / max(shape)
     gradient = (1 + rng.uniform(-0.3, 0.3) * (xx - 0.5) + rng.uniform(-0.3, 0.3) * (yy - 0.5))[..., None]
     return np.clip(base * gradient * (0.8 + 0.4 * noise), 0, 255).astype(np.float32)
 
@@ -110,13 +124,14 @@ def _outline(leaf: _Leaf, center, angle: float, samples: int = 80) -> tuple[np.n
 def _draw_leaf(image, rng, leaf: _Leaf, center, angle: float, light) -> np.ndarray:
     import cv2
 
-    size = image.shape[0]
+    shape = image.shape[:2]
+    size = min(shape)
     polygon, to_image = _outline(leaf, center, angle)
-    mask = np.zeros((size, size), np.uint8)
+    mask = np.zeros(shape, np.uint8)
     cv2.fillPoly(mask, [polygon], 1)
-    texture = 0.85 + 0.3 * _smooth_noise(rng, size, int(rng.integers(4, 16)))
+    texture = 0.85 + 0.3 * _smooth_noise(rng, shape, int(rng.integers(4, 16)))
     blade = leaf.color[None, None, :] * (texture * light)[..., None]
-    veins = np.zeros((size, size), np.float32)
+    veins = np.zeros(shape, np.float32)
     points = np.stack(to_image(np.linspace(0.02, 0.98, 30), np.zeros(30)), -1).astype(np.int32)
     cv2.polylines(veins, [points], False, 1.0, thickness=max(1, size // 128))
     half_width = leaf.width * leaf.length / 2
@@ -129,46 +144,71 @@ def _draw_leaf(image, rng, leaf: _Leaf, center, angle: float, light) -> np.ndarr
     veins = cv2.GaussianBlur(veins, (3, 3), 0)
     blade = blade * (1 + 0.35 * veins[..., None])
     if leaf.patches:
-        powder = np.zeros((size, size), np.float32)
+        powder = np.zeros(shape, np.float32)
         for u, v, radius, density in leaf.patches:
             cu, cv_ = to_image(u, v * half_width)
             r = radius * leaf.length
             dots = int(density * 60 * (r / 4) ** 2) + 20
             xs = rng.normal(cu, r / 2, dots)
             ys = rng.normal(cv_, r / 2, dots)
-            inside = (xs >= 0) & (xs < size) & (ys >= 0) & (ys < size)
+            inside = (xs >= 0) & (xs < shape[1]) & (ys >= 0) & (ys < shape[0])
             np.add.at(powder, (ys[inside].astype(int), xs[inside].astype(int)), density)
-        powder = cv2.GaussianBlur(powder, (0, 0), max(0.6, size / 400))
+        powder = cv2.GaussianBlur(powder, (0, 0), max(0.6, max(shape) / 400))
         powder = np.clip(powder * 1.5, 0, 0.9)[..., None]
         blade = blade * (1 - powder) + rng.uniform(215, 250) * powder
     mask3 = cv2.GaussianBlur(mask.astype(np.float32), (3, 3), 0)[..., None]
     return image * (1 - mask3) + blade * mask3
 
 
+def _border_pose(rng: np.random.Generator, leaf: _Leaf, shape: tuple[int, int]) -> tuple[np.ndarray, float]:
+    """A landscape view's leaf centre and angle that put its patches' centroid (a healthy leaf's middle) in the
+    outer tenth of a random side, the leaf along the long axis."""
+    height, width = shape
+    u_mean = float(np.mean([p[0] for p in leaf.patches])) if leaf.patches else 0.5
+    side = rng.choice([-1.0, 1.0])
+    angle = rng.uniform(-0.3, 0.3)
+    if (u_mean - 0.5) * side < 0:  # point the patchy end of the midrib at the chosen side
+        angle += math.pi
+    target = rng.uniform(0.02, 0.1) * width
+    target = target if side < 0 else width - target
+    along = (u_mean - 0.5) * leaf.length
+    centre = np.array([target - along * math.cos(angle), height / 2 + rng.uniform(-0.1, 0.1) * height])
+    return centre, angle
+
+
 def render_leaf_image(spec: SyntheticLeafSpec, index: int) -> tuple[np.ndarray, int, str]:
-    """Image ``index`` of the set: ``(H, W, 3) uint8 RGB``, label (1 = mildew) and group (leaf id)."""
+    """Image ``index`` of the set: ``(H, W, 3) uint8 RGB`` (the longer side ``spec.image_size``), label (1 =
+    mildew) and group (leaf id)."""
     import cv2
 
     leaf_id = index // spec.views_per_leaf
     leaf_rng = np.random.default_rng(spec.seed * 1_000_003 + leaf_id)
     positive = bool(leaf_rng.random() < spec.positive_fraction)
-    leaf = _sample_leaf(leaf_rng, spec.image_size, positive, spec.min_patch_density)
-    rng = np.random.default_rng([spec.seed, index, 7])  # the view: pose, light, background, camera
-    size = spec.image_size
-    image = _background(rng, size)
+    rng = np.random.default_rng([spec.seed, index, 7])  # the view: aspect, pose, light, background, camera
+    aspect = float(spec.aspects[int(rng.integers(len(spec.aspects)))])
+    portrait = aspect < 1
+    long_side = spec.image_size
+    short_side = max(8, round(long_side * min(aspect, 1 / aspect)))
+    shape = (short_side, long_side)  # rendered landscape; a portrait view is its transpose
+    leaf = _sample_leaf(leaf_rng, short_side, positive, spec.min_patch_density)
+    image = _background(rng, shape)
     for _ in range(int(rng.integers(0, 3))):  # other, healthy leaves behind
-        other = _sample_leaf(rng, size, False, 0.0)
-        centre = rng.uniform(0, size, 2)
+        other = _sample_leaf(rng, short_side, False, 0.0)
+        centre = rng.uniform(0, 1, 2) * (long_side, short_side)
         image = _draw_leaf(image, rng, other, centre, rng.uniform(0, 2 * math.pi), 0.7 + 0.2 * rng.random())
-    yy, xx = np.mgrid[0:size, 0:size] / size
+    yy, xx = np.mgrid[0:short_side, 0:long_side] / long_side
     light = 0.75 + 0.5 * (rng.uniform(-0.5, 0.5) * (xx - 0.5) + rng.uniform(-0.5, 0.5) * (yy - 0.5) + 0.5)
-    centre = size / 2 + rng.uniform(-0.1, 0.1, 2) * size
-    image = _draw_leaf(image, rng, leaf, centre, rng.uniform(0, 2 * math.pi), light)
+    if short_side != long_side and rng.random() < spec.border_fraction:
+        centre, angle = _border_pose(rng, leaf, shape)
+    else:
+        centre = np.array([long_side, short_side]) / 2 + rng.uniform(-0.1, 0.1, 2) * short_side
+        angle = rng.uniform(0, 2 * math.pi)
+    image = _draw_leaf(image, rng, leaf, centre, angle, light)
     if rng.random() < 0.3:  # glare: small bright specular spots, on healthy leaves too
         for _ in range(int(rng.integers(1, 4))):
             cv2.circle(
                 image,
-                tuple(int(c) for c in rng.uniform(0.2, 0.8, 2) * size),
+                tuple(int(c) for c in rng.uniform(0.2, 0.8, 2) * (long_side, short_side)),
                 int(rng.integers(1, 4)),
                 (245, 245, 240),
                 -1,
@@ -178,6 +218,8 @@ def render_leaf_image(spec: SyntheticLeafSpec, index: int) -> tuple[np.ndarray, 
         image = cv2.GaussianBlur(image, (0, 0), sigma)
     image = image + rng.normal(0, rng.uniform(0, 6), image.shape)
     image = np.clip(image, 0, 255).astype(np.uint8)
+    if portrait:
+        image = np.ascontiguousarray(image.transpose(1, 0, 2))
     quality = int(rng.integers(70, 96))
     ok, encoded = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
     image = cv2.cvtColor(cv2.imdecode(encoded, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
@@ -197,6 +239,7 @@ def write_synthetic_leaves(
     stamp = root / "spec.json"
     meta = {"spec": asdict(spec), "version": LEAF_GENERATOR_VERSION}
     labels = root / "labels.csv"
+    meta = json.loads(json.dumps(meta))  # tuples as the file holds them: lists
     if stamp.exists() and labels.exists() and json.loads(stamp.read_text()) == meta:
         return labels
     for folder in CLASS_FOLDERS:

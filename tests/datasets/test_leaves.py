@@ -14,8 +14,8 @@ from greenhouse_vision.datasets.leaves import (
     check_image_size,
     class_counts,
     index_images,
+    resize_image,
     split_records,
-    square_resize,
 )
 from greenhouse_vision.datasets.synthetic.leaves import SyntheticLeafSpec, render_leaf_image, write_synthetic_leaves
 
@@ -67,13 +67,13 @@ def test_image_size_multiple_of_32():
         check_image_size(1000)
 
 
-def test_square_resize_centre_crops():
+def test_centre_crop_resize_centre_crops():
     image = np.zeros((60, 100, 3), np.uint8)
     image[:, 20:80] = 255  # the centre 60×60 square is white
-    out = square_resize(image, 32)
+    out = resize_image(image, 32, "centre_crop")
     assert out.shape == (32, 32, 3) and out.min() == 255
     with pytest.raises(ValueError, match="RGB"):
-        square_resize(np.zeros((10, 10), np.uint8), 32)
+        resize_image(np.zeros((10, 10), np.uint8), 32, "centre_crop")
 
 
 def test_augmentations_keep_shape_and_dtype():
@@ -385,22 +385,27 @@ def _solid_folder(root, colours):
 
 def test_dataset_normalises_with_its_mean_and_std_in_rgb_order(tmp_path):
     colours = [(255, 0, 128), (10, 200, 60)]
-    records = _solid_folder(tmp_path, colours)
+    records = _solid_folder(tmp_path, colours)  # 40×64 photos: letterboxed to 20×32 in rows 6–25 of 32
     mean, std = (0.1, 0.3, 0.6), (0.5, 0.25, 0.125)
     dataset = LeafImages(records, 32, mean=mean, std=std)
     for index, colour in enumerate(colours):
         image, label = dataset[index]
         assert label == index % 2 and image.shape == (3, 32, 32)
         want = [(c / 255 - m) / s for c, m, s in zip(colour, mean, std)]
-        np.testing.assert_allclose(image[:, 5, 7].numpy(), want, rtol=1e-6)
-        assert float(image.std(dim=(1, 2)).max()) < 1e-6  # a constant colour stays constant
+        np.testing.assert_allclose(image[:, 16, 7].numpy(), want, rtol=1e-6)
+        assert float(image[:, 6:26].std(dim=(1, 2)).max()) < 1e-6  # a constant colour stays constant
+        pad = [-m / s for m, s in zip(mean, std)]  # black padding above and below, normalised like any pixel
+        np.testing.assert_allclose(image[:, :6].amax(dim=(1, 2)).numpy(), pad, rtol=1e-6)
+        np.testing.assert_allclose(image[:, 26:].amin(dim=(1, 2)).numpy(), pad, rtol=1e-6)
+    stretched = LeafImages(records, 32, mean=mean, std=std, resize="stretch")[0][0]
+    assert float(stretched.std(dim=(1, 2)).max()) < 1e-6  # the whole square is photo
     assert dataset.labels() == [0, 1] and len(dataset) == 2
     assert dataset.load(0).shape == (32, 32, 3) and dataset.load(0).dtype == np.uint8
     default = LeafImages(records[:1], 32)[0][0]
     from greenhouse_vision.datasets.leaves import IMAGENET_MEAN, IMAGENET_STD
 
     np.testing.assert_allclose(
-        default[:, 0, 0].numpy(),
+        default[:, 16, 0].numpy(),
         [(c / 255 - m) / s for c, m, s in zip(colours[0], IMAGENET_MEAN, IMAGENET_STD)],
         rtol=1e-6,
     )
@@ -426,11 +431,11 @@ def test_standard_then_strong_only_where_a_sample_says_so(tmp_path):
         samples, 32, standard=suite("standard", 200), strong=suite("strong", 0), mean=(0,) * 3, std=(1,) * 3
     )
     plain = dataset[0][0]
-    assert calls == ["standard"] and plain[0, 0, 0] == pytest.approx(200 / 255)
+    assert calls == ["standard"] and plain[0, 16, 16] == pytest.approx(200 / 255)
     calls.clear()
     strong = dataset[1][0]
-    assert calls == ["standard", "strong"] and strong[0, 0, 0] == pytest.approx(100 / 255)
-    assert strong[1, 0, 0] == pytest.approx(100 / 255)  # other channels untouched
+    assert calls == ["standard", "strong"] and strong[0, 16, 16] == pytest.approx(100 / 255)
+    assert strong[1, 16, 16] == pytest.approx(100 / 255)  # other channels untouched
     # a strong sample without a strong suite gets the standard one only
     calls.clear()
     LeafImages(samples, 32, standard=suite("standard", 200))[1]
@@ -444,13 +449,13 @@ def test_an_unreadable_sample_is_replaced_by_the_next_one_wrapping_round(tmp_pat
     Path(records[1].path).write_bytes(b"broken")
     with caplog.at_level(logging.WARNING):
         image, label = dataset[1]
-    assert label == 0 and image[2, 0, 0] == pytest.approx(1.0)  # sample 2: blue, label 2 % 2 = 0
+    assert label == 0 and image[2, 16, 16] == pytest.approx(1.0)  # sample 2: blue, label 2 % 2 = 0
     assert "using the next sample" in caplog.text
     Path(records[2].path).write_bytes(b"broken")
     image, label = dataset[2]  # 2 and then 0 (wrapping round; 1 is broken too, never reached)
-    assert label == 0 and image[0, 0, 0] == pytest.approx(1.0)  # sample 0: red
+    assert label == 0 and image[0, 16, 16] == pytest.approx(1.0)  # sample 0: red
     image, label = dataset[1]  # 1 → 2 → 0
-    assert image[0, 0, 0] == pytest.approx(1.0)
+    assert image[0, 16, 16] == pytest.approx(1.0)
     Path(records[0].path).write_bytes(b"broken")
     with pytest.raises(RuntimeError, match="no readable image in the dataset"):
         dataset[0]
@@ -521,3 +526,29 @@ def test_class_names_and_sources_are_checked(tmp_path, caplog):
     assert len(records) == 5
     assert "skipped 2 unreadable images of 7 (e.g. " in caplog.text and "a_broken.png)" in caplog.text
     assert len(index_images(root, CLASSES, verify=False)) == 7  # without verification the headers are not read
+
+
+def _powder_a_centre_crop_loses(image: np.ndarray) -> float:
+    """The share of an image's white (powder-like) pixels outside its central square."""
+    white = image.min(axis=2) > 190
+    white = white.T if white.shape[0] > white.shape[1] else white
+    height, width = white.shape
+    margin = (width - height) // 2
+    lost = white[:, :margin].sum() + white[:, width - margin :].sum()
+    return lost / max(1, white.sum())
+
+
+def test_synthetic_leaves_come_in_several_aspects_with_disease_at_the_border():
+    spec = SyntheticLeafSpec(count=40, image_size=96)
+    shapes = {render_leaf_image(spec, i)[0].shape for i in range(40)}
+    assert {(96, 96, 3), (72, 96, 3), (54, 96, 3), (96, 72, 3)} <= shapes  # square, 4:3, 16:9 and portrait
+    for aspect in (4 / 3, 3 / 4):
+        border = SyntheticLeafSpec(image_size=128, positive_fraction=1.0, aspects=(aspect,), border_fraction=1.0)
+        centred = SyntheticLeafSpec(image_size=128, positive_fraction=1.0, aspects=(aspect,), border_fraction=0.0)
+        at_border = [_powder_a_centre_crop_loses(render_leaf_image(border, i)[0]) for i in range(12)]
+        in_middle = [_powder_a_centre_crop_loses(render_leaf_image(centred, i)[0]) for i in range(12)]
+        assert np.median(at_border) > 0.3 and np.median(in_middle) < 0.1, (at_border, in_middle)
+    with pytest.raises(ValueError, match="aspects are width / height ratios"):
+        SyntheticLeafSpec(aspects=())
+    with pytest.raises(ValueError, match="border_fraction is a probability"):
+        SyntheticLeafSpec(border_fraction=1.5)

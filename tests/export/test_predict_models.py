@@ -60,9 +60,14 @@ def photos(leaf_folder):
 def test_checkpoint_and_onnx_classifiers_agree_on_photos(mildew_checkpoint, mildew_onnx, photos):
     torch_model, onnx_model = load(mildew_checkpoint), load(mildew_onnx[1].path)
     leaf_folder, photos = photos
+    import cv2
+
     from greenhouse_vision.preprocess import read_image
 
-    for source in (leaf_folder, str(photos[0]), [photos[1], read_image(photos[2])]):
+    photo = read_image(photos[0])
+    shaped = [cv2.resize(photo, (w, h)) for h, w in ((240, 320), (180, 320), (320, 240))]  # 4:3, 16:9, portrait
+    assert torch_model.trained.hparams["resize"] == onnx_model.runtime.resize == "letterbox"
+    for source in (leaf_folder, str(photos[0]), [photos[1], read_image(photos[2])], shaped):
         a, b = torch_model.predict(source), onnx_model.predict(source)
         assert len(a) == len(b) >= 1
         for x, y in zip(a, b):

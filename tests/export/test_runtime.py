@@ -257,3 +257,7 @@ def test_runtime_parity_with_torch_fails_when_preprocessing_is_perturbed(mildew_
     bgr = [read_image(p)[..., ::-1].copy() for p in paths]
     reordered = np.abs(classifier.predict(bgr) - want).max()
     assert reordered > max(tolerance, 5 * gap), (reordered, gap)  # BGR order: parity fails
+    assert classifier.resize == "letterbox" and any(read_image(p).shape[0] != read_image(p).shape[1] for p in paths)
+    classifier.resize = "centre_crop"  # non-square photos: another resize than training's breaks parity too
+    cropped = np.abs(classifier.predict(paths) - want).max()
+    assert cropped > max(tolerance, 5 * gap), (cropped, gap)

@@ -216,7 +216,7 @@ def classifier_graph(path, image_size=8, threshold=0.6, class_names=("healthy", 
     ]
     inputs = [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["B", 3, image_size, image_size])]
     outputs = [helper.make_tensor_value_info("probabilities", TensorProto.FLOAT, ["B", 2])]
-    preprocessing = {"image_size": image_size, "mean": MEAN, "std": STD, "resize": "area", "layout": "NCHW"}
+    preprocessing = {"image_size": image_size, "mean": MEAN, "std": STD, "resize": "centre_crop", "layout": "NCHW"}
     metadata = _common(
         "mildew", [], [], preprocessing, class_names=list(class_names), decision_threshold=threshold, trained=False
     )

@@ -94,3 +94,34 @@ def test_evaluate_classifier_cli(tmp_path, leaves, capsys):
     assert result["metrics"]["count"] == 48 and len(result["images"]) == 48
     assert "| accuracy |" in capsys.readouterr().out
     assert evaluate.main(["--classifier", metrics["best_checkpoint"]]) == 2
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_one_seed_fixes_a_mildew_run_bit_for_bit(tmp_path, leaves, workers):
+    """Two trainings with one seed end on the same weights, exactly: the augmentation's own generators (which
+    `seed_everything` does not reach), the shuffling, the balancing and the data-loader workers all follow the
+    seed; another seed gives other weights (the check can fail)."""
+    import torch
+
+    config = ROOT / "configs" / "mildew" / "quick.yaml"
+
+    def weights(seed, run):
+        overrides = _tiny(
+            tmp_path / run,
+            leaves,
+            f"seed={seed}",
+            f"data.num_workers={workers}",
+            "data.variant=augment",
+            "data.augment.p_noise=1.0",  # a transform that draws from albumentations' generator at every image
+            "trainer.max_epochs=2",
+            "trainer.limit_train_batches=3",
+            "trainer.limit_val_batches=1",
+        )
+        metrics = run_training(config, overrides)
+        return torch.load(metrics["last_checkpoint"], map_location="cpu", weights_only=False)["state_dict"]
+
+    first, second, other = weights(0, "a"), weights(0, "b"), weights(1, "c")
+    assert first.keys() == second.keys()
+    for key in first:
+        assert torch.equal(first[key], second[key]), key
+    assert any(not torch.equal(first[k], other[k]) for k in first if first[k].is_floating_point())
