@@ -44,7 +44,17 @@ from greenhouse_vision.trainers.config import to_dict
 from greenhouse_vision.trainers.metrics import Collector, best_threshold, binary_at
 from greenhouse_vision.trainers.tasks import TrainedModel
 
-__all__ = ["MildewConfig", "MildewDataModule", "MildewTask", "CONFIG", "build", "load", "untrained"]
+__all__ = [
+    "MildewConfig",
+    "MildewDataModule",
+    "MildewTask",
+    "RefitPlan",
+    "CONFIG",
+    "build",
+    "load",
+    "refit_plan",
+    "untrained",
+]
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +89,13 @@ class MildewDataConfig:
     (`greenhouse_vision.preprocess.resize_image`): ``letterbox`` (the whole photo, aspect kept, padded),
     ``stretch`` (the whole photo, aspect changed) or ``centre_crop`` (the central square only: the reference
     thesis's "Resizing", kept so its tables can be compared).
+
+    Small sets are used fully: with ``refit`` (``None``: when the source holds fewer than ``small_data``
+    photos) the validation split only chooses the epoch count (the best checkpoint's epoch), then a fresh
+    model trains on train + validation for that many epochs on the same learning-rate schedule, and that model
+    is the run's ``best.ckpt`` (the chosen one stays as ``selected.ckpt``). The decision threshold moves from
+    0.5 only when the validation split holds at least ``threshold_min_per_class`` photos of each class: on
+    fewer, the accuracy-maximising threshold is mostly noise (at 45 photos one photo is 2 % accuracy).
     """
 
     source: str | None = None
@@ -99,6 +116,9 @@ class MildewDataConfig:
     verify: bool = True
     consensus: str | None = None
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    refit: bool | None = None
+    small_data: int = 2000
+    threshold_min_per_class: int = 200
 
 
 @dataclass
@@ -115,6 +135,11 @@ class MildewConfig(RunConfig):
             raise ValueError(f"unknown data.resize {self.data.resize!r}; valid modes: {list(RESIZE_MODES)}")
         if self.data.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.data.variant!r}; valid variants: {list(VARIANTS)}")
+        if self.data.small_data < 0 or self.data.threshold_min_per_class < 1:
+            raise ValueError(
+                "data.small_data must be ≥ 0 and data.threshold_min_per_class ≥ 1, got "
+                f"{self.data.small_data} and {self.data.threshold_min_per_class}"
+            )
 
 
 def build_classifier(model: dict) -> nn.Module:
@@ -170,12 +195,14 @@ def _trained(network: nn.Module, hparams: dict, source: str, trained: bool) -> T
 class MildewDataModule(L.LightningDataModule):
     """Index → group-aware stratified split → balance the training split → albumentations → tensors."""
 
-    def __init__(self, config: MildewDataConfig, seed: int = 0):
+    def __init__(self, config: MildewDataConfig, seed: int = 0, refit: bool = False):
         super().__init__()
         self.config = config
         self.seed = seed
+        self.refit = refit  # train on train + validation, validate on nothing
         self.train_set = self.val_set = self.test_set = self.consensus_set = None
         self.counts: dict[str, dict[str, int]] = {}
+        self.photo_count = 0
 
     def _source(self) -> Path:
         c = self.config
@@ -192,12 +219,16 @@ class MildewDataModule(L.LightningDataModule):
             return
         c = self.config
         records = index_images(self._source(), c.classes, verify=c.verify)
+        self.photo_count = len(records)
         train, val, test = split_records(records, c.split, seed=c.split_seed)
+        if self.refit:
+            train, val = train + val, []
         samples = balance(train, c.variant, self.seed, c.strong_copies, c.strong_negative_fraction)
-        self.counts = class_counts({"train": train, f"train ({c.variant})": samples, "val": val, "test": test})
+        name = "train + val" if self.refit else "train"
+        self.counts = class_counts({name: train, f"{name} ({c.variant})": samples, "val": val, "test": test})
         standard, strong = standard_suite(c.augment), strong_suite(c.augment)
         self.train_set = LeafImages(samples, c.image_size, standard, strong, resize=c.resize, seed=self.seed)
-        self.val_set = LeafImages(val, c.image_size, resize=c.resize)
+        self.val_set = LeafImages(val, c.image_size, resize=c.resize) if val else None
         self.test_set = LeafImages(test, c.image_size, resize=c.resize)
         if c.consensus:
             consensus = index_images(c.consensus, c.classes, verify=c.verify)
@@ -226,7 +257,12 @@ class MildewDataModule(L.LightningDataModule):
         return self._loader(self.train_set, True)
 
     def val_dataloader(self):
-        return self._loader(self.val_set, False)
+        return [] if self.val_set is None else self._loader(self.val_set, False)
+
+    def wants_refit(self) -> bool:
+        """Whether this run refits on train + validation (after `setup`: it depends on the photo count)."""
+        refit = self.config.refit
+        return self.photo_count < self.config.small_data if refit is None else bool(refit)
 
     def test_dataloader(self):
         loaders = [self._loader(self.test_set, False)]
@@ -264,6 +300,8 @@ class MildewTask(L.LightningModule):
         config: dict | None = None,
         decision_threshold: float = 0.5,
         resize: str = "letterbox",
+        threshold_min_per_class: int = 200,
+        schedule_epochs: int | None = None,
     ):
         super().__init__()
         self.save_hyperparameters()
@@ -286,6 +324,7 @@ class MildewTask(L.LightningModule):
             class_names=tuple(config.data.class_names),
             test_sets=test_sets,
             config=to_dict(config),
+            threshold_min_per_class=config.data.threshold_min_per_class,
         )
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
@@ -349,12 +388,17 @@ class MildewTask(L.LightningModule):
         confusion = values.pop("_confusion")
         for key, value in values.items():
             self.log(f"val/{key}", value, prog_bar=key == "accuracy")
-        threshold, accuracy = best_threshold(*self.val_scores.compute())
+        scores, labels = self.val_scores.compute()
         self.val_scores.reset()
         # P(mildew) threshold with the best validation accuracy, a hyper-parameter the checkpoint carries: a model
         # trained on a balanced list meets unbalanced fields, so test metrics are reported at 0.5 and at this one.
+        # It moves only when validation holds enough of each class; on fewer it is mostly noise.
+        fewest = int(min((labels == 1).sum(), (labels == 0).sum())) if len(labels) else 0
+        moved = fewest >= int(self.hparams.get("threshold_min_per_class", 200))
+        threshold, accuracy = best_threshold(scores, labels) if moved else (0.5, values["accuracy"])
         self.hparams.decision_threshold = float(threshold)
         self.log("val/threshold", threshold)
+        self.log("val/threshold_moved", float(moved))
         self.log("val/accuracy_at_threshold", accuracy)
         self._figures("val", confusion)
         self._wrong = []
@@ -395,6 +439,9 @@ class MildewTask(L.LightningModule):
 
     def configure_optimizers(self):
         steps = self.trainer.estimated_stepping_batches
+        epochs = self.hparams.get("schedule_epochs")
+        if epochs and self.trainer.max_epochs and self.trainer.max_epochs > 0:  # a refit: the selection's schedule
+            steps = steps / self.trainer.max_epochs * epochs
         return build_optimizer(self.parameters(), OptimConfig(**self.hparams.optim), steps)
 
 
@@ -403,6 +450,48 @@ CONFIG = MildewConfig
 
 def build(config: MildewConfig) -> tuple[MildewTask, MildewDataModule]:
     return MildewTask.from_config(config), MildewDataModule(config.data, seed=config.seed)
+
+
+@dataclass
+class RefitPlan:
+    """A second fit on train + validation: the fresh task and data, how many epochs, and what to report."""
+
+    task: MildewTask
+    datamodule: MildewDataModule
+    epochs: int
+    report: dict
+
+
+def refit_plan(config: MildewConfig, datamodule: MildewDataModule, selected: dict) -> RefitPlan | None:
+    """The refit of a small set (see `MildewDataConfig`), or None. ``selected`` is the chosen checkpoint's
+    contents: its epoch sets the epoch count and its decision threshold is kept."""
+    if not datamodule.wants_refit():
+        return None
+    epochs = int(selected["epoch"]) + 1
+    hparams = selected.get("hyper_parameters") or {}
+    threshold = float(hparams.get("decision_threshold", 0.5))
+    task = MildewTask.from_config(config)
+    task.hparams.decision_threshold = threshold
+    task.hparams.schedule_epochs = config.trainer.max_epochs if config.trainer.max_epochs > 0 else None
+    refit = MildewDataModule(config.data, seed=config.seed, refit=True)
+    val = datamodule.counts.get("val", {})
+    fewest = min(val.get("negative", 0), val.get("positive", 0))
+    need = config.data.threshold_min_per_class
+    reason = (
+        f"chosen on validation ({fewest} or more photos of each class, at least {need})"
+        if fewest >= need
+        else f"kept at 0.5: validation holds {val.get('negative', 0)} healthy / {val.get('positive', 0)} mildew "
+        f"photos, fewer than {need} of each"
+    )
+    report = {
+        "photos": datamodule.photo_count,
+        "small_data": config.data.small_data,
+        "epochs": epochs,
+        "schedule_epochs": task.hparams.schedule_epochs,
+        "decision_threshold": threshold,
+        "threshold_reason": reason,
+    }
+    return RefitPlan(task, refit, epochs, report)
 
 
 def classify_images(checkpoint: str | Path, source: str | Path, batch_size: int = 16, progress: bool = True) -> dict:

@@ -149,7 +149,14 @@ def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) ->
     # this run's own best, also when the folder was copied or moved (the restored callback may name the original)
     own_best = run_dir / "checkpoints" / "best.ckpt"
     tested_with = own_best if own_best.is_file() else None
-    trainer.test(task, datamodule=datamodule, ckpt_path=tested_with, verbose=False)
+    refit = _refit(config, module, datamodule, tested_with, run_dir) if tested_with is not None else None
+    if refit is not None:
+        trainer, task, datamodule, report = refit
+        train_seconds = time.perf_counter() - began
+        trainer.test(task, datamodule=datamodule, verbose=False)  # the refitted weights, in memory
+    else:
+        report = None
+        trainer.test(task, datamodule=datamodule, ckpt_path=tested_with, verbose=False)
     calibration = getattr(task, "calibration", None)  # the regressor's intervals, fitted on the validation split
     if calibration is not None and tested_with is not None and trainer.is_global_zero:
         store_calibration(tested_with, calibration)
@@ -167,12 +174,19 @@ def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) ->
         "train_seconds": train_seconds,
         "val": validation,
         "test": _metrics(trainer, "test/"),
+        "refit": report,
         "config": to_dict(config),
     }
     if trainer.is_global_zero:
         _write_atomically(run_dir / "metrics.json", json.dumps(metrics, indent=2))
         _link_latest(run_dir)
         print(_test_table(metrics["test"]))
+        if report is not None:
+            print(
+                f"refit on train + validation for {report['epochs']} epochs (the selected epoch count; "
+                f"{report['photos']} photos < data.small_data {report['small_data']}); decision threshold "
+                f"{report['decision_threshold']:.2f}: {report['threshold_reason']}"
+            )
         print(f"metrics: {run_dir / 'metrics.json'}")
     # paths in metrics.json are relative to the run folder (it can be copied or moved); the caller gets them whole
     return {
@@ -180,6 +194,40 @@ def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) ->
         "best_checkpoint": None if tested_with is None else str(tested_with),
         "last_checkpoint": None if metrics["last_checkpoint"] is None else str(last),
     }
+
+
+def _refit(config, module, datamodule, selected: Path, run_dir: Path):
+    """A task's second fit on train + validation (`trainers.mildew.refit_plan`), or None: the fresh model trains
+    for the selected epoch count, its weights become ``best.ckpt`` and the selected one ``selected.ckpt``.
+    Returns ``(trainer, task, datamodule, report)``."""
+    plan_for = getattr(module, "refit_plan", None)
+    if plan_for is None:
+        return None
+    L.seed_everything(config.seed, workers=True)
+    plan = plan_for(config, datamodule, read_checkpoint(selected))
+    if plan is None:
+        return None
+    kwargs = config.trainer.kwargs() | {
+        "max_epochs": plan.epochs,
+        "max_steps": -1,
+        "limit_val_batches": 0,
+        "num_sanity_val_steps": 0,
+    }
+    refit_logger = TensorBoardLogger(save_dir=str(run_dir), name="refit", version="", default_hp_metric=False)
+    trainer = L.Trainer(
+        **kwargs,
+        default_root_dir=str(run_dir / "refit"),
+        logger=refit_logger,
+        callbacks=[LearningRateMonitor(logging_interval="step")],
+        enable_checkpointing=False,
+        plugins=[AtomicCheckpointIO()],
+    )
+    trainer.fit(plan.task, datamodule=plan.datamodule)
+    if trainer.is_global_zero:
+        os.replace(selected, selected.with_name("selected.ckpt"))
+    trainer.save_checkpoint(selected)  # every tool reads best.ckpt: now the refitted model
+    plan.report["selected_checkpoint"] = "checkpoints/selected.ckpt"
+    return trainer, plan.task, plan.datamodule, plan.report
 
 
 def _check_resumable(task, checkpoint: Path, run_dir: Path) -> None:

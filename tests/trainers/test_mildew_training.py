@@ -125,3 +125,43 @@ def test_one_seed_fixes_a_mildew_run_bit_for_bit(tmp_path, leaves, workers):
     for key in first:
         assert torch.equal(first[key], second[key]), key
     assert any(not torch.equal(first[k], other[k]) for k in first if first[k].is_floating_point())
+
+
+def test_a_small_set_refits_on_train_and_validation_for_the_selected_epochs(tmp_path, leaves):
+    import torch
+
+    config = ROOT / "configs" / "mildew" / "quick.yaml"
+    extra = ("trainer.max_epochs=3", "trainer.limit_train_batches=2", "data.variant=duplicate")
+    metrics = run_training(config, _tiny(tmp_path / "refit", leaves, *extra))
+    run = Path(metrics["run_dir"])
+    selected = torch.load(run / "checkpoints" / "selected.ckpt", map_location="cpu", weights_only=False)
+    best = torch.load(run / "checkpoints" / "best.ckpt", map_location="cpu", weights_only=False)
+    report = metrics["refit"]
+    assert report["epochs"] == selected["epoch"] + 1 and best["epoch"] == report["epochs"]  # (after the last)
+    assert report["photos"] == 48 and report["schedule_epochs"] == 3
+    assert best["hyper_parameters"]["schedule_epochs"] == 3
+    # 48 photos: validation holds a handful of each class, far below 200, so the threshold stays 0.5, and says so
+    assert metrics["val"]["val/threshold_moved"] == 0.0 and metrics["val"]["val/threshold"] == 0.5
+    assert (
+        best["hyper_parameters"]["decision_threshold"] == 0.5 and "fewer than 200 of each" in report["threshold_reason"]
+    )
+    counts = json.loads((run / "refit" / "class_counts.json").read_text())
+    first = json.loads((run / "class_counts.json").read_text())
+    assert counts["train + val"]["negative"] == first["train"]["negative"] + first["val"]["negative"]
+    assert counts["test"] == first["test"]  # the test split is never trained on
+    assert not any(
+        torch.equal(best["state_dict"][k], selected["state_dict"][k])
+        for k in best["state_dict"]
+        if k.endswith("conv_stem.weight")
+    )
+    assert "test/test/accuracy" in metrics["test"]
+
+    plain = run_training(config, _tiny(tmp_path / "plain", leaves, *extra, "data.refit=false"))
+    assert plain["refit"] is None and not (Path(plain["run_dir"]) / "checkpoints" / "selected.ckpt").exists()
+    from greenhouse_vision.datasets.synthetic.leaves import SyntheticLeafSpec, write_synthetic_leaves
+
+    balanced = write_synthetic_leaves(tmp_path / "balanced", SyntheticLeafSpec(48, 64, 0.5), progress=False)
+    allowed = run_training(config, _tiny(tmp_path / "moved", balanced, *extra, "data.threshold_min_per_class=2"))
+    val = json.loads((Path(allowed["run_dir"]) / "class_counts.json").read_text())["val"]
+    assert min(val["negative"], val["positive"]) >= 2 and allowed["val"]["val/threshold_moved"] == 1.0
+    assert "chosen on validation" in allowed["refit"]["threshold_reason"]
