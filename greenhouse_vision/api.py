@@ -63,7 +63,8 @@ class VolumeResult:
 
 @dataclass
 class MildewResult:
-    """One image: ``p_mildew`` and the class at the model's validation-chosen ``threshold``."""
+    """One image (or one tile of a frame: ``frame`` and its ``box`` x0, y0, x1, y1 in pixels): ``p_mildew`` and the
+    class at the model's validation-chosen ``threshold``; ``resize`` says how it became the network's square."""
 
     source: str
     p_mildew: float | None
@@ -71,6 +72,9 @@ class MildewResult:
     label: str | None
     threshold: float
     reason: str | None = None
+    frame: str | None = None
+    box: list[int] | None = None
+    resize: str | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -123,6 +127,24 @@ class _Item:
     source: str
     value: np.ndarray | None
     reason: str | None = None
+    frame: str | None = None  # a tile's whole image
+    box: list[int] | None = None  # a tile's x0, y0, x1, y1 in its frame
+
+
+def tile_items(items: list[_Item], tiles: int) -> list[_Item]:
+    """Each usable image → its tiles (`tile_boxes`), named ``source#tileK``; unusable ones stay as they are."""
+    from greenhouse_vision.preprocess import tile_boxes
+
+    out = []
+    for item in items:
+        if item.reason is not None:
+            out.append(item)
+            continue
+        height, width = item.value.shape[:2]
+        for k, (x0, y0, x1, y1) in enumerate(tile_boxes(height, width, tiles)):
+            tile = np.ascontiguousarray(item.value[y0:y1, x0:x1])
+            out.append(_Item(f"{item.source}#tile{k}", tile, frame=item.source, box=[x0, y0, x1, y1]))
+    return out
 
 
 class Model:
@@ -133,10 +155,17 @@ class Model:
     def __init__(self, name: str):
         self.name = name
 
-    def predict(self, inputs) -> list[VolumeResult] | list[MildewResult]:
+    def predict(self, inputs, tiles: int | None = None) -> list[VolumeResult] | list[MildewResult]:
+        """One result per crop or image; for a classifier, ``tiles=N`` classifies square tiles covering each whole
+        image instead (`greenhouse_vision.preprocess.tile_boxes`: N along the longer side), one result per tile
+        with its ``frame`` and ``box``; the frame's P(mildew) is then the maximum over its tiles."""
         items = _volume_items(inputs) if self.task == "volume" else _image_items(inputs)
         if not items:
             raise ValueError(f"no {'crops' if self.task == 'volume' else 'images'} found in {_describe(inputs)}")
+        if tiles is not None:
+            if self.task != "mildew":
+                raise ValueError(f"tiles: only an image classifier tiles its input, not a {self.task} model")
+            items = tile_items(items, tiles)
         return self._predict_volumes(items) if self.task == "volume" else self._predict_images(items)
 
     def __repr__(self) -> str:
@@ -204,7 +233,9 @@ class Model:
             if item.reason is None:
                 usable.append(index)
             else:
-                results[index] = MildewResult(item.source, None, None, None, self.threshold, item.reason)
+                results[index] = MildewResult(
+                    item.source, None, None, None, self.threshold, item.reason, item.frame, item.box
+                )
         for start in range(0, len(usable), _BATCH):
             chunk = usable[start : start + _BATCH]
             probabilities = self._p_mildew([items[i].value for i in chunk])
@@ -213,11 +244,17 @@ class Model:
                 # counts as mildew here exactly as it did there)
                 mildew = bool(np.float32(p) >= np.float32(self.threshold))
                 label = self.class_names[int(mildew)] if len(self.class_names) == 2 else None
-                results[index] = MildewResult(items[index].source, float(p), mildew, label, self.threshold)
+                item = items[index]
+                shape = item.value.shape
+                resize = None if shape[0] == shape[1] else self.resize  # a square needs no choice
+                results[index] = MildewResult(
+                    item.source, float(p), mildew, label, self.threshold, None, item.frame, item.box, resize
+                )
         return results
 
     threshold: float = 0.5
     class_names: Sequence[str] = ()
+    resize: str = "letterbox"  # how a non-square image becomes the classifier's square
 
     def _p_mildew(self, images: list[np.ndarray]) -> np.ndarray:
         raise NotImplementedError
@@ -235,6 +272,7 @@ class _OnnxModel(Model):
         self.calibration = getattr(self.runtime, "calibration", None)  # exported with gv-export --calibration
         if self.task == "mildew":
             self.threshold, self.class_names = self.runtime.threshold, self.runtime.class_names
+            self.resize = self.runtime.resize
 
     def _volumes(self, crops):
         return _regressor_volumes(self.runtime.outputs(crops), crops)
@@ -260,6 +298,9 @@ class _CheckpointModel(Model):
         if self.task == "mildew":
             self.threshold = float(hparams.get("decision_threshold", 0.5))
             self.class_names = list(hparams.get("class_names") or ())
+            from greenhouse_vision.preprocess import resize_mode
+
+            self.resize = resize_mode(hparams.get("resize"))
         self._rng = np.random.default_rng(0)
 
     def _volumes(self, crops):
@@ -271,11 +312,10 @@ class _CheckpointModel(Model):
         return _regressor_volumes(self.trained.run_feeds({"points": points, "mask": mask}), crops)
 
     def _p_mildew(self, images):
-        from greenhouse_vision.preprocess import normalise_images, resize_image, resize_mode
+        from greenhouse_vision.preprocess import normalise_images, resize_image
 
         hparams = self.trained.hparams
-        size, mode = int(hparams["image_size"]), resize_mode(hparams.get("resize"))
-        squares = [resize_image(image, size, mode) for image in images]
+        squares = [resize_image(image, int(hparams["image_size"]), self.resize) for image in images]
         feeds = {"image": normalise_images(squares, hparams["mean"], hparams["std"])}
         return self.trained.run_feeds(feeds)["probabilities"][:, 1]
 
@@ -609,6 +649,10 @@ def _image_items(inputs) -> list[_Item]:
         if array.ndim != 3 or array.shape[2] != 3 or array.dtype != np.uint8:
             reason = f"expected an (H, W, 3) uint8 RGB image, got {array.dtype} {array.shape}"
             items.append(_Item(f"image {index}", None, reason))
+        elif array.shape[0] == 0 or array.shape[1] == 0:
+            items.append(
+                _Item(f"image {index}", None, f"the image is empty ({array.shape[0]}×{array.shape[1]} pixels)")
+            )
         else:
             items.append(_Item(f"image {index}", array))
     return items

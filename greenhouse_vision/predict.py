@@ -61,6 +61,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=1.0,
         help="flag volumes whose 90 %% interval is wider than this fraction of the volume (default 1.0)",
     )
+    parser.add_argument(
+        "--tiles",
+        type=int,
+        metavar="N",
+        help="for a classifier: classify square tiles covering each whole photo (N along its longer side; a "
+        "1920×1080 frame at 3 gives six 640×640 tiles), a row per tile and the frame's maximum; without it a "
+        "non-square photo is letterboxed whole into the network's square",
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser.parse_args(argv)
 
@@ -108,14 +116,19 @@ def _capture_crops(source: Path, args, folder: Path) -> Path:
     return folder
 
 
-def predict_sources(model, sources: list[Path], progress: bool = True) -> list:
-    """``model.predict`` over every item of ``sources``, with a progress bar over items."""
-    from greenhouse_vision.api import _image_items, _volume_items
+def predict_sources(model, sources: list[Path], progress: bool = True, tiles: int | None = None) -> list:
+    """``model.predict`` over every item of ``sources`` (each image's tiles with ``tiles``), with a progress bar
+    over items."""
+    from greenhouse_vision.api import _image_items, _volume_items, tile_items
 
     items_of = _volume_items if model.task == "volume" else _image_items
     items = [item for source in sources for item in items_of(source)]
     if not items:
         raise ValueError(f"no {'crops' if model.task == 'volume' else 'images'} in {', '.join(map(str, sources))}")
+    if tiles is not None:
+        if model.task != "mildew":
+            raise ValueError(f"--tiles: only an image classifier tiles its input, not a {model.task} model")
+        items = tile_items(items, tiles)
     try:
         from tqdm import tqdm
     except ImportError:  # the runtime install may lack it
@@ -207,6 +220,38 @@ def _table(results, task: str, limit: int = 20) -> str:
     return "\n".join(lines)
 
 
+def frame_maxima(results) -> list[dict]:
+    """Tiled results → one row per frame: its highest P(mildew), the tile and box that gave it, and its class."""
+    frames: dict[str, list] = {}
+    for r in results:
+        if r.frame is not None:
+            frames.setdefault(r.frame, []).append(r)
+    rows = []
+    for frame, tiles in frames.items():
+        scored = [t for t in tiles if t.p_mildew is not None]
+        top = max(scored, key=lambda t: t.p_mildew) if scored else None
+        rows.append(
+            {
+                "frame": frame,
+                "tiles": len(tiles),
+                "p_mildew_max": None if top is None else top.p_mildew,
+                "mildew": None if top is None else any(t.mildew for t in scored),
+                "tile": None if top is None else top.source,
+                "box": None if top is None else " ".join(map(str, top.box)),
+            }
+        )
+    return rows
+
+
+def _frame_table(rows: list[dict]) -> str:
+    lines = ["| frame | tiles | max P(mildew) | mildew | at tile (x0 y0 x1 y1) |", "|---|---|---|---|---|"]
+    for row in rows:
+        p = "–" if row["p_mildew_max"] is None else f"{row['p_mildew_max']:.3f}"
+        mildew = "–" if row["mildew"] is None else ("yes" if row["mildew"] else "no")
+        lines.append(f"| {Path(row['frame']).name} | {row['tiles']} | {p} | {mildew} | {row['box'] or '–'} |")
+    return "\n".join(lines)
+
+
 def _write(results, out: Path) -> tuple[Path, Path]:
     out.mkdir(parents=True, exist_ok=True)
     rows = [r.to_dict() for r in results]
@@ -243,12 +288,26 @@ def main(argv=None) -> int:
                 source = _capture_crops(source, args, out / "crops" / source.stem)
                 captures.append(source)
             sources.append(source)
-        results = predict_sources(model, sources, progress=not args.no_progress)
+        if args.tiles is not None and args.tiles < 1:
+            raise ValueError(f"--tiles must be ≥ 1, got {args.tiles}")
+        results = predict_sources(model, sources, progress=not args.no_progress, tiles=args.tiles)
     except (FileNotFoundError, ValueError, ImportError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(_table(results, model.task))
     written = _write(results, out)
+    if model.task == "mildew" and args.tiles is not None:
+        rows = frame_maxima(results)
+        print("\n" + _frame_table(rows))
+        (out / "frames.json").write_text(json.dumps(rows, indent=2))
+        written += (out / "frames.json",)
+    elif model.task == "mildew":
+        shaped = [r for r in results if r.resize is not None]
+        if shaped:
+            print(
+                f"\n{len(shaped)} of {len(results)} photos are not square: each was classified whole, "
+                f"{shaped[0].resize} into the network's square (--tiles N classifies tiles of each at a finer scale)"
+            )
     if model.task == "volume":
         found = sum(r.found for r in results)
         print(f"\n{found} of {len(results)} crops with a volume")

@@ -17,6 +17,7 @@ __all__ = [
     "RESIZE_MODES",
     "resize_mode",
     "resize_image",
+    "tile_boxes",
     "normalise_images",
     "check_points",
     "crop_indices",
@@ -102,6 +103,40 @@ def resize_image(image: np.ndarray, size: int, mode: str = "letterbox") -> np.nd
     top, left = (size - new_height) // 2, (size - new_width) // 2
     out[top : top + new_height, left : left + new_width] = resized
     return out
+
+
+def tile_boxes(height: int, width: int, tiles: int) -> list[tuple[int, int, int, int]]:
+    """Square tiles that together cover a whole ``height × width`` frame, as ``(x0, y0, x1, y1)`` pixel boxes.
+
+    ``tiles`` along the longer side (or as many more as squares no larger than the shorter side need to span it)
+    and in proportion along the shorter one (at least one), each tile as large as the coarser of the two spacings
+    needs (clipped to the frame's shorter side), spread evenly from edge to edge so that neighbours overlap rather
+    than leave a gap: a 1920×1080 frame at ``tiles=2`` gives two 1080×1080 squares at x = 0 and 840, at
+    ``tiles=3`` six 640×640 squares.
+
+    Raises:
+        ValueError: ``tiles`` < 1 or an empty frame.
+    """
+    if tiles < 1:
+        raise ValueError(f"tiles must be ≥ 1, got {tiles}")
+    if height < 1 or width < 1:
+        raise ValueError(f"the frame is empty ({height}×{width} pixels)")
+    long_side, short_side = max(height, width), min(height, width)
+    across = max(1, round(tiles * short_side / long_side))
+    side = min(short_side, max(-(-long_side // tiles), -(-short_side // across)))
+    along = max(tiles, -(-long_side // side))
+    count_x, count_y = (along, across) if width >= height else (across, along)
+
+    def starts(length: int, count: int) -> list[int]:
+        if count == 1:
+            return [(length - min(side, length)) // 2]
+        return [round(i * (length - side) / (count - 1)) for i in range(count)]
+
+    return [
+        (x, y, x + min(side, width), y + min(side, height))
+        for y in starts(height, count_y)
+        for x in starts(width, count_x)
+    ]
 
 
 def normalise_images(images: Sequence[np.ndarray], mean: Sequence[float], std: Sequence[float]) -> np.ndarray:

@@ -258,3 +258,26 @@ def test_every_pixel_of_the_outer_tenths_reaches_the_network(height, width, mode
     row, column = (height // 2, 0) if width > height else (0, width // 2)
     centre = resize_image(image, 64, "centre_crop")
     assert np.array_equal(resize_image(spotted(row, column), 64, "centre_crop"), centre)
+
+
+def test_tile_boxes_known_answers_and_coverage():
+    from greenhouse_vision.preprocess import tile_boxes
+
+    assert tile_boxes(1080, 1920, 2) == [(0, 0, 1080, 1080), (840, 0, 1920, 1080)]
+    three = tile_boxes(1080, 1920, 3)
+    assert len(three) == 6 and {b[2] - b[0] for b in three} == {640} and {b[1] for b in three} == {0, 440}
+    assert tile_boxes(1920, 1080, 2) == [(0, 0, 1080, 1080), (0, 840, 1080, 1920)]  # portrait: down the frame
+    assert tile_boxes(256, 256, 1) == [(0, 0, 256, 256)]
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        height, width, tiles = int(rng.integers(1, 400)), int(rng.integers(1, 400)), int(rng.integers(1, 6))
+        covered = np.zeros((height, width), bool)
+        for x0, y0, x1, y1 in tile_boxes(height, width, tiles):
+            assert 0 <= x0 < x1 <= width and 0 <= y0 < y1 <= height
+            assert x1 - x0 == y1 - y0 or min(x1 - x0, y1 - y0) == min(height, width)  # square unless clipped
+            covered[y0:y1, x0:x1] = True
+        assert covered.all(), (height, width, tiles)
+    with pytest.raises(ValueError, match="tiles must be ≥ 1"):
+        tile_boxes(10, 10, 0)
+    with pytest.raises(ValueError, match="the frame is empty"):
+        tile_boxes(0, 10, 2)

@@ -201,7 +201,7 @@ def hybrid_graph(path, num_points=64, calibration=None) -> str:
     return _save(path, nodes, inputs, outputs, _common("volume", [], [], preprocessing, **extra))
 
 
-def classifier_graph(path, image_size=8, threshold=0.6, class_names=("healthy", "mildew")) -> str:
+def classifier_graph(path, image_size=8, threshold=0.6, class_names=("healthy", "mildew"), resize="centre_crop") -> str:
     """probabilities = softmax([0, Σ_c weight_c · mean of channel c]) of the (B, 3, S, S) input."""
     nodes = [
         _const("spatial", [2, 3], TensorProto.INT64),
@@ -216,7 +216,7 @@ def classifier_graph(path, image_size=8, threshold=0.6, class_names=("healthy", 
     ]
     inputs = [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["B", 3, image_size, image_size])]
     outputs = [helper.make_tensor_value_info("probabilities", TensorProto.FLOAT, ["B", 2])]
-    preprocessing = {"image_size": image_size, "mean": MEAN, "std": STD, "resize": "centre_crop", "layout": "NCHW"}
+    preprocessing = {"image_size": image_size, "mean": MEAN, "std": STD, "resize": resize, "layout": "NCHW"}
     metadata = _common(
         "mildew", [], [], preprocessing, class_names=list(class_names), decision_threshold=threshold, trained=False
     )
@@ -658,3 +658,59 @@ def test_sessions(tmp_path):
     junk.write_bytes(b"\x00\x01 not protobuf")
     with pytest.raises(ValueError, match="junk.onnx is not a loadable ONNX model"):
         create_session(junk)
+
+
+def _frame_with_a_stripe(height=1080, width=1920, stripe=200):
+    """A robot-sized frame of one colour with a stripe of another along its right edge (beyond a centre crop)."""
+    frame = _image(COLOURS[1], height, width)
+    frame[:, width - stripe :] = COLOURS[0]
+    return frame
+
+
+def test_tiles_cover_the_whole_frame_and_the_frame_takes_their_maximum(tmp_path):
+    from greenhouse_vision import load
+
+    frame = _frame_with_a_stripe()
+    cropped = load(classifier_graph(tmp_path / "c.onnx", resize="centre_crop"))
+    # the thesis's centre crop never sees the right-edge stripe: the frame reads as its background colour
+    assert cropped.predict(frame)[0].p_mildew == pytest.approx(expected_probability(COLOURS[1]), rel=1e-5)
+    whole = load(classifier_graph(tmp_path / "l.onnx", resize="letterbox"))
+    [result] = whole.predict(frame)
+    assert result.resize == "letterbox" and result.p_mildew > expected_probability(COLOURS[1]) + 0.01
+    tiles = whole.predict(frame, tiles=2)
+    assert [t.box for t in tiles] == [[0, 0, 1080, 1080], [840, 0, 1920, 1080]]
+    assert all(t.frame == "image 0" for t in tiles) and tiles[1].source == "image 0#tile1"
+    assert tiles[0].p_mildew == pytest.approx(expected_probability(COLOURS[1]), rel=1e-5)  # background only
+    assert tiles[1].p_mildew > tiles[0].p_mildew and tiles[0].resize is None  # square tiles: no resize choice
+    from greenhouse_vision.predict import frame_maxima
+
+    [row] = frame_maxima(tiles)
+    assert row["p_mildew_max"] == tiles[1].p_mildew and row["box"] == "840 0 1920 1080" and row["tiles"] == 2
+    with pytest.raises(ValueError, match="tiles must be ≥ 1"):
+        whole.predict(frame, tiles=0)
+    empty = whole.predict([np.zeros((0, 0, 3), np.uint8), frame])  # an empty image loses only itself
+    assert empty[0].p_mildew is None and "empty (0×0 pixels)" in empty[0].reason and empty[1].p_mildew is not None
+
+
+def test_gv_predict_tiles_writes_a_row_per_tile_and_the_frames_maximum(tmp_path, capsys):
+    import csv
+    import json
+
+    import cv2
+
+    from greenhouse_vision.predict import main
+
+    model = classifier_graph(tmp_path / "l.onnx", resize="letterbox")
+    photo = tmp_path / "frame.png"
+    cv2.imwrite(str(photo), _frame_with_a_stripe()[..., ::-1])
+    assert main(["--model", model, str(photo), "--tiles", "3", "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    rows = list(csv.DictReader((tmp_path / "out" / "predictions.csv").open()))
+    assert len(rows) == 6 and {r["frame"] for r in rows} == {str(photo)}
+    frames = json.loads((tmp_path / "out" / "frames.json").read_text())
+    assert frames[0]["tiles"] == 6 and frames[0]["p_mildew_max"] == max(float(r["p_mildew"]) for r in rows)
+    assert frames[0]["box"].split()[2] == "1920"  # a tile on the right edge, where the stripe is
+    assert "max P(mildew)" in capsys.readouterr().out
+    assert main(["--model", model, str(photo), "--out", str(tmp_path / "whole"), "--no-progress"]) == 0
+    assert "1 of 1 photos are not square: each was classified whole, letterbox" in capsys.readouterr().out
+    assert main(["--model", model, str(photo), "--tiles", "0", "--out", str(tmp_path / "bad")]) == 2
+    assert "--tiles must be ≥ 1" in capsys.readouterr().err
