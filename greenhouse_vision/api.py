@@ -77,7 +77,9 @@ class MildewResult:
     resize: str | None = None
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        row = asdict(self)
+        row["box"] = None if self.box is None else " ".join(map(str, self.box))
+        return row
 
 
 @dataclass

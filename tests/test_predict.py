@@ -162,7 +162,12 @@ def test_image_results_are_typed():
         "label": "powdery_mildew",
         "threshold": 0.6,
         "reason": None,
+        "frame": None,
+        "box": None,
+        "resize": None,
     }
+    tile = MildewResult("f.png#tile1", 0.2, False, "healthy", 0.5, None, "f.png", [840, 0, 1920, 1080], None)
+    assert tile.to_dict()["box"] == "840 0 1920 1080" and tile.to_dict()["frame"] == "f.png"
 
 
 def test_point_cloud_crops_and_a_bag_recording(tmp_path, crops):
