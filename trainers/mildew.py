@@ -51,6 +51,8 @@ __all__ = [
     "RefitPlan",
     "CONFIG",
     "build",
+    "build_fold",
+    "fold_count",
     "load",
     "refit_plan",
     "untrained",
@@ -96,6 +98,10 @@ class MildewDataConfig:
     is the run's ``best.ckpt`` (the chosen one stays as ``selected.ckpt``). The decision threshold moves from
     0.5 only when the validation split holds at least ``threshold_min_per_class`` photos of each class: on
     fewer, the accuracy-maximising threshold is mostly noise (at 45 photos one photo is 2 % accuracy).
+    ``folds`` ≥ 2 chooses the epoch count by cross-validation instead: train + validation is split (by group,
+    stratified) into that many folds, a model trains on all but each in turn, the epoch with the best mean
+    fold accuracy is chosen, its mean and spread over the folds are reported, and the refit follows (K + 1
+    trainings in all).
     """
 
     source: str | None = None
@@ -119,6 +125,7 @@ class MildewDataConfig:
     refit: bool | None = None
     small_data: int = 2000
     threshold_min_per_class: int = 200
+    folds: int = 0
 
 
 @dataclass
@@ -135,6 +142,10 @@ class MildewConfig(RunConfig):
             raise ValueError(f"unknown data.resize {self.data.resize!r}; valid modes: {list(RESIZE_MODES)}")
         if self.data.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.data.variant!r}; valid variants: {list(VARIANTS)}")
+        if self.data.folds == 1 or self.data.folds < 0:
+            raise ValueError(f"data.folds is 0 (the validation split chooses) or ≥ 2, got {self.data.folds}")
+        if self.data.folds >= 2 and self.data.refit is False:
+            raise ValueError("data.folds ≥ 2 chooses the epoch count for a refit: it needs data.refit true or null")
         if self.data.small_data < 0 or self.data.threshold_min_per_class < 1:
             raise ValueError(
                 "data.small_data must be ≥ 0 and data.threshold_min_per_class ≥ 1, got "
@@ -195,11 +206,14 @@ def _trained(network: nn.Module, hparams: dict, source: str, trained: bool) -> T
 class MildewDataModule(L.LightningDataModule):
     """Index → group-aware stratified split → balance the training split → albumentations → tensors."""
 
-    def __init__(self, config: MildewDataConfig, seed: int = 0, refit: bool = False):
+    def __init__(
+        self, config: MildewDataConfig, seed: int = 0, refit: bool = False, fold: tuple[int, int] | None = None
+    ):
         super().__init__()
         self.config = config
         self.seed = seed
         self.refit = refit  # train on train + validation, validate on nothing
+        self.fold = fold  # (k, K): validate on fold k of train + validation, train on the other K − 1
         self.train_set = self.val_set = self.test_set = self.consensus_set = None
         self.counts: dict[str, dict[str, int]] = {}
         self.photo_count = 0
@@ -223,6 +237,10 @@ class MildewDataModule(L.LightningDataModule):
         train, val, test = split_records(records, c.split, seed=c.split_seed)
         if self.refit:
             train, val = train + val, []
+        elif self.fold is not None:
+            k, count = self.fold
+            parts = split_records(train + val, [1.0] * count, seed=c.split_seed)
+            train, val = [r for i, part in enumerate(parts) if i != k for r in part], parts[k]
         samples = balance(train, c.variant, self.seed, c.strong_copies, c.strong_negative_fraction)
         name = "train + val" if self.refit else "train"
         self.counts = class_counts({name: train, f"{name} ({c.variant})": samples, "val": val, "test": test})
@@ -262,6 +280,8 @@ class MildewDataModule(L.LightningDataModule):
     def wants_refit(self) -> bool:
         """Whether this run refits on train + validation (after `setup`: it depends on the photo count)."""
         refit = self.config.refit
+        if self.config.folds >= 2:
+            return True
         return self.photo_count < self.config.small_data if refit is None else bool(refit)
 
     def test_dataloader(self):
@@ -477,7 +497,7 @@ def refit_plan(config: MildewConfig, datamodule: MildewDataModule, selected: dic
     val = datamodule.counts.get("val", {})
     fewest = min(val.get("negative", 0), val.get("positive", 0))
     need = config.data.threshold_min_per_class
-    reason = (
+    reason = selected.get("threshold_reason") or (
         f"chosen on validation ({fewest} or more photos of each class, at least {need})"
         if fewest >= need
         else f"kept at 0.5: validation holds {val.get('negative', 0)} healthy / {val.get('positive', 0)} mildew "
@@ -492,6 +512,16 @@ def refit_plan(config: MildewConfig, datamodule: MildewDataModule, selected: dic
         "threshold_reason": reason,
     }
     return RefitPlan(task, refit, epochs, report)
+
+
+def fold_count(config: MildewConfig) -> int:
+    """How many cross-validation folds choose the epoch count (0: the validation split does)."""
+    return config.data.folds
+
+
+def build_fold(config: MildewConfig, fold: int) -> tuple[MildewTask, MildewDataModule]:
+    """The task and data of cross-validation fold ``fold`` of ``config.data.folds``."""
+    return MildewTask.from_config(config), MildewDataModule(config.data, config.seed, fold=(fold, config.data.folds))
 
 
 def classify_images(checkpoint: str | Path, source: str | Path, batch_size: int = 16, progress: bool = True) -> dict:

@@ -18,6 +18,7 @@ from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, Mode
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
 from greenhouse_vision.resources import find_config
+from greenhouse_vision.trainers import selection
 from greenhouse_vision.trainers.checkpoints import read_checkpoint, store_calibration
 from greenhouse_vision.trainers.config import (
     apply_overrides,
@@ -95,6 +96,8 @@ def train(
         raise ValueError("give a config file (or a run folder to resume)")
     config = load_run_config(config_path, overrides)  # the whole config is validated before anything is written
     module = task_module(config.task)
+    if checkpoint is not None and getattr(module, "fold_count", lambda _: 0)(config) >= 2:
+        raise ValueError(f"--resume {resume}: a cross-validated run (data.folds ≥ 2) cannot resume; start it again")
 
     inherited = os.environ.get(RUN_DIR_ENV)
     primary = is_primary_process(inherited is not None)
@@ -132,26 +135,48 @@ def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) ->
             EarlyStopping(monitor, min_delta=stop.min_delta, patience=stop.patience, mode=config.checkpoint.mode)
         )
     loggers = [logger] + ([CSVLogger(save_dir=str(run_dir), name="csv", version="")] if config.logging.csv else [])
+    history = selection.History((config.checkpoint.monitor,))  # the monitored curve, for a refit's epoch count
     trainer = L.Trainer(
         **config.trainer.kwargs(),
         default_root_dir=str(run_dir),
         logger=loggers,
-        callbacks=[best, LearningRateMonitor(logging_interval="step"), RngState(), *extra, *callbacks],
+        callbacks=[best, LearningRateMonitor(logging_interval="step"), RngState(), history, *extra, *callbacks],
         plugins=[AtomicCheckpointIO()],
     )
     if trainer.is_global_zero:
         save_config(config, run_dir)
         print(f"run folder: {run_dir}")
     began = time.perf_counter()
-    trainer.fit(task, datamodule=datamodule, ckpt_path=checkpoint)
+    folds = getattr(module, "fold_count", lambda _: 0)(config)
+    cross_validation = None
+    if folds >= 2:  # the folds choose the epoch count, the refit below trains the model
+        cross_validation_selected, cross_validation = selection.cross_validate(config, module, run_dir)
+        datamodule.setup("fit")
+        name = config.checkpoint.monitor
+        validation = {f"{name}_cv_mean": cross_validation["mean"], f"{name}_cv_std": cross_validation["std"]}
+    else:
+        trainer.fit(task, datamodule=datamodule, ckpt_path=checkpoint)
+        validation = _metrics(trainer, "val/")
     train_seconds = time.perf_counter() - began
-    validation = _metrics(trainer, "val/")
     # this run's own best, also when the folder was copied or moved (the restored callback may name the original)
     own_best = run_dir / "checkpoints" / "best.ckpt"
     tested_with = own_best if own_best.is_file() else None
-    refit = _refit(config, module, datamodule, tested_with, run_dir) if tested_with is not None else None
+    refit = None
+    if cross_validation is not None:
+        refit = selection.refit(config, module, datamodule, cross_validation_selected, run_dir)
+        tested_with = own_best
+    elif tested_with is not None:
+        selected = read_checkpoint(tested_with)
+        curve = history.values[config.checkpoint.monitor]
+        if checkpoint is None and len(curve) == trainer.current_epoch and curve:  # (a resumed run lacks the start)
+            count = sum(getattr(datamodule, "counts", {}).get("val", {}).get(k, 0) for k in ("negative", "positive"))
+            selected = {**selected, "epoch": selection.choose_epoch(curve, config.checkpoint.mode, count)}
+        refit = selection.refit(config, module, datamodule, selected, run_dir, tested_with)
+        if refit is not None:
+            refit[3]["validation_curve"] = curve
     if refit is not None:
         trainer, task, datamodule, report = refit
+        report["cross_validation"] = cross_validation
         train_seconds = time.perf_counter() - began
         trainer.test(task, datamodule=datamodule, verbose=False)  # the refitted weights, in memory
     else:
@@ -166,7 +191,7 @@ def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) ->
         "task": config.task,
         "config_digest": config_digest(config),
         "best_checkpoint": _relative(tested_with, run_dir),
-        "best_score": _best_score(best, tested_with),
+        "best_score": cross_validation["mean"] if cross_validation else _best_score(best, tested_with),
         "monitor": config.checkpoint.monitor,
         "last_checkpoint": _relative(last, run_dir) if config.checkpoint.save_last and last.is_file() else None,
         "epochs": trainer.current_epoch,
@@ -181,10 +206,16 @@ def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) ->
         _write_atomically(run_dir / "metrics.json", json.dumps(metrics, indent=2))
         _link_latest(run_dir)
         print(_test_table(metrics["test"]))
+        if cross_validation is not None:
+            cv = cross_validation
+            print(
+                f"{cv['folds']}-fold cross-validation: {cv['monitor']} {cv['mean']:.4f} ± {cv['std']:.4f} "
+                f"(folds {', '.join(f'{v:.4f}' for v in cv['per_fold'])}) at epoch {cv['epoch']}"
+            )
         if report is not None:
             print(
-                f"refit on train + validation for {report['epochs']} epochs (the selected epoch count; "
-                f"{report['photos']} photos < data.small_data {report['small_data']}); decision threshold "
+                f"refit on train + validation ({report['photos']} photos) for {report['epochs']} epochs, the count "
+                f"{'cross-validation' if cross_validation else 'the validation split'} chose; decision threshold "
                 f"{report['decision_threshold']:.2f}: {report['threshold_reason']}"
             )
         print(f"metrics: {run_dir / 'metrics.json'}")
@@ -194,40 +225,6 @@ def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) ->
         "best_checkpoint": None if tested_with is None else str(tested_with),
         "last_checkpoint": None if metrics["last_checkpoint"] is None else str(last),
     }
-
-
-def _refit(config, module, datamodule, selected: Path, run_dir: Path):
-    """A task's second fit on train + validation (`trainers.mildew.refit_plan`), or None: the fresh model trains
-    for the selected epoch count, its weights become ``best.ckpt`` and the selected one ``selected.ckpt``.
-    Returns ``(trainer, task, datamodule, report)``."""
-    plan_for = getattr(module, "refit_plan", None)
-    if plan_for is None:
-        return None
-    L.seed_everything(config.seed, workers=True)
-    plan = plan_for(config, datamodule, read_checkpoint(selected))
-    if plan is None:
-        return None
-    kwargs = config.trainer.kwargs() | {
-        "max_epochs": plan.epochs,
-        "max_steps": -1,
-        "limit_val_batches": 0,
-        "num_sanity_val_steps": 0,
-    }
-    refit_logger = TensorBoardLogger(save_dir=str(run_dir), name="refit", version="", default_hp_metric=False)
-    trainer = L.Trainer(
-        **kwargs,
-        default_root_dir=str(run_dir / "refit"),
-        logger=refit_logger,
-        callbacks=[LearningRateMonitor(logging_interval="step")],
-        enable_checkpointing=False,
-        plugins=[AtomicCheckpointIO()],
-    )
-    trainer.fit(plan.task, datamodule=plan.datamodule)
-    if trainer.is_global_zero:
-        os.replace(selected, selected.with_name("selected.ckpt"))
-    trainer.save_checkpoint(selected)  # every tool reads best.ckpt: now the refitted model
-    plan.report["selected_checkpoint"] = "checkpoints/selected.ckpt"
-    return trainer, plan.task, plan.datamodule, plan.report
 
 
 def _check_resumable(task, checkpoint: Path, run_dir: Path) -> None:

@@ -137,7 +137,12 @@ def test_a_small_set_refits_on_train_and_validation_for_the_selected_epochs(tmp_
     selected = torch.load(run / "checkpoints" / "selected.ckpt", map_location="cpu", weights_only=False)
     best = torch.load(run / "checkpoints" / "best.ckpt", map_location="cpu", weights_only=False)
     report = metrics["refit"]
-    assert report["epochs"] == selected["epoch"] + 1 and best["epoch"] == report["epochs"]  # (after the last)
+    from greenhouse_vision.trainers.selection import choose_epoch
+
+    first = json.loads((run / "class_counts.json").read_text())
+    curve, photos = report["validation_curve"], first["val"]["negative"] + first["val"]["positive"]
+    assert len(curve) == 3 and report["epochs"] == choose_epoch(curve, "max", photos) + 1
+    assert report["epochs"] >= selected["epoch"] + 1 and best["epoch"] == report["epochs"]  # (saved after the last)
     assert report["photos"] == 48 and report["schedule_epochs"] == 3
     assert best["hyper_parameters"]["schedule_epochs"] == 3
     # 48 photos: validation holds a handful of each class, far below 200, so the threshold stays 0.5, and says so
@@ -146,7 +151,6 @@ def test_a_small_set_refits_on_train_and_validation_for_the_selected_epochs(tmp_
         best["hyper_parameters"]["decision_threshold"] == 0.5 and "fewer than 200 of each" in report["threshold_reason"]
     )
     counts = json.loads((run / "refit" / "class_counts.json").read_text())
-    first = json.loads((run / "class_counts.json").read_text())
     assert counts["train + val"]["negative"] == first["train"]["negative"] + first["val"]["negative"]
     assert counts["test"] == first["test"]  # the test split is never trained on
     assert not any(
@@ -165,3 +169,30 @@ def test_a_small_set_refits_on_train_and_validation_for_the_selected_epochs(tmp_
     val = json.loads((Path(allowed["run_dir"]) / "class_counts.json").read_text())["val"]
     assert min(val["negative"], val["positive"]) >= 2 and allowed["val"]["val/threshold_moved"] == 1.0
     assert "chosen on validation" in allowed["refit"]["threshold_reason"]
+
+
+def test_cross_validation_chooses_the_epoch_count_and_reports_its_spread(tmp_path, leaves):
+    from greenhouse_vision.datasets.synthetic.leaves import SyntheticLeafSpec, write_synthetic_leaves
+
+    balanced = write_synthetic_leaves(tmp_path / "balanced", SyntheticLeafSpec(48, 64, 0.5), progress=False)
+    config = ROOT / "configs" / "mildew" / "quick.yaml"
+    extra = ("trainer.max_epochs=3", "trainer.limit_train_batches=2", "data.variant=duplicate", "data.folds=3")
+    metrics = run_training(config, _tiny(tmp_path / "cv", balanced, *extra))
+    cv = metrics["refit"]["cross_validation"]
+    assert cv["folds"] == 3 and len(cv["per_fold"]) == 3 and len(cv["mean_curve"]) == 3
+    assert cv["mean"] == pytest.approx(sum(cv["per_fold"]) / 3)
+    assert cv["mean_curve"][cv["epoch"] - 1] == max(cv["mean_curve"]) and metrics["refit"]["epochs"] == cv["epoch"]
+    assert metrics["val"]["val/accuracy_cv_mean"] == cv["mean"] and metrics["best_score"] == cv["mean"]
+    run = Path(metrics["run_dir"])
+    assert (run / "checkpoints" / "best.ckpt").is_file() and not (run / "checkpoints" / "selected.ckpt").exists()
+    assert all((run / "folds" / f"fold{k}").is_dir() for k in range(3))
+    # the folds partition train + validation: every such photo is validated exactly once
+    pooled = json.loads((run / "refit" / "class_counts.json").read_text())["train + val"]
+    folds = [json.loads((run / "folds" / f"fold{k}" / "class_counts.json").read_text()) for k in range(3)]
+    for label in ("negative", "positive"):
+        assert sum(f["val"][label] for f in folds) == pooled[label]
+    assert "test/test/accuracy" in metrics["test"]
+    with pytest.raises(ValueError, match="data.folds is 0"):
+        load_run_config(config, ["data.folds=1"])
+    with pytest.raises(ValueError, match="needs data.refit true or null"):
+        load_run_config(config, ["data.folds=3", "data.refit=false"])
