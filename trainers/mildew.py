@@ -93,9 +93,9 @@ class MildewDataConfig:
     thesis's "Resizing", kept so its tables can be compared).
 
     Small sets are used fully: with ``refit`` (``None``: when the source holds fewer than ``small_data``
-    photos) the validation split only chooses the epoch count (the best checkpoint's epoch), then a fresh
-    model trains on train + validation for that many epochs on the same learning-rate schedule, and that model
-    is the run's ``best.ckpt`` (the chosen one stays as ``selected.ckpt``). The decision threshold moves from
+    photos) the validation split only chooses the epoch count (`trainers.selection.choose_epoch`), then a
+    fresh model trains on train + validation for that many epochs, its learning-rate schedule spanning them, and
+    that model is the run's ``best.ckpt`` (the chosen one stays as ``selected.ckpt``). The decision threshold moves from
     0.5 only when the validation split holds at least ``threshold_min_per_class`` photos of each class: on
     fewer, the accuracy-maximising threshold is mostly noise (at 45 photos one photo is 2 % accuracy).
     ``folds`` ≥ 2 chooses the epoch count by cross-validation instead: train + validation is split (by group,
@@ -321,7 +321,6 @@ class MildewTask(L.LightningModule):
         decision_threshold: float = 0.5,
         resize: str = "letterbox",
         threshold_min_per_class: int = 200,
-        schedule_epochs: int | None = None,
     ):
         super().__init__()
         self.save_hyperparameters()
@@ -459,9 +458,6 @@ class MildewTask(L.LightningModule):
 
     def configure_optimizers(self):
         steps = self.trainer.estimated_stepping_batches
-        epochs = self.hparams.get("schedule_epochs")
-        if epochs and self.trainer.max_epochs and self.trainer.max_epochs > 0:  # a refit: the selection's schedule
-            steps = steps / self.trainer.max_epochs * epochs
         return build_optimizer(self.parameters(), OptimConfig(**self.hparams.optim), steps)
 
 
@@ -492,7 +488,6 @@ def refit_plan(config: MildewConfig, datamodule: MildewDataModule, selected: dic
     threshold = float(hparams.get("decision_threshold", 0.5))
     task = MildewTask.from_config(config)
     task.hparams.decision_threshold = threshold
-    task.hparams.schedule_epochs = config.trainer.max_epochs if config.trainer.max_epochs > 0 else None
     refit = MildewDataModule(config.data, seed=config.seed, refit=True)
     val = datamodule.counts.get("val", {})
     fewest = min(val.get("negative", 0), val.get("positive", 0))
@@ -507,7 +502,6 @@ def refit_plan(config: MildewConfig, datamodule: MildewDataModule, selected: dic
         "photos": datamodule.photo_count,
         "small_data": config.data.small_data,
         "epochs": epochs,
-        "schedule_epochs": task.hparams.schedule_epochs,
         "decision_threshold": threshold,
         "threshold_reason": reason,
     }

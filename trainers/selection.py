@@ -27,8 +27,8 @@ def choose_epoch(curve: list[float], mode: str, count: int) -> int:
     On a small validation set the accuracy curve saturates early and its maximum is mostly noise: the first
     epoch to touch it (what a best-checkpoint callback keeps) can be a fifth of the schedule, and a refit that
     stops there is undertrained. So for an accuracy-like score (``mode="max"``, in [0, 1]) of ``count``
-    photos, "within noise" is one standard error √(p(1 − p)/count) with p = (b·count + 1)/(count + 2) (never
-    zero, also at b = 1), or one photo (1/count) where that is more; for other scores only ties count.
+    photos, "within noise" is two standard errors 2·√(p(1 − p)/count) with p = (b·count + 1)/(count + 2)
+    (never zero, also at b = 1), or one photo (1/count) where that is more; for other scores only ties count.
     """
     if not curve:
         raise ValueError("no validation scores to choose an epoch from")
@@ -40,7 +40,7 @@ def choose_epoch(curve: list[float], mode: str, count: int) -> int:
     tolerance = 0.0
     if mode == "max" and 0 <= best <= 1 and count > 0:
         p = (best * count + 1) / (count + 2)
-        tolerance = max((p * (1 - p) / count) ** 0.5, 1 / count)
+        tolerance = max(2 * (p * (1 - p) / count) ** 0.5, 1 / count)
     return max(e for e in finite if sign * curve[e] >= best - tolerance - 1e-12)
 
 
@@ -115,8 +115,9 @@ def cross_validate(config, module, run_dir: Path) -> tuple[dict, dict]:
 
 def refit(config, module, datamodule, selected: dict, run_dir: Path, selected_path: Path | None = None):
     """A task's second fit on train + validation (its ``refit_plan``), or None: a fresh model trains for the
-    selected epoch count on the selection's schedule; its weights become ``checkpoints/best.ckpt`` (the selected
-    checkpoint, if there is one, moves to ``selected.ckpt``). Returns ``(trainer, task, datamodule, report)``."""
+    selected epoch count, its schedule (warm-up, cosine) spanning those epochs; its weights become
+    ``checkpoints/best.ckpt`` (the selected checkpoint, if there is one, moves to ``selected.ckpt``).
+    Returns ``(trainer, task, datamodule, report)``."""
     plan_for = getattr(module, "refit_plan", None)
     if plan_for is None:
         return None

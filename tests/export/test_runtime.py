@@ -85,7 +85,7 @@ def test_classifier_runtime_matches_training_preprocessing(mildew_onnx, mildew_c
     probabilities = classifier.predict_proba(paths)
     np.testing.assert_allclose(probabilities.sum(1), 1.0, atol=1e-6)
     assert classifier.classify(paths).tolist() == (got >= classifier.threshold).tolist()
-    # a camera frame of any aspect is centre-cropped and resized like training images
+    # a camera frame of any aspect is letterboxed and resized like training images
     frame = np.random.default_rng(0).integers(0, 256, (120, 200, 3), dtype=np.uint8)
     assert classifier.prepare(frame).shape == (1, 3, 64, 64)
     assert classifier.predict([frame, frame]).shape == (2,)

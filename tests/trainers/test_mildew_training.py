@@ -143,8 +143,7 @@ def test_a_small_set_refits_on_train_and_validation_for_the_selected_epochs(tmp_
     curve, photos = report["validation_curve"], first["val"]["negative"] + first["val"]["positive"]
     assert len(curve) == 3 and report["epochs"] == choose_epoch(curve, "max", photos) + 1
     assert report["epochs"] >= selected["epoch"] + 1 and best["epoch"] == report["epochs"]  # (saved after the last)
-    assert report["photos"] == 48 and report["schedule_epochs"] == 3
-    assert best["hyper_parameters"]["schedule_epochs"] == 3
+    assert report["photos"] == 48
     # 48 photos: validation holds a handful of each class, far below 200, so the threshold stays 0.5, and says so
     assert metrics["val"]["val/threshold_moved"] == 0.0 and metrics["val"]["val/threshold"] == 0.5
     assert (
