@@ -1,6 +1,8 @@
 # mobilenetv3_small from scratch at 256 px on the 300 real cherry-leaf photos in ../shared/data (healthy vs
-# powdery mildew, grouped by leaf). The classes are already balanced, so the duplicate variant changes nothing;
-# from scratch on ~225 training images wants a higher learning rate than the thesis's fine-tuning 0.001.
+# powdery mildew, grouped by leaf): the small-data recipe. Photos are letterboxed whole (data.resize), the
+# validation split only chooses the epoch count and the model is refit on train + validation (under
+# data.small_data photos), and AdamW at 1e-3 with a cosine is the from-scratch default (as in quick.yaml and a
+# plain timm loop): SGD, which the thesis used to fine-tune, made this recipe unstable from run to run here.
 name: cherry_sample
 task: mildew
 seed: 0
@@ -13,10 +15,9 @@ data:
   batch_size: 16
   num_workers: 2
 optim:
-  name: sgd
-  lr: 0.05
-  momentum: 0.9
-  weight_decay: 0.00005
+  name: adamw
+  lr: 0.001
+  weight_decay: 0.0001
   warmup_steps: 30
 trainer:
   max_epochs: 40
