@@ -123,11 +123,22 @@ def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) ->
         monitor=config.checkpoint.monitor,
         mode=config.checkpoint.mode,
         save_top_k=1,
-        save_last=config.checkpoint.save_last,
         enable_version_counter=False,
         auto_insert_metric_name=False,
     )
     extra = []
+    if config.checkpoint.save_last:  # every epoch: Lightning's save_last rewrites it only when best.ckpt is saved
+        extra.append(
+            ModelCheckpoint(
+                dirpath=run_dir / "checkpoints",
+                filename="last",
+                save_top_k=1,
+                every_n_epochs=1,
+                save_on_train_epoch_end=True,
+                enable_version_counter=False,
+                auto_insert_metric_name=False,
+            )
+        )
     if config.early_stopping.enabled:
         stop = config.early_stopping
         monitor = stop.monitor or config.checkpoint.monitor

@@ -195,3 +195,17 @@ def test_cross_validation_chooses_the_epoch_count_and_reports_its_spread(tmp_pat
         load_run_config(config, ["data.folds=1"])
     with pytest.raises(ValueError, match="needs data.refit true or null"):
         load_run_config(config, ["data.folds=3", "data.refit=false"])
+
+
+def test_last_ckpt_is_the_last_epoch_even_when_the_best_was_the_first(tmp_path, leaves):
+    """val/threshold stays 0.5 on a handful of validation photos: as a monitor it never improves after epoch 0, so
+    best.ckpt is epoch 0 while last.ckpt must still be the last epoch (a resume then loses nothing)."""
+    import torch
+
+    config = ROOT / "configs" / "mildew" / "quick.yaml"
+    extra = ("trainer.max_epochs=4", "trainer.limit_train_batches=2", "data.refit=false")
+    metrics = run_training(config, _tiny(tmp_path, leaves, *extra, "checkpoint.monitor=val/threshold"))
+    folder = Path(metrics["run_dir"]) / "checkpoints"
+    load = lambda name: torch.load(folder / name, map_location="cpu", weights_only=False)
+    assert load("best.ckpt")["epoch"] == 0 and load("last.ckpt")["epoch"] == 3
+    assert load("last.ckpt")["global_step"] == metrics["global_step"] == 8
