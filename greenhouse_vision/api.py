@@ -133,10 +133,13 @@ class _Item:
     box: list[int] | None = None  # a tile's x0, y0, x1, y1 in its frame
 
 
-def tile_items(items: list[_Item], tiles: int) -> list[_Item]:
-    """Each usable image → its tiles (`tile_boxes`), named ``source#tileK``; unusable ones stay as they are."""
+def tile_items(items: list[_Item], tiles: int, task: str = "mildew") -> list[_Item]:
+    """Each usable image → its tiles (`tile_boxes`), named ``source#tileK``; unusable ones stay as they are.
+    Only a classifier (``task``) tiles its input."""
     from greenhouse_vision.preprocess import tile_boxes
 
+    if task != "mildew":
+        raise ValueError(f"tiles: only an image classifier tiles its input, not a {task} model")
     out = []
     for item in items:
         if item.reason is not None:
@@ -165,9 +168,7 @@ class Model:
         if not items:
             raise ValueError(f"no {'crops' if self.task == 'volume' else 'images'} found in {_describe(inputs)}")
         if tiles is not None:
-            if self.task != "mildew":
-                raise ValueError(f"tiles: only an image classifier tiles its input, not a {self.task} model")
-            items = tile_items(items, tiles)
+            items = tile_items(items, tiles, self.task)
         return self._predict_volumes(items) if self.task == "volume" else self._predict_images(items)
 
     def __repr__(self) -> str:
@@ -236,7 +237,7 @@ class Model:
                 usable.append(index)
             else:
                 results[index] = MildewResult(
-                    item.source, None, None, None, self.threshold, item.reason, item.frame, item.box
+                    item.source, None, None, None, self.threshold, item.reason, frame=item.frame, box=item.box
                 )
         for start in range(0, len(usable), _BATCH):
             chunk = usable[start : start + _BATCH]
@@ -250,7 +251,7 @@ class Model:
                 shape = item.value.shape
                 resize = None if shape[0] == shape[1] else self.resize  # a square needs no choice
                 results[index] = MildewResult(
-                    item.source, float(p), mildew, label, self.threshold, None, item.frame, item.box, resize
+                    item.source, float(p), mildew, label, self.threshold, frame=item.frame, box=item.box, resize=resize
                 )
         return results
 
@@ -300,9 +301,7 @@ class _CheckpointModel(Model):
         if self.task == "mildew":
             self.threshold = float(hparams.get("decision_threshold", 0.5))
             self.class_names = list(hparams.get("class_names") or ())
-            from greenhouse_vision.preprocess import resize_mode
-
-            self.resize = resize_mode(hparams.get("resize"))
+            self.resize = hparams["resize"]  # (the task's loader reads older checkpoints as centre_crop)
         self._rng = np.random.default_rng(0)
 
     def _volumes(self, crops):

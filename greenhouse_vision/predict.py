@@ -126,9 +126,7 @@ def predict_sources(model, sources: list[Path], progress: bool = True, tiles: in
     if not items:
         raise ValueError(f"no {'crops' if model.task == 'volume' else 'images'} in {', '.join(map(str, sources))}")
     if tiles is not None:
-        if model.task != "mildew":
-            raise ValueError(f"--tiles: only an image classifier tiles its input, not a {model.task} model")
-        items = tile_items(items, tiles)
+        items = tile_items(items, tiles, model.task)
     try:
         from tqdm import tqdm
     except ImportError:  # the runtime install may lack it
@@ -237,7 +235,7 @@ def frame_maxima(results) -> list[dict]:
                 "p_mildew_max": None if top is None else top.p_mildew,
                 "mildew": None if top is None else any(t.mildew for t in scored),
                 "tile": None if top is None else top.source,
-                "box": None if top is None else " ".join(map(str, top.box)),
+                "box": None if top is None else top.to_dict()["box"],
             }
         )
     return rows

@@ -42,6 +42,7 @@ from greenhouse_vision.trainers.checkpoints import model_state_dict
 from greenhouse_vision.trainers.common import CheckpointConfig, OptimConfig, RunConfig, build_optimizer, make_loader
 from greenhouse_vision.trainers.config import to_dict
 from greenhouse_vision.trainers.metrics import Collector, best_threshold, binary_at
+from greenhouse_vision.trainers.selection import choose_epoch
 from greenhouse_vision.trainers.tasks import TrainedModel
 
 __all__ = [
@@ -480,28 +481,33 @@ class RefitPlan:
 
 def refit_plan(config: MildewConfig, datamodule: MildewDataModule, selected: dict) -> RefitPlan | None:
     """The refit of a small set (see `MildewDataConfig`), or None. ``selected`` is the chosen checkpoint's
-    contents: its epoch sets the epoch count and its decision threshold is kept."""
+    contents (or cross-validation's stand-in): the epoch count is `choose_epoch` on its ``curve`` when there is
+    one, else its ``epoch`` + 1; its decision threshold is kept where validation could move it."""
     if not datamodule.wants_refit():
         return None
-    epochs = int(selected["epoch"]) + 1
-    hparams = selected.get("hyper_parameters") or {}
-    threshold = float(hparams.get("decision_threshold", 0.5))
-    task = MildewTask.from_config(config)
-    task.hparams.decision_threshold = threshold
-    refit = MildewDataModule(config.data, seed=config.seed, refit=True)
-    val = datamodule.counts.get("val", {})
+    # cross-validation hands its smallest fold's counts; the validation split's own otherwise
+    val = selected.get("val_counts") or datamodule.counts.get("val", {})
+    curve = selected.get("curve")  # the validation curve of the selection fit, when it ran whole
+    photos = val.get("negative", 0) + val.get("positive", 0)
+    epochs = (choose_epoch(curve, config.checkpoint.mode, photos) if curve else int(selected["epoch"])) + 1
     fewest = min(val.get("negative", 0), val.get("positive", 0))
     need = config.data.threshold_min_per_class
-    reason = selected.get("threshold_reason") or (
+    hparams = selected.get("hyper_parameters") or {}
+    threshold = float(hparams.get("decision_threshold", 0.5)) if fewest >= need else 0.5
+    reason = (
         f"chosen on validation ({fewest} or more photos of each class, at least {need})"
         if fewest >= need
         else f"kept at 0.5: validation holds {val.get('negative', 0)} healthy / {val.get('positive', 0)} mildew "
         f"photos, fewer than {need} of each"
     )
+    task = MildewTask.from_config(config)
+    task.hparams.decision_threshold = threshold
+    refit = MildewDataModule(config.data, seed=config.seed, refit=True)
     report = {
         "photos": datamodule.photo_count,
         "small_data": config.data.small_data,
         "epochs": epochs,
+        "validation_curve": curve,
         "decision_threshold": threshold,
         "threshold_reason": reason,
     }
@@ -528,8 +534,9 @@ def classify_images(checkpoint: str | Path, source: str | Path, batch_size: int 
     model, hparams = trained.network, trained.hparams
     data = hparams["config"]["data"]
     records = index_images(source, data["classes"], verify=True)
-    resize = resize_mode(hparams.get("resize"))  # checkpoints from before the mode were centre-cropped
-    dataset = LeafImages(records, hparams["image_size"], mean=hparams["mean"], std=hparams["std"], resize=resize)
+    dataset = LeafImages(
+        records, hparams["image_size"], mean=hparams["mean"], std=hparams["std"], resize=hparams["resize"]
+    )
     metrics = _binary_metrics()
     probabilities = []
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size)

@@ -176,15 +176,12 @@ def _train(config, module, run_dir: Path, checkpoint: Path | None, callbacks) ->
     if cross_validation is not None:
         refit = selection.refit(config, module, datamodule, cross_validation_selected, run_dir)
         tested_with = own_best
-    elif tested_with is not None:
+    elif tested_with is not None and hasattr(module, "refit_plan"):
         selected = read_checkpoint(tested_with)
         curve = history.values[config.checkpoint.monitor]
-        if checkpoint is None and len(curve) == trainer.current_epoch and curve:  # (a resumed run lacks the start)
-            count = sum(getattr(datamodule, "counts", {}).get("val", {}).get(k, 0) for k in ("negative", "positive"))
-            selected = {**selected, "epoch": selection.choose_epoch(curve, config.checkpoint.mode, count)}
+        if checkpoint is None and curve and len(curve) == trainer.current_epoch:  # (a resumed run lacks its start)
+            selected["curve"] = curve  # the plan chooses its epoch count from it
         refit = selection.refit(config, module, datamodule, selected, run_dir, tested_with)
-        if refit is not None:
-            refit[3]["validation_curve"] = curve
     if refit is not None:
         trainer, task, datamodule, report = refit
         report["cross_validation"] = cross_validation

@@ -93,13 +93,7 @@ def cross_validate(config, module, run_dir: Path) -> tuple[dict, dict]:
     best = choose_epoch(mean, config.checkpoint.mode, pooled)
     at_best = [curve[best] for curve in curves]
     threshold = statistics.fmean(t[best] for t in thresholds)
-    need = config.data.threshold_min_per_class
-    fewest = min(min(c["negative"], c["positive"]) for c in counts)
-    reason = (
-        f"the mean of the {folds} folds' validation thresholds (each fold holds at least {need} of each class)"
-        if fewest >= need
-        else f"kept at 0.5: a fold holds as few as {fewest} photos of one class, fewer than {need}"
-    )
+    smallest = {k: min(c[k] for c in counts) for k in ("negative", "positive")}  # the plan's threshold rule
     report = {
         "folds": folds,
         "monitor": monitor,
@@ -109,7 +103,7 @@ def cross_validate(config, module, run_dir: Path) -> tuple[dict, dict]:
         "std": statistics.stdev(at_best) if folds > 1 else 0.0,
         "mean_curve": mean,
     }
-    selected = {"epoch": best, "hyper_parameters": {"decision_threshold": threshold}, "threshold_reason": reason}
+    selected = {"epoch": best, "hyper_parameters": {"decision_threshold": threshold}, "val_counts": smallest}
     return selected, report
 
 

@@ -552,3 +552,23 @@ def test_synthetic_leaves_come_in_several_aspects_with_disease_at_the_border():
         SyntheticLeafSpec(aspects=())
     with pytest.raises(ValueError, match="border_fraction is a probability"):
         SyntheticLeafSpec(border_fraction=1.5)
+
+
+def test_two_data_loader_workers_never_repeat_each_others_augmentations(tmp_path):
+    """Each worker seeds the suites from its own seed: the same photo drawn by worker 0 and by worker 1 gets other
+    noise (seeded alike, the two would agree pixel for pixel), and a second pass repeats the first exactly."""
+    import albumentations as A
+    import torch
+
+    records = _solid_folder(tmp_path, [(120, 120, 120)] * 4)
+    noise = A.Compose([A.GaussNoise(std_range=(0.1, 0.2), p=1.0)])
+    dataset = LeafImages([records[0]] * 4, 32, standard=noise, mean=(0,) * 3, std=(1,) * 3, seed=3)
+
+    def one_pass():
+        torch.manual_seed(0)
+        loader = torch.utils.data.DataLoader(dataset, batch_size=1, num_workers=2)
+        return [images[0] for images, _ in loader]
+
+    first = one_pass()
+    assert not torch.equal(first[0], first[1])  # items 0 and 1: workers 0 and 1
+    assert all(torch.equal(a, b) for a, b in zip(first, one_pass()))

@@ -167,6 +167,10 @@ def test_a_small_set_refits_on_train_and_validation_for_the_selected_epochs(tmp_
     allowed = run_training(config, _tiny(tmp_path / "moved", balanced, *extra, "data.threshold_min_per_class=2"))
     val = json.loads((Path(allowed["run_dir"]) / "class_counts.json").read_text())["val"]
     assert min(val["negative"], val["positive"]) >= 2 and allowed["val"]["val/threshold_moved"] == 1.0
+    folder = Path(allowed["run_dir"]) / "checkpoints"
+    chosen = torch.load(folder / "selected.ckpt", map_location="cpu", weights_only=False)["hyper_parameters"]
+    refitted = torch.load(folder / "best.ckpt", map_location="cpu", weights_only=False)["hyper_parameters"]
+    assert refitted["decision_threshold"] == chosen["decision_threshold"] == allowed["refit"]["decision_threshold"]
     assert "chosen on validation" in allowed["refit"]["threshold_reason"]
 
 
@@ -190,6 +194,7 @@ def test_cross_validation_chooses_the_epoch_count_and_reports_its_spread(tmp_pat
     folds = [json.loads((run / "folds" / f"fold{k}" / "class_counts.json").read_text()) for k in range(3)]
     for label in ("negative", "positive"):
         assert sum(f["val"][label] for f in folds) == pooled[label]
+        assert all(f["train"][label] + f["val"][label] == pooled[label] for f in folds)  # trained on the rest
     assert "test/test/accuracy" in metrics["test"]
     with pytest.raises(ValueError, match="data.folds is 0"):
         load_run_config(config, ["data.folds=1"])
@@ -209,3 +214,15 @@ def test_last_ckpt_is_the_last_epoch_even_when_the_best_was_the_first(tmp_path, 
     load = lambda name: torch.load(folder / name, map_location="cpu", weights_only=False)
     assert load("best.ckpt")["epoch"] == 0 and load("last.ckpt")["epoch"] == 3
     assert load("last.ckpt")["global_step"] == metrics["global_step"] == 8
+
+
+def test_the_data_module_resizes_every_split_as_configured(leaves):
+    from greenhouse_vision.trainers.mildew import MildewDataModule
+
+    config = load_run_config(
+        ROOT / "configs" / "mildew" / "quick.yaml", [f"data.source={leaves}", "data.resize=stretch"]
+    )
+    datamodule = MildewDataModule(config.data)
+    datamodule.setup("fit")
+    splits = (datamodule.train_set, datamodule.val_set, datamodule.test_set)
+    assert [s.resize for s in splits] == ["stretch"] * 3
