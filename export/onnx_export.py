@@ -68,7 +68,7 @@ class _HybridGraph(nn.Module):
     """The hybrid's network and head around its fitter, as two independent parts of one graph.
 
     Part 1, ``points, mask`` → ``point_weights``, ``threshold`` and the head's inputs ``features`` and
-    ``regression_log_volume``; the runtime's numpy fitter (`export.soft_ransac_np`) turns the weights into an
+    ``regression_log_volume``; the runtime's numpy fitter (`models.fitter.soft`) turns the weights into an
     ellipsoid; part 2, those head inputs + ``num_valid`` + the fit's statistics → ``volume`` with the learned
     correction and gate. ONNX inputs are all required, so each run feeds placeholders to the part it does not
     need (a 9-point cloud for the network in the second run): the network runs once per crop batch.

@@ -25,7 +25,7 @@ import numpy as np
 import onnxruntime
 
 from greenhouse_vision.export.metadata import decode
-from greenhouse_vision.export.soft_ransac_np import SoftRansacNumpy
+from greenhouse_vision.models.fitter import SoftRansacNumpy
 from greenhouse_vision.preprocess import (
     MIN_POINTS,
     check_points,

@@ -331,9 +331,6 @@ def _regressor_volumes(out: dict[str, np.ndarray], crops) -> _Volumes:
     return _Volumes(volume, semiaxes, np.isfinite(volume) & (volume > 0), features=regressor_features(crops, out))
 
 
-BACKENDS = ("torch", "numpy")
-
-
 def _has_torch() -> bool:
     try:
         import torch  # noqa: F401
@@ -343,7 +340,7 @@ def _has_torch() -> bool:
 
 
 def _fitter_names() -> list[str]:
-    """The fitters ``load`` can build here: the registered ones, or without torch the numpy twin's ``ransac``."""
+    """The fitters ``load`` can build here: the registered ones, or without torch the hard fitter ``ransac``."""
     if not _has_torch():
         return ["ransac"]
     from greenhouse_vision.models import list_models
@@ -354,47 +351,39 @@ def _fitter_names() -> list[str]:
 class _FitterModel(Model):
     """A registered ellipsoid fitter: no weights, same results as ``gv-evaluate --methods NAME``.
 
-    ``backend``: ``"torch"`` (the registered module) or ``"numpy"`` (``ransac`` only: `export.ransac_np`, the same
-    algorithm with numpy's random samples); by default torch where it is installed, numpy where it is not (the
-    robot)."""
+    ``ransac`` is the hard fitter (`models.fitter`, numpy: the same code with or without torch); the others are
+    torch modules."""
 
-    def __init__(self, name: str, seed: int = 0, backend: str | None = None, **kwargs):
+    def __init__(self, name: str, seed: int = 0, **kwargs):
         super().__init__(name)
-        backend = backend or ("torch" if _has_torch() else "numpy")
-        if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
-        if backend == "numpy":
-            if name != "ransac":
-                raise ValueError(f"{name!r} has no numpy backend (only 'ransac' does); install torch for it")
-            from greenhouse_vision.export.ransac_np import RansacNumpy
+        if name == "ransac":
+            from greenhouse_vision.models.fitter import RansacFitter
 
-            self.fitter = RansacNumpy(**kwargs)
+            self.fitter = RansacFitter(kwargs)
         else:
             from greenhouse_vision.models import build_model
 
             self.fitter = build_model(name, **kwargs)
-        self.backend = backend
         self.seed = seed
+        self.backend = "numpy" if name == "ransac" else "torch"  # what it runs on (the benchmark reports it)
 
     def _volumes(self, crops):
-        if self.backend == "numpy":
-            return self._numpy_volumes(crops)
+        if self.name == "ransac":
+            return self._hard_volumes(crops)
         import torch
 
         from greenhouse_vision.datasets import Crop, collate_crops
-        from greenhouse_vision.trainers.evaluation import _takes_seeds, crop_seed, fit_features
+        from greenhouse_vision.trainers.evaluation import fit_features
 
         items = [Crop(points=crop.astype(np.float64)) for crop in crops]
         batch = collate_crops(items, dtype=torch.float64)
-        # each crop's own seed, as gv-evaluate gives it: the same fit whatever else is predicted with it
-        extra = {"seeds": torch.tensor([crop_seed(c, self.seed) for c in items])} if _takes_seeds(self.fitter) else {}
         with torch.no_grad():
             generator = torch.Generator().manual_seed(self.seed)
-            fit = self.fitter(batch["points"], batch["mask"], generator=generator, **extra)
+            fit = self.fitter(batch["points"], batch["mask"], generator=generator)
         features = [fit_features(fit, i, crop) for i, crop in enumerate(crops)]
         return _Volumes(fit.volume.numpy(), fit.semiaxes.numpy(), fit.found.numpy(), fit.reasons(), features)
 
-    def _numpy_volumes(self, crops):
+    def _hard_volumes(self, crops):
         from greenhouse_vision.uncertainty import crop_features
 
         fits = self.fitter.fit_many([crop.astype(np.float64) for crop in crops], self.seed)
@@ -434,8 +423,7 @@ def load(
             with the ``kwargs`` it takes).
         flag_width: a crop whose 90 % interval is wider than this × its volume is ``flagged``.
         kwargs: go to the backend: a checkpoint's inference overrides (``test_rotations``), the runtime's
-            ``providers`` / ``threads``, or the fitter's settings (``threshold``, ``num_hypotheses``, ``seed``, and
-            ``backend``: ``"numpy"`` runs ``ransac`` without torch, the default where torch is not installed).
+            ``providers`` / ``threads``, or the fitter's settings (`FitterSettings` for ``ransac``) and ``seed``.
     """
     text = str(model)
     if text == "ensemble":
@@ -498,19 +486,18 @@ def _warn_settings(path, calibrations: dict, extra: dict, fitter: str, kwargs: d
 
 
 def _accepted(fitter: str, kwargs: dict) -> dict:
-    """The keyword arguments of ``kwargs`` the fitter ``fitter`` (or its `_FitterModel`: ``seed``, ``backend``)
-    takes."""
+    """The keyword arguments of ``kwargs`` the fitter ``fitter`` (or its `_FitterModel`: ``seed``) takes."""
     import inspect
 
-    if kwargs.get("backend") == "numpy" or not _has_torch():
-        from greenhouse_vision.export.ransac_np import DEFAULTS
+    if fitter == "ransac":
+        from greenhouse_vision.models.fitter import DEFAULTS
 
         names = set(DEFAULTS)
     else:
         from greenhouse_vision.models.registry import registered
 
         names = set(inspect.signature(registered(fitter)).parameters)
-    return {k: v for k, v in kwargs.items() if k in names | {"seed", "backend"}}
+    return {k: v for k, v in kwargs.items() if k in names | {"seed"}}
 
 
 class _EnsembleModel(Model):

@@ -62,12 +62,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     parser.add_argument("--iterations", type=int, help="RANSAC hypotheses per cloud (default 1000)")
     parser.add_argument(
-        "--backend",
-        choices=["torch", "numpy"],
-        default="torch",
-        help="run ransac as the torch module (default) or as the robot's numpy twin (export/ransac_np.py)",
-    )
-    parser.add_argument(
         "--test-rotations",
         type=int,
         metavar="K",
@@ -327,9 +321,7 @@ def main(argv=None) -> int:
                 wanted = [m for m in absent if m not in fitters]
                 raise ValueError(f"the ensemble's members {wanted} are regressors: add {wanted[0]}=CKPT to --methods")
             names += fitters
-        methods = build_methods(
-            names, args.iterations, args.threshold, args.test_rotations, ransac=ransac, backend=args.backend
-        )
+        methods = build_methods(names, args.iterations, args.threshold, args.test_rotations, ransac=ransac)
         sensor = _sensor(args)
         if args.synthetic:  # one set, or several comma-separated (--count crops of each), e.g. to calibrate
             specs = [named_set(name.strip()) for name in args.synthetic.split(",") if name.strip()]
@@ -437,7 +429,7 @@ def _read_calibration(args, names: list[str]) -> dict:
 
 def _fitter_settings(args) -> dict:
     """Every setting of the hard fitter this run fits with (the defaults, then the flags)."""
-    from greenhouse_vision.export.ransac_np import DEFAULTS
+    from greenhouse_vision.models.fitter import DEFAULTS
 
     settings = {**DEFAULTS, **ransac_options(args)}
     if args.threshold is not None:

@@ -23,13 +23,13 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from greenhouse_vision.export.ransac_np import DEFAULTS as FITTER_DEFAULTS
-from greenhouse_vision.export.ransac_np import crop_window, silhouette_widths
+from greenhouse_vision.models.fitter import DEFAULTS as FITTER_DEFAULTS
+from greenhouse_vision.models.fitter import FitterSettings, crop_window, silhouette_widths
 
 __all__ = [
     "COVERAGE",
@@ -164,7 +164,7 @@ def _ellipsoid_features(points, center, semiaxes, rotation, inliers) -> dict[str
 
 def _crop_extent(points, center, semiaxes, rotation) -> float:
     """log of the larger ratio of the fit's angular width or height to the crop's (`RansacEllipsoid`'s extent
-    bound, `export.ransac_np.crop_window`); 0 where the crop or the fit has no angular extent (not in a camera
+    bound, `models.fitter.crop_window`); 0 where the crop or the fit has no angular extent (not in a camera
     frame)."""
     window = crop_window(points, np.ones(len(points), bool))
     widths = silhouette_widths(center, semiaxes, rotation)
@@ -556,27 +556,19 @@ def choose_calibration(
     return calibrations[others[0]]
 
 
-# settings added to the fitter over time, with the value that reproduces the fitter from before each existed: a file
-# that lacks one describes that fitter, and a fit at that value needs no warning (``lateral_noise`` only acts with
-# ``grazing`` below 1, ``roundness_noise`` only with a ``roundness``)
-_BEFORE_THEY_EXISTED = {
-    "grazing": 1.0,
-    "rescale_window": 1.0,
-    "max_crop_extent": None,
-    "restarts": 1,
-    "geometric": False,
-    "roundness": None,
-}
-
-
 def _absent_matters(key: str, effective: Mapping) -> bool:
-    if key in _BEFORE_THEY_EXISTED:
-        return effective.get(key) != _BEFORE_THEY_EXISTED[key]
-    if key == "lateral_noise":
-        return effective.get("grazing", 1.0) < 1.0
-    if key == "roundness_noise":
-        return effective.get("roundness") is not None
-    return True
+    """Whether a calibration file that lacks setting ``key`` may describe another fitter than ``effective``'s: not
+    where ``effective`` has the value that reproduces the fitter from before the setting existed
+    (`FitterSettings.before`), nor where the setting changes nothing under the others (``lateral_noise`` with
+    ``grazing`` 1)."""
+    before = FitterSettings.before(key)
+    if before is not MISSING:
+        return effective.get(key) != before
+    try:
+        settings = FitterSettings.from_dict({k: v for k, v in effective.items() if k in FITTER_DEFAULTS})
+    except ValueError:
+        return True
+    return settings.active(key)
 
 
 def fitter_settings_notes(
@@ -585,7 +577,7 @@ def fitter_settings_notes(
     """Why a calibration file's fitter intervals may not describe the fitter about to use them, one line each.
 
     ``where`` names the file, ``calibrations`` / ``extra`` are `load_calibrations`' answer, ``used`` is the settings
-    the fitter will run with (the keys of `export.ransac_np.DEFAULTS`; None: the file's own, today's defaults where it
+    the fitter will run with (the keys of `models.fitter.DEFAULTS`; None: the file's own, today's defaults where it
     has none). A file written before the fitter's settings were stored has none; one written before a setting
     existed lacks it, and its fitter then runs with today's default for it, which may not be what was calibrated
     (silent where that value is the one that reproduces the fitter from before the setting existed: ``grazing=1``).

@@ -8,6 +8,13 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
+from greenhouse_vision.models.fitter.result import (  # noqa: F401  (re-exported)
+    FIT_STATUS,
+    STATUS_FOUND,
+    STATUS_NO_ELLIPSOID,
+    STATUS_TOO_FEW,
+    STATUS_UNEXPLAINED,
+)
 from greenhouse_vision.models.ops import ellipsoid_to_quadric, is_ellipsoid, quadric_to_ellipsoid, quadric_volume
 
 __all__ = [
@@ -81,14 +88,7 @@ class EllipsoidFit:
         return [None if ok else FIT_STATUS[code] for ok, code in zip(self.found.tolist(), self.status.tolist())]
 
 
-# Why a fitter found nothing, by `EllipsoidFit.status`.
-FIT_STATUS = (
-    "found",
-    "too few valid points",
-    "no ellipsoid passes the shape and size filters",
-    "the best ellipsoid explains too little of the fruit's points",
-)
-STATUS_FOUND, STATUS_TOO_FEW, STATUS_NO_ELLIPSOID, STATUS_UNEXPLAINED = range(len(FIT_STATUS))
+# Why a fitter found nothing, by `EllipsoidFit.status`: the hard fitter's codes (`models.fitter.result`).
 
 
 @dataclass
@@ -105,7 +105,6 @@ class PreparedPoints:
     num_valid: Tensor  # (B,)
     num_dropped: Tensor  # (B,) NaN/inf points removed
     enough: Tensor  # (B,) at least min_points valid points
-    ray: object = None  # the fitter's `models.ops.hypotheses.RayNoise` in this frame, or None (isotropic noise)
 
 
 def check_points(points: Tensor, mask: Tensor | None, dim: int) -> Tensor:

@@ -8,7 +8,7 @@ correction head, fed the fit's own statistics, adjusts its log-volume. Trained e
 Where the fitter finds no ellipsoid the encoder's own regression head answers, so every crop gets a volume.
 
 ONNX export covers everything but the fitter (random sampling and batched solves have no ONNX operators): the
-robot's runtime runs the graph twice around a numpy port of the fitter (`export.soft_ransac_np`).
+robot's runtime runs the graph twice around a numpy port of the fitter (`models.fitter.soft`).
 """
 
 from __future__ import annotations

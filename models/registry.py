@@ -3,11 +3,23 @@
 from __future__ import annotations
 
 import difflib
+import importlib
 from collections.abc import Callable
 
 __all__ = ["register_model", "build_model", "list_models", "model_kind", "registered"]
 
 _REGISTRY: dict[str, tuple[Callable, str]] = {}
+# the modules whose classes register themselves, imported on the registry's first use (they import torch)
+_MODULES = ("classifiers", "hybrid", "lsq", "pointnet2", "ransac", "soft_ransac")
+_loaded = False
+
+
+def _load() -> None:
+    global _loaded
+    if not _loaded:
+        _loaded = True
+        for module in _MODULES:
+            importlib.import_module(f"greenhouse_vision.models.{module}")
 
 
 def register_model(name: str, kind: str = "model") -> Callable:
@@ -24,6 +36,7 @@ def register_model(name: str, kind: str = "model") -> Callable:
 
 def list_models(kind: str | None = None) -> list[str]:
     """Registered names, sorted, optionally only those of one ``kind``."""
+    _load()
     return sorted(name for name, (_, k) in _REGISTRY.items() if kind is None or k == kind)
 
 
@@ -45,6 +58,7 @@ def build_model(name: str, **kwargs):
 
 
 def _check(name: str) -> None:
+    _load()
     if name not in _REGISTRY:
         close = difflib.get_close_matches(str(name), list_models(), n=3, cutoff=0.6)
         hint = f" (did you mean {', '.join(repr(c) for c in close)}?)" if close else ""

@@ -107,7 +107,7 @@ class SoftRansacEllipsoid(nn.Module):
         self.dim, self.sample_size = 3, num_coefficients(3) - 1
 
     def settings(self) -> dict:
-        """The fitter's settings as plain values (what `export.soft_ransac_np.SoftRansacNumpy` takes)."""
+        """The fitter's settings as plain values (what `models.fitter.SoftRansacNumpy` takes)."""
         ratio, factor, low, high = self.filters
         return {
             "num_hypotheses": self.num_hypotheses,

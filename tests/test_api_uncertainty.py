@@ -103,33 +103,22 @@ def test_predict_cli_writes_intervals_for_the_ensemble(setup, tmp_path, capsys):
     assert "expected LABEL=PATH" in capsys.readouterr().err
 
 
-def test_the_numpy_backend_is_the_torch_fitter_on_the_same_samples(setup, monkeypatch):
-    """``backend="numpy"`` (what the robot runs without torch): given torch's fitter the twin's minimal samples,
-    every volume, error bar and uncertainty feature through the API is the same."""
-    import torch
+def test_the_api_fitter_is_the_hard_fitter_whatever_the_order_of_the_crops(setup):
+    """``load("ransac")`` runs `models.fitter.RansacFitter` (the one implementation, torch or not), each crop from
+    its own seed: the same volumes as the fitter itself, in any order; a setting it does not have is refused."""
+    from greenhouse_vision.models.fitter import RansacFitter
 
-    import greenhouse_vision.models.ransac as torch_ransac
-    from greenhouse_vision.export import ransac_np
-
-    def sampler(mask, count, size, generator=None, seeds=None):
-        rows = [ransac_np._default_sampler(m.numpy(), count, int(s)) for m, s in zip(mask, seeds)]
-        return torch.from_numpy(np.stack(rows))
-
-    monkeypatch.setattr(torch_ransac, "sample_subsets", sampler)
     path, crops, _ = setup
-    points = [c.points for c in crops]
-    by_torch = load("ransac", calibration=path, num_hypotheses=200).predict(points)
-    by_numpy = load("ransac", calibration=path, num_hypotheses=200, backend="numpy").predict(points)
-    assert sum(r.found for r in by_torch) >= 8
-    for a, b in zip(by_torch, by_numpy):
-        assert a.found == b.found and a.reason == b.reason
-        if a.found:
-            for key in ("volume_cm3", "calibrated_cm3", "volume_std_cm3", "lower_cm3", "upper_cm3"):
-                assert getattr(b, key) == pytest.approx(getattr(a, key), rel=1e-9), key
-    with pytest.raises(ValueError, match="'direct' has no numpy backend"):
-        load("direct", backend="numpy")
-    with pytest.raises(ValueError, match="backend must be one of"):
-        load("ransac", backend="jax")
+    points = [c.points.astype(np.float32) for c in crops]  # (what the API reads a crop as)
+    results = load("ransac", calibration=path, num_hypotheses=200).predict(points)
+    fits = RansacFitter(num_hypotheses=200).fit_many(points)
+    assert sum(r.found for r in results) >= 8
+    for result, fit in zip(results, fits):
+        assert result.found == fit.found and (not fit.found or result.volume_cm3 == pytest.approx(fit.volume * 1e6))
+    backwards = load("ransac", calibration=path, num_hypotheses=200).predict(points[::-1])[::-1]
+    assert [r.volume_cm3 for r in backwards] == pytest.approx([r.volume_cm3 for r in results], nan_ok=True)
+    with pytest.raises(ValueError, match=r"unknown fitter settings \['backend'\]"):
+        load("ransac", backend="numpy")
 
 
 def test_a_fitter_from_a_calibration_file_fits_as_it_was_calibrated(setup, tmp_path):
@@ -147,7 +136,6 @@ def test_a_fitter_from_a_calibration_file_fits_as_it_was_calibrated(setup, tmp_p
     assert load("ransac", calibration=stored, restarts=1).fitter.restarts == 1  # an argument wins
     member = load(ENSEMBLE, calibration=stored).members["ransac"]
     assert (member.fitter.restarts, member.fitter.num_hypotheses) == (3, 200)
-    assert load("ransac", calibration=stored, backend="numpy").fitter.restarts == 3  # the robot's twin too
     assert load(ENSEMBLE, calibration=path).members["ransac"].fitter.restarts == 1  # an older file: defaults
     assert load("direct", calibration=stored).calibration.method == "direct"  # other fitters are untouched
 

@@ -156,7 +156,7 @@ def test_ransac_flags_reach_the_fitter():
     args = evaluate.parse_args(argv)
     assert args.segment is False and args.scoring == "count" and args.fruit == "none"
     assert evaluate.ransac_options(args) == {"segment": False, "scoring": "count", "fruit": None, "restarts": 3}
-    assert build_methods("ransac", ransac={"restarts": 3}, backend="numpy")["ransac"].fitter.restarts == 3
+    assert build_methods("ransac", ransac={"restarts": 3})["ransac"].fitter.restarts == 3
     assert evaluate.parse_args(["--synthetic", "realistic"]).segment is True  # segmenting is the default
     fitter = build_methods("ransac,llsq", threshold=0.001, ransac={"segment": False, "scoring": "count", "fruit": None})
     ransac = fitter["ransac"]
@@ -177,12 +177,10 @@ def test_ransac_flags_reach_the_fitter():
     plain = evaluate.ransac_options(evaluate.parse_args(["--synthetic", "realistic", "--no-geometric"]))
     assert plain == {"segment": True, "geometric": False}
     assert not build_methods("ransac", ransac=plain)["ransac"].geometric
-    assert not build_methods("ransac", ransac=plain, backend="numpy")["ransac"].fitter.geometric  # the robot's too
     assert build_methods("ransac")["ransac"].geometric  # the default
     own = evaluate.ransac_options(evaluate.parse_args(["--synthetic", "realistic", "--roundness", "none"]))
     assert own == {"segment": True, "roundness": None}
     assert build_methods("ransac", ransac=own)["ransac"].roundness is None
-    assert build_methods("ransac", ransac=own, backend="numpy")["ransac"].fitter.roundness is None
     strong = evaluate.parse_args(["--synthetic", "realistic", "--roundness", "0.05", "--roundness-noise", "2"])
     fitter = build_methods("ransac", ransac=evaluate.ransac_options(strong))["ransac"]
     assert (fitter.roundness, fitter.roundness_noise) == (0.05, 2.0)
@@ -199,12 +197,11 @@ def test_ransac_flags_reach_the_fitter():
         ("--grazing", "0", "grazing", ("-0.1", "1.5", "nan", "steep"), "expected a number in [0, 1]"),
     ],
 )
-def test_bounded_ransac_flags_reach_both_fitters_and_refuse_out_of_range(flag, text, key, bad, expected, capsys):
+def test_bounded_ransac_flags_reach_the_fitter_and_refuse_out_of_range(flag, text, key, bad, expected, capsys):
     from greenhouse_vision.trainers.evaluation import build_methods
 
     options = evaluate.ransac_options(evaluate.parse_args(["--synthetic", "realistic", flag, text]))
     assert options == {"segment": True, key: float(text)}
-    assert getattr(build_methods("ransac", ransac=options, backend="numpy")["ransac"].fitter, key) == float(text)
     assert getattr(build_methods("ransac", ransac=options)["ransac"], key) == float(text)
     for value in bad:
         with pytest.raises(SystemExit):
@@ -220,7 +217,7 @@ def test_calibrate_then_evaluate_the_ensemble(tmp_path, capsys, caplog):
     assert "calibrated ransac on" in printed and "calibrated ensemble on" in printed
     saved = json.loads(calibration.read_text())
     assert set(saved["calibrations"]) == {"ransac", "direct", "ensemble"} and saved["methods"] == "ransac,direct"
-    from greenhouse_vision.export.ransac_np import DEFAULTS
+    from greenhouse_vision.models.fitter import DEFAULTS
 
     # how ransac was run, every setting (a later default must not change what this file describes)
     assert saved["fitter_settings"] == {"ransac": {**DEFAULTS, "segment": True, "num_hypotheses": 200}}
@@ -272,39 +269,6 @@ def test_uncertainty_flags_refuse_what_cannot_work(tmp_path, capsys):
     # five crops cannot calibrate anything: a clear error, not a traceback
     assert evaluate.main([*common, "--methods", "direct", "--calibrate", str(tmp_path / "c.json")]) == 2
     assert "no method could be calibrated: direct: 5 estimates" in capsys.readouterr().err
-
-
-def test_the_numpy_backend_evaluates_the_same_fits_on_the_same_samples(crop_dir, tmp_path, monkeypatch):
-    """``--backend numpy`` (the robot's fitter) through gv-evaluate: given torch's fitter the same minimal samples,
-    every row — volume, IoU, inliers' precision and recall, found — is the same."""
-    import torch
-
-    import greenhouse_vision.models.ransac as torch_ransac
-    from greenhouse_vision.export import ransac_np
-
-    def sampler(mask, count, size, generator=None, seeds=None):
-        rows = [ransac_np._default_sampler(m.numpy(), count, int(s)) for m, s in zip(mask, seeds)]
-        return torch.from_numpy(np.stack(rows))
-
-    monkeypatch.setattr(torch_ransac, "sample_subsets", sampler)
-    rows = {}
-    for backend in ("torch", "numpy"):
-        out_csv = tmp_path / f"{backend}.csv"
-        args = ["--data", str(crop_dir), "--methods", "ransac", "--iterations", "300", "--backend", backend]
-        assert evaluate.main([*args, "--csv", str(out_csv), "--no-progress"]) == 0
-        rows[backend] = list(csv.DictReader(out_csv.open()))
-    assert len(rows["numpy"]) == 7 and sum(r["found"] == "True" for r in rows["numpy"]) >= 5
-    for a, b in zip(rows["torch"], rows["numpy"]):
-        assert a["file"] == b["file"] and a["found"] == b["found"]
-        for key in ("volume_cm3", "rve", "inlier_precision", "inlier_recall"):
-            if a.get(key) not in (None, "", "nan"):
-                # (gv-evaluate's torch fitter works in float32 points, the twin in float64: a point at τ can be an
-                # inlier of one and not the other, and the geometric refinement on the inliers carries that to
-                # ~5e-4; the same samples and the same algorithm otherwise, as the parity tests show to 1e-9)
-                assert float(b[key]) == pytest.approx(float(a[key]), rel=1e-3, abs=1e-3), key
-        if a["iou"] not in ("", "nan"):  # Monte Carlo IoU: the axes' signs (eigh's choice) move its samples
-            assert float(b["iou"]) == pytest.approx(float(a["iou"]), abs=2e-3)
-    assert evaluate.parse_args(["--synthetic", "realistic"]).backend == "torch"
 
 
 def test_sensor_renders_the_realistic_scenes_under_another_camera_model(tmp_path, crop_dir, capsys):

@@ -20,9 +20,9 @@ def test_adaptive_stop_is_the_closed_form_hypothesis_count():
     fitter = RansacEllipsoid(confidence=0.999)
     for count, total in ((80, 100), (50, 100), (95, 100)):
         expected = math.log(1 - 0.999) / math.log(1 - (count / total) ** 9)
-        got = fitter._required(torch.tensor([[float(count)]], dtype=torch.float64), torch.tensor([[total]]))
-        assert float(got) == pytest.approx(expected, rel=1e-9)
-    assert math.isinf(float(fitter._required(torch.tensor([[-math.inf]]), torch.tensor([[100]]))))
+        got = fitter.fitter._required(np.array([float(count)]), total)
+        assert float(got[0]) == pytest.approx(expected, rel=1e-9)
+    assert math.isinf(float(fitter.fitter._required(np.array([-math.inf]), 100)[0]))
 
 
 def test_local_optimisation_raises_the_inlier_count_on_noisy_clouds():

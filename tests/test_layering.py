@@ -1,5 +1,5 @@
-"""Imports run one way: preprocess/resources ← models.ops ← models ← datasets ← trainers ← export ← the CLIs,
-and no module imports one of its own importers (no cycle), lazy imports inside functions included."""
+"""Imports run one way: preprocess/resources/models.fitter ← models.ops ← models ← datasets ← trainers ← export ←
+the CLIs, and no module imports one of its own importers (no cycle), lazy imports inside functions included."""
 
 import ast
 from pathlib import Path
@@ -10,8 +10,8 @@ LAYERS = {
     "greenhouse_vision.preprocess": 0,
     "greenhouse_vision.resources": 0,
     "greenhouse_vision.uncertainty": 0,
-    "greenhouse_vision.export.ransac_np": 0,
-    "greenhouse_vision.export.soft_ransac_np": 0,
+    # the hard fitter: numpy, under everything that fits (the torch-free runtime imports it)
+    "greenhouse_vision.models.fitter": 0,
     "greenhouse_vision.models.ops": 1,
     "greenhouse_vision.models": 2,
     "greenhouse_vision.datasets": 3,

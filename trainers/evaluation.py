@@ -12,7 +12,6 @@ import json
 import logging
 import math
 import time
-import zlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -22,9 +21,9 @@ from tqdm import tqdm
 
 from greenhouse_vision.datasets.crops import Crop, collate_crops
 from greenhouse_vision.datasets.volume import torch_permutation
-from greenhouse_vision.export.ransac_np import RansacNumpy
 from greenhouse_vision.models import EllipsoidFit, build_model, list_models
 from greenhouse_vision.models.ellipsoid import FIT_STATUS
+from greenhouse_vision.models.fitter import crop_seed as points_seed
 from greenhouse_vision.models.ops import ellipsoid_iou
 from greenhouse_vision.preprocess import crop_indices
 from greenhouse_vision.trainers.tasks import load_model
@@ -51,16 +50,12 @@ def build_methods(
     threshold: float | None = None,
     test_rotations: int | None = None,
     ransac: dict | None = None,
-    backend: str = "torch",
 ) -> dict:
     """``"ransac,llsq,direct"`` → ``{name: fitter}``; unknown names raise ValueError listing the choices.
 
     ``iterations`` and ``threshold`` apply to the RANSAC fitters, ``ransac`` (keyword arguments such as
     ``segment``, ``scoring``, ``fruit``) to the hard one, ``test_rotations`` to PointNet++ regressors.
-    ``backend="numpy"`` runs ``ransac`` as the robot's numpy twin (`export.ransac_np`) instead of the torch module.
     """
-    if backend not in ("torch", "numpy"):
-        raise ValueError(f"backend must be 'torch' or 'numpy', got {backend!r}")
     if isinstance(names, str):
         names = [n.strip() for n in names.split(",") if n.strip()]
     if not names:
@@ -83,54 +78,8 @@ def build_methods(
                 kwargs["threshold"] = threshold
         if name == "ransac":
             kwargs.update(ransac or {})
-        if name == "ransac" and backend == "numpy":
-            methods[name] = NumpyFitterMethod(RansacNumpy(**kwargs))
-            continue
         methods[name] = build_model(name, **kwargs)
     return methods
-
-
-class NumpyFitterMethod:
-    """The robot's numpy fitter (`export.ransac_np.RansacNumpy`) behind the fitters' call signature: each cloud
-    fitted on its own with its own seed (``seeds``, as the torch fitter takes them), returned as an `EllipsoidFit`."""
-
-    def __init__(self, fitter: RansacNumpy):
-        self.fitter = fitter
-
-    def forward(self, points, mask, generator=None, seeds=None):
-        batch, count = mask.shape
-        if seeds is None:
-            seeds = torch.randint(0, 2**62, (batch,), generator=generator)
-        fits = []
-        for i in range(batch):
-            fits.append(self.fitter.fit(points[i, mask[i]].double().numpy(), int(seeds[i])))
-        inliers = torch.zeros(batch, count, dtype=torch.bool)
-        for i, fit in enumerate(fits):
-            inliers[i, mask[i]] = torch.from_numpy(fit.inliers)
-        stack = lambda key: torch.from_numpy(np.stack([np.asarray(getattr(f, key), dtype=np.float64) for f in fits]))
-        coefficients = [_unit_quadric(f) for f in fits]
-        return EllipsoidFit(
-            center=stack("center"),
-            semiaxes=stack("semiaxes"),
-            rotation=stack("rotation"),
-            volume=stack("volume"),
-            coefficients=torch.from_numpy(np.stack(coefficients)),
-            inliers=inliers,
-            num_inliers=inliers.sum(1),
-            num_hypotheses=torch.tensor([f.num_hypotheses for f in fits]),
-            num_valid_hypotheses=torch.tensor([f.num_valid_hypotheses for f in fits]),
-            num_dropped_points=torch.tensor([f.num_dropped_points for f in fits]),
-            found=torch.tensor([f.found for f in fits]),
-            status=torch.tensor([f.status for f in fits]),
-        ).to(points.dtype)  # as the torch fitter gives it
-
-    __call__ = forward
-
-
-def _unit_quadric(fit) -> np.ndarray:
-    from greenhouse_vision.export.ransac_np import _metric_quadric
-
-    return _metric_quadric(fit.center, fit.semiaxes, fit.rotation) if fit.found else np.full(10, np.nan)
 
 
 class RegressorMethod:
@@ -246,9 +195,8 @@ def evaluate_crops(
 
 
 def crop_seed(crop: Crop, seed: int = 0) -> int:
-    """A crop's own seed: ``seed`` mixed with a checksum of its points (the same crop, the same seed, anywhere)."""
-    points = np.ascontiguousarray(np.asarray(crop.points, dtype=np.float32))
-    return (zlib.crc32(points.tobytes()) + 1_000_003 * int(seed)) % (2**63 - 1)
+    """A crop's own seed (`models.fitter.crop_seed` of its points): the same crop, the same seed, anywhere."""
+    return points_seed(crop.points, seed)
 
 
 def _takes_seeds(method) -> bool:

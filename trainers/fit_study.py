@@ -290,7 +290,7 @@ def search_threshold(
     (``metric="rve"``) over a dataset.
 
     Args:
-        fitter: the fitter whose ``threshold`` is varied (restored afterwards).
+        fitter: the fitter whose ``threshold`` is varied (each candidate runs a copy; ``fitter`` is left as it is).
         batches: ``(points, mask, truth)`` with truth holding ``center``, ``semiaxes``, ``rotation``, ``volume``.
         thresholds: candidates, metres.
 
@@ -303,31 +303,27 @@ def search_threshold(
     thresholds = [float(t) for t in thresholds]
     for t in thresholds:
         check_positive("threshold", t)
-    original = fitter.threshold
     scores = {}
-    try:
-        for threshold in thresholds:
-            fitter.threshold = threshold
-            values = []
-            for points, mask, truth in batches:
-                fit = fitter(points, mask, generator=torch.Generator(points.device).manual_seed(seed))
-                if metric == "iou":
-                    fit = fit.to(torch.float64)
-                    iou, _ = ellipsoid_iou(
-                        fit.center,
-                        fit.semiaxes,
-                        fit.rotation,
-                        truth["center"].double(),
-                        truth["semiaxes"].double(),
-                        truth["rotation"].double(),
-                        generator=torch.Generator(points.device).manual_seed(seed),
-                    )
-                    values.append(torch.nan_to_num(iou, nan=0.0))
-                else:
-                    rve = ((fit.volume - truth["volume"]).abs() / truth["volume"]).clamp(max=1.0)
-                    values.append(torch.nan_to_num(rve, nan=1.0))
-            scores[threshold] = float(torch.cat(values).mean())
-    finally:
-        fitter.threshold = original
+    for threshold in thresholds:
+        candidate = RansacEllipsoid(fitter.settings, threshold=threshold)
+        values = []
+        for points, mask, truth in batches:
+            fit = candidate(points, mask, generator=torch.Generator(points.device).manual_seed(seed))
+            if metric == "iou":
+                fit = fit.to(torch.float64)
+                iou, _ = ellipsoid_iou(
+                    fit.center,
+                    fit.semiaxes,
+                    fit.rotation,
+                    truth["center"].double(),
+                    truth["semiaxes"].double(),
+                    truth["rotation"].double(),
+                    generator=torch.Generator(points.device).manual_seed(seed),
+                )
+                values.append(torch.nan_to_num(iou, nan=0.0))
+            else:
+                rve = ((fit.volume - truth["volume"]).abs() / truth["volume"]).clamp(max=1.0)
+                values.append(torch.nan_to_num(rve, nan=1.0))
+        scores[threshold] = float(torch.cat(values).mean())
     pick = max if metric == "iou" else min
     return pick(scores, key=scores.get), scores

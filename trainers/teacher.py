@@ -23,6 +23,7 @@ from tqdm import tqdm
 from greenhouse_vision.datasets import collate_crops
 from greenhouse_vision.datasets.crops import Crop
 from greenhouse_vision.models import build_model, list_models
+from greenhouse_vision.models.fitter import crop_seed as points_seed
 
 __all__ = ["TeacherConfig", "PseudoLabelStats", "pseudo_label", "cache_key"]
 
@@ -79,8 +80,14 @@ def _fit_all(crops: Sequence[Crop], config: TeacherConfig, progress: bool) -> di
     starts = range(0, len(crops), config.batch_size)
     for start in tqdm(starts, desc="pseudo-labels", unit="batch", disable=not progress):
         batch = collate_crops(list(crops[start : start + config.batch_size]))
+        chunk = crops[start : start + config.batch_size]
+        # the hard fitter seeds each crop by its own points (its label does not depend on its batch)
+        seeded = {}
+        if config.fitter == "ransac":
+            seeded["seeds"] = torch.tensor([points_seed(c.points, config.seed) for c in chunk])
         with torch.no_grad():
-            fit = fitter(batch["points"], batch["mask"], generator=torch.Generator().manual_seed(config.seed + start))
+            generator = torch.Generator().manual_seed(config.seed + start)
+            fit = fitter(batch["points"], batch["mask"], generator=generator, **seeded)
         found = fit.found & torch.isfinite(fit.volume) & (fit.volume > 0)
         if config.fitter == "soft_ransac":
             relative = fit.volume_std / fit.volume.clamp_min(1e-12)

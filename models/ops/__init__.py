@@ -33,8 +33,6 @@ from greenhouse_vision.models.ops.quadric import (
     unit_ball_volume,
 )
 from greenhouse_vision.models.ops.sampling import (
-    even_subset,
-    even_subset_naive,
     sample_in_ellipsoid,
     sample_in_unit_ball,
     sample_subsets,
@@ -53,8 +51,6 @@ __all__ = [
     "ellipsoid_iou",
     "ellipsoid_iou_grid",
     "ellipsoid_to_quadric",
-    "even_subset",
-    "even_subset_naive",
     "farthest_point_sample",
     "farthest_point_sample_naive",
     "gather_points",

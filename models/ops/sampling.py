@@ -6,8 +6,6 @@ import torch
 from torch import Tensor
 
 __all__ = [
-    "even_subset",
-    "even_subset_naive",
     "sample_subsets",
     "sample_subsets_naive",
     "sample_in_unit_ball",
@@ -69,25 +67,6 @@ def sample_subsets(
     valid_count = mask.sum(1).view(batch, 1, 1)
     positions = torch.minimum(draws.permute(1, 2, 0), (valid_count - 1).clamp_min(0))
     return order.gather(1, positions.reshape(batch, -1)).view(batch, num_subsets, subset_size)
-
-
-def even_subset(mask: Tensor, max_points: int) -> Tensor:
-    """At most ``max_points`` of each cloud's valid points, every ⌈n / max_points⌉-th in their order, as a mask
-    ``(B, N)``: deterministic, and a cloud's subset depends on its own points only."""
-    count = mask.sum(1, keepdim=True)  # (B, 1)
-    rank = mask.long().cumsum(1) - 1  # (B, N): index among the valid points
-    step = (count + max_points - 1) // max_points  # (B, 1)
-    return mask & (rank % step.clamp_min(1) == 0)
-
-
-def even_subset_naive(mask: Tensor, max_points: int) -> Tensor:
-    """Loop reference for `even_subset`."""
-    out = torch.zeros_like(mask)
-    for b in range(mask.shape[0]):
-        valid = torch.nonzero(mask[b]).flatten().tolist()
-        step = max(1, -(-len(valid) // max_points))
-        out[b, valid[::step]] = True
-    return out
 
 
 def sample_subsets_naive(mask: Tensor, num_subsets: int, subset_size: int, generator: torch.Generator | None = None):

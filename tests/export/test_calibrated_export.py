@@ -67,8 +67,8 @@ def ensemble(volume_checkpoint, tmp_path_factory):
 
 
 def test_the_ensemble_runs_on_the_robot_without_torch(ensemble, calibrated, tmp_path):
-    """ransac + the regressor, weighted by their calibrated errors: the fitter as its numpy twin, the regressor as
-    its ONNX file, in a process where torch cannot be imported — the same numbers as in-process with backend=numpy."""
+    """ransac + the regressor, weighted by their calibrated errors: the fitter (numpy), the regressor as its ONNX
+    file, in a process where torch cannot be imported — the same numbers as in a process with torch."""
     import json
     import subprocess
     import sys
@@ -77,7 +77,7 @@ def test_the_ensemble_runs_on_the_robot_without_torch(ensemble, calibrated, tmp_
     for i, crop in enumerate(test_crops):
         np.save(tmp_path / f"c{i}.npy", crop)
     settings = dict(calibration=path, members={"tiny": onnx}, num_hypotheses=200)
-    expected = load("ensemble", backend="numpy", **settings).predict(test_crops)
+    expected = load("ensemble", **settings).predict(test_crops)
     assert all(r.found for r in expected)
     probe = f"""
 import json, sys

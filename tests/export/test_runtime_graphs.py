@@ -26,7 +26,7 @@ from greenhouse_vision.export.runtime import (
     create_session,
     load,
 )
-from greenhouse_vision.export.soft_ransac_np import SoftRansacNumpy
+from greenhouse_vision.models.fitter import SoftRansacNumpy
 from greenhouse_vision.preprocess import MIN_POINTS, pad_crops
 from greenhouse_vision.uncertainty import Calibration
 

@@ -37,7 +37,7 @@ def test_direct_fit_always_gives_an_ellipsoid(generator):
 
 
 def test_fitters_registered_and_masks_respected(generator):
-    assert {"ransac", "llsq", "direct", "sphere", "ransac_ellipse"} <= set(list_models("fitter"))
+    assert {"ransac", "llsq", "direct", "sphere", "soft_ransac"} <= set(list_models("fitter"))
     with pytest.raises(ValueError, match="valid models"):
         build_model("ellipsoid_magic")
     center, semiaxes, rotation = random_ellipsoids(1, 3, generator)

@@ -1,13 +1,18 @@
+import math
+
+import numpy as np
 import pytest
 import torch
 
 from greenhouse_vision.datasets import collate_crops
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
 from greenhouse_vision.models import build_model
+from greenhouse_vision.models.fitter import DEFAULTS
+from greenhouse_vision.models.ops import sample_subsets
 from greenhouse_vision.models.ops.soft_score import soft_inlier_scores
-from greenhouse_vision.models.ransac import CLASSIC, RansacEllipsoid
 from greenhouse_vision.models.soft_ransac import SoftRansacEllipsoid
 from tests.conftest import random_ellipsoids, surface_points
+from tests.models.fitter.naive import ransac_naive
 
 
 @pytest.fixture(scope="module")
@@ -18,14 +23,18 @@ def noisy():
 
 
 def test_high_alpha_picks_what_the_hard_fitter_picks(noisy):
+    """At a high α the soft fitter is the thesis's hard fitter (the literal loop of `ransac_naive`) on its own
+    minimal samples."""
     batch, _ = noisy
-    hard = RansacEllipsoid(
-        **CLASSIC, num_hypotheses=128, threshold=5e-4, local_optimization=False, refit=False, confidence=None
-    )
     soft = SoftRansacEllipsoid(num_hypotheses=128, threshold=5e-4, alpha=1e4, beta=5e5, refit_top=0)
-    expected = hard(batch["points"], batch["mask"], generator=torch.Generator().manual_seed(3))
     got = soft(batch["points"], batch["mask"], generator=torch.Generator().manual_seed(3))
-    torch.testing.assert_close(got.volume, expected.volume, rtol=1e-6, atol=0)
+    subsets = sample_subsets(batch["mask"], 128, 9, torch.Generator().manual_seed(3))  # the soft fitter's draws
+    expected = []
+    for b in range(len(got.volume)):
+        valid = batch["points"][b][batch["mask"][b]].numpy()  # (collate_crops pads at the end)
+        naive = ransac_naive(valid, subsets[b].numpy(), threshold=5e-4)
+        expected.append(4 / 3 * math.pi * float(np.prod(naive["semiaxes"])))
+    torch.testing.assert_close(got.volume, torch.tensor(expected, dtype=got.volume.dtype), rtol=1e-6, atol=0)
     assert got.found.all() and (got.volume_std / got.volume < 1e-3).all()
     assert torch.allclose(got.hypothesis_weights.amax(1), torch.ones(len(got.volume), dtype=torch.float64))
 
@@ -171,9 +180,8 @@ def test_the_soft_fitter_filters_hypotheses_as_the_hard_one_does():
     import inspect
 
     soft = inspect.signature(SoftRansacEllipsoid.__init__).parameters
-    hard = inspect.signature(RansacEllipsoid.__init__).parameters
     for name in ("max_axis_ratio", "max_axis_factor", "min_semiaxis", "max_semiaxis"):
-        assert soft[name].default == hard[name].default, name
+        assert soft[name].default == DEFAULTS[name], name
 
 
 @pytest.mark.parametrize("alpha", [1.0, 1000.0])

@@ -38,19 +38,6 @@ def test_samples_inside_ellipsoid(generator):
     assert abs(float((radius < 0.5).double().mean()) - 0.125) < 0.02
 
 
-@pytest.mark.parametrize("max_points", [1, 7, 64, 1000])
-def test_even_subset_matches_its_naive_twin(max_points):
-    from greenhouse_vision.models.ops import even_subset, even_subset_naive
-
-    mask = torch.rand(4, 300, generator=torch.Generator().manual_seed(2)) < 0.7
-    mask[3] = False
-    got = even_subset(mask, max_points)
-    assert torch.equal(got, even_subset_naive(mask, max_points))
-    assert (got <= mask).all() and (got.sum(1) <= max_points).all() and got[3].sum() == 0
-    if max_points >= 300:
-        assert torch.equal(got, mask)  # nothing to thin
-
-
 def test_per_cloud_seeds_are_checked_and_make_each_cloud_its_own():
     mask = torch.ones(2, 30, dtype=torch.bool)
     mask[1, 20:] = False
@@ -77,14 +64,3 @@ def test_subsets_are_uniform_and_stay_on_valid_points():
     picked = sample_subsets(few, 100, 9, torch.Generator().manual_seed(2))
     assert bool(((picked[0] >= 3) & (picked[0] < 8)).all())
     assert set(picked[0].flatten().tolist()) == {3, 4, 5, 6, 7} and bool((picked[1] == 0).all())
-
-
-def test_even_subset_at_an_exact_multiple():
-    from greenhouse_vision.models.ops import even_subset, even_subset_naive
-
-    mask = torch.ones(1, 512, dtype=torch.bool)
-    for reference in (even_subset, even_subset_naive):
-        thin = reference(mask, 256)
-        assert int(thin.sum()) == 256 and bool(thin[0, ::2].all())  # every second point: step 2, not 3
-    odd = torch.ones(1, 513, dtype=torch.bool)
-    assert int(even_subset(odd, 256).sum()) == 171 == int(even_subset_naive(odd, 256).sum())  # step ⌈513 / 256⌉ = 3

@@ -4,8 +4,9 @@ import torch
 
 from greenhouse_vision.datasets import collate_crops
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
-from greenhouse_vision.export.soft_ransac_np import SoftRansacNumpy, sample_subsets
 from greenhouse_vision.models.ellipsoid import prepare_points
+from greenhouse_vision.models.fitter.algebra import sample_subsets
+from greenhouse_vision.models.fitter.soft import SoftRansacNumpy
 from greenhouse_vision.models.ops import sample_subsets as sample_subsets_torch
 from greenhouse_vision.models.soft_ransac import SoftRansacEllipsoid
 
@@ -93,7 +94,8 @@ def test_numpy_fitter_rejects_zero_weights():
 def test_numpy_eigenvalue_range_of_spheres_and_ellipsoids():
     import warnings
 
-    from greenhouse_vision.export.soft_ransac_np import _eigenvalue_range_from_invariants, _invariants
+    from greenhouse_vision.models.fitter.algebra import eigenvalue_range as _eigenvalue_range_from_invariants
+    from greenhouse_vision.models.fitter.algebra import invariants as _invariants
     from greenhouse_vision.models.ops.quadric import shape_eigenvalue_range
 
     rng = np.random.default_rng(0)

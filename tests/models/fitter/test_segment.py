@@ -1,13 +1,23 @@
-"""The crop segmentation op: the batched label propagation equals a breadth-first search, and on cluttered crops
-it keeps the fruit and drops the board, leaves and neighbours."""
+"""The crop segmentation (`models.fitter.segment`): the label propagation equals a breadth-first search, and on
+cluttered crops it keeps the fruit and drops the board, leaves and neighbours. Batches go through
+`tests.models.fitter.batched`, one crop at a time."""
 
+import numpy as np
 import pytest
 import torch
 
 from greenhouse_vision.datasets import collate_crops
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
-from greenhouse_vision.models.ops.segment import central_component, central_component_naive, central_components
 from greenhouse_vision.models.ransac import RansacEllipsoid
+from tests.models.fitter import naive
+from tests.models.fitter.batched import central_component, central_components, even_subset
+
+
+def central_component_naive(points, mask=None):
+    """`naive.central_component_naive` of each crop of a batch."""
+    rows = [naive.central_component_naive(points[b].numpy(), None if mask is None else mask[b].numpy())
+            for b in range(len(points))]  # fmt: skip
+    return torch.from_numpy(np.stack(rows))
 
 
 @pytest.fixture(scope="module")
@@ -175,11 +185,13 @@ def test_the_default_window_of_every_entry_point_prefers_the_central_fruit():
 
 
 def test_large_crops_never_build_a_distance_matrix_beyond_max_points(monkeypatch):
-    from greenhouse_vision.models.ops import segment
+    from greenhouse_vision.models.fitter import segment
 
     widths = []
-    edges = segment._edges
-    monkeypatch.setattr(segment, "_edges", lambda points, *rest: widths.append(points.shape[1]) or edges(points, *rest))
+    link = segment._link_radius_sq
+    monkeypatch.setattr(
+        segment, "_link_radius_sq", lambda points, *rest: widths.append(len(points)) or link(points, *rest)
+    )
     generator = torch.Generator().manual_seed(10)
     points = torch.cat([_blob(generator, 600, 0.0), _blob(generator, 300, 0.1)], dim=1)
     central_component(points, max_points=128)
@@ -226,8 +238,7 @@ def _grid(xs, ys, z: float) -> torch.Tensor:
 
 def test_components_with_as_many_central_points_come_bigger_first_in_either_order():
     """Two 1 cm grids one behind the other hold the same 33 points of the central window; the one behind has wings
-    beyond it (135 points against 55): it comes first whichever is listed first, in torch and in the numpy twin."""
-    from greenhouse_vision.export.ransac_np import central_components as numpy_components
+    beyond it (135 points against 55): it comes first whichever is listed first."""
 
     ys = [j * 0.01 for j in range(-2, 3)]
     front = _grid([i * 0.01 for i in range(-5, 6)], ys, 1.0)
@@ -240,29 +251,35 @@ def test_components_with_as_many_central_points_come_bigger_first_in_either_orde
         is_back = torch.zeros(points.shape[1], dtype=torch.bool)
         is_back[len(first) :] = first is front
         is_back[: len(first)] = first is back
-        for masks in (
-            central_components(points, candidates=2)[0],
-            torch.from_numpy(numpy_components(points[0].numpy(), candidates=2)),
-        ):
-            assert torch.equal(masks[0], is_back) and torch.equal(masks[1], ~is_back)
+        masks = central_components(points, candidates=2)[0]
+        assert torch.equal(masks[0], is_back) and torch.equal(masks[1], ~is_back)
 
 
-@pytest.mark.parametrize("block", [None, 700, 1])
-def test_nearest_spot_block_by_block_is_cdist(monkeypatch, block):
-    """The join of a large crop's points to its subset: `_nearest` is ``cdist(...).min(-1)`` (the same indices;
-    the same values to the bit at the default block, where the product has cdist's shape per row, and to float32
-    rounding in blocks of one row or of rows that do not divide the count)."""
-    from greenhouse_vision.models.ops import segment
+def even_subset_naive(mask, max_points):
+    """Loop reference for `even_subset`: every ⌈n / max_points⌉-th valid point of each row."""
+    out = torch.zeros_like(mask)
+    for b in range(mask.shape[0]):
+        valid = torch.nonzero(mask[b]).flatten().tolist()
+        step = max(1, -(-len(valid) // max_points))
+        out[b, valid[::step]] = True
+    return out
 
-    if block is not None:
-        monkeypatch.setattr(segment, "NEAREST_BLOCK", block)
-    generator = torch.Generator().manual_seed(14)
-    points = torch.randn(3, 333, 3, generator=generator)
-    spots = torch.cat([points[:, ::7], torch.full((3, 2, 3), 1e6)], dim=1)  # some exact hits, padding far away
-    expected = torch.cdist(points, spots).min(-1)
-    value, index = segment._nearest(points, spots)
-    assert torch.equal(index, expected.indices) and (index[:, ::7] == torch.arange(48)).all()
-    if block is None:
-        assert torch.equal(value, expected.values)
-    else:
-        torch.testing.assert_close(value, expected.values, rtol=1e-5, atol=5e-3)  # √ of a cancelled 0
+
+@pytest.mark.parametrize("max_points", [1, 7, 64, 1000])
+def test_even_subset_matches_its_naive_twin(max_points):
+    mask = torch.rand(4, 300, generator=torch.Generator().manual_seed(2)) < 0.7
+    mask[3] = False
+    got = even_subset(mask, max_points)
+    assert torch.equal(got, even_subset_naive(mask, max_points))
+    assert (got <= mask).all() and (got.sum(1) <= max_points).all() and got[3].sum() == 0
+    if max_points >= 300:
+        assert torch.equal(got, mask)  # nothing to thin
+
+
+def test_even_subset_at_an_exact_multiple():
+    mask = torch.ones(1, 512, dtype=torch.bool)
+    for reference in (even_subset, even_subset_naive):
+        thin = reference(mask, 256)
+        assert int(thin.sum()) == 256 and bool(thin[0, ::2].all())  # every second point: step 2, not 3
+    odd = torch.ones(1, 513, dtype=torch.bool)
+    assert int(even_subset(odd, 256).sum()) == 171 == int(even_subset_naive(odd, 256).sum())  # step ⌈513 / 256⌉ = 3
