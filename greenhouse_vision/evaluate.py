@@ -3,6 +3,7 @@
 gv-evaluate --data DIR --methods ransac,llsq,direct [--iterations 1000] [--threshold 0.001]
             [--json out.json] [--csv per_crop.csv] [--yield-report OUT_DIR]
 gv-evaluate --synthetic noisy_segment [--count 500] --methods ransac,pointnet2=RUN/checkpoints/best.ckpt
+gv-evaluate --synthetic realistic --methods ransac --set fitter.free_space=none fitter.restarts=3
 gv-evaluate --config fit/thesis_tables [--set data.count=50]
 gv-evaluate --classifier RUN/checkpoints/best.ckpt --images DIR_OR_LABELS_CSV [--json out.json]
 """
@@ -49,13 +50,10 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="realistic --synthetic sets only: the same scenes under another D435 model, as JSON of its fields "
         '(e.g. \'{"grazing_law": "nguyen"}\'; docs/methods/sensor.md)',
     )
-    parser.add_argument(
-        "--set",
-        nargs="+",
-        action="extend",
-        default=[],
-        metavar="KEY=VALUE",
-        help="study config overrides (YAML values)",
+    add_set_argument(
+        parser,
+        "the hard fitter's settings as fitter.KEY=VALUE (every one, with its help: docs/methods/ransac.md; "
+        "'none' for an unset value), or with --config the study config's overrides (YAML values)",
     )
     parser.add_argument(
         "--methods", default="ransac,llsq,direct", help="comma-separated fitters and LABEL=CHECKPOINT regressors"
@@ -123,7 +121,33 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     uncertainty.add_argument("--reliability-plot", metavar="PNG", help="write a reliability diagram of the intervals")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    args.fitter = {}
+    if not args.config:
+        try:
+            args.fitter = fitter_overrides(args.set)
+        except ValueError as error:
+            parser.error(str(error))
+    return args
+
+
+def add_set_argument(parser, help: str, metavar: str = "KEY=VALUE") -> None:
+    """``--set ENTRY ...`` (repeatable, each entry ``KEY=VALUE``), read back by `fitter_overrides`."""
+    parser.add_argument("--set", nargs="+", action="extend", default=[], metavar=metavar, help=help)
+
+
+def fitter_overrides(entries) -> dict:
+    """``["fitter.KEY=VALUE", ...]`` → the hard fitter's settings, each parsed to its type and checked against its
+    bounds (`FitterSettings.parse`); ValueError naming the entry for anything else."""
+    from greenhouse_vision.models.fitter import FitterSettings
+
+    out = {}
+    for entry in entries or ():
+        key, sep, value = str(entry).partition("=")
+        if not sep or not key.startswith("fitter."):
+            raise ValueError(f"--set {entry!r}: expected fitter.KEY=VALUE, KEY one of {FitterSettings.names()}")
+        out[key.removeprefix("fitter.")] = FitterSettings.parse(key.removeprefix("fitter."), value)
+    return out
 
 
 def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
@@ -269,6 +293,7 @@ def ransac_options(args: argparse.Namespace) -> dict:
         options["roundness"] = None if roundness == "none" else roundness
     if getattr(args, "roundness_noise", None) is not None:
         options["roundness_noise"] = args.roundness_noise
+    options.update(getattr(args, "fitter", None) or {})  # --set fitter.KEY=VALUE: any setting, last word
     return options
 
 

@@ -38,10 +38,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--truth", help="for an RGB-D capture: CSV object_id,volume_cm3 (adds errors to the table)")
     parser.add_argument("--depth-scale", type=float, help="for a PNG capture: depth units per metre (RealSense: 1000)")
     parser.add_argument("--threshold", type=float, help="a fitter's inlier threshold in metres")
-    from greenhouse_vision.evaluate import add_ransac_arguments
+    from greenhouse_vision.evaluate import add_ransac_arguments, add_set_argument
 
     fitter = parser.add_argument_group("ransac (for --model ransac, or an ensemble's ransac member)")
     add_ransac_arguments(fitter)
+    wording = "any of the hard fitter's settings (docs/methods/ransac.md; 'none' for an unset value)"
+    add_set_argument(fitter, wording, "fitter.KEY=VALUE")
     parser.add_argument(
         "--calibration",
         metavar="FILE.json",
@@ -70,7 +72,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         "non-square photo is letterboxed whole into the network's square",
     )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    from greenhouse_vision.evaluate import fitter_overrides
+
+    try:
+        args.fitter = fitter_overrides(args.set)
+    except ValueError as error:
+        parser.error(str(error))
+    return args
 
 
 def _fitter_options(args) -> dict:

@@ -60,3 +60,27 @@ def generator():
 
 def sphere_volume(radius: float) -> float:
     return 4 / 3 * math.pi * radius**3
+
+
+@pytest.fixture(scope="module")
+def hypotheses():
+    """Two noisy partial views with 15 % outliers, normalised, and 64 minimal-sample hypotheses each (the fitters'
+    hypothesis operations are tested on them, torch and numpy alike)."""
+    from greenhouse_vision.models.ellipsoid import prepare_points
+    from greenhouse_vision.models.ops import sample_subsets
+    from greenhouse_vision.models.ops.hypotheses import far_design
+    from greenhouse_vision.models.ops.minimal import solve_minimal
+
+    generator = torch.Generator().manual_seed(3)
+    center, semiaxes, rotation = random_ellipsoids(2, 3, generator)
+    points = surface_points(center, semiaxes, rotation, 120, generator, cap=0.2)
+    points = points + 5e-4 * torch.randn(points.shape, generator=generator, dtype=points.dtype)
+    points[:, :18] = center.unsqueeze(1) + 0.06 * torch.randn(2, 18, 3, generator=generator, dtype=points.dtype)
+    mask = torch.ones(2, 120, dtype=torch.bool)
+    mask[1, 100:] = False
+    prepared = prepare_points(points, mask, 3, 9)
+    design = far_design(prepared.normalized, prepared.mask)
+    subsets = sample_subsets(prepared.mask, 64, 9, generator)
+    rows = design.gather(1, subsets.reshape(2, -1, 1).expand(-1, -1, 10)).view(2, 64, 9, 10)
+    coefficients, ok = solve_minimal(rows)
+    return prepared, design, rows, coefficients, ok

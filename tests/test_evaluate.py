@@ -295,3 +295,35 @@ def test_sensor_renders_the_realistic_scenes_under_another_camera_model(tmp_path
     ):
         assert evaluate.main([*args, *common]) == 2
         assert message in capsys.readouterr().err
+
+
+def test_any_fitter_setting_by_set_reaches_the_fitter_and_bad_ones_stop_before_any_work(capsys):
+    from greenhouse_vision.trainers.evaluation import build_methods
+
+    args = evaluate.parse_args(["--synthetic", "realistic", "--set", "fitter.free_space=none", "fitter.restarts=3"])
+    options = evaluate.ransac_options(args)
+    assert options["free_space"] is None and options["restarts"] == 3
+    fitter = build_methods("ransac", ransac=options)["ransac"]
+    assert (
+        fitter.free_space is None
+        and fitter.restarts == 3
+        and fitter.settings.changed()
+        == {
+            "free_space": None,
+            "restarts": 3,
+        }
+    )
+    # the last word wins over a flag of the same setting
+    both = evaluate.parse_args(["--synthetic", "realistic", "--restarts", "2", "--set", "fitter.restarts=5"])
+    assert evaluate.ransac_options(both)["restarts"] == 5
+    for entry, message in (
+        ("fitter.free_spac=1", "did you mean 'free_space'"),
+        ("fitter.restarts=0", "fitter.restarts must be an integer ≥ 1, got '0'"),
+        ("fitter.geometric=maybe", "fitter.geometric must be True or False"),
+        ("data.count=3", "expected fitter.KEY=VALUE"),
+    ):
+        with pytest.raises(SystemExit):
+            evaluate.parse_args(["--synthetic", "realistic", "--set", entry])
+        assert message in capsys.readouterr().err
+    # with --config, --set is the study config's
+    assert evaluate.parse_args(["--config", "fit/thesis_tables", "--set", "data.count=3"]).fitter == {}

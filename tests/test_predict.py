@@ -111,6 +111,11 @@ def test_cli_takes_the_fitters_flags(crop_folder, tmp_path, monkeypatch, capsys)
     assert predict_cli._fitter_options(parse(["--model", "ransac", "x"])) == {}
     given = parse(["--model", "ransac", "x", "--fruit", "tomato", "--restarts", "2", "--grazing", "0", "--no-segment"])
     assert predict_cli._fitter_options(given) == {"fruit": "tomato", "restarts": 2, "grazing": 0.0, "segment": False}
+    by_set = parse(["--model", "ransac", "x", "--set", "fitter.free_space=none", "fitter.fruit=apple"])
+    assert predict_cli._fitter_options(by_set) == {"free_space": None, "fruit": "apple"}
+    with pytest.raises(SystemExit):
+        parse(["--model", "ransac", "x", "--set", "fitter.fruit=melon"])
+    assert "fitter.fruit must be one of" in capsys.readouterr().err
     seen = {}
     real_load = api.load
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Mapping
+from typing import NamedTuple
 
 import numpy as np
 
@@ -39,9 +40,11 @@ from greenhouse_vision.models.fitter.result import (
     ellipsoid_fit,
 )
 from greenhouse_vision.models.fitter.scoring import (
+    back_facing,
     cloud_spread,
     crop_window,
     extent_filter,
+    occluded,
     refit_weights,
     score_hypotheses,
     silhouette_widths,
@@ -65,6 +68,19 @@ RESTART_STRIDE = 0x9E3779B97F4A7C15 >> 2
 # hypotheses per chunk at most: the adaptive stop usually comes after a few dozen, and numpy gains nothing from
 # solving the other 900 (the stop, and so the fit, are the same whatever the chunking)
 _CHUNK = 128
+
+
+class _Frame(NamedTuple):
+    """What the filters and the score need to know about the crop in its normalised frame: the cloud's spread and
+    scale (metres per unit), its centroid (metres), the angular window (or None), the ray-noise terms (or None) and
+    the free-space evidence ``(design, camera)`` of every finite point of the crop (or None)."""
+
+    spread: np.ndarray
+    scale: np.ndarray
+    centroid: np.ndarray
+    window: np.ndarray | None
+    ray: tuple | None
+    evidence: tuple | None = None
 
 
 class RansacFitter:
@@ -231,12 +247,8 @@ class RansacFitter:
         """``(fit, taken)``: the ellipsoid of ``coeffs`` (the inliers' normalised frame) where it passes the fitter's
         filters, else ``fit`` as it was."""
         count = len(normalized)
-        context = (
-            np.array([cloud_spread(normalized, np.ones(count, bool))]),
-            np.array([scale]),
-            centroid,
-            window,
-            None,
+        context = _Frame(
+            np.array([cloud_spread(normalized, np.ones(count, bool))]), np.array([scale]), centroid, window, None
         )
         if not self._filter(coeffs[None], context)[0]:
             return fit, False
@@ -306,8 +318,10 @@ class RansacFitter:
             order = np.argsort(~thin, kind="stable")[: self.score_points]
             scored = monomials(np.where(thin[order, None], normalized[order], 1e3))
             scored_valid = int(thin.sum())
-        ray = self._ray(points, mask, -centroid / scale)  # the camera in the normalised frame
-        context = (np.array([spread]), np.array([scale]), centroid, window, ray)
+        camera = -centroid / scale  # the camera (at the origin of a camera frame) in the normalised frame
+        ray = self._ray(points, mask, camera)
+        context = _Frame(np.array([spread]), np.array([scale]), centroid, window, ray,
+                         self._evidence(points, mask, centroid, scale, camera))  # fmt: skip
         key, coeffs, valid_count, used = self._search(
             design, subsets, scored, scored_valid, threshold_sq, enough, context
         )
@@ -316,13 +330,13 @@ class RansacFitter:
         top = int(np.argmax(key))
         key, coeffs = key[top : top + 1], coeffs[top : top + 1]
         if scored is not design:
-            rescored, _ = score_hypotheses(design, coeffs, threshold_sq, self.residual, self.marginal, ray)
+            rescored, _ = self._score(design, coeffs, threshold_sq, context)
             key = np.where(np.isfinite(key), rescored, key)
         if self.refit:
             key, coeffs = self._optimize(design, threshold_sq, key, coeffs, 1, context)
         if self.rescale:
             scale_sq = self._rescaled(design, coeffs, threshold_sq, mask, scale, ray)
-            rescored, _ = score_hypotheses(design, coeffs, scale_sq, self.residual, self.marginal, ray)
+            rescored, _ = self._score(design, coeffs, scale_sq, context)
             key = np.where(np.isfinite(key), rescored, key)  # a cloud without a hypothesis stays without one
             key, coeffs = self._optimize(design, scale_sq, key, coeffs, self.lo_iterations, context)
         residual_sq = squared_residuals(design, coeffs, self.residual, ray)[0]
@@ -380,8 +394,33 @@ class RansacFitter:
         tau = min(max(self.rescale * sigma, RESCALE_FLOOR / scale), math.sqrt(window_sq))
         return tau**2
 
+    def _evidence(self, points: np.ndarray, mask: np.ndarray, centroid, scale: float, camera) -> tuple | None:
+        """The free-space evidence of a crop in a camera frame: the monomials of every finite point of the crop
+        (not only the component being fitted: a background seen behind the fruit is evidence too; an even subset of
+        `score_points` in a larger crop), in the fit's normalised frame, and the camera there; None without
+        ``free_space`` or a camera frame."""
+        finite = np.isfinite(points).all(-1)
+        if not self.free_space or not np.isfinite(crop_window(points, finite)).all():
+            return None
+        if self.score_points and int(finite.sum()) > self.score_points:
+            finite = even_subset(finite, self.score_points)
+        return monomials((points[finite] - centroid) / scale), camera
+
+    def _score(self, design, coeffs, threshold_sq: float, context: _Frame):
+        """`score_hypotheses`; with free-space evidence, supported only by the points on each hypothesis's
+        camera-facing side (`back_facing`) and less ``free_space`` for each seen point its solid contradicts
+        (`occluded`: the ray to it enters the solid more than ``free_space_margin`` thresholds before it); ``count``
+        unchanged (the adaptive stop's inlier count)."""
+        if context.evidence is None or not len(coeffs):
+            return score_hypotheses(design, coeffs, threshold_sq, self.residual, self.marginal, context.ray)
+        evidence, camera = context.evidence
+        visible = ~back_facing(design, coeffs, camera)
+        key, count = score_hypotheses(design, coeffs, threshold_sq, self.residual, self.marginal, context.ray, visible)
+        margin = self.free_space_margin * math.sqrt(threshold_sq)
+        return key - self.free_space * occluded(evidence, coeffs, camera, margin).sum(-1), count
+
     def _filter(self, coeffs: np.ndarray, context) -> np.ndarray:
-        spread, scale, centroid, window, _ = context
+        spread, scale, centroid, window = context[:4]
         valid = axis_filter(coeffs[None], spread, scale, *self.filters)[0]
         if window is not None and valid.any():  # on the few that pass the shape and size filters
             valid[valid] = extent_filter(coeffs[valid], centroid, float(scale[0]), window, self.max_crop_extent)
@@ -405,9 +444,7 @@ class RansacFitter:
             key = np.full(width, -np.inf)
             support = key.copy()
             if valid.any():
-                value, count = score_hypotheses(
-                    scored, coeffs[valid], threshold_sq, self.residual, self.marginal, context[-1]
-                )
+                value, count = self._score(scored, coeffs[valid], threshold_sq, context)
                 key[valid] = value
                 support[valid] = count if self.marginal else value
             use = np.ones(width, bool)
@@ -438,12 +475,11 @@ class RansacFitter:
 
     def _optimize(self, design, threshold_sq, key, coeffs, iterations, context):
         """LO: Sampson-weighted refits on each candidate's inliers, kept where the score does not drop."""
-        ray = context[-1]
         for _ in range(iterations):
-            weights = refit_weights(design, coeffs, threshold_sq, self.residual, self.marginal, ray)  # (L, N)
+            weights = refit_weights(design, coeffs, threshold_sq, self.residual, self.marginal, context.ray)  # (L, N)
             refit, ok = weighted_refit(design, weights)
             ok = ok & self._filter(refit, context) & np.isfinite(key)
-            new_key, _ = score_hypotheses(design, refit, threshold_sq, self.residual, self.marginal, ray)
+            new_key, _ = self._score(design, refit, threshold_sq, context)
             better = ok & (new_key >= key)
             if not better.any():  # nothing moved: every later round would repeat this one exactly
                 break

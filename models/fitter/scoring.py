@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from greenhouse_vision.models.fitter.algebra import TINY, fast_solve, gradient_quadric
+from greenhouse_vision.models.fitter.algebra import TINY, fast_solve, gradient_quadric, oriented
 
 MIN_DEPTH = 0.05  # a crop whose 1 % depth quantile is nearer is not in a camera frame
 WINDOW_TAIL = 0.01  # the crop's angular window spans its points' 1–99 % range
@@ -61,8 +61,11 @@ def squared_residuals(design: np.ndarray, coeffs: np.ndarray, residual: str, ray
         return (unit @ design.T) ** 2
 
 
-def score_hypotheses(design, coeffs, threshold_sq: float, residual: str, marginal: bool, ray=None):
-    """`score_hypotheses` for one cloud: ``key (H,)`` and ``count (H,)`` (points with ``|r| < τ``)."""
+def score_hypotheses(design, coeffs, threshold_sq: float, residual: str, marginal: bool, ray=None, visible=None):
+    """Each hypothesis's ``key (H,)`` (higher is better: the marginal score Σ (1 − |r|/τ)², or the inlier count less
+    the inliers' mean r²/τ²) and ``count (H,)`` (points with ``|r| < τ``). ``visible (H, N)``: only those points
+    support a hypothesis's key (the camera cannot see a solid's back-facing half, `back_facing`); ``count`` counts
+    every point (the adaptive stop's inlier ratio)."""
     num_points = len(design)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         if residual == "sampson":
@@ -71,14 +74,21 @@ def score_hypotheses(design, coeffs, threshold_sq: float, residual: str, margina
         else:
             unit = coeffs / (np.maximum(np.linalg.norm(coeffs, axis=-1, keepdims=True), TINY) * math.sqrt(threshold_sq))
             scaled = np.minimum((unit @ design.T) ** 2, 1.0)
+        count = (num_points - np.floor(scaled).sum(-1)).astype(np.float64)
+        if visible is not None:
+            scaled = np.where(visible, scaled, 1.0)
         if marginal:
-            outliers = (scaled == 1.0).sum(-1)
-            key = ((np.sqrt(scaled) - 1.0) ** 2).sum(-1)
-            return key, (num_points - outliers).astype(np.float64)
+            return ((np.sqrt(scaled) - 1.0) ** 2).sum(-1), count
         total = scaled.sum(-1)
         outliers = np.floor(scaled).sum(-1)
-        count = num_points - outliers
-        return count - (total - outliers) / num_points, count
+        return (num_points - outliers) - (total - outliers) / num_points, count
+
+
+def back_facing(design: np.ndarray, coeffs: np.ndarray, camera: np.ndarray) -> np.ndarray:
+    """``(H, N)`` bool: the points at which each hypothesis's surface faces away from the camera at ``camera``
+    (its outward normal along the ray, ``∇f(p)·(p − o) > 0``): a camera cannot see them there."""
+    projection, _ = _ray_quadrics(oriented(coeffs), camera)
+    return projection @ design.T > 0
 
 
 def refit_weights(design, coeffs, threshold_sq: float, residual: str, marginal: bool, ray=None) -> np.ndarray:
@@ -162,3 +172,40 @@ def silhouette_widths(center: np.ndarray, semiaxes: np.ndarray, rotation: np.nda
     if not (center[2] > MIN_DEPTH and np.isfinite(widths).all()):
         return np.full(2, np.inf)
     return widths
+
+
+def occluded(design: np.ndarray, coeffs: np.ndarray, camera: np.ndarray, margin: float) -> np.ndarray:
+    """``(H, N)`` bool: the points each hypothesis's solid contradicts, as a camera at ``camera`` saw them.
+
+    A seen point lies on the camera-facing side of what it belongs to, and nothing solid sits between the camera and
+    it. So where the ray from ``camera`` to a point enters a hypothesis's solid more than ``margin`` (the same units
+    as the points) before reaching the point, the point is evidence against that solid: a point behind it (a leaf,
+    the background, a mixed pixel whose depth lies between the fruit and what is behind it), inside it, or on its
+    back-facing half. A point in front of the solid, or on its camera-facing surface within ``margin``, is not.
+
+    With the ray ``x(t) = o + t (p − o)`` (the point at t = 1), ``f(x(t)) = α t² + β t + γ``, where α and β are
+    quadrics in p (one matrix product for all hypotheses and points) and γ = f(o). The ray enters the solid at
+    t₁ = 2γ / (−β + √(β² − 4αγ)) (the stable root), and the along-ray distance from there to the point is
+    ``(1 − t₁) ‖p − o‖``. A solid that holds the camera (γ ≤ 0) contradicts every point."""
+    c = oriented(coeffs)  # tr A > 0: f < 0 inside a real ellipsoid
+    a11, a22, a33, d, e, f, g, h, i, j = c.T
+    ox, oy, oz = camera
+    ao = (
+        np.stack([2 * a11 * ox + d * oy + e * oz, d * ox + 2 * a22 * oy + f * oz, e * ox + f * oy + 2 * a33 * oz], -1)
+        / 2
+    )
+    o_ao = ao @ camera  # oᵀAo
+    gamma = o_ao + c[:, 6:9] @ camera + j  # f(o)
+    alpha = np.concatenate([c[:, :6], -2 * ao, o_ao[:, None]], -1)  # (p − o)ᵀA(p − o)
+    slope = 2 * ao + c[:, 6:9]  # ∇f(o) = 2Ao + b
+    beta = np.concatenate([np.zeros((len(c), 6)), slope, -(slope @ camera)[:, None]], -1)  # ∇f(o)·(p − o)
+    distance = np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0, -2 * ox, -2 * oy, -2 * oz, camera @ camera])
+    values = np.concatenate([alpha, beta, distance[None]]) @ design.T
+    count = len(c)
+    a, b, length = values[:count], values[count : 2 * count], np.sqrt(np.maximum(values[-1], 0.0))
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        discriminant = b * b - 4 * a * gamma[:, None]
+        entry = 2 * gamma[:, None] / (np.sqrt(np.maximum(discriminant, 0.0)) - b)
+        crosses = (a > 0) & (b < 0) & (discriminant > 0) & (entry > 0)
+        behind = crosses & ((1 - entry) * length > margin)
+    return behind | (gamma <= 0)[:, None]

@@ -122,6 +122,15 @@ class FitterSettings:
     roundness: float | None = _setting(
         0.1, "float", "the round-fruit prior on the depth a view cannot see: its spread (log) among fruit (none: "
         "the fit's own depth)", low=0, open_low=True, open_high=True, none=True, before=None)  # fmt: skip
+    free_space: float | None = _setting(
+        1.0, "float", "free-space evidence, for crops in a camera frame: each seen point that a hypothesis's solid "
+        "would hide (the ray to it enters the solid first) costs this many inliers (none: not counted)", low=0,
+        open_low=True, open_high=True, none=True, before=None)  # fmt: skip
+    free_space_margin: float = _setting(
+        9.0, "float", "with free_space: how far (in thresholds, along the ray) a point may lie behind the surface "
+        "its ray enters first: depth noise moves points along their rays (9: three times the widest noise the "
+        "fitter reads a crop at, rescale_window thresholds)", low=0, open_low=True, open_high=True,
+        active=lambda s: s.free_space is not None)  # fmt: skip
     roundness_noise: float = _setting(
         3.0, "float", "with roundness: how much the depth's uncertainty exceeds the fit's covariance", low=0,
         open_low=True, open_high=True, active=lambda s: s.roundness is not None)  # fmt: skip
@@ -285,4 +294,5 @@ CLASSIC = {
     "max_crop_extent": None,
     "geometric": False,
     "roundness": None,
+    "free_space": None,
 }

@@ -516,7 +516,7 @@ def test_a_fit_explains_the_points_within_two_thresholds_of_it():
             torch.tensor([0.0, 0.0, 0.8], dtype=torch.float64)
             + torch.nn.functional.normalize(directions, dim=-1) * radius
         )
-        fit = RansacEllipsoid(min_explained=0.6)(points, seeds=torch.arange(1))
+        fit = RansacEllipsoid(min_explained=0.6, free_space=None)(points, seeds=torch.arange(1))
         assert fit.found.item() == found, (near, far)
         if found:
             assert (
@@ -782,8 +782,7 @@ def test_local_optimisation_that_stops_once_nothing_moves_gives_the_fit_of_every
             weights = ransac_module.refit_weights(design, coeffs, threshold_sq, self.residual, self.marginal)
             refit, ok = ransac_module.weighted_refit(design, weights)
             ok = ok & self._filter(refit, context) & np.isfinite(key)
-            score = ransac_module.score_hypotheses
-            new_key, _ = score(design, refit, threshold_sq, self.residual, self.marginal)
+            new_key, _ = self._score(design, refit, threshold_sq, context)
             better = ok & (new_key >= key)
             key = np.where(better, new_key, key)
             coeffs = np.where(better[:, None], refit, coeffs)

@@ -49,6 +49,13 @@ def refit_weights(design, coefficients, threshold_sq, residual, marginal, ray=No
     return torch.from_numpy(np.stack(rows))
 
 
+def axis_filter(coefficients, spread, scale, *bounds):
+    """(the numpy filter takes any leading shape: the batch as it is)"""
+    from greenhouse_vision.models.fitter.algebra import axis_filter as numpy_axis_filter
+
+    return torch.from_numpy(numpy_axis_filter(_np(coefficients), _np(spread), _np(scale), *bounds))
+
+
 def weighted_refit(design, weights):
     out = [scoring.weighted_refit(_np(design[b]), _np(weights[b])) for b in range(len(design))]
     return torch.from_numpy(np.stack([c for c, _ in out])), torch.from_numpy(np.stack([ok for _, ok in out]))

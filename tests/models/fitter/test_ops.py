@@ -8,16 +8,13 @@ import pytest
 import torch
 
 from greenhouse_vision.models.ellipsoid import prepare_points
-from greenhouse_vision.models.fitter.algebra import axis_filter as numpy_axis_filter
 from greenhouse_vision.models.ops import (
     ellipsoid_to_quadric,
     gradient_norm_quadric,
     monomials,
     quadric_volume,
-    sample_subsets,
 )
-from greenhouse_vision.models.ops.hypotheses import cloud_spread, far_design
-from greenhouse_vision.models.ops.minimal import solve_minimal
+from greenhouse_vision.models.ops.hypotheses import far_design
 from tests.conftest import random_ellipsoids, surface_points
 from tests.models.fitter.batched import (
     crop_window,
@@ -29,50 +26,14 @@ from tests.models.fitter.batched import (
     scale_along,
     score_hypotheses,
     squared_residuals,
-    weighted_refit,
 )
 from tests.models.fitter.naive import (
     RayNoise,
-    axis_filter_naive,
     extent_filter_naive,
     sampson_weights,
     score_hypotheses_naive,
     squared_residuals_naive,
-    weighted_refit_naive,
 )
-
-
-def axis_filter(coefficients, spread, scale, *bounds):
-    """The numpy filter on a batch ``(B, H, 10)`` (it takes any leading shape)."""
-    return torch.from_numpy(numpy_axis_filter(coefficients.numpy(), spread.numpy(), scale.numpy(), *bounds))
-
-
-@pytest.fixture(scope="module")
-def hypotheses():
-    """Two noisy partial views with 15 % outliers, normalised, and 64 minimal-sample hypotheses each."""
-    generator = torch.Generator().manual_seed(3)
-    center, semiaxes, rotation = random_ellipsoids(2, 3, generator)
-    points = surface_points(center, semiaxes, rotation, 120, generator, cap=0.2)
-    points = points + 5e-4 * torch.randn(points.shape, generator=generator, dtype=points.dtype)
-    points[:, :18] = center.unsqueeze(1) + 0.06 * torch.randn(2, 18, 3, generator=generator, dtype=points.dtype)
-    mask = torch.ones(2, 120, dtype=torch.bool)
-    mask[1, 100:] = False
-    prepared = prepare_points(points, mask, 3, 9)
-    design = far_design(prepared.normalized, prepared.mask)
-    subsets = sample_subsets(prepared.mask, 64, 9, generator)
-    rows = design.gather(1, subsets.reshape(2, -1, 1).expand(-1, -1, 10)).view(2, 64, 9, 10)
-    coefficients, ok = solve_minimal(rows)
-    return prepared, design, rows, coefficients, ok
-
-
-@pytest.mark.parametrize("bounds", [(None, None), (0.025, 0.035)])
-def test_axis_filter_matches_eigen_decompositions(hypotheses, bounds):
-    prepared, _, _, coefficients, ok = hypotheses
-    spread = cloud_spread(prepared.normalized, prepared.mask)
-    args = (coefficients, spread, prepared.scale, 2.0, 5.0, *bounds)
-    fast, naive = axis_filter(*args), axis_filter_naive(*args)
-    assert torch.equal(fast & ok, naive & ok)
-    assert 0 < int((fast & ok).sum()) < int(ok.sum())  # the filter both keeps and drops some here
 
 
 @pytest.mark.parametrize("factor", [1.0, 1.6])
@@ -131,11 +92,10 @@ def test_crop_window_is_the_angular_range_and_inf_off_camera():
 
 
 @pytest.mark.parametrize("residual", ["sampson", "algebraic"])
-def test_residuals_and_scores_match_the_plain_formulas(hypotheses, residual):
+def test_scores_match_the_plain_formula(hypotheses, residual):
+    """(the residuals and inliers of both fitters: tests/models/ops/test_hypotheses.py)"""
     prepared, design, _, coefficients, _ = hypotheses
     plain = monomials(prepared.normalized)  # the naive one needs real points, not the far padding
-    fast = squared_residuals(plain, coefficients, residual)
-    torch.testing.assert_close(fast, squared_residuals_naive(plain, coefficients, residual), rtol=1e-9, atol=1e-14)
     threshold_sq = torch.full((2,), 0.02**2, dtype=torch.float64)
     key, count = score_hypotheses(design, coefficients, threshold_sq, residual)
     masked = torch.where(prepared.mask.unsqueeze(-1), plain, far_design(prepared.normalized, prepared.mask))
@@ -186,42 +146,6 @@ def test_refit_weights_are_sampson_weights_of_the_inliers(hypotheses, residual):
     share = 1 - (squared_residuals(design, coefficients[:, :4], residual) / 0.02**2).clamp_max(1).sqrt()
     torch.testing.assert_close(soft, sampson_weights(design, coefficients[:, :4], share), rtol=1e-12, atol=0)
     assert torch.equal(soft > 0, inliers)
-
-
-def test_weighted_refit_matches_least_squares(hypotheses):
-    prepared, design, _, coefficients, _ = hypotheses
-    weights = torch.rand(2, 3, 120, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    weights = weights * prepared.mask.unsqueeze(1)
-    fast, ok = weighted_refit(design, weights)
-    expected, expected_ok = weighted_refit_naive(design, weights)
-    assert ok.all() and expected_ok.all()
-    torch.testing.assert_close(fast, expected, rtol=1e-6, atol=1e-9)
-
-
-def _axis_aligned(semiaxes, sign=1.0):
-    """``sign · (Σ x_i² / a_i² − 1)`` in DESIGN's order: an ellipsoid centred at the origin."""
-    a, b, c = semiaxes
-    theta = torch.tensor([1 / a**2, 1 / b**2, 1 / c**2, 0, 0, 0, 0, 0, 0, -1.0], dtype=torch.float64)
-    return sign * theta
-
-
-def test_axis_filter_known_ellipsoids_either_sign():
-    # spread 0.5, factor 5: the largest semi-axis may be 2.5; ratio 2; metric bounds at 0.01 m per unit; exact
-    # spheres included (all three eigenvalues equal: the closed form's 0/0 case)
-    shapes = [(0.5, 0.5, 0.5), (2.4, 2.4, 2.4), (2.6, 2.6, 2.6), (1.8, 1.0, 0.95), (2.0, 0.9, 0.9), (0.55, 0.5, 0.5)]
-    expected = [True, True, False, True, False, True]
-    # a big sphere written with the negative sign has a small negative normalised trace (−3/√(3 + r⁴) > −1)
-    coefficients = torch.stack([_axis_aligned(s, sign) for sign in (1.0, -1.0) for s in shapes])[None]
-    spread, scale = torch.tensor([0.5], dtype=torch.float64), torch.tensor([0.01], dtype=torch.float64)
-    for filter_ in (axis_filter, axis_filter_naive):
-        got = filter_(coefficients, spread, scale, 2.0, 5.0, None, None)
-        assert got[0].tolist() == expected * 2, filter_.__name__
-        # metric bounds: 0.006 m ≤ every semi-axis, the largest ≤ 0.02 m
-        bounded = filter_(coefficients, spread, scale, 2.0, 5.0, 0.006, 0.02)
-        assert bounded[0].tolist() == [False, False, False, True, False, False] * 2, filter_.__name__
-        # another spread moves the size limit: at 1.0 the largest may be 5
-        wide = filter_(coefficients, torch.tensor([1.0], dtype=torch.float64), scale, 2.0, 5.0, None, None)
-        assert wide[0].tolist() == [True, True, True, True, False, True] * 2, filter_.__name__
 
 
 def test_sampson_weights_are_floored_where_the_gradient_vanishes():

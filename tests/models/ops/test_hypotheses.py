@@ -1,11 +1,11 @@
-"""The differentiable fitter's torch hypothesis ops against the one-hypothesis-at-a-time references of
-`tests.models.fitter.naive`, on real samples (the hard fitter's numpy ops: tests/models/fitter/test_ops.py)."""
+"""The fitters' hypothesis ops against the one-hypothesis-at-a-time references of `tests.models.fitter.naive`, on
+real samples: the differentiable fitter's torch ops, and where both fitters have one (the axis filter, the weighted
+refit) the hard fitter's numpy op too (its others: tests/models/fitter/test_ops.py)."""
 
 import pytest
 import torch
 
-from greenhouse_vision.models.ellipsoid import prepare_points
-from greenhouse_vision.models.ops import monomials, sample_subsets
+from greenhouse_vision.models.ops import monomials
 from greenhouse_vision.models.ops.hypotheses import (
     axis_filter,
     cloud_spread,
@@ -15,26 +15,15 @@ from greenhouse_vision.models.ops.hypotheses import (
     weighted_refit,
 )
 from greenhouse_vision.models.ops.minimal import solve_minimal, solve_minimal_naive
-from tests.conftest import random_ellipsoids, surface_points
+from tests.models.fitter import batched
 from tests.models.fitter.naive import axis_filter_naive, squared_residuals_naive, weighted_refit_naive
 
-
-@pytest.fixture(scope="module")
-def hypotheses():
-    """Two noisy partial views with 15 % outliers, normalised, and 64 minimal-sample hypotheses each."""
-    generator = torch.Generator().manual_seed(3)
-    center, semiaxes, rotation = random_ellipsoids(2, 3, generator)
-    points = surface_points(center, semiaxes, rotation, 120, generator, cap=0.2)
-    points = points + 5e-4 * torch.randn(points.shape, generator=generator, dtype=points.dtype)
-    points[:, :18] = center.unsqueeze(1) + 0.06 * torch.randn(2, 18, 3, generator=generator, dtype=points.dtype)
-    mask = torch.ones(2, 120, dtype=torch.bool)
-    mask[1, 100:] = False
-    prepared = prepare_points(points, mask, 3, 9)
-    design = far_design(prepared.normalized, prepared.mask)
-    subsets = sample_subsets(prepared.mask, 64, 9, generator)
-    rows = design.gather(1, subsets.reshape(2, -1, 1).expand(-1, -1, 10)).view(2, 64, 9, 10)
-    coefficients, ok = solve_minimal(rows)
-    return prepared, design, rows, coefficients, ok
+IMPLEMENTATIONS = {
+    "axis_filter": [axis_filter, batched.axis_filter],
+    "weighted_refit": [weighted_refit, batched.weighted_refit],
+    "squared_residuals": [squared_residuals, batched.squared_residuals],
+    "inlier_mask": [inlier_mask, batched.inlier_mask],
+}
 
 
 def test_minimal_solve_matches_one_solve_per_sample(hypotheses):
@@ -48,8 +37,9 @@ def test_minimal_solve_matches_one_solve_per_sample(hypotheses):
     torch.testing.assert_close(coefficients, expected, rtol=1e-7, atol=1e-9)
 
 
+@pytest.mark.parametrize("axis_filter", IMPLEMENTATIONS["axis_filter"], ids=["torch", "numpy"])
 @pytest.mark.parametrize("bounds", [(None, None), (0.025, 0.035)])
-def test_axis_filter_matches_eigen_decompositions(hypotheses, bounds):
+def test_axis_filter_matches_eigen_decompositions(hypotheses, bounds, axis_filter):
     prepared, _, _, coefficients, ok = hypotheses
     spread = cloud_spread(prepared.normalized, prepared.mask)
     args = (coefficients, spread, prepared.scale, 2.0, 5.0, *bounds)
@@ -58,8 +48,10 @@ def test_axis_filter_matches_eigen_decompositions(hypotheses, bounds):
     assert 0 < int((fast & ok).sum()) < int(ok.sum())  # the filter both keeps and drops some here
 
 
+@pytest.mark.parametrize("which", [0, 1], ids=["torch", "numpy"])
 @pytest.mark.parametrize("residual", ["sampson", "algebraic"])
-def test_residuals_and_scores_match_the_plain_formulas(hypotheses, residual):
+def test_residuals_and_inliers_match_the_plain_formulas(hypotheses, residual, which):
+    squared_residuals, inlier_mask = IMPLEMENTATIONS["squared_residuals"][which], IMPLEMENTATIONS["inlier_mask"][which]
     prepared, design, _, coefficients, _ = hypotheses
     plain = monomials(prepared.normalized)  # the naive one needs real points, not the far padding
     fast = squared_residuals(plain, coefficients, residual)
@@ -72,7 +64,8 @@ def test_residuals_and_scores_match_the_plain_formulas(hypotheses, residual):
     assert not inliers[1, :, 100:].any()  # padding is never an inlier
 
 
-def test_weighted_refit_matches_least_squares(hypotheses):
+@pytest.mark.parametrize("weighted_refit", IMPLEMENTATIONS["weighted_refit"], ids=["torch", "numpy"])
+def test_weighted_refit_matches_least_squares(hypotheses, weighted_refit):
     prepared, design, _, coefficients, _ = hypotheses
     weights = torch.rand(2, 3, 120, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     weights = weights * prepared.mask.unsqueeze(1)
@@ -99,7 +92,8 @@ def _axis_aligned(semiaxes, sign=1.0):
     return sign * theta
 
 
-def test_axis_filter_known_ellipsoids_either_sign():
+@pytest.mark.parametrize("axis_filter", IMPLEMENTATIONS["axis_filter"], ids=["torch", "numpy"])
+def test_axis_filter_known_ellipsoids_either_sign(axis_filter):
     # spread 0.5, factor 5: the largest semi-axis may be 2.5; ratio 2; metric bounds at 0.01 m per unit; exact
     # spheres included (all three eigenvalues equal: the closed form's 0/0 case)
     shapes = [(0.5, 0.5, 0.5), (2.4, 2.4, 2.4), (2.6, 2.6, 2.6), (1.8, 1.0, 0.95), (2.0, 0.9, 0.9), (0.55, 0.5, 0.5)]
