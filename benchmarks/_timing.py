@@ -8,7 +8,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for `export`
 
-from greenhouse_vision.export.bench import time_calls  # noqa: E402
+from greenhouse_vision.bench import time_calls  # noqa: E402
 
 
 def timings(fn: Callable[[], object], repeats: int, warmup: int = 5) -> list[float]:

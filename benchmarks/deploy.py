@@ -21,7 +21,7 @@ sys.path.insert(0, str(ROOT))
 
 # only torch-free imports at the top: the harness's spawned children re-import this module, and their peak RSS
 # must be the model's, not torch's
-from greenhouse_vision.export.bench import bench, format_table, load_profile, write_reports  # noqa: E402
+from greenhouse_vision.bench import bench, format_table, load_profile, write_reports  # noqa: E402
 
 DEFAULTS = {
     "pointnet2": ("configs/volume/pointnet2.yaml", "runs/volume/pointnet2/latest/checkpoints/best.ckpt"),

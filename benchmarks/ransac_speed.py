@@ -1,6 +1,7 @@
 """The hard fitter's speed (`models.fitter.RansacFitter`, numpy): ms per crop, one crop and a 14-crop frame.
 
-    python benchmarks/ransac_speed.py [--repeats 3] [--sizes 300,1000,3000] [--scuf FILE.py:FUNCTION] [--json out.json]
+    python benchmarks/ransac_speed.py [--repeats 3] [--sizes 300,1000,3000] [--options JSON] [--scuf FILE.py:FUNCTION]
+        [--json out.json]
 
 1. The thesis's fitter as written (`CLASSIC`, count score at 0.5 mm, 1 000 hypotheses, no adaptive stop) on 14
    noisy-segment crops of 300 points (20 % outliers): the literal loop of the tests (`tests/models/fitter/naive.py`,
@@ -86,10 +87,10 @@ def _scuf(spec: str):
     return getattr(module, name)
 
 
-def bench_defaults(repeats: int, sizes, count: int = 14, scuf=None) -> list[dict]:
+def bench_defaults(repeats: int, sizes, count: int = 14, scuf=None, options: dict | None = None) -> list[dict]:
     rows = []
     source = [generate_crop(named_set("realistic"), 3, i) for i in range(count)]
-    fitter = RansacFitter()
+    fitter = RansacFitter(options)
     for size in sizes:
         crops = []
         for crop in source:
@@ -121,6 +122,7 @@ def main() -> None:
     parser.add_argument("--sizes", default="300,1000,3000", help="points per crop, comma-separated")
     parser.add_argument("--scuf", metavar="FILE.py:FUNCTION", help="a reference fitter to time on the same crops")
     parser.add_argument("--only", choices=("classic", "defaults"), help="run one part")
+    parser.add_argument("--options", default="{}", help="JSON of FitterSettings values for the defaults part")
     parser.add_argument("--json", help="write the figures here")
     args = parser.parse_args()
     threads = os.environ.get("OMP_NUM_THREADS", "unset")
@@ -133,8 +135,9 @@ def main() -> None:
     if args.only in (None, "defaults"):
         scuf = _scuf(args.scuf) if args.scuf else None
         sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
-        report["defaults"] = bench_defaults(args.repeats, sizes, scuf=scuf)
-        print("defaults on 14 realistic crops (ms per crop):")
+        options = json.loads(args.options)
+        report["defaults"] = bench_defaults(args.repeats, sizes, scuf=scuf, options=options)
+        print(f"defaults {args.options} on 14 realistic crops (ms per crop):")
         print(
             f"  {'points':>7} {'batch 1':>8} {'frame':>8} {'MRVE':>6}"
             + (f" {'SCUF':>8} {'x1':>5} {'x14':>5}" if scuf else "")

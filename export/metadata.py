@@ -64,7 +64,7 @@ def decode(props: dict[str, str], where: str = "model") -> dict:
     if SCHEMA_KEY not in props:
         raise MetadataError(
             f"{where} has no greenhouse-vision metadata (found keys {sorted(props) or 'none'}); "
-            "export it with `python -m greenhouse_vision.export onnx --ckpt RUN/checkpoints/best.ckpt --out model.onnx`"
+            "export it with `gv-export onnx --ckpt RUN/checkpoints/best.ckpt --out model.onnx`"
         )
     missing = [key for key in _REQUIRED if key not in props]
     if missing:

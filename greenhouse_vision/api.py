@@ -373,14 +373,13 @@ class _FitterModel(Model):
         import torch
 
         from greenhouse_vision.datasets import Crop, collate_crops
-        from greenhouse_vision.trainers.evaluation import fit_features
 
         items = [Crop(points=crop.astype(np.float64)) for crop in crops]
         batch = collate_crops(items, dtype=torch.float64)
         with torch.no_grad():
             generator = torch.Generator().manual_seed(self.seed)
             fit = self.fitter(batch["points"], batch["mask"], generator=generator)
-        features = [fit_features(fit, i, crop) for i, crop in enumerate(crops)]
+        features = [fit.features(i, crop) for i, crop in enumerate(crops)]
         return _Volumes(fit.volume.numpy(), fit.semiaxes.numpy(), fit.found.numpy(), fit.reasons(), features)
 
     def _hard_volumes(self, crops):
@@ -388,7 +387,7 @@ class _FitterModel(Model):
 
         fits = self.fitter.fit_many([crop.astype(np.float64) for crop in crops], self.seed)
         features = []
-        for crop, fit in zip(crops, fits):  # as trainers.evaluation.fit_features has them
+        for crop, fit in zip(crops, fits):  # as EllipsoidFit.features has them
             ellipsoid = (fit.center, fit.semiaxes, fit.rotation) if fit.found else ()
             inliers = fit.inliers if fit.found and fit.inliers.any() else None
             features.append(crop_features(crop, fit.volume, *ellipsoid, inliers=inliers))

@@ -56,6 +56,25 @@ class EllipsoidFit:
     # `greenhouse_vision.uncertainty.crop_features`
     extra: dict[str, Tensor] | None = None
 
+    def features(self, i: int, points) -> dict[str, float]:
+        """The uncertainty features (`greenhouse_vision.uncertainty.crop_features`) of cloud ``i``: its ellipsoid
+        and inliers where it has them, soft RANSAC's hypothesis spread, and what the method says of itself
+        (``extra``). ``points``: the crop, ``(N, 3)``."""
+        from greenhouse_vision.uncertainty import crop_features
+
+        volume = float(self.volume[i])
+        extra = {k: float(v[i]) for k, v in (self.extra or {}).items()}
+        volume_std = getattr(self, "volume_std", None)
+        if volume_std is not None and bool(self.found[i]):  # soft RANSAC: the spread of its hypotheses' volumes
+            extra["spread"] = float(volume_std[i]) / max(volume, 1e-12)
+        has_ellipsoid = bool(self.found[i]) and bool(torch.isfinite(self.center[i]).all())
+        ellipsoid = (
+            (self.center[i].numpy(), self.semiaxes[i].numpy(), self.rotation[i].numpy()) if has_ellipsoid else ()
+        )
+        count = len(points)
+        inliers = self.inliers[i, :count].numpy() if has_ellipsoid and bool(self.inliers[i].any()) else None
+        return crop_features(points, volume, *ellipsoid, inliers=inliers, extra=extra)
+
     def __getitem__(self, index) -> EllipsoidFit:
         item = lambda t: None if t is None else {k: v[index] for k, v in t.items()} if isinstance(t, dict) else t[index]
         return type(self)(**{f.name: item(getattr(self, f.name)) for f in fields(self)})

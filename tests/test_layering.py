@@ -18,9 +18,8 @@ LAYERS = {
     "greenhouse_vision.trainers": 4,
     "greenhouse_vision.export": 5,
     "greenhouse_vision.api": 6,
-    # the gv-export CLI and its harness sit with the other CLIs: the harness times the Python API's ensemble
-    "greenhouse_vision.export.__main__": 6,
-    "greenhouse_vision.export.bench": 6,
+    "greenhouse_vision.export_cli": 6,
+    "greenhouse_vision.bench": 6,
     "greenhouse_vision.predict": 6,
     "greenhouse_vision.train": 6,
     "greenhouse_vision.evaluate": 6,

@@ -90,8 +90,9 @@ def test_wheel_install_works_beside_foreign_top_level_packages(wheel, tmp_path):
 
     result = run(str(venv / "bin" / "gv-train"), "--help")
     assert result.returncode == 0 and "--config" in result.stdout, result.stderr
-    result = run(str(python), "-m", "greenhouse_vision.export", "onnx", "--help")
-    assert result.returncode == 0 and "gv-export onnx" in result.stdout, result.stderr
+    for command in ((str(venv / "bin" / "gv-export"),), (str(python), "-m", "greenhouse_vision.export_cli")):
+        result = run(*command, "onnx", "--help")
+        assert result.returncode == 0 and "gv-export onnx" in result.stdout, result.stderr
     probe = (
         "import json, datasets, models, greenhouse_vision.export.runtime as runtime\n"
         "from greenhouse_vision.resources import find_config\n"

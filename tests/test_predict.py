@@ -144,7 +144,7 @@ def test_cli_user_errors_are_one_line_and_exit_2(crop_folder, tmp_path, capsys):
         assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
 
-@pytest.mark.parametrize("module", ["train", "evaluate", "predict", "export.__main__"])
+@pytest.mark.parametrize("module", ["train", "evaluate", "predict", "export_cli"])
 def test_help_imports_neither_torch_nor_lightning(module):
     probe = (
         "import sys\n"

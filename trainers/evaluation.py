@@ -27,11 +27,10 @@ from greenhouse_vision.models.fitter import crop_seed as points_seed
 from greenhouse_vision.models.ops import ellipsoid_iou
 from greenhouse_vision.preprocess import crop_indices
 from greenhouse_vision.trainers.tasks import load_model
-from greenhouse_vision.uncertainty import crop_features, hybrid_features
+from greenhouse_vision.uncertainty import hybrid_features
 
 __all__ = [
     "RegressorMethod",
-    "fit_features",
     "build_methods",
     "evaluate_crops",
     "summarize",
@@ -280,7 +279,7 @@ def _row(crop: Crop, name: str, fit, i: int, iou, batch, has_labels: bool, secon
         "reason": None if found else _reason(fit, i),
     }
     if found:
-        row.update({f"u_{k}": v for k, v in fit_features(fit, i, crop.points).items()})
+        row.update({f"u_{k}": v for k, v in fit.features(i, crop.points).items()})
     if has_labels and found and bool(fit.inliers[i].any()):
         n = len(crop.points)
         predicted = fit.inliers[i, :n].numpy()
@@ -289,21 +288,6 @@ def _row(crop: Crop, name: str, fit, i: int, iou, batch, has_labels: bool, secon
         row["inlier_precision"] = hits / max(1, predicted.sum())
         row["inlier_recall"] = hits / max(1, truth.sum())
     return row
-
-
-def fit_features(fit, i: int, points) -> dict[str, float]:
-    """`crop_features` of cloud ``i`` of a batched fit: its ellipsoid and inliers where it has them, soft RANSAC's
-    hypothesis spread, and what the method says of itself (``fit.extra``). ``points``: the crop, ``(N, 3)``."""
-    volume = float(fit.volume[i])
-    extra = {k: float(v[i]) for k, v in (fit.extra or {}).items()}
-    volume_std = getattr(fit, "volume_std", None)
-    if volume_std is not None and bool(fit.found[i]):  # soft RANSAC: the spread of its hypotheses' volumes
-        extra["spread"] = float(volume_std[i]) / max(volume, 1e-12)
-    has_ellipsoid = bool(fit.found[i]) and bool(torch.isfinite(fit.center[i]).all())
-    ellipsoid = (fit.center[i].numpy(), fit.semiaxes[i].numpy(), fit.rotation[i].numpy()) if has_ellipsoid else ()
-    n = len(points)
-    inliers = fit.inliers[i, :n].numpy() if has_ellipsoid and bool(fit.inliers[i].any()) else None
-    return crop_features(points, volume, *ellipsoid, inliers=inliers, extra=extra)
 
 
 def _distance(points) -> float:

@@ -2,8 +2,8 @@ import json
 
 import pytest
 
-from greenhouse_vision.export.__main__ import main
-from greenhouse_vision.export.bench import Profile, bench, format_markdown, format_table, load_profile
+from greenhouse_vision.bench import Profile, bench, format_markdown, format_table, load_profile
+from greenhouse_vision.export_cli import main
 
 from .conftest import ROOT
 

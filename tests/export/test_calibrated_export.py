@@ -4,9 +4,8 @@ the Python API, and ``load(model.onnx)`` uses them without being told."""
 import numpy as np
 import pytest
 
-from greenhouse_vision import load
+from greenhouse_vision import export_cli, load
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
-from greenhouse_vision.export import __main__ as export_cli
 from greenhouse_vision.export.runtime import load as load_runtime
 from greenhouse_vision.trainers.calibration import calibrate
 from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops
@@ -100,7 +99,7 @@ print(json.dumps({{"rows": rows, "torch": sys.modules.get("torch") is not None}}
 
 
 def test_the_harness_times_the_torch_free_ensemble_per_depth_frame(ensemble, calibrated, tmp_path, capsys):
-    from greenhouse_vision.export.bench import bench, format_markdown, load_profile
+    from greenhouse_vision.bench import bench, format_markdown, load_profile
 
     onnx = calibrated[1]
     report = bench([onnx], load_profile("profiles/robot_laptop"), warmup=0, runs=2, ensemble=ensemble,

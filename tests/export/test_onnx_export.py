@@ -6,9 +6,9 @@ import pytest
 import torch
 
 import greenhouse_vision.export.onnx_export as onnx_export
-from greenhouse_vision.export.__main__ import main
 from greenhouse_vision.export.metadata import decode
 from greenhouse_vision.export.onnx_export import ParityError, check_parity, export_onnx, from_checkpoint, from_config
+from greenhouse_vision.export_cli import main
 from greenhouse_vision.trainers.checkpoints import read_checkpoint
 from greenhouse_vision.trainers.config import config_digest
 

@@ -315,7 +315,7 @@ def bench(
     """Benchmark each ONNX file (and the matching checkpoint in torch eager) against ``profile``.
 
     Args:
-        models: ONNX files written by ``python -m greenhouse_vision.export onnx``.
+        models: ONNX files written by ``gv-export onnx``.
         profile: the deployment target (thread cap, batches, budgets).
         ckpts: checkpoints for a torch-eager comparison, one per model in order (or none).
         threads: intra-op threads, capped by the profile (default: the cap).

@@ -1,5 +1,5 @@
 """``gv-export onnx ...`` (checkpoint → ONNX + parity) and ``gv-export bench ...`` (harness); also
-``python -m greenhouse_vision.export ...``.
+``python -m greenhouse_vision.export_cli ...``.
 
 ``bench`` imports torch only with ``--ckpt`` (the torch-eager comparison), so it runs on the robot too.
 """
@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     bench = commands.add_parser("bench", help="time ONNX models against a deployment profile")
-    bench.add_argument("models", nargs="+", help="ONNX files written by `python -m greenhouse_vision.export onnx`")
+    bench.add_argument("models", nargs="+", help="ONNX files written by `gv-export onnx`")
     bench.add_argument("--profile", default="profiles/robot_laptop", help="a profile file or a shipped profile's name")
     bench.add_argument("--ckpt", action="append", default=[], help="checkpoint per model for torch eager beside")
     bench.add_argument("--threads", type=int, help="intra-op threads (capped by the profile)")
@@ -98,7 +98,7 @@ def _onnx(args) -> int:
 
 
 def _bench(args) -> int:
-    from greenhouse_vision.export.bench import bench, format_table, load_profile, write_reports
+    from greenhouse_vision.bench import bench, format_table, load_profile, write_reports
 
     wrong = [member for member in args.member if "=" not in member]
     if wrong or (args.member and not args.ensemble):
