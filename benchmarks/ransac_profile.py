@@ -28,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set  # noqa: E402
 from greenhouse_vision.models.fitter import RansacFitter, crop_seed  # noqa: E402
+from greenhouse_vision.models.fitter import polish as polish_module  # noqa: E402
 from greenhouse_vision.models.fitter import ransac as ransac_module  # noqa: E402
 
 # stage name → (object, attribute) whose calls it is; nested stages are subtracted from their caller's time
@@ -35,8 +36,8 @@ STAGES = {
     "segmentation": (ransac_module, "central_components"),
     "search": (RansacFitter, "_search"),
     "local optimisation": (RansacFitter, "_optimize"),
-    "geometric refinement": (ransac_module, "geometric_refine"),
-    "roundness prior": (ransac_module, "roundness_shrink"),
+    "geometric refinement": (polish_module, "geometric_refine"),
+    "roundness prior": (polish_module, "roundness_shrink"),
 }
 
 

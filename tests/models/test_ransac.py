@@ -9,6 +9,7 @@ import torch
 
 from greenhouse_vision.models import build_model
 from greenhouse_vision.models.fitter import RansacFitter, silhouette_widths
+from greenhouse_vision.models.fitter import polish as polish_module
 from greenhouse_vision.models.fitter import ransac as ransac_module
 from greenhouse_vision.models.fitter.result import STATUS_NO_ELLIPSOID
 from greenhouse_vision.models.ransac import CLASSIC, RansacEllipsoid
@@ -321,7 +322,7 @@ def test_the_roundness_prior_starts_from_the_fit_the_refinement_kept(monkeypatch
         wrong[0] = wrong[0] / 900
         return wrong, True
 
-    monkeypatch.setattr(ransac_module, "geometric_refine", rejected)
+    monkeypatch.setattr(polish_module, "geometric_refine", rejected)
     got = RansacEllipsoid()(batch["points"], batch["mask"], seeds=seeds)
     assert expected.found.any() and torch.equal(got.found, expected.found)
     assert torch.allclose(got.volume[got.found], expected.volume[expected.found], rtol=1e-9)
@@ -342,14 +343,14 @@ def test_the_geometric_refinement_runs_on_the_crops_inliers_at_twice_their_robus
     seeds = torch.tensor([crop_seed(c) for c in crops])
     plain = RansacEllipsoid(geometric=False, roundness=None)(batch["points"], batch["mask"], seeds=seeds)
     seen = {"count": [], "scale_sq": []}
-    refine = ransac_module.geometric_refine
+    refine = polish_module.geometric_refine
 
     def spy(points, design, start, scale_sq, *args):
         seen["count"].append(len(points))
         seen["scale_sq"].append(scale_sq)
         return refine(points, design, start, scale_sq, *args)
 
-    monkeypatch.setattr(ransac_module, "geometric_refine", spy)
+    monkeypatch.setattr(polish_module, "geometric_refine", spy)
     RansacEllipsoid(roundness=None)(batch["points"], batch["mask"], seeds=seeds)
     from tests.models.fitter.batched import even_subset
 

@@ -11,7 +11,7 @@ import pytest
 
 from greenhouse_vision.models import fitter as fitter_module
 from greenhouse_vision.models.fitter import FRUIT_SEMIAXES, FitterSettings, RansacFitter, central_components, crop_seed
-from greenhouse_vision.models.fitter import ransac as ransac_module
+from greenhouse_vision.models.fitter import polish as polish_module
 from greenhouse_vision.models.fitter.result import STATUS_NO_ELLIPSOID, STATUS_TOO_FEW
 from greenhouse_vision.trainers.evaluation import crop_seed as evaluation_seed
 
@@ -264,7 +264,7 @@ def test_the_roundness_prior_starts_from_the_fit_the_refinement_kept(crops, monk
         wrong[0] = wrong[0] / 900
         return wrong, True
 
-    monkeypatch.setattr(ransac_module, "geometric_refine", rejected)
+    monkeypatch.setattr(polish_module, "geometric_refine", rejected)
     got = [RansacFitter().fit(crop, seed) for seed, crop in enumerate(crops)]
     assert any(f.found for f in expected)
     for a, b in zip(got, expected):
