@@ -365,7 +365,11 @@ class _FitterModel(Model):
 
             self.fitter = build_model(name, **kwargs)
         self.seed = seed
-        self.backend = "numpy" if name == "ransac" else "torch"  # what it runs on (the benchmark reports it)
+
+    @property
+    def backend(self) -> str:
+        """What it runs on (the benchmark reports it): the hard fitter is numpy, the others torch."""
+        return "numpy" if self.name == "ransac" else "torch"
 
     def _volumes(self, crops):
         if self.name == "ransac":

@@ -88,3 +88,18 @@ def test_train_set_draws_train_and_val_from_a_named_set(tmp_path):
     assert module.pseudo_label_stats["train"].crops == 6 and len(list(tmp_path.glob("ransac-*.npz"))) == 2
     with pytest.raises(ValueError, match="unknown synthetic set 'bogus'"):
         load_run_config(ROOT / "configs" / "volume" / "pointnet2.yaml", ["data.synthetic.train_set=bogus"])
+
+
+def test_the_hard_teachers_label_of_a_crop_does_not_depend_on_its_batch(tmp_path):
+    """Each crop is fitted from its own seed (its points and the teacher's seed), so a crop's label is the same
+    whatever the batch size or its position in it."""
+    args = {"threshold": 5e-4, "num_hypotheses": 200}
+    labels = []
+    for batch_size in (1, 4):
+        config = TeacherConfig(
+            enabled=True, args=args, batch_size=batch_size, cache_dir=str(tmp_path / f"b{batch_size}")
+        )
+        crops = _crops(6)
+        pseudo_label(crops, config, progress=False)
+        labels.append([c.volume for c in crops])
+    assert labels[0] == labels[1] and len(set(labels[0])) == 6

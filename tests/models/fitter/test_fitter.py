@@ -10,7 +10,14 @@ import numpy as np
 import pytest
 
 from greenhouse_vision.models import fitter as fitter_module
-from greenhouse_vision.models.fitter import FRUIT_SEMIAXES, FitterSettings, RansacFitter, central_components, crop_seed
+from greenhouse_vision.models.fitter import (
+    DEFAULTS,
+    FRUIT_SEMIAXES,
+    FitterSettings,
+    RansacFitter,
+    central_components,
+    crop_seed,
+)
 from greenhouse_vision.models.fitter import polish as polish_module
 from greenhouse_vision.models.fitter.result import STATUS_NO_ELLIPSOID, STATUS_TOO_FEW
 from greenhouse_vision.trainers.evaluation import crop_seed as evaluation_seed
@@ -291,3 +298,25 @@ def test_the_fitter_imports_and_fits_without_torch():
     assert done.returncode == 0, done.stderr
     found, volume = done.stdout.split()
     assert found == "True" and float(volume) == pytest.approx(4 / 3 * math.pi * 27, rel=0.02)
+
+
+def test_the_settings_say_what_reproduces_the_fitter_before_them_and_when_they_act():
+    """What the calibration files' checks read: a file that lacks ``free_space`` describes the fitter without it
+    (so today's default must be noted), one that lacks ``lateral_noise`` is silent while ``grazing`` is 1."""
+    from dataclasses import MISSING
+
+    from greenhouse_vision.uncertainty import _absent_matters
+
+    assert FitterSettings.before("free_space") is None and FitterSettings.before("threshold") is MISSING
+    assert _absent_matters("free_space", DEFAULTS) and not _absent_matters(
+        "free_space", {**DEFAULTS, "free_space": None}
+    )
+    assert not _absent_matters("lateral_noise", DEFAULTS) and _absent_matters(
+        "lateral_noise", {**DEFAULTS, "grazing": 0.5}
+    )
+    assert not _absent_matters("free_space_margin", {**DEFAULTS, "free_space": None})
+    assert _absent_matters("threshold", DEFAULTS)  # an original setting always matters
+    assert FitterSettings.parse("free_space", "none") is None and FitterSettings.parse("segment", "false") is False
+    assert FitterSettings.parse("restarts", "3") == 3 and FitterSettings.from_dict({"dim": 3}) == FitterSettings()
+    assert FitterSettings(fruit="tomato").semiaxis_bounds() == FRUIT_SEMIAXES["tomato"]
+    assert FitterSettings(fruit="tomato", max_semiaxis=0.2).semiaxis_bounds() == (FRUIT_SEMIAXES["tomato"][0], 0.2)
