@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 
 CROP_SUFFIXES = (".npz", ".ply", ".pcd")
 _STRING_KEYS = ("fruit", "object_id", "frame_id")
-_ARRAY_KEYS = ("colors", "center", "semiaxes", "rotation", "inlier")
+_ARRAY_KEYS = ("colors", "center", "semiaxes", "rotation", "inlier", "pixels")
 
 
 class CropError(ValueError):
@@ -31,7 +31,8 @@ class CropError(ValueError):
 
 @dataclass
 class Crop:
-    """One fruit observation. ``points (N, 3)`` metres, camera frame; optional ground truth in metres / m³."""
+    """One fruit observation. ``points (N, 3)`` metres, camera frame; optional ground truth in metres / m³;
+    ``pixels (N, 2)`` each point's (u, v) in its depth image when the crop was cut from a capture."""
 
     points: np.ndarray
     colors: np.ndarray | None = None
@@ -40,6 +41,7 @@ class Crop:
     semiaxes: np.ndarray | None = None
     rotation: np.ndarray | None = None
     inlier: np.ndarray | None = None
+    pixels: np.ndarray | None = None
     fruit: str | None = None
     object_id: str | None = None
     frame_id: str | None = None
@@ -65,6 +67,8 @@ def save_crop(path: str | Path, crop: Crop) -> Path:
             arrays[key] = np.asarray(getattr(crop, key), dtype=np.float64)
     if crop.inlier is not None:
         arrays["inlier"] = np.asarray(crop.inlier, dtype=bool)
+    if crop.pixels is not None:
+        arrays["pixels"] = np.asarray(crop.pixels, dtype=np.int32)
     for key in _STRING_KEYS:
         if getattr(crop, key) is not None:
             arrays[key] = np.asarray(str(getattr(crop, key)))
@@ -94,6 +98,17 @@ def load_crop(path: str | Path, labels: dict[str, float] | None = None) -> Crop:
     points = crop.points
     if points.ndim != 2 or points.shape[1] != 3:
         raise CropError(f"{path}: 'points' must have shape (N, 3), got {points.shape}")
+    for key, width in (("pixels", 2), ("inlier", None), ("colors", 3)):
+        value = getattr(crop, key)
+        if (
+            value is not None
+            and value.shape[:1] != points.shape[:1]
+            or (value is not None and width is not None and value.shape[1:] != (width,))
+        ):
+            expected = f"({len(points)}, {width})" if width else f"({len(points)},)"
+            raise CropError(f"{path}: {key!r} must have shape {expected} (one row per point), got {value.shape}")
+    if crop.pixels is not None and not np.issubdtype(crop.pixels.dtype, np.integer):
+        raise CropError(f"{path}: 'pixels' must be integers (u, v), got {crop.pixels.dtype}")
     if crop.volume is not None and not math.isnan(crop.volume) and not (math.isfinite(crop.volume) and crop.volume > 0):
         raise CropError(f"{path}: 'volume' must be a positive volume in m³, got {crop.volume!r}")
     crop.path = str(path)

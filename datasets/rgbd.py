@@ -440,7 +440,8 @@ def _make_crop(frame, points, rows, cols, keep, object_id, fruit, extra=None) ->
         fruit=fruit,
         object_id=object_id,
         frame_id=frame.frame_id,
-        extra={"pixels": np.stack([ys, xs], axis=1).astype(np.int32), **(extra or {})},
+        pixels=np.stack([xs, ys], axis=1).astype(np.int32),  # (u, v)
+        extra=dict(extra or {}),
     )
 
 

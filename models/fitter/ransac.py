@@ -26,6 +26,7 @@ from greenhouse_vision.models.fitter.algebra import (
     monomials,
     sample_subsets,
 )
+from greenhouse_vision.models.fitter.edges import edge_points, eroded, ray_lattice
 from greenhouse_vision.models.fitter.polish import GEOMETRIC_POINTS, Polish, _Frame
 from greenhouse_vision.models.fitter.result import (
     STATUS_FOUND,
@@ -113,14 +114,31 @@ class RansacFitter(Polish):
         """One fit per crop ``(N_i, 3)``, each seeded by `crop_seed` (the same crop, the same fit, anywhere)."""
         return [self.fit(crop, crop_seed(crop, seed)) for crop in crops]
 
-    def fit(self, points: np.ndarray, seed: int = 0) -> Fit:
-        """Fit one crop: ``points (N, 3)`` metres (non-finite rows are dropped and counted). With ``restarts``
-        above 1, the median-volume fit of that many complete fits (restart r from seed ``(seed + r·RESTART_STRIDE)
-        mod 2⁶³``, the lower median of the found ones, restart 0 when none is)."""
+    def fit(self, points: np.ndarray, seed: int = 0, pixels: np.ndarray | None = None) -> Fit:
+        """Fit one crop: ``points (N, 3)`` metres (non-finite rows are dropped and counted). With ``erode`` the
+        mask's rim and with ``edges`` the flying pixels go first (`eroded`, `edge_points`: on ``pixels`` (N, 2) u,
+        v where the crop kept its grid, else on its rays). With ``restarts`` above 1, the median-volume fit of that
+        many complete fits (restart r from seed ``(seed + r·RESTART_STRIDE) mod 2⁶³``, the lower median of the found
+        ones, restart 0 when none is)."""
         points = np.asarray(points, dtype=np.float64)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"points must have shape (N, 3), got {points.shape}")
         finite = np.isfinite(points).all(-1)
+        edge = np.zeros(len(points), bool)
+        if self.erode:
+            grid = ray_lattice(points, finite) if pixels is None else np.asarray(pixels)
+            if grid is not None:
+                edge = finite & ~eroded(grid, finite, self.erode)
+        if self.edges is not None:
+            edge |= edge_points(points, finite & ~edge, pixels, self.edges, self.edge_angle)
+        fit = self._fit_crop(points, finite & ~edge, seed)
+        fit.num_edge_points = int(edge.sum())
+        fit.num_dropped_points -= fit.num_edge_points
+        return fit
+
+    def _fit_crop(self, points: np.ndarray, finite: np.ndarray, seed: int) -> Fit:
+        """`fit` on the rows in ``finite``; the others count as dropped. Free-space evidence reads every finite
+        row, the flying pixels too: each was a return from somewhere along its ray."""
         if not finite.any():  # nothing to sample from: too few points, every hypothesis counted as drawn
             fit = ellipsoid_fit(np.zeros(10), np.zeros(3), 1.0, np.zeros(len(points), bool), False)
             fit.status, fit.num_hypotheses = STATUS_TOO_FEW, self.num_hypotheses * self.restarts

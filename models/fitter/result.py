@@ -23,7 +23,8 @@ STATUS_FOUND, STATUS_TOO_FEW, STATUS_NO_ELLIPSOID, STATUS_UNEXPLAINED = range(le
 @dataclass
 class Fit:
     """One crop's fit, (one row of `models.ellipsoid.EllipsoidFit`): metres and m³, NaN where not found;
-    ``inliers`` over the crop's points (``(N,)``), ``status`` one of the ``STATUS_*`` codes."""
+    ``inliers`` over the crop's points (``(N,)``), ``status`` one of the ``STATUS_*`` codes; ``num_dropped_points``
+    non-finite rows, ``num_edge_points`` those the flying-pixel filter dropped (`FitterSettings.edges`)."""
 
     found: bool
     volume: float
@@ -35,6 +36,7 @@ class Fit:
     num_hypotheses: int = 0
     num_valid_hypotheses: int = 0
     num_dropped_points: int = 0
+    num_edge_points: int = 0
     extra: dict = field(default_factory=dict)
 
     @property

@@ -16,6 +16,8 @@ import math
 from collections.abc import Callable, Mapping
 from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 
+from greenhouse_vision.models.fitter.edges import EDGE_ANGLE
+
 __all__ = ["CLASSIC", "DEFAULTS", "FRUIT_SEMIAXES", "RESIDUALS", "SCORINGS", "FitterSettings"]
 
 RESIDUALS = ("algebraic", "sampson")
@@ -134,6 +136,19 @@ class FitterSettings:
     roundness_noise: float = _setting(
         3.0, "float", "with roundness: how much the depth's uncertainty exceeds the fit's covariance", low=0,
         open_low=True, open_high=True, active=lambda s: s.roundness is not None)  # fmt: skip
+
+    edges: float | None = _setting(
+        None, "float", "the flying-pixel filter (`models.fitter.edges`): of two neighbouring pixels whose ranges "
+        "differ by more than a surface at edge_angle incidence and this many noise sigmas, the farther is dropped "
+        "(none: off)", low=0, open_low=True, open_high=True, none=True, before=None)  # fmt: skip
+    edge_angle: float = _setting(
+        EDGE_ANGLE, "float", "with edges: the steepest incidence, in degrees from the line of sight, that reads as one "
+        "surface", low=0, high=90, open_low=True, open_high=True,
+        active=lambda s: s.edges is not None)  # fmt: skip
+    erode: int = _setting(
+        0, "int", "pixels the crop's mask (holes filled) is eroded by before fitting, on its pixel grid: a mask "
+        "drawn this many pixels generous loses its rim of background and mixed pixels (crops whose rays are on no "
+        "lattice are not eroded)", low=0, before=0)  # fmt: skip
 
     def __post_init__(self):
         for spec in fields(self):

@@ -93,7 +93,7 @@ def test_box_crop_keeps_the_fruit_and_drops_board_and_leaf():
     frame = _frame(depth)
     (crop,), skipped = crop_boxes(frame, [Box("f0", 6, 5, 26, 24, "T1", "tomato")])
     assert skipped == []
-    pixels = {tuple(p) for p in crop.extra["pixels"]}
+    pixels = {(v, u) for u, v in crop.pixels}
     fruit = {(r, c) for r in range(8, 20) for c in range(10, 22)} - {
         (r, c) for r in range(8, 12) for c in range(10, 14)
     }
@@ -141,7 +141,7 @@ def test_rendered_scene_round_trip(scene):
         assert skipped == [] and len(frame_crops) == 14
         for crop in frame_crops:
             index = int(crop.object_id[1:])
-            rows, cols = crop.extra["pixels"].T
+            cols, rows = crop.pixels.T
             visible = ((labels == index) & (frame.depth > 0)).sum()
             assert (labels[rows, cols] == index).sum() / visible >= 0.95
             assert (labels[rows, cols] != index).mean() <= 0.05
