@@ -354,12 +354,17 @@ class _FitterModel(Model):
     ``ransac`` is the hard fitter (`models.fitter`, numpy: the same code with or without torch); the others are
     torch modules."""
 
-    def __init__(self, name: str, seed: int = 0, **kwargs):
+    def __init__(self, name: str, seed: int = 0, workers: int | None = None, **kwargs):
         super().__init__(name)
+        if workers is not None and name != "ransac":
+            raise ValueError(f"workers applies to the hard fitter 'ransac' only, not {name!r}")
+        self.pool = None
         if name == "ransac":
-            from greenhouse_vision.models.fitter import RansacFitter
+            from greenhouse_vision.models.fitter import FitterPool, RansacFitter
 
             self.fitter = RansacFitter(kwargs)
+            if workers is not None and workers > 1:  # a frame's crops in worker processes, started once here
+                self.pool = FitterPool(self.fitter.settings, workers)
         else:
             from greenhouse_vision.models import build_model
 
@@ -389,7 +394,8 @@ class _FitterModel(Model):
     def _hard_volumes(self, crops):
         from greenhouse_vision.uncertainty import crop_features
 
-        fits = self.fitter.fit_many([crop.astype(np.float64) for crop in crops], self.seed)
+        fitter = self.pool or self.fitter
+        fits = fitter.fit_many([crop.astype(np.float64) for crop in crops], self.seed)
         features = []
         for crop, fit in zip(crops, fits):  # as EllipsoidFit.features has them
             ellipsoid = (fit.center, fit.semiaxes, fit.rotation) if fit.found else ()
@@ -426,7 +432,9 @@ def load(
             with the ``kwargs`` it takes).
         flag_width: a crop whose 90 % interval is wider than this × its volume is ``flagged``.
         kwargs: go to the backend: a checkpoint's inference overrides (``test_rotations``), the runtime's
-            ``providers`` / ``threads``, or the fitter's settings (`FitterSettings` for ``ransac``) and ``seed``.
+            ``providers`` / ``threads``, or the fitter's settings (`FitterSettings` for ``ransac``) and ``seed``;
+            ``workers`` > 1 fits a frame's crops with ``ransac`` in that many processes (`FitterPool`, started
+            once; the same fits), in an ensemble too.
     """
     text = str(model)
     if text == "ensemble":
@@ -500,7 +508,7 @@ def _accepted(fitter: str, kwargs: dict) -> dict:
         from greenhouse_vision.models.registry import registered
 
         names = set(inspect.signature(registered(fitter)).parameters)
-    return {k: v for k, v in kwargs.items() if k in names | {"seed"}}
+    return {k: v for k, v in kwargs.items() if k in names | {"seed"} | ({"workers"} if fitter == "ransac" else set())}
 
 
 class _EnsembleModel(Model):

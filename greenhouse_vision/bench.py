@@ -14,6 +14,7 @@ import platform
 import resource
 import shutil
 import subprocess
+import tempfile
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -212,6 +213,41 @@ def _task_bench(task: str) -> _TaskBench:
     return _TASKS[task]
 
 
+# onnxruntime's op types that run the networks' shared MLPs and their pooling (its fused forms included); the
+# rest of a point-cloud graph is sampling, grouping and the small ops between (`time_breakdown`)
+MLP_OPS = frozenset({
+    "Conv", "FusedConv", "NhwcFusedConv", "Gemm", "FusedGemm", "MatMul", "FusedMatMul", "BatchNormalization",
+    "Relu", "ReorderInput", "ReorderOutput", "ReduceMax", "MaxPool", "GlobalMaxPool", "Transpose",
+})  # fmt: skip
+
+
+def time_breakdown(session_path: str, feeds: dict, provider: str, threads: int, runs: int = 5) -> dict:
+    """Where one call's time goes, from onnxruntime's own profiler over ``runs`` calls: milliseconds per call in
+    the MLPs (`MLP_OPS`) and in the rest (``sampling, grouping and other ops`` for a point-cloud graph), and the
+    nodes' total (which leaves out the session's own overhead)."""
+    import onnxruntime
+
+    options = onnxruntime.SessionOptions()
+    options.enable_profiling = True
+    options.profile_file_prefix = str(Path(tempfile.mkdtemp(prefix="gv-profile-")) / "run")
+    options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+    options.log_severity_level = 3
+    session = onnxruntime.InferenceSession(session_path, options, providers=[provider])
+    names = {i.name for i in session.get_inputs()}
+    feeds = {k: v for k, v in feeds.items() if k in names}
+    session.run(None, feeds)  # warm-up, profiled too: read past it below
+    for _ in range(runs):
+        session.run(None, feeds)
+    trace = Path(session.end_profiling())
+    events = [e for e in json.loads(trace.read_text()) if e.get("cat") == "Node" and "op_name" in e.get("args", {})]
+    shutil.rmtree(trace.parent, ignore_errors=True)
+    per_run = len(events) // (runs + 1) if events else 0
+    timed = events[per_run:]  # the warm-up run's nodes first
+    mlp = sum(e["dur"] for e in timed if e["args"]["op_name"] in MLP_OPS) / runs / 1e3
+    total = sum(e["dur"] for e in timed) / runs / 1e3
+    return {"mlp_ms": mlp, "other_ms": total - mlp, "nodes_ms": total}
+
+
 def _measure_onnx(path: str, provider: str, threads: int, plan: dict) -> dict:
     """In a child process: time one ONNX model through the runtime (preprocessing timed apart)."""
     import warnings
@@ -238,7 +274,10 @@ def _measure_onnx(path: str, provider: str, threads: int, plan: dict) -> dict:
         prepare = lambda items=items: task.feeds(model, items)
         timings[str(batch)] = _stats(time_calls(lambda feeds=feeds: call(feeds), *plan["repeat"]), batch)
         timings[str(batch)]["preprocess_ms"] = float(np.median(time_calls(prepare, 2, 20, None)) * 1e3)
+        if task.call == "run" or getattr(model, "fitter", None) is None:  # one session call (not a hybrid's two)
+            timings[str(batch)]["breakdown"] = time_breakdown(path, feeds, model.provider, threads)
     out["timings"] = timings
+    out["test_rotations"] = int(model.metadata.get("preprocessing", {}).get("test_rotations") or 1)
     out["peak_rss_mib"] = peak_rss_mib()
     return out
 
@@ -281,6 +320,12 @@ def _measure_ensemble(calibration: str, members: dict, threads: int, plan: dict)
         crops = _crops(batch, plan["points"], seed=batch)
         timings[str(batch)] = _stats(time_calls(lambda crops=crops: model.predict(crops), *plan["repeat"]), batch)
         timings[str(batch)]["preprocess_ms"] = 0.0  # inside predict
+        # each member alone on the same frame (the ensemble runs them side by side): which one sets its time
+        repeat = (2, min(20, plan["repeat"][1]), plan["repeat"][2])
+        timings[str(batch)]["members_ms"] = {
+            name: float(np.median(time_calls(lambda m=member, c=crops: m._volumes(c), *repeat)) * 1e3)
+            for name, member in model.members.items()
+        }
     members_text = ", ".join(f"{name} ({getattr(m, 'backend', 'onnxruntime')})" for name, m in model.members.items())
     return {
         "provider": "CPUExecutionProvider",
@@ -291,6 +336,14 @@ def _measure_ensemble(calibration: str, members: dict, threads: int, plan: dict)
         "timings": timings,
         "peak_rss_mib": peak_rss_mib(),
     }
+
+
+def _export_one_roll(ckpt: str, out: str) -> str:
+    """In a child process: ``ckpt`` exported with one test-time roll (the default export's comparison)."""
+    from greenhouse_vision.export.onnx_export import export_onnx, from_checkpoint
+
+    export_onnx(from_checkpoint(ckpt, test_rotations=1), out)
+    return out
 
 
 def _in_child(function, *args):
@@ -366,6 +419,15 @@ def bench(
             entry["torch"] = _in_child(_measure_torch, str(ckpts[index]), str(path), applied, plan)
         entry["verdicts"] = _verdicts(entry, meta, budget, batch, host, profile)
         report["models"].append(entry)
+        if ckpts and entry.get("test_rotations", 1) > 1:  # the same checkpoint exported with one roll, beside it
+            progress("  the same checkpoint with 1 roll (exporting it) ...")
+            with tempfile.TemporaryDirectory(prefix="gv-one-roll-") as folder:
+                single = _in_child(_export_one_roll, str(ckpts[index]), str(Path(folder) / "one_roll.onnx"))
+                measured = _in_child(_measure_onnx, single, provider, applied, plan)
+            one = {"model": f"{path} (1 roll)", "name": f"{Path(path).stem} (1 roll)", **measured}
+            one["model_config"] = entry["model_config"]
+            one["verdicts"] = _verdicts(one, meta, budget, batch, host, profile)
+            report["models"].append(one)
     if ensemble is not None:
         budget = profile.budgets.get("volume", {})
         batch = int(budget.get("crops_per_frame", 1))
@@ -435,6 +497,8 @@ def format_table(report: dict) -> str:
         provider = entry["provider"].replace("ExecutionProvider", "")
         for timing in entry["timings"].values():
             lines.append(_row(entry["name"], provider, timing, entry["peak_rss_mib"]))
+            if "breakdown" in timing or "members_ms" in timing:
+                lines.append(f"  {_where_the_time_goes(timing)}")
         if "torch" in entry:
             for timing in entry["torch"]["timings"].values():
                 lines.append(_row("  torch eager", "CPU", timing, entry["torch"]["peak_rss_mib"]))
@@ -445,6 +509,18 @@ def format_table(report: dict) -> str:
         if not entry["trained"]:
             lines.append("  (untrained weights: timing only)")
     return "\n".join(lines)
+
+
+def _where_the_time_goes(timing: dict) -> str:
+    """One line: a model call's split (from `time_breakdown`) or an ensemble's members, at one batch."""
+    if "members_ms" in timing:
+        members = ", ".join(f"{name} {ms:.1f} ms" for name, ms in timing["members_ms"].items())
+        return f"batch {timing['batch']}: each member alone: {members} (they run side by side)"
+    split = timing["breakdown"]
+    return (
+        f"batch {timing['batch']}: MLPs {split['mlp_ms']:.1f} ms, sampling, grouping and other ops "
+        f"{split['other_ms']:.1f} ms (onnxruntime's profiler), pre-processing {timing['preprocess_ms']:.1f} ms"
+    )
 
 
 def _row(name: str, provider: str, t: dict, rss: float) -> str:
@@ -481,6 +557,11 @@ def format_markdown(report: dict) -> str:
                 f"| {name} | {runtime} | {t['batch']} | {t['runs']} | {t['p50_ms']:.2f} | {t['p95_ms']:.2f} | "
                 f"{t['p99_ms']:.2f} | {t['mean_ms']:.2f} | {t['items_per_s']:.1f} | {prep} | {rss:.0f} |"
             )
+    splits = [(e["name"], t) for e in report["models"] for t in e["timings"].values()]
+    splits = [(name, t) for name, t in splits if "breakdown" in t or "members_ms" in t]
+    if splits:
+        lines += ["", "Where the time goes:", ""]
+        lines += [f"- {name}, {_where_the_time_goes(t)}" for name, t in splits]
     verdicts = [(e["name"], v) for e in report["models"] for v in e["verdicts"]]
     if verdicts:
         lines += ["", "| model | budget | measured | verdict |", "|---|---|---:|---|"]

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from greenhouse_vision.models.ops.grouping import ball_query, dense_points, farthest_point_sample, gather_points
 from greenhouse_vision.models.registry import register_model
 
-__all__ = ["PointNet2Volume", "SetAbstraction", "StageSpec", "Encoding", "PRESETS"]
+__all__ = ["PointNet2Volume", "SetAbstraction", "StageSpec", "Encoding", "PRESETS", "roll"]
 
 
 # the uncertainty head's log Laplace scale: its value at initialisation (a 10 % error) and its bounds (0.1 %, 5×)
@@ -74,15 +74,38 @@ class SetAbstraction(nn.Module):
         self.mlp = _mlp(spec.widths, in_channels + 3, dims=2)
         self.out_channels = spec.widths[-1]
 
-    def forward(self, xyz: Tensor, features: Tensor | None, mask: Tensor | None) -> tuple[Tensor, Tensor]:
-        """``xyz (B, N, 3)``, ``features (B, N, C)`` or None, ``mask (B, N)`` → ``(B, S, 3)``, ``(B, S, C')``."""
-        centroids = gather_points(xyz, farthest_point_sample(xyz, self.spec.num_samples, mask))
-        group = ball_query(xyz, centroids, self.radius, self.spec.k, mask)  # (B, S, K)
-        grouped = (gather_points(xyz, group) - centroids.unsqueeze(2)) / self.radius
+    def forward(
+        self, xyz: Tensor, features: Tensor | None, mask: Tensor | None, views: int = 1
+    ) -> tuple[Tensor, Tensor]:
+        """``xyz (B, N, 3)``, ``features (V·B, N, C)`` or None, ``mask (B, N)`` → centroids ``(B, S, 3)``,
+        features ``(V·B, S, C')``.
+
+        With ``views`` V > 1 the MLP reads V rolls of each group about the optical axis (`roll`, view-major), while
+        the centroids and groups are found once: a roll keeps every distance, so farthest-point sampling and the
+        ball query would choose the same points in each view. The centroids returned are the unrolled ones. The
+        ball query reads the distances the sampling computed on its way.
+        """
+        samples, distances = farthest_point_sample(xyz, self.spec.num_samples, mask, distances=True)
+        centroids = gather_points(xyz, samples)
+        group = ball_query(xyz, centroids, self.radius, self.spec.k, mask, distances)  # (B, S, K)
+        grouped = roll((gather_points(xyz, group) - centroids.unsqueeze(2)) / self.radius, views)
         if features is not None:
-            grouped = torch.cat([grouped, gather_points(features, group)], dim=-1)
-        out = self.mlp(grouped.permute(0, 3, 1, 2)).amax(dim=-1)  # (B, C', S)
+            grouped = torch.cat([grouped, gather_points(features, group.repeat(views, 1, 1))], dim=-1)
+        out = self.mlp(grouped.permute(0, 3, 1, 2)).amax(dim=-1)  # (V·B, C', S)
         return centroids, out.transpose(1, 2)
+
+
+def roll(values: Tensor, views: int) -> Tensor:
+    """``values (B, ..., 3)`` rolled about the z (optical) axis by 0, 360°/V, ... → ``(V·B, ..., 3)``, view-major
+    (``values`` itself for V = 1)."""
+    if views == 1:
+        return values
+    angles = torch.arange(views, dtype=values.dtype, device=values.device) * (2 * math.pi / views)
+    shape = (views,) + (1,) * values.dim()
+    c, s = torch.cos(angles).view(shape[:-1]), torch.sin(angles).view(shape[:-1])
+    x, y, z = values.unbind(-1)
+    rolled = torch.stack([c * x - s * y, s * x + c * y, z.expand(views, *z.shape)], dim=-1)
+    return rolled.flatten(0, 1)
 
 
 class Encoding(NamedTuple):
@@ -214,19 +237,19 @@ class PointNet2Volume(nn.Module):
         views = 1 if self.training else self.test_rotations
         if views == 1:
             return self.predict(self.encode(points, mask, colors).pooled)
-        batch = points.shape[0]
-        angles = torch.arange(views, dtype=points.dtype, device=points.device) * (2 * math.pi / views)
-        c, s = torch.cos(angles).view(-1, 1, 1), torch.sin(angles).view(-1, 1, 1)
-        x, y, z = points.unbind(-1)  # (B, N) each; the K views are (K, B, N, 3), flattened to K·B crops
-        rolled = torch.stack([c * x - s * y, s * x + c * y, z.expand(views, -1, -1)], dim=-1).flatten(0, 1)
-        repeat = lambda t: None if t is None else t.repeat(views, *([1] * (t.dim() - 1)))
-        out = self.head(self.encode(rolled, repeat(mask), repeat(colors)).pooled).unflatten(0, (views, batch))
+        # the K rolls share one sampling and grouping (`SetAbstraction.forward`): K times the MLPs, not the FPS
+        out = self.head(self.encode(points, mask, colors, views).pooled).unflatten(0, (views, points.shape[0]))
         result = self._outputs(out.mean(0))
         result["log_volume_spread"] = out[..., 0].std(0)  # the views' disagreement: an uncertainty feature
         return result
 
-    def encode(self, points: Tensor, mask: Tensor | None = None, colors: Tensor | None = None) -> Encoding:
-        """The head's input: the global feature (with the depth feature) and the normalised cloud."""
+    def encode(
+        self, points: Tensor, mask: Tensor | None = None, colors: Tensor | None = None, views: int = 1
+    ) -> Encoding:
+        """The head's input: the global feature (with the depth feature) and the normalised cloud. With ``views``
+        V > 1, ``pooled`` is ``(V·B, C)``: the features of V rolls of each crop about the optical axis (view-major;
+        the depth feature is the same in each), found from one sampling and grouping; ``xyz``, ``centroid`` and
+        the levels' centroids are the unrolled crop's, the levels' features per view."""
         if points.dim() != 3 or points.shape[-1] != 3:
             raise ValueError(f"points must have shape (B, N, 3), got {tuple(points.shape)}")
         if mask is not None:
@@ -244,14 +267,14 @@ class PointNet2Volume(nn.Module):
         if self.use_colors:
             if colors is None:
                 raise ValueError("this model was built with use_colors=True; pass colors (B, N, 3) in [0, 1]")
-            features = colors.to(points.dtype)
+            features = colors.to(points.dtype).repeat(views, 1, 1)
         levels = []
         for index, stage in enumerate(self.stages):
-            xyz, features = stage(xyz, features, mask if index == 0 else None)
+            xyz, features = stage(xyz, features, mask if index == 0 else None, views)
             levels.append((xyz, features))
-        pooled = self.global_mlp(torch.cat([xyz, features], dim=-1).transpose(1, 2)).amax(dim=-1)
+        pooled = self.global_mlp(torch.cat([roll(xyz, views), features], dim=-1).transpose(1, 2)).amax(dim=-1)
         if self.depth_feature:
-            pooled = torch.cat([pooled, centroid[:, 0, 2:] - 1.0], dim=-1)
+            pooled = torch.cat([pooled, (centroid[:, 0, 2:] - 1.0).repeat(views, 1)], dim=-1)
         return Encoding(pooled, normalised, centroid, tuple(levels))
 
     def predict(self, pooled: Tensor) -> dict[str, Tensor]:

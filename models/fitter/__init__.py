@@ -7,6 +7,7 @@ Imports numpy only (no torch), so the torch-free runtime runs it. `FitterSetting
 
 from greenhouse_vision.models.fitter.algebra import metric_quadric
 from greenhouse_vision.models.fitter.edges import edge_points
+from greenhouse_vision.models.fitter.pool import FitterPool
 from greenhouse_vision.models.fitter.ransac import RESTART_STRIDE, RansacFitter
 from greenhouse_vision.models.fitter.result import FIT_STATUS, Fit, crop_seed
 from greenhouse_vision.models.fitter.scoring import crop_window, silhouette_widths
@@ -21,6 +22,7 @@ __all__ = [
     "FRUIT_SEMIAXES",
     "RESTART_STRIDE",
     "Fit",
+    "FitterPool",
     "FitterSettings",
     "RansacFitter",
     "SoftFitNumpy",

@@ -54,7 +54,9 @@ def _masked_centroid(points: Tensor, valid: Tensor) -> Tensor:
     return (points * weight).sum(1, keepdim=True) / weight.sum(1, keepdim=True).clamp_min(1)
 
 
-def farthest_point_sample(points: Tensor, num_samples: int, mask: Tensor | None = None) -> Tensor:
+def farthest_point_sample(
+    points: Tensor, num_samples: int, mask: Tensor | None = None, distances: bool = False
+) -> Tensor | tuple[Tensor, Tensor]:
     """Indices ``(B, num_samples)`` of a farthest-point sampling of each cloud.
 
     Deterministic and independent of the point order up to ties: the first sample is the valid point farthest
@@ -67,23 +69,36 @@ def farthest_point_sample(points: Tensor, num_samples: int, mask: Tensor | None 
         points: ``(B, N, 3)``.
         num_samples: S ≥ 1.
         mask: ``(B, N)`` bool, valid points.
+        distances: also return ``(B, S, N)``, each sample's squared distance to every point: the sampling
+            computes them on its way, to the bit as `square_distance` would (``(p − q)² = (q − p)²``), so a ball
+            query around the samples need not compute them again (`ball_query`'s ``distances``).
     """
     if num_samples < 1:
         raise ValueError(f"num_samples must be ≥ 1, got {num_samples}")
     valid = _valid(points, mask)
+    batch, count = points.shape[:2]
     centroid = _masked_centroid(points, valid)
     padding = torch.full(points.shape[:2], -1.0, dtype=points.dtype, device=points.device)
     # Invalid points sit at −1, below any real distance, and stay there under the running minimum.
     nearest = torch.where(valid, (points - centroid).square().sum(-1), padding)
     index = nearest.argmax(-1, keepdim=True)  # (B, 1)
-    chosen = [index]
+    chosen, rows = [index], []
     nearest = torch.where(valid, torch.full_like(nearest, float("inf")), padding)
-    for _ in range(num_samples - 1):
-        last = points.gather(1, index.unsqueeze(-1).expand(-1, -1, points.shape[-1]))  # (B, 1, 3)
-        nearest = torch.minimum(nearest, (points - last).square().sum(-1))
+    # each step reads its sample with one gather from the flattened clouds (fewer graph nodes than a
+    # gather along dim 1: the loop is unrolled in the ONNX graph, and small nodes cost more than they compute)
+    flat = points.reshape(batch * count, points.shape[-1])
+    offsets = torch.arange(batch, device=points.device).unsqueeze(-1) * count  # (B, 1)
+    for step in range(num_samples - 1 + int(distances)):
+        last = flat.index_select(0, (index + offsets).reshape(-1)).unsqueeze(1)  # (B, 1, 3)
+        row = (points - last).square().sum(-1)  # (B, N)
+        rows.append(row)
+        if step == num_samples - 1:  # the last sample's distances only
+            break
+        nearest = torch.minimum(nearest, row)
         index = nearest.argmax(-1, keepdim=True)
         chosen.append(index)
-    return torch.cat(chosen, dim=1)
+    samples = torch.cat(chosen, dim=1)
+    return (samples, torch.stack(rows, dim=1)) if distances else samples
 
 
 def farthest_point_sample_naive(points: Tensor, num_samples: int, mask: Tensor | None = None) -> Tensor:
@@ -106,22 +121,32 @@ def farthest_point_sample_naive(points: Tensor, num_samples: int, mask: Tensor |
     return out
 
 
-def _nearest_k(queries: Tensor, points: Tensor, k: int, mask: Tensor | None) -> tuple[Tensor, Tensor]:
+def _nearest_k(
+    queries: Tensor, points: Tensor, k: int, mask: Tensor | None, distances: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
     """The ``k`` nearest valid points of each query, sorted, as ``(squared distance, index)``.
 
-    Slots beyond the number of valid points have distance inf (their index is meaningless).
+    Slots beyond the number of valid points have distance inf (their index is meaningless). ``distances``:
+    `square_distance` ``(B, S, N)`` of the queries, when the caller has them already.
     """
     if k < 1:
         raise ValueError(f"k must be ≥ 1, got {k}")
     valid = _valid(points, mask)
-    d2 = square_distance(queries, points)
+    d2 = square_distance(queries, points) if distances is None else distances
     d2 = torch.where(valid.unsqueeze(1), d2, torch.full_like(d2, float("inf")))
     # k inf columns guarantee topk has k candidates whatever N is (N may be below k; shapes stay static).
     pad = torch.full((*d2.shape[:2], k), float("inf"), dtype=d2.dtype, device=d2.device)
     return torch.cat([d2, pad], dim=-1).topk(k, dim=-1, largest=False, sorted=True)
 
 
-def ball_query(points: Tensor, queries: Tensor, radius: float, k: int, mask: Tensor | None = None) -> Tensor:
+def ball_query(
+    points: Tensor,
+    queries: Tensor,
+    radius: float,
+    k: int,
+    mask: Tensor | None = None,
+    distances: Tensor | None = None,
+) -> Tensor:
     """Indices ``(B, S, k)`` of up to ``k`` valid points within ``radius`` of each query, nearest first.
 
     Slots left over (fewer than ``k`` points in the ball) repeat the query's nearest valid point, so max-pooling
@@ -130,10 +155,12 @@ def ball_query(points: Tensor, queries: Tensor, radius: float, k: int, mask: Ten
 
     Args:
         points: ``(B, N, 3)``; queries: ``(B, S, 3)``; radius in the points' units; mask: ``(B, N)``.
+        distances: the queries' `square_distance` ``(B, S, N)`` where the caller has it (the samples of
+            `farthest_point_sample` with ``distances=True``); computed here otherwise.
     """
     if radius <= 0:
         raise ValueError(f"radius must be > 0, got {radius}")
-    d2, index = _nearest_k(queries, points, k, mask)
+    d2, index = _nearest_k(queries, points, k, mask, distances)
     return torch.where(d2 <= radius * radius, index, index[..., :1])
 
 

@@ -32,15 +32,21 @@ def test_bench_fills_every_field(volume_onnx, mildew_onnx, volume_checkpoint, mi
         progress=lambda message: None,
     )
     assert report["threads"] == 2 and report["host"]["cpu"] and report["host"]["usable_cpus"] >= 1
-    volume, mildew = report["models"]
+    # the regressor averages 3 rolls (the fixture's export): the same checkpoint with one roll is timed beside it
+    volume, one_roll, mildew = report["models"]
     assert volume["task"] == "volume" and mildew["task"] == "mildew"
+    assert volume["test_rotations"] == 3 and one_roll["test_rotations"] == 1 and one_roll["name"] == "volume (1 roll)"
     assert set(volume["timings"]) == {"1", "14"} and set(mildew["timings"]) == {"1", "3"}
     for entry in report["models"]:
         assert entry["provider"] == "CPUExecutionProvider" and entry["peak_rss_mib"] > 10
         for timing in entry["timings"].values():
-            assert set(timing) == TIMING_KEYS and timing["runs"] == 20
+            assert set(timing) == TIMING_KEYS | {"breakdown"} and timing["runs"] == 20
             assert 0 < timing["p50_ms"] <= timing["p95_ms"] <= timing["p99_ms"]
-        assert set(entry["torch"]["timings"]) == set(entry["timings"]) and entry["torch"]["threads"] == 2
+            split = timing["breakdown"]  # onnxruntime's profiler: the MLPs and the rest, within one call's time
+            assert split["mlp_ms"] > 0 and split["other_ms"] > 0
+            assert split["mlp_ms"] + split["other_ms"] == pytest.approx(split["nodes_ms"])
+        if entry is not one_roll:
+            assert set(entry["torch"]["timings"]) == set(entry["timings"]) and entry["torch"]["threads"] == 2
     (verdict,) = volume["verdicts"]
     assert verdict["verdict"].startswith(("PASS", "FAIL")) and "depth frames/s" in verdict["budget"]
     # the classifier runs at 64 px, so the 1056 px budget does not apply to it
@@ -48,7 +54,9 @@ def test_bench_fills_every_field(volume_onnx, mildew_onnx, volume_checkpoint, mi
     json.dumps(report)
     markdown = format_markdown(report)
     assert markdown.count("| volume | onnxruntime CPU |") == 2 and "torch eager CPU" in markdown
-    assert "p99 ms" in format_table(report)
+    assert "| volume (1 roll) | onnxruntime CPU |" in markdown and "Where the time goes" in markdown
+    table = format_table(report)
+    assert "p99 ms" in table and "sampling, grouping and other ops" in table
 
 
 def test_cli_writes_reports_and_warns_about_missing_cuda(volume_onnx, tmp_path, capsys):

@@ -260,3 +260,31 @@ def test_the_uncertainty_head_adds_a_bounded_scale_and_leaves_the_volume_alone()
         untrained = fresh(clouds)
     assert "semiaxes" not in untrained
     torch.testing.assert_close(untrained["log_volume_scale"], torch.full((3,), math.log(0.1)))
+
+
+def test_rolls_share_one_sampling_and_grouping(monkeypatch):
+    """K test-time rolls cost one farthest-point sampling and one ball query per stage, not K: a roll keeps every
+    distance. The outputs equal the K rolled crops' own (colours included), so nothing but the cost changes."""
+    import greenhouse_vision.models.pointnet2 as module
+
+    calls = {"fps": 0, "ball": 0}
+
+    def counted(name, function):
+        def wrapper(*args, **kwargs):
+            calls[name] += 1
+            return function(*args, **kwargs)
+
+        return wrapper
+
+    monkeypatch.setattr(module, "farthest_point_sample", counted("fps", module.farthest_point_sample))
+    monkeypatch.setattr(module, "ball_query", counted("ball", module.ball_query))
+    model = _randomise_head(PointNet2Volume(use_colors=True, test_rotations=4))
+    clouds = torch.cat([_fruit(120) + torch.tensor([0.04, 0.01, 0.0]), _fruit(120, seed=2)])
+    colors = torch.rand(2, 120, 3, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        out = model(clouds, colors=colors)
+        assert calls == {"fps": 2, "ball": 2}  # one per stage, whatever the rolls
+        model.test_rotations = 1
+        views = [model(_roll(clouds, 2 * math.pi * k / 4), colors=colors)["log_volume"] for k in range(4)]
+    torch.testing.assert_close(out["log_volume"], torch.stack(views).mean(0), atol=1e-5, rtol=0)
+    assert calls == {"fps": 2 + 4 * 2, "ball": 2 + 4 * 2}  # each rolled crop on its own: its own sampling

@@ -11,6 +11,7 @@ from greenhouse_vision.models.ops import (
     gather_points,
     knn_query,
     knn_query_naive,
+    square_distance,
 )
 
 
@@ -29,6 +30,26 @@ def test_fps_matches_naive(num_samples):
     masked = farthest_point_sample(points, num_samples, mask)
     assert torch.equal(masked, farthest_point_sample_naive(points, num_samples, mask))
     assert bool(mask.gather(1, masked).all()), "padding must never be sampled"
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fps_distances_are_the_samples_square_distances_to_the_bit(dtype):
+    """The sampling returns each sample's squared distances, which it computes on its way; they equal
+    `square_distance` of the samples exactly, and a ball query reading them groups exactly as one computing
+    them (the network's set abstraction passes them on)."""
+    points, mask = _clouds(batch=3, count=60, seed=4)
+    points = points.to(dtype)
+    for m in (None, mask):
+        index, distances = farthest_point_sample(points, 12, m, distances=True)
+        assert torch.equal(index, farthest_point_sample(points, 12, m))
+        queries = gather_points(points, index)
+        assert torch.equal(distances, square_distance(queries, points))
+        for k in (1, 7, 80):
+            assert torch.equal(
+                ball_query(points, queries, 0.9, k, m, distances), ball_query(points, queries, 0.9, k, m)
+            )
+    _, one = farthest_point_sample(points, 1, mask, distances=True)
+    assert one.shape == (3, 1, 60)
 
 
 def test_fps_breaks_ties_towards_the_lower_index_like_its_reference():
