@@ -224,7 +224,8 @@ MLP_OPS = frozenset({
 def time_breakdown(session_path: str, feeds: dict, provider: str, threads: int, runs: int = 5) -> dict:
     """Where one call's time goes, from onnxruntime's own profiler over ``runs`` calls: milliseconds per call in
     the MLPs (`MLP_OPS`) and in the rest (``sampling, grouping and other ops`` for a point-cloud graph), and the
-    nodes' total (which leaves out the session's own overhead)."""
+    nodes' total. Profiling slows every node by a fixed cost, the small ones most, so the shares are the reading
+    (the totals exceed an unprofiled call's time)."""
     import onnxruntime
 
     options = onnxruntime.SessionOptions()
@@ -517,9 +518,11 @@ def _where_the_time_goes(timing: dict) -> str:
         members = ", ".join(f"{name} {ms:.1f} ms" for name, ms in timing["members_ms"].items())
         return f"batch {timing['batch']}: each member alone: {members} (they run side by side)"
     split = timing["breakdown"]
+    share = 100 * split["mlp_ms"] / split["nodes_ms"] if split["nodes_ms"] > 0 else float("nan")
     return (
-        f"batch {timing['batch']}: MLPs {split['mlp_ms']:.1f} ms, sampling, grouping and other ops "
-        f"{split['other_ms']:.1f} ms (onnxruntime's profiler), pre-processing {timing['preprocess_ms']:.1f} ms"
+        f"batch {timing['batch']}: MLPs {share:.0f} %, sampling, grouping and other ops {100 - share:.0f} % of the "
+        f"graph's node time (onnxruntime's profiler, which slows small nodes most); pre-processing "
+        f"{timing['preprocess_ms']:.1f} ms"
     )
 
 

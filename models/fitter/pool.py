@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict
 from multiprocessing import get_context
 
@@ -57,8 +58,15 @@ class FitterPool:
         self._pool = ProcessPoolExecutor(
             self.workers, mp_context=get_context("spawn"), initializer=_start_worker, initargs=(values,)
         )
-        # the workers start now, not inside the first frame
-        list(self._pool.map(_fit_share, [[] for _ in range(self.workers)]))
+        try:  # the workers start now, not inside the first frame
+            list(self._pool.map(_fit_share, [[] for _ in range(self.workers)]))
+        except BrokenProcessPool as error:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            raise RuntimeError(
+                "the fitter's worker processes could not start. They are spawned and import your main script: a "
+                "script that makes a pool (FitterPool, load(..., workers=N)) at its top level must do so under "
+                "`if __name__ == '__main__':`"
+            ) from error
 
     def fit_many(self, crops: Sequence[np.ndarray], seed: int = 0) -> list[Fit]:
         """One fit per crop ``(N_i, 3)``, each seeded by `crop_seed`: what `RansacFitter.fit_many` returns."""

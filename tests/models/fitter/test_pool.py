@@ -39,3 +39,13 @@ def test_pool_arguments_and_the_api():
     assert [r.volume_cm3 for r in pooled] == [r.volume_cm3 for r in load("ransac").predict(crops)]
     with pytest.raises(ValueError, match="workers applies to the hard fitter"):
         load("llsq", workers=2)
+
+
+def test_a_script_without_a_main_guard_is_told_what_to_do(tmp_path):
+    import subprocess
+    import sys
+
+    script = tmp_path / "unguarded.py"
+    script.write_text("from greenhouse_vision.models.fitter import FitterPool\nFitterPool(workers=1)\n")
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert run.returncode != 0 and "if __name__ == '__main__':" in run.stderr
