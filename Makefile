@@ -12,8 +12,8 @@ PYTEST_ARGS ?=
 
 all: test
 
-# Installs the Debian libraries the stack needs (libusb-1.0-0 for open3d); every other target only checks for them
-# and prints the command when one is missing.
+# The Debian libraries the stack needs (libusb-1.0-0 for open3d): every target checks for them first and, when one
+# is missing, installs it where make runs as root with apt-get (saying so), else prints the command and stops.
 system-deps:
 	@bash scripts/system_deps.sh --install
 

@@ -34,10 +34,14 @@ def square_distance(queries: Tensor, points: Tensor) -> Tensor:
 
 
 def gather_points(values: Tensor, index: Tensor) -> Tensor:
-    """``values (B, N, C)`` read at ``index (B, ...)`` → ``(B, ..., C)``."""
-    batch, channels = values.shape[0], values.shape[-1]
-    flat = index.reshape(batch, -1, 1).expand(-1, -1, channels)
-    return values.gather(1, flat).reshape(*index.shape, channels)
+    """``values (B, N, C)`` read at ``index (B, ...)`` → ``(B, ..., C)``.
+
+    One row gather from the flattened batch (an ONNX ``Gather``): a gather along dim 1 would first expand the
+    index to every channel, a copy as large as the output (29 MB for a 4-roll batch's second stage)."""
+    batch, count, channels = values.shape
+    offsets = torch.arange(batch, device=index.device).view(batch, *([1] * (index.dim() - 1))) * count
+    rows = values.reshape(batch * count, channels).index_select(0, (index + offsets).reshape(-1))
+    return rows.reshape(*index.shape, channels)
 
 
 def _valid(points: Tensor, mask: Tensor | None) -> Tensor:
@@ -133,7 +137,7 @@ def _nearest_k(
         raise ValueError(f"k must be ≥ 1, got {k}")
     valid = _valid(points, mask)
     d2 = square_distance(queries, points) if distances is None else distances
-    d2 = torch.where(valid.unsqueeze(1), d2, torch.full_like(d2, float("inf")))
+    d2 = d2.masked_fill(~valid.unsqueeze(1), float("inf"))  # a scalar fill: no (B, S, N) tensor of inf
     # k inf columns guarantee topk has k candidates whatever N is (N may be below k; shapes stay static).
     pad = torch.full((*d2.shape[:2], k), float("inf"), dtype=d2.dtype, device=d2.device)
     return torch.cat([d2, pad], dim=-1).topk(k, dim=-1, largest=False, sorted=True)
