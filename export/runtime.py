@@ -31,6 +31,7 @@ from greenhouse_vision.preprocess import (
     check_points,
     normalise_images,
     pad_crops,
+    padding_problem,
     read_image,
     resize_image,
     resize_mode,
@@ -130,7 +131,8 @@ class VolumeEstimator(OnnxModel):
 
     Args:
         path, providers, threads: as `OnnxModel`.
-        seed: seeds the random subset taken of crops larger than the network's ``num_points``.
+        seed: with each crop's own points, seeds the random subset taken of a crop larger than the network's
+            ``num_points`` (the same crop, the same subset, in any call); and the hybrid's minimal samples.
         batch_size: crops per session call.
     """
 
@@ -141,7 +143,8 @@ class VolumeEstimator(OnnxModel):
         self.num_points = self.metadata["preprocessing"].get("num_points")
         # "repeat": small crops evenly repeated up to num_points; "mask" (and files from before the key): padded
         self.padding = "repeat" if self.metadata["preprocessing"].get("padding") == "repeat" else "mask"
-        self.rng = np.random.default_rng(seed)
+        self.seed = seed  # each crop's subset from its own points and this (`preprocess.crop_permutation`)
+        self.rng = np.random.default_rng(seed)  # the hybrid's minimal samples
         self.batch_size = batch_size
         calibration = self.metadata.get("calibration")  # gv-export --calibration: error bars on the robot
         self.calibration = Calibration.from_dict(calibration) if calibration else None
@@ -154,7 +157,7 @@ class VolumeEstimator(OnnxModel):
         return self._feeds(_as_crops(points, mask))
 
     def _feeds(self, crops: list[np.ndarray]) -> dict[str, np.ndarray]:
-        return dict(zip(("points", "mask"), pad_crops(crops, self.num_points, self.rng, self.padding)))
+        return dict(zip(("points", "mask"), pad_crops(crops, self.num_points, self.seed, self.padding)))
 
     def infer(self, feeds: dict[str, np.ndarray], subsets: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Run the model on `prepare`'s feeds: one session call, or for a hybrid model two around its fitter.
@@ -348,6 +351,9 @@ def _gather_crops(points, mask=None) -> list[np.ndarray]:
         if array.ndim != 3 or array.shape[-1] != 3:
             raise ValueError(f"points must have shape (N, 3) or (B, N, 3), got {array.shape}")
         if mask is None:
+            problem = padding_problem(array, "pass mask=(B, N) (True for real points) or a list of crops")
+            if problem:
+                raise ValueError(problem)
             return [check_points(p, f"crop {i}") for i, p in enumerate(array)]
         mask = np.asarray(mask, dtype=bool)
         if mask.shape != array.shape[:2]:

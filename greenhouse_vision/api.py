@@ -302,14 +302,13 @@ class _CheckpointModel(Model):
             self.threshold = float(hparams.get("decision_threshold", 0.5))
             self.class_names = list(hparams.get("class_names") or ())
             self.resize = hparams["resize"]  # (the task's loader reads older checkpoints as centre_crop)
-        self._rng = np.random.default_rng(0)
 
     def _volumes(self, crops):
         from greenhouse_vision.preprocess import pad_crops
 
         network = self.trained.network
         num_points, padding = getattr(network, "num_points", None), getattr(network, "padding", "mask")
-        points, mask = pad_crops(crops, num_points, self._rng, padding)
+        points, mask = pad_crops(crops, num_points, 0, padding)  # each crop's subset from its own points
         return _regressor_volumes(self.trained.run_feeds({"points": points, "mask": mask}), crops)
 
     def _p_mildew(self, images):
@@ -596,6 +595,11 @@ def _expand(inputs, suffixes: tuple[str, ...]) -> list:
 
 def _volume_items(inputs) -> list[_Item]:
     if isinstance(inputs, np.ndarray) and inputs.ndim == 3 and inputs.shape[-1] == 3 and inputs.dtype != np.uint8:
+        from greenhouse_vision.preprocess import padding_problem
+
+        problem = padding_problem(inputs, "pass a list of the crops' own (N_i, 3) points instead")
+        if problem:
+            raise ValueError(problem)
         return [_Item(f"crop {i}", np.asarray(crop, np.float64)) for i, crop in enumerate(inputs)]
     items = []
     for index, item in enumerate(_expand(inputs, CROP_SUFFIXES)):

@@ -21,7 +21,9 @@ __all__ = [
     "normalise_images",
     "check_points",
     "crop_indices",
+    "crop_permutation",
     "units_problem",
+    "padding_problem",
     "PLAUSIBLE_EXTENT_M",
     "resample_points",
     "PADDINGS",
@@ -194,6 +196,20 @@ def crop_indices(count: int, num_points: int | None, padding: str, permutation: 
     return np.arange(count)
 
 
+def padding_problem(batch: np.ndarray, how: str) -> str | None:
+    """Why a ``(B, N, 3)`` batch given without a mask looks zero-padded, or None: a row of exact zeros is the
+    camera's own centre, which no depth camera reports (depth 0 means "no reading"), but it is what
+    `collate_crops` and any zero padding put after a shorter crop. ``how``: what the caller should pass instead."""
+    zero = (np.asarray(batch) == 0).all(-1)  # (B, N)
+    if not zero.any():
+        return None
+    crop = int(np.flatnonzero(zero.any(1))[0])
+    return (
+        f"crop {crop} of the (B, N, 3) batch has {int(zero[crop].sum())} rows of exact zeros (0, 0, 0): the padding "
+        f"of a zero-padded batch, which would count as points at the camera; {how}"
+    )
+
+
 def units_problem(points: np.ndarray) -> str | None:
     """Why a crop does not look like metres (its median side outside `PLAUSIBLE_EXTENT_M`, with the likely unit),
     or None. A crop in millimetres is 1000× too large and would give a volume 10⁹× too large. The sides are the
@@ -220,18 +236,31 @@ def resample_points(points: np.ndarray, num_points: int, rng: np.random.Generato
     return points[crop_indices(len(points), num_points, "repeat", rng.permutation)]
 
 
+def crop_permutation(points: np.ndarray, seed: int = 0) -> Callable[[int], np.ndarray]:
+    """The permutation a crop's subset is drawn from, seeded by the crop's own points and ``seed``
+    (`models.fitter.crop_seed`): the same crop gets the same subset in every call, thread, batch and tool."""
+    from greenhouse_vision.models.fitter.result import crop_seed
+
+    return np.random.default_rng(crop_seed(points, seed)).permutation
+
+
 def pad_crops(
-    crops: Sequence[np.ndarray], num_points: int | None, rng: np.random.Generator, padding: str = "mask"
+    crops: Sequence[np.ndarray], num_points: int | None, seed: int | np.random.Generator = 0, padding: str = "mask"
 ) -> tuple[np.ndarray, np.ndarray]:
     """Checked ``(N_i, 3)`` crops → ``points (B, N, 3)`` and ``mask (B, N)``, as the model was trained.
 
     Crops with more than ``num_points`` points (the count the network was trained at) are reduced to a random
-    subset of that size, as `evaluate.py` does on the torch side. Smaller crops are, with ``padding="repeat"``
-    (the PointNet++ regressor), resampled to exactly ``num_points`` by `resample_points` under an all-true
-    mask; with ``"mask"`` (the hybrid, whose fitter would draw repeated points into its minimal samples), padded
-    with zeros to the longest crop and masked.
+    subset of that size, each drawn from its own `crop_permutation` under ``seed`` (a generator instead draws
+    every crop's from one stream: then a crop's subset depends on the calls before it), as `evaluate.py` does on
+    the torch side. Smaller crops are, with ``padding="repeat"`` (the PointNet++ regressor), resampled to exactly
+    ``num_points`` by `resample_points` under an all-true mask; with ``"mask"`` (the hybrid, whose fitter would
+    draw repeated points into its minimal samples), padded with zeros to the longest crop and masked.
     """
-    kept = [crop[crop_indices(len(crop), num_points, padding, rng.permutation)] for crop in crops]
+    if isinstance(seed, np.random.Generator):
+        permutations = [seed.permutation] * len(crops)
+    else:
+        permutations = [crop_permutation(crop, int(seed)) for crop in crops]
+    kept = [crop[crop_indices(len(crop), num_points, padding, draw)] for crop, draw in zip(crops, permutations)]
     width = max(len(c) for c in kept)
     points = np.zeros((len(kept), width, 3), np.float32)
     mask = np.zeros((len(kept), width), bool)

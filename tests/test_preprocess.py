@@ -281,3 +281,48 @@ def test_tile_boxes_known_answers_and_coverage():
         tile_boxes(10, 10, 0)
     with pytest.raises(ValueError, match="the frame is empty"):
         tile_boxes(0, 10, 2)
+
+
+def test_a_crops_subset_depends_on_the_crop_and_seed_only():
+    """Crops over num_points are subsampled from their own seed: the same crop gives the same subset in any batch,
+    order, call or thread, and gv-evaluate's regressor path (`trainers.evaluation._resample` with the crops'
+    seeds) feeds the network the very rows the runtime and the API feed it."""
+    import torch
+
+    from greenhouse_vision.models.fitter import crop_seed
+    from greenhouse_vision.trainers.evaluation import _resample
+
+    rng = np.random.default_rng(0)
+    crops = [rng.normal(0, 0.03, (n, 3)).astype(np.float32) for n in (700, 90, 1300)]
+    points, mask = pad_crops(crops, 512, 0, "repeat")
+    alone, _ = pad_crops([crops[2]], 512, 0, "repeat")
+    reordered, _ = pad_crops(crops[::-1], 512, 0, "repeat")
+    assert np.array_equal(points[2], alone[0]) and np.array_equal(points[0], reordered[2])
+    assert np.array_equal(points, pad_crops(crops, 512, 0, "repeat")[0])  # a second call
+    assert not np.array_equal(points[2], pad_crops([crops[2]], 512, 1, "repeat")[0][0])  # another seed
+    padded = torch.zeros(3, 1300, 3)
+    valid = torch.zeros(3, 1300, dtype=torch.bool)
+    for i, crop in enumerate(crops):
+        padded[i, : len(crop)], valid[i, : len(crop)] = torch.from_numpy(crop), True
+    seeds = torch.tensor([crop_seed(c, 0) for c in crops])
+    fed, fed_mask = _resample(padded, valid, 512, "repeat", None, seeds)
+    assert np.array_equal(fed.numpy(), points) and bool(fed_mask.all())
+
+
+def test_a_zero_padded_batch_without_a_mask_is_refused_naming_the_crop():
+    from greenhouse_vision.api import load
+    from greenhouse_vision.preprocess import padding_problem
+
+    rng = np.random.default_rng(1)
+    direction = rng.normal(size=(600, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    cap = direction[direction[:, 2] < 0][:200] * 0.03 + [0, 0, 0.8]  # the camera-facing half of a 3 cm fruit
+    batch = np.zeros((2, 200, 3))
+    batch[0] = cap
+    batch[1, :160] = cap[:160]  # padded with 40 rows of zeros, as collate_crops does
+    assert padding_problem(batch[:1], "x") is None
+    assert "crop 1" in padding_problem(batch, "x") and "40 rows of exact zeros" in padding_problem(batch, "x")
+    with pytest.raises(ValueError, match="crop 1 of the .B, N, 3. batch has 40 rows of exact zeros"):
+        load("ransac").predict(batch)
+    (alone,) = load("ransac").predict([batch[1, :160]])  # its own points: fine
+    assert alone.found

@@ -97,9 +97,15 @@ class RegressorMethod:
         self.takes_generator = "generator" in inspect.signature(model.forward).parameters
 
     @torch.no_grad()
-    def __call__(self, points: torch.Tensor, mask: torch.Tensor, generator: torch.Generator | None = None):
+    def __call__(
+        self,
+        points: torch.Tensor,
+        mask: torch.Tensor,
+        generator: torch.Generator | None = None,
+        seeds: torch.Tensor | None = None,
+    ):
         batch, count = mask.shape
-        points, mask = _resample(points, mask, self.num_points, self.padding, generator)
+        points, mask = _resample(points, mask, self.num_points, self.padding, generator, seeds)
         seeded = {"generator": generator} if self.takes_generator else {}  # the hybrid's fitter samples
         out = self.model(points.float(), mask, **seeded)
         volume = out["volume"].double()
@@ -128,9 +134,12 @@ class RegressorMethod:
         )
 
 
-def _resample(points, mask, num_points: int | None, padding: str, generator) -> tuple[torch.Tensor, torch.Tensor]:
+def _resample(
+    points, mask, num_points: int | None, padding: str, generator, seeds=None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The crops as `greenhouse_vision.preprocess.pad_crops` gives them to the ONNX model (the same
-    `crop_indices` rule, the subsets drawn from ``generator``); unchanged when ``num_points`` is None."""
+    `crop_indices` rule; each crop's subset drawn from its own seed, ``seeds (B,)``, `crop_seed`, as the runtime
+    and the API draw it; from ``generator`` without seeds); unchanged when ``num_points`` is None."""
     if num_points is None or (padding == "mask" and int(mask.sum(1).max()) <= num_points):
         return points, mask
     width = num_points if padding == "repeat" else min(points.shape[1], num_points)
@@ -138,7 +147,8 @@ def _resample(points, mask, num_points: int | None, padding: str, generator) -> 
     keep = torch.zeros(len(points), width, dtype=torch.bool)
     for i in range(len(points)):
         valid = points[i, mask[i]]
-        valid = valid[torch.from_numpy(crop_indices(len(valid), num_points, padding, torch_permutation(generator)))]
+        draw = torch_permutation(generator) if seeds is None else np.random.default_rng(int(seeds[i])).permutation
+        valid = valid[torch.from_numpy(np.asarray(crop_indices(len(valid), num_points, padding, draw)))]
         out[i, : len(valid)], keep[i, : len(valid)] = valid, True
     return out, keep
 

@@ -75,6 +75,33 @@ def test_volume_runtime_matches_torch(volume_onnx, volume_checkpoint, tmp_path):
     assert semiaxes.shape == (2, 3)
 
 
+def test_a_large_crop_gets_one_volume_in_any_call_thread_or_tool(volume_onnx, volume_checkpoint):
+    """The 830-point crop is subsampled to 64 points from its own seed: ten calls, four threads, the torch
+    checkpoint through the API and gv-evaluate's regressor path give it one volume."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from greenhouse_vision.api import load as load_api
+    from greenhouse_vision.models.fitter import crop_seed
+
+    _, result = volume_onnx
+    crop = _ragged_crops()[2]
+    assert len(crop) > 64
+    estimator = VolumeEstimator(result.path, providers=["cpu"])
+    first = estimator.predict(crop)
+    assert all(np.array_equal(estimator.predict(crop), first) for _ in range(9))
+    with ThreadPoolExecutor(4) as pool:
+        assert all(np.array_equal(v, first) for v in pool.map(lambda _: estimator.predict(crop), range(8)))
+    checkpoint = load_api(volume_checkpoint)
+    (answer,) = checkpoint.predict(crop)
+    assert answer.volume_cm3 == pytest.approx(first[0] * 1e6, rel=1e-4)
+    padded = torch.from_numpy(crop.astype(np.float64))[None]
+    seeds = torch.tensor([crop_seed(crop, 0)])
+    fit = RegressorMethod(load_model(volume_checkpoint).network)(
+        padded, torch.ones(1, len(crop), dtype=bool), None, seeds
+    )
+    assert float(fit.volume[0]) * 1e6 == pytest.approx(first[0] * 1e6, rel=1e-4)
+
+
 def test_classifier_runtime_matches_training_preprocessing(mildew_onnx, mildew_checkpoint, leaf_folder):
     _, result = mildew_onnx
     classifier = MildewClassifier(result.path, providers=["cpu"])

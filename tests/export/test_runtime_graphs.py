@@ -242,11 +242,11 @@ def _crops(seed=0, sizes=(9, 12, 16, 40, 25)):
 
 
 def _reference(crops, batch_size, num_points, padding, seed=0):
-    """The volumes the runtime must give: the same seeded padding, batch by batch, and the graph by hand."""
-    rng = np.random.default_rng(seed)
+    """The volumes the runtime must give: the same seeded padding (each crop's subset from its own seed), batch
+    by batch, and the graph by hand."""
     out = []
     for start in range(0, len(crops), batch_size):
-        points, mask = pad_crops(crops[start : start + batch_size], num_points, rng, padding)
+        points, mask = pad_crops(crops[start : start + batch_size], num_points, seed, padding)
         out.append(expected_volume(points, mask))
     return np.concatenate(out)
 
