@@ -239,12 +239,41 @@ class Calibration:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, data: Mapping) -> Calibration:
+    def from_dict(cls, data: Mapping, where: str = "calibration") -> Calibration:
+        """A calibration from `to_dict`'s mapping, checked: every number finite, the scales positive, the
+        coverage in (0, 1) and each list as long as the features (and bins) make it; errors name the key
+        (``where``.key[index])."""
         known = {f for f in cls.__dataclass_fields__}
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"unknown calibration keys {unknown}; valid keys: {sorted(known)}")
-        return cls(**data)
+        calibration = cls(**data)
+        problem = calibration._problem()
+        if problem:
+            raise ValueError(f"{where}.{problem}")
+        return calibration
+
+    def _problem(self) -> str | None:
+        """What makes this calibration unusable (``key[i] is …``), or None."""
+        count = len(self.features)
+        lengths = {"mean": count, "scale": count, "location": 1 + count, "log_scale": 1 + 2 * count}
+        lengths |= {"lower": len(self.bins) + 1, "upper": len(self.bins) + 1}
+        if self.low or self.high:
+            lengths |= {"low": count, "high": count}
+        for key in ("mean", "scale", "location", "log_scale", "lower", "upper", "bins", "low", "high"):
+            values = getattr(self, key)
+            if key in lengths and len(values) != lengths[key]:
+                return f"{key} has {len(values)} values, {lengths[key]} expected for {count} features"
+            for index, value in enumerate(values):
+                if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+                    return f"{key}[{index}] is {value!r}: every value must be a finite number"
+                if key == "scale" and value <= 0:
+                    return f"scale[{index}] is {value!r}: feature scales must be positive"
+        if not (isinstance(self.coverage, (int, float)) and 0 < self.coverage < 1):
+            return f"coverage is {self.coverage!r}: it must lie in (0, 1)"
+        if not isinstance(self.count, int) or self.count < 1:
+            return f"count is {self.count!r}: a calibration is made from one crop or more"
+        return None
 
 
 def _group(features: Mapping[str, np.ndarray], bins: Sequence[float], size: int) -> np.ndarray:
@@ -636,5 +665,7 @@ def load_calibrations(path: str | Path) -> tuple[dict[str, Calibration], dict]:
         raise ValueError(f"{path} is not a calibration file (not JSON: {error})") from error
     if not isinstance(data, dict) or "calibrations" not in data:
         raise ValueError(f"{path} is not a calibration file (no 'calibrations' key)")
-    calibrations = {name: Calibration.from_dict(c) for name, c in data["calibrations"].items()}
+    calibrations = {
+        name: Calibration.from_dict(c, where=f"{path}: calibrations.{name}") for name, c in data["calibrations"].items()
+    }
     return calibrations, {k: v for k, v in data.items() if k != "calibrations"}

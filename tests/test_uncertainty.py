@@ -176,6 +176,29 @@ def test_calibration_file_round_trip_and_errors(tmp_path):
         Calibration.from_dict({**calibration.to_dict(), "temperature": 1.0})
 
 
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("location", lambda v: [float("nan"), *v[1:]], r"calibrations\.ransac\.location\[0\] is nan"),
+        ("log_scale", lambda v: [*v[:-1], float("inf")], r"log_scale\[\d+\] is inf"),
+        ("upper", lambda v: ["1.2", *v[1:]], r"upper\[0\] is '1.2'"),
+        ("scale", lambda v: [0.0, *v[1:]], r"scale\[0\] is 0.0: feature scales must be positive"),
+        ("location", lambda v: v[:-1], r"location has \d+ values, \d+ expected"),
+        ("coverage", lambda v: 1.5, r"coverage is 1.5"),
+        ("count", lambda v: 0, r"count is 0"),
+    ],
+)
+def test_a_calibration_file_with_a_broken_number_is_refused_naming_the_key(tmp_path, key, value, message):
+    """NaN or inf in a calibration file used to pass and silently drop a member (or mark every crop not found)."""
+    calibration = fit_calibration("ransac", *_heteroscedastic(200, seed=4), location="features")
+    data = {"calibrations": {"ransac": calibration.to_dict()}}
+    data["calibrations"]["ransac"][key] = value(data["calibrations"]["ransac"][key])
+    path = tmp_path / "cal.json"
+    path.write_text(json.dumps(data))  # json writes NaN and Infinity, as a hand edit or a broken tool would
+    with pytest.raises(ValueError, match=message):
+        load_calibrations(path)
+
+
 def test_combine_with_a_correlation_counts_alike_members_as_less_than_two():
     centers = np.array([[1.0, 1.2, 3.0], [1.0, np.nan, 3.0], [np.nan, np.nan, np.nan]])
     sigmas = np.ones((3, 3))
