@@ -485,13 +485,36 @@ def _write_calibration(rows, args, extra) -> dict:
     return calibrations
 
 
+def check_writable(flag: str, path: str | Path, folder: bool = False) -> None:
+    """Refuse, before any work, an output that cannot be written: ``path`` (a file, or with ``folder`` a folder)
+    is created where missing (its folders, not the file) and a scratch file written and removed beside it.
+
+    Raises:
+        ValueError: naming ``flag``: a folder given for a file or a file for a folder, or a place not writable.
+    """
+    import tempfile
+
+    path = Path(path)
+    if folder and path.is_file():
+        raise ValueError(f"{flag} {path} is a file; give a folder")
+    if not folder and path.is_dir():
+        raise ValueError(f"{flag} {path} is a folder; give a file name, e.g. {path / 'out.json'}")
+    place = path if folder else path.parent
+    try:
+        place.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=place, prefix=".gv-write-check-"):
+            pass
+    except OSError as error:
+        raise ValueError(f"{flag} {path} cannot be written ({error.strerror or error}); nothing was run") from error
+
+
 def _check_outputs(args) -> None:
     """Output paths that cannot be written are refused before any work is done."""
-    for flag, value in (("--json", args.json), ("--csv", args.csv)):
-        if value and Path(value).is_dir():
-            raise ValueError(f"{flag} {value} is a folder; give a file name, e.g. {Path(value) / ('out.' + flag[2:])}")
-    if args.yield_report and Path(args.yield_report).is_file():
-        raise ValueError(f"--yield-report {args.yield_report} is a file; give a folder for the report")
+    for flag, value in (("--json", args.json), ("--csv", args.csv), ("--calibrate", args.calibrate)):
+        if value:
+            check_writable(flag, value)
+    if args.yield_report:
+        check_writable("--yield-report", args.yield_report, folder=True)
 
 
 def _classify(args) -> int:

@@ -274,8 +274,9 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     out = Path(args.out or Path("runs") / "predict" / time.strftime("%Y%m%d-%H%M%S"))
     try:
-        if out.is_file():
-            raise ValueError(f"--out {out} is a file; give a folder")
+        from greenhouse_vision.evaluate import check_writable
+
+        check_writable("--out", out, folder=True)  # before the work: a finished prediction is never lost to it
         from greenhouse_vision.api import load
 
         kwargs = {"threshold": args.threshold} if args.threshold is not None else {}

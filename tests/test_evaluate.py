@@ -327,3 +327,19 @@ def test_any_fitter_setting_by_set_reaches_the_fitter_and_bad_ones_stop_before_a
         assert message in capsys.readouterr().err
     # with --config, --set is the study config's
     assert evaluate.parse_args(["--config", "fit/thesis_tables", "--set", "data.count=3"]).fitter == {}
+
+
+def test_an_output_that_cannot_be_written_is_refused_before_any_work(crop_dir, tmp_path, capsys, monkeypatch):
+    """An unwritable --calibrate (or --json, --csv, --yield-report) used to fail after the whole evaluation."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    ran = []
+    monkeypatch.setattr(evaluate, "ransac_options", lambda args: ran.append(1))  # the first step of the work
+    for flag in ("--calibrate", "--json", "--csv"):
+        code = evaluate.main(["--data", str(crop_dir), "--methods", "ransac", flag, str(blocker / "out.x")])
+        assert code == 2 and f"{flag} {blocker / 'out.x'} cannot be written" in capsys.readouterr().err
+    code = evaluate.main(["--data", str(crop_dir), "--methods", "ransac", "--yield-report", str(blocker)])
+    assert code == 2 and "is a file; give a folder" in capsys.readouterr().err
+    assert ran == []
+    evaluate.check_writable("--json", tmp_path / "new" / "deeper" / "out.json")  # folders are made, no file left
+    assert (tmp_path / "new" / "deeper").is_dir() and not list((tmp_path / "new" / "deeper").iterdir())

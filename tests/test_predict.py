@@ -222,3 +222,13 @@ def test_cli_depth_scale_overrides_the_captures_own(tmp_path):
         distances[scale] = sorted(float(np.median(np.load(r["source"])["points"][:, 2])) for r in rows)
     assert 0.3 < distances[None][0] and distances[None][-1] < 1.5
     np.testing.assert_allclose(distances["2000"], np.array(distances[None]) / 2, rtol=0.02)
+
+
+def test_an_unwritable_out_is_refused_before_any_work(crop_folder, tmp_path, capsys, monkeypatch):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    import greenhouse_vision.api as api
+
+    monkeypatch.setattr(api, "load", lambda *a, **k: pytest.fail("the model was loaded"))
+    code = predict_cli.main(["--model", "ransac", str(crop_folder), "--out", str(blocker / "pred"), "--no-progress"])
+    assert code == 2 and "--out" in (err := capsys.readouterr().err) and "cannot be written" in err
