@@ -100,8 +100,25 @@ def _is_capture(path: Path) -> bool:
     return path.suffix.lower() == ".bag" or (path.is_dir() and (path / "color").is_dir() and (path / "depth").is_dir())
 
 
+def _capture_names(captures: list[Path]) -> dict[Path, str]:
+    """A crop folder name per capture, unique among them: its own name, with as many of its parents' names before
+    it as tell it apart (``rowA/scene`` and ``rowB/scene`` → ``rowA_scene``, ``rowB_scene``)."""
+    parts = {capture: capture.resolve().with_suffix("").parts for capture in captures}
+    names = {}
+    for capture, own in parts.items():
+        for depth in range(1, len(own) + 1):
+            name = "_".join(own[-depth:])
+            if all(other == capture or "_".join(theirs[-depth:]) != name for other, theirs in parts.items()):
+                break
+        names[capture] = name
+    return names
+
+
 def _capture_crops(source: Path, args, folder: Path) -> Path:
-    """Cut an RGB-D capture into crop files under ``folder`` (the same steps as ``datasets.rgbd``)."""
+    """Cut an RGB-D capture into crop files under ``folder`` (the same steps as ``datasets.rgbd``); crops an
+    earlier run left in ``folder`` are removed first, so only this run's are reported."""
+    import shutil
+
     import yaml
 
     from greenhouse_vision.datasets import rgbd
@@ -120,6 +137,11 @@ def _capture_crops(source: Path, args, folder: Path) -> Path:
             colour = rgbd.ColourMask(ranges=ranges, **data)
     boxes = rgbd.read_boxes(args.boxes) if args.boxes else None
     truth = rgbd.read_truth(args.truth) if args.truth else None
+    if folder.is_dir():
+        stale = sum(1 for _ in folder.rglob("*.npz"))
+        shutil.rmtree(folder)
+        if stale:
+            print(f"{folder}: removed {stale} crops an earlier run cut there")
     report = rgbd.ingest(frames, folder, boxes, colour, truth, progress=not args.no_progress)
     print(f"{source}: {report.frames} frames → {report.crops} crops in {folder}")
     return folder
@@ -287,13 +309,15 @@ def main(argv=None) -> int:
         kwargs.update(_fitter_options(args))
         model = load(args.model, **kwargs)
         sources, captures = [], []
-        for source in map(Path, args.sources):
+        paths = list(map(Path, args.sources))
+        names = _capture_names([p for p in paths if p.exists() and _is_capture(p)])
+        for source in paths:
             if not source.exists():
                 raise FileNotFoundError(f"{source} does not exist")
             if _is_capture(source):
                 if model.task != "volume":
                     raise ValueError(f"{source} is an RGB-D capture; {args.model} is a {model.task} model")
-                source = _capture_crops(source, args, out / "crops" / source.stem)
+                source = _capture_crops(source, args, out / "crops" / names[source])
                 captures.append(source)
             sources.append(source)
         if args.tiles is not None and args.tiles < 1:

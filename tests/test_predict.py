@@ -232,3 +232,27 @@ def test_an_unwritable_out_is_refused_before_any_work(crop_folder, tmp_path, cap
     monkeypatch.setattr(api, "load", lambda *a, **k: pytest.fail("the model was loaded"))
     code = predict_cli.main(["--model", "ransac", str(crop_folder), "--out", str(blocker / "pred"), "--no-progress"])
     assert code == 2 and "--out" in (err := capsys.readouterr().err) and "cannot be written" in err
+
+
+def test_captures_never_mix_with_an_earlier_run_or_with_each_other(tmp_path):
+    """A reused --out kept the crops an earlier run cut (8 reported for 4 cut); two captures named alike wrote
+    into one folder (16 rows for 8 crops)."""
+    rows_a, rows_b = tmp_path / "rowA" / "scene", tmp_path / "rowB" / "scene"
+    for root, seed in ((rows_a, 4), (rows_b, 5)):
+        render_scene(root, SceneSpec(count=2, frames=2, seed=seed))
+    out = tmp_path / "out"
+    base = ["--model", "ransac", "--no-progress", "--out", str(out)]
+    assert predict_cli.main([*base, str(rows_a), "--boxes", str(rows_a / "boxes.csv")]) == 0
+    assert len(json.loads((out / "predictions.json").read_text())) == 4  # 2 fruit × 2 frames
+    boxes = (rows_a / "boxes.csv").read_text().splitlines()
+    first_frame = [boxes[0]] + [line for line in boxes[1:] if line.split(",")[0] == boxes[1].split(",")[0]]
+    (tmp_path / "one_frame.csv").write_text("\n".join(first_frame) + "\n")
+    assert predict_cli.main([*base, str(rows_a), "--boxes", str(tmp_path / "one_frame.csv")]) == 0
+    assert len(json.loads((out / "predictions.json").read_text())) == 2  # this run's crops only
+    both = tmp_path / "both.csv"  # the two captures' boxes (their frame ids are alike)
+    both.write_text((rows_a / "boxes.csv").read_text())
+    assert predict_cli.main([*base, str(rows_a), str(rows_b), "--boxes", str(both)]) == 0
+    rows = json.loads((out / "predictions.json").read_text())
+    folders = {Path(r["source"]).parent.name for r in rows}
+    assert folders == {"rowA_scene", "rowB_scene"} and len(rows) == 8
+    assert len({r["source"] for r in rows}) == 8
