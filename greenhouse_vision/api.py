@@ -101,7 +101,10 @@ def _calibrated(calibration, out: _Volumes, crops) -> dict[str, np.ndarray]:
     from greenhouse_vision.uncertainty import crop_features, feature_table, intervals
 
     rows = out.features or [crop_features(crop, float(v)) for crop, v in zip(crops, out.volume)]
-    return intervals(calibration, np.where(out.found, out.volume, np.nan), feature_table(rows))
+    table = feature_table(rows)
+    if not np.asarray(out.found).any():  # no crop got a fit, so none has a fit's features: no interval for any
+        table |= {name: np.full(len(rows), np.nan) for name in calibration.missing(table)}
+    return intervals(calibration, np.where(out.found, out.volume, np.nan), table)
 
 
 def _interval_dicts(bounds: dict[str, np.ndarray], volume, flag_width: float) -> list[dict | None]:

@@ -201,3 +201,16 @@ def test_fitter_settings_notes_only_speak_of_calibrated_fitters():
         "f.json: its 'ransac' calibration was made with restarts=1; this fit uses restarts=3: its intervals "
         "describe the other fitter"
     ]
+
+
+def test_a_batch_where_the_fitter_finds_nothing_gives_results_not_an_error(setup):
+    """No crop of the batch gets a fit, so none has the fit's features: the fitter's and the ensemble's results
+    say why, with no interval, instead of 'calibration of ransac needs features'."""
+    path, crops, _ = setup
+    rng = np.random.default_rng(0)
+    flat = [np.column_stack([rng.uniform(-0.03, 0.03, (12, 2)), np.full(12, 0.7)]) for _ in range(2)]  # a plane
+    results = load("ransac", calibration=path, num_hypotheses=200).predict(flat)
+    assert [r.found for r in results] == [False, False] and all(r.reason for r in results)
+    assert all(r.calibrated_cm3 is None and r.lower_cm3 is None for r in results)
+    ensemble = load(ENSEMBLE, calibration=path).predict(flat)  # its other member (direct) still answers
+    assert len(ensemble) == 2 and all(r.found == (r.lower_cm3 is not None) for r in ensemble)
