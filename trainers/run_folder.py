@@ -1,7 +1,8 @@
 """Run folders that never mix, lose or misreport a run.
 
-- `RunLock`: one run per folder. The first process of a run (global rank 0) creates ``run.lock`` atomically
-  (``O_CREAT | O_EXCL``) holding its pid, host and start time and removes it when the run ends; a second,
+- `RunLock`: one run per folder. The first process of a run (global rank 0) holds ``run.lock``'s exclusive
+  ``flock`` (the kernel's: one holder at a time, released when the process dies, so a stale lock is taken over by
+  one process only) with its pid, host and start time in it, and removes it when the run ends; a second,
   independent run into a folder holding a live run, a finished run or a stopped one is refused with what is
   there and what to do (``--resume``, or another folder). The other ranks of a DDP run share the folder.
 - `AtomicCheckpointIO`: checkpoints are written to a temporary file and renamed into place, so a kill during a
@@ -13,6 +14,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import os
@@ -79,14 +81,19 @@ class RunLock:
             return self
         self.run_dir.mkdir(parents=True, exist_ok=True)
         record = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+        descriptor, previous = self._locked(), ""
         try:
-            descriptor = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            self._take_over_or_refuse()
-            descriptor = os.open(self.path, os.O_CREAT | os.O_TRUNC | os.O_WRONLY, 0o644)
-        with os.fdopen(descriptor, "w") as handle:
-            json.dump(record, handle)
-        self._held = True
+            previous = _read_descriptor(descriptor)
+            if previous.strip():  # a lock nobody holds: its run stopped without removing it
+                self._take_over_or_refuse(previous)
+            os.ftruncate(descriptor, 0)
+            os.pwrite(descriptor, json.dumps(record).encode(), 0)
+        except BaseException:
+            if not previous.strip():  # ours, and refused: leave nothing behind
+                self.path.unlink(missing_ok=True)
+            os.close(descriptor)
+            raise
+        self._descriptor, self._held = descriptor, True
         if not self.resuming and (self.run_dir / "config.yaml").exists():
             self.__exit__(None, None, None)
             raise RunFolderError(
@@ -95,14 +102,39 @@ class RunLock:
             )
         return self
 
-    def _take_over_or_refuse(self) -> None:
+    def _locked(self) -> int:
+        """A descriptor of ``run.lock`` holding its exclusive ``flock``: the kernel gives it to one process at a
+        time and takes it back when that process dies, however it dies, so two runs can never both take over a
+        stale lock. A lock file removed between our open and our lock (its run just finished) is opened again."""
+        while True:
+            descriptor = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)
+            try:
+                fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = _read_descriptor(descriptor)
+                os.close(descriptor)
+                raise RunFolderError(
+                    f"another run is using {self.run_dir} ({_who(holder)}); wait for it to finish or give another "
+                    "--run-dir"
+                ) from None
+            try:
+                current = os.stat(self.path).st_ino == os.fstat(descriptor).st_ino
+            except FileNotFoundError:
+                current = False
+            if current:
+                return descriptor
+            os.close(descriptor)
+
+    def _take_over_or_refuse(self, previous: str) -> None:
         try:
-            holder = json.loads(self.path.read_text())
-        except (OSError, ValueError):
+            holder = json.loads(previous)
+        except ValueError:
             holder = {}
-        who = f"pid {holder.get('pid', '?')} on {holder.get('host', '?')}, started {holder.get('started', '?')}"
+        holder = holder if isinstance(holder, dict) else {}
+        who = _who(previous)
         same_host = holder.get("host") == socket.gethostname()
-        if not same_host or _alive(int(holder.get("pid", -1))):
+        pid = int(holder.get("pid", -1)) if str(holder.get("pid", "")).lstrip("-").isdigit() else -1
+        if not same_host or (pid != os.getpid() and _alive(pid)):
             raise RunFolderError(
                 f"another run is using {self.run_dir} ({who}); wait for it to finish or give another --run-dir"
                 + ("" if same_host else f" (delete {self.path} if that run is gone)")
@@ -116,8 +148,26 @@ class RunLock:
 
     def __exit__(self, *exc) -> None:
         if self._held:
-            self.path.unlink(missing_ok=True)
+            self.path.unlink(missing_ok=True)  # while still holding it: a waiting opener then sees a new file
+            os.close(self._descriptor)
             self._held = False
+
+
+def _read_descriptor(descriptor: int) -> str:
+    chunks, offset = [], 0
+    while chunk := os.pread(descriptor, 65536, offset):
+        chunks.append(chunk)
+        offset += len(chunk)
+    return b"".join(chunks).decode("utf-8", errors="replace")
+
+
+def _who(text: str) -> str:
+    try:
+        holder = json.loads(text)
+    except ValueError:
+        holder = {}
+    holder = holder if isinstance(holder, dict) else {}
+    return f"pid {holder.get('pid', '?')} on {holder.get('host', '?')}, started {holder.get('started', '?')}"
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):

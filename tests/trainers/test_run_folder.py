@@ -74,6 +74,54 @@ def test_a_killed_runs_lock_is_taken_over_only_by_a_resume(tmp_path):
         RunLock(folder, resuming=True).__enter__()
 
 
+def _try_lock(folder, start, release, results, together):
+    import threading
+
+    import greenhouse_vision.trainers.run_folder as module
+
+    def meet(*args):  # every process that decides to take over waits here for the others that do: the race, wide
+        try:
+            together.wait(timeout=2)
+        except threading.BrokenBarrierError:
+            pass
+
+    module.log.warning = meet
+    start.wait()
+    try:
+        with RunLock(folder, resuming=True):
+            results.put("held")
+            release.wait()
+    except RunFolderError:
+        results.put("refused")
+
+
+def test_a_stale_lock_is_taken_over_by_one_of_many_resumes_at_once(tmp_path):
+    """Four resumes released together on one stale run.lock, each that decides to take it over waiting for the
+    others that do (the race made wide): exactly one holds it (read-then-truncate let all four)."""
+    import multiprocessing
+    import socket
+
+    context = multiprocessing.get_context("spawn")
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    record = {"pid": int(dead.stdout), "host": socket.gethostname(), "started": "2026-12-15 00:00:00"}
+    for trial in range(2):
+        folder = tmp_path / f"X{trial}"
+        folder.mkdir()
+        (folder / "run.lock").write_text(json.dumps(record))
+        start, release, results, together = context.Event(), context.Event(), context.Queue(), context.Barrier(4)
+        args = (folder, start, release, results, together)
+        workers = [context.Process(target=_try_lock, args=args) for _ in range(4)]
+        for worker in workers:
+            worker.start()
+        start.set()
+        outcomes = sorted(results.get(timeout=60) for _ in workers)
+        release.set()
+        for worker in workers:
+            worker.join(timeout=60)
+        assert outcomes == ["held", "refused", "refused", "refused"], outcomes
+        assert not (folder / "run.lock").exists()  # the holder removed it when it finished
+
+
 # ---- checkpoints ---------------------------------------------------------------------------------------------
 
 
