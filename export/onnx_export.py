@@ -330,9 +330,12 @@ def _exportable(loaded) -> Exportable:
 def from_checkpoint(path: str | Path, test_rotations: int | None = None) -> Exportable:
     """The network of one of our checkpoints, wrapped for export (task read from the checkpoint);
     ``test_rotations`` overrides a PointNet++ regressor's test-time rolls (an inference setting)."""
+    from greenhouse_vision.resources import file_sha256
     from greenhouse_vision.trainers.tasks import load_model
 
-    return _exportable(load_model(path, test_rotations=test_rotations))
+    exportable = _exportable(load_model(path, test_rotations=test_rotations))
+    exportable.metadata["checkpoint_sha256"] = file_sha256(path)  # the model's identity (calibrations check it)
+    return exportable
 
 
 def from_config(path: str | Path, overrides: list[str] | None = None) -> Exportable:

@@ -451,10 +451,50 @@ def load(
     if calibration is not None:
         from greenhouse_vision.uncertainty import choose_calibration
 
-        calibrations = _read_calibrations(calibration)
+        calibrations, extra = _read_calibrations(calibration, with_extra=True)
         built.calibration = choose_calibration(calibrations, text, method, _fitter_names(), calibration)
+        if text not in _fitter_names():
+            _check_identity(calibration, extra, built.calibration.method, text)
         built.flag_width = flag_width
     return built
+
+
+def model_identity(path: str | Path) -> str | None:
+    """A trained model file's identity: a checkpoint's SHA-256, or for an ONNX export the SHA-256 of the checkpoint
+    it was exported from (in its metadata; the file's own for exports that predate it); None for a fitter's name."""
+    from greenhouse_vision.resources import file_sha256
+
+    path = Path(str(path))
+    if not path.is_file():
+        return None
+    if path.suffix.lower() == ".onnx":
+        import onnx
+
+        from greenhouse_vision.export.metadata import decode
+
+        meta = {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+        recorded = decode(meta, where=str(path)).get("checkpoint_sha256")
+        if recorded:
+            return str(recorded)
+    return file_sha256(path)
+
+
+def _check_identity(calibration, extra: dict, name: str, path) -> None:
+    """Warn when the calibration file's ``name`` was calibrated on another model than ``path``."""
+    import warnings
+
+    recorded = (extra.get("member_identities") or {}).get(name)
+    if not recorded:
+        return
+    identity = model_identity(path)
+    if identity is not None and identity != recorded:
+        warnings.warn(
+            f"{calibration}: its {name!r} calibration was made with another model than {path} (checkpoint sha256 "
+            f"{recorded[:12]}…, this one {identity[:12]}…): its intervals and weights may not hold; calibrate "
+            "again with this model",
+            UserWarning,
+            stacklevel=4,
+        )
 
 
 def _build(text: str, **kwargs) -> Model:
@@ -532,6 +572,7 @@ class _EnsembleModel(Model):
         self.members = {}
         for name in self.calibration.report["members"]:
             if name in members:  # the runtime's settings go to its ONNX members
+                _check_identity(calibration, stored, name, members[name])
                 runtime = {k: kwargs[k] for k in ("providers", "threads") if k in kwargs}
                 is_onnx = Path(str(members[name])).suffix.lower() == ".onnx"
                 self.members[name] = _build(str(members[name]), **(runtime if is_onnx else {}))

@@ -474,6 +474,7 @@ def _write_calibration(rows, args, extra) -> dict:
     # every one of the fitter's settings, so that an ensemble loaded from this file fits its crops as they were
     # calibrated, whatever later versions take as their defaults
     extra = {**extra, "methods": args.methods, "fitter_settings": {"ransac": _fitter_settings(args)}}
+    extra["member_identities"] = _identities(args.methods)  # so that a model other than these is warned about
     save_calibrations(calibrations, args.calibrate, extra)
     for name, calibration in calibrations.items():
         report = calibration.report
@@ -483,6 +484,20 @@ def _write_calibration(rows, args, extra) -> dict:
         )
     print(f"wrote {args.calibrate}")
     return calibrations
+
+
+def _identities(methods: str) -> dict[str, str]:
+    """``{label: identity}`` of every ``LABEL=MODEL_FILE`` in ``--methods`` (`api.model_identity`)."""
+    from greenhouse_vision.api import model_identity
+
+    identities = {}
+    for entry in (m.strip() for m in methods.split(",")):
+        if "=" in entry:
+            label, path = entry.split("=", 1)
+            identity = model_identity(path)
+            if identity:
+                identities[label.strip()] = identity
+    return identities
 
 
 def check_writable(flag: str, path: str | Path, folder: bool = False) -> None:

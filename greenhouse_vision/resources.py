@@ -10,7 +10,19 @@ import difflib
 import importlib.util
 from pathlib import Path
 
-__all__ = ["config_dir", "find_config", "list_configs"]
+__all__ = ["config_dir", "file_sha256", "find_config", "list_configs"]
+
+
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes, hex: a trained model's identity (a checkpoint's, recorded by its ONNX export
+    and by the calibrations made with it)."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def config_dir() -> Path:

@@ -214,3 +214,25 @@ def test_a_batch_where_the_fitter_finds_nothing_gives_results_not_an_error(setup
     assert all(r.calibrated_cm3 is None and r.lower_cm3 is None for r in results)
     ensemble = load(ENSEMBLE, calibration=path).predict(flat)  # its other member (direct) still answers
     assert len(ensemble) == 2 and all(r.found == (r.lower_cm3 is not None) for r in ensemble)
+
+
+def test_a_calibration_made_with_another_model_is_warned_about(tmp_path, recwarn):
+    import hashlib
+    import warnings
+
+    from greenhouse_vision.api import _check_identity, model_identity
+    from greenhouse_vision.evaluate import _identities
+
+    model, other = tmp_path / "a.ckpt", tmp_path / "b.ckpt"
+    model.write_bytes(b"weights of a")
+    other.write_bytes(b"weights of b")
+    assert model_identity(model) == hashlib.sha256(b"weights of a").hexdigest()
+    assert model_identity("ransac") is None
+    assert _identities(f"ransac,pointnet2={model}") == {"pointnet2": model_identity(model)}
+    extra = {"member_identities": {"pointnet2": model_identity(model)}}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the same model, or nothing recorded: no word
+        _check_identity("cal.json", extra, "pointnet2", model)
+        _check_identity("cal.json", {}, "pointnet2", other)
+    with pytest.warns(UserWarning, match=r"cal.json: its 'pointnet2' calibration was made with another model"):
+        _check_identity("cal.json", extra, "pointnet2", other)

@@ -143,6 +143,14 @@ print(json.dumps({{"volume": volume.tolist(), "p": p.tolist(), "torch": loaded}}
     assert 0.0 <= result["p"][0] <= 1.0
 
 
+def test_an_export_carries_its_checkpoints_identity(volume_onnx, volume_checkpoint):
+    from greenhouse_vision.api import model_identity
+    from greenhouse_vision.resources import file_sha256
+
+    _, result = volume_onnx
+    assert model_identity(result.path) == model_identity(volume_checkpoint) == file_sha256(volume_checkpoint)
+
+
 def test_load_picks_the_class(volume_onnx, mildew_onnx):
     assert isinstance(load(volume_onnx[1].path), VolumeEstimator)
     assert isinstance(load(mildew_onnx[1].path), MildewClassifier)
