@@ -43,6 +43,7 @@ EDGE_ANGLE = 60.0  # degrees from the line of sight: a surface seen more oblique
 GRID_OFFSETS = ((1, 0), (0, 1), (1, 1), (1, -1))  # each of the eight neighbours once
 _LATTICE_TOLERANCE = 0.05  # pixels: rays further than this from the recovered lattice are not on one
 _NEIGHBOURS = 8
+_ROWS = 1024  # rows of the angular distance matrix computed at once (4 MB per 1 000 points of a crop)
 
 
 def ray_directions(points: np.ndarray) -> np.ndarray:
@@ -158,17 +159,20 @@ def eroded(pixels: np.ndarray, valid: np.ndarray, steps: int) -> np.ndarray:
 
 def ray_neighbours(points: np.ndarray, valid: np.ndarray, k: int = _NEIGHBOURS) -> np.ndarray:
     """``(P, 2)`` index pairs: each valid point and its ``k`` nearest rays (angular neighbours), for a crop whose
-    rays are on no lattice. One ``(n, n)`` distance matrix in float32."""
+    rays are on no lattice. Distances in float32, `_ROWS` rows of the ``(n, n)`` matrix at a time."""
     index = np.flatnonzero(valid)
     k = min(k, len(index) - 1)
     if k < 1:
         return np.zeros((0, 2), np.int64)
     directions = ray_directions(points[index]).astype(np.float32)
     squared = (directions * directions).sum(-1)
-    d2 = squared[:, None] + squared[None, :] - 2 * directions @ directions.T
-    np.fill_diagonal(d2, np.inf)
-    nearest = np.argpartition(d2, k - 1, axis=1)[:, :k]
-    return np.stack([np.repeat(index, k), index[nearest.ravel()]], 1)
+    nearest = []
+    for start in range(0, len(index), _ROWS):
+        block = directions[start : start + _ROWS]
+        d2 = squared[start : start + _ROWS, None] + squared[None, :] - 2 * block @ directions.T
+        d2[np.arange(len(block)), start + np.arange(len(block))] = np.inf  # not itself
+        nearest.append(np.argpartition(d2, k - 1, axis=1)[:, :k])
+    return np.stack([np.repeat(index, k), index[np.concatenate(nearest).ravel()]], 1)
 
 
 def edge_points(

@@ -184,3 +184,16 @@ def test_edge_settings_are_checked():
     with pytest.raises(ValueError, match="erode must be"):
         FitterSettings(erode=-1)
     assert not FitterSettings().active("edge_angle") and FitterSettings(edges=2.0).active("edge_angle")
+
+
+def test_nearest_rays_in_blocks_are_the_nearest_rays(monkeypatch):
+    import greenhouse_vision.models.fitter.edges as module
+
+    rng = np.random.default_rng(2)
+    points = np.column_stack([rng.uniform(-0.05, 0.05, (300, 2)), rng.uniform(0.8, 1.0, 300)])
+    valid = rng.random(300) > 0.1
+    whole = ray_neighbours(points, valid)
+    monkeypatch.setattr(module, "_ROWS", 7)
+    blocked = ray_neighbours(points, valid)
+    assert {tuple(p) for p in whole.tolist()} == {tuple(p) for p in blocked.tolist()}
+    assert valid[blocked].all() and (blocked[:, 0] != blocked[:, 1]).all()
