@@ -193,7 +193,11 @@ class Model:
                 results[index] = VolumeResult(item.source, False, num_points=len(points), reason=reason, warnings=notes)
                 continue
             problem = units_problem(points)
-            usable.append((index, points.astype(np.float32), notes + ([problem] if problem else [])))
+            if problem:  # not metres: any volume read off it would be 10⁹× off (a crop in mm fits at 1e-24 cm³)
+                kept = len(points)
+                results[index] = VolumeResult(item.source, False, num_points=kept, reason=problem, warnings=notes)
+                continue
+            usable.append((index, points.astype(np.float32), notes))
         for start in range(0, len(usable), _BATCH):
             chunk = usable[start : start + _BATCH]
             crops = [points for _, points, _ in chunk]

@@ -67,7 +67,7 @@ def test_units_and_bad_arrays_are_reported_per_item(crops):
     in_mm = np.asarray(crops[0].points) * 1000
     flat = np.zeros((20, 2))
     results = model.predict([in_mm, flat])
-    assert any("millimetres" in w for w in results[0].warnings)
+    assert results[0].found is False and "millimetres" in results[0].reason and results[0].volume_cm3 is None
     assert results[1].found is False and "shape (N, 3)" in results[1].reason
 
 
