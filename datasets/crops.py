@@ -98,14 +98,10 @@ def load_crop(path: str | Path, labels: dict[str, float] | None = None) -> Crop:
     points = crop.points
     if points.ndim != 2 or points.shape[1] != 3:
         raise CropError(f"{path}: 'points' must have shape (N, 3), got {points.shape}")
-    for key, width in (("pixels", 2), ("inlier", None), ("colors", 3)):
+    for key, row in (("pixels", (2,)), ("inlier", ()), ("colors", (3,))):
         value = getattr(crop, key)
-        if (
-            value is not None
-            and value.shape[:1] != points.shape[:1]
-            or (value is not None and width is not None and value.shape[1:] != (width,))
-        ):
-            expected = f"({len(points)}, {width})" if width else f"({len(points)},)"
+        if value is not None and value.shape != (len(points), *row):
+            expected = (len(points), *row)
             raise CropError(f"{path}: {key!r} must have shape {expected} (one row per point), got {value.shape}")
     if crop.pixels is not None and not np.issubdtype(crop.pixels.dtype, np.integer):
         raise CropError(f"{path}: 'pixels' must be integers (u, v), got {crop.pixels.dtype}")

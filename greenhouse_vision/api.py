@@ -369,7 +369,7 @@ class _FitterModel(Model):
             from greenhouse_vision.models.fitter import FitterPool, RansacFitter
 
             self.fitter = RansacFitter(kwargs)
-            if workers is not None and workers > 1:  # a frame's crops in worker processes, started once here
+            if workers is not None and workers != 1:  # crops in worker processes, started once (0 is refused)
                 self.pool = FitterPool(self.fitter.settings, workers)
         else:
             from greenhouse_vision.models import build_model
@@ -549,12 +549,12 @@ def _accepted(fitter: str, kwargs: dict) -> dict:
     if fitter == "ransac":
         from greenhouse_vision.models.fitter import DEFAULTS
 
-        names = set(DEFAULTS)
+        names = set(DEFAULTS) | {"workers"}
     else:
         from greenhouse_vision.models.registry import registered
 
         names = set(inspect.signature(registered(fitter)).parameters)
-    return {k: v for k, v in kwargs.items() if k in names | {"seed"} | ({"workers"} if fitter == "ransac" else set())}
+    return {k: v for k, v in kwargs.items() if k in names | {"seed"}}
 
 
 class _EnsembleModel(Model):

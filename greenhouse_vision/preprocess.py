@@ -258,8 +258,8 @@ def pad_crops(
     """
     if isinstance(seed, np.random.Generator):
         permutations = [seed.permutation] * len(crops)
-    else:
-        permutations = [crop_permutation(crop, int(seed)) for crop in crops]
+    else:  # seeded from the crop's checksum only when crop_indices asks (a crop over num_points)
+        permutations = [lambda count, crop=crop: crop_permutation(crop, int(seed))(count) for crop in crops]
     kept = [crop[crop_indices(len(crop), num_points, padding, draw)] for crop, draw in zip(crops, permutations)]
     width = max(len(c) for c in kept)
     points = np.zeros((len(kept), width, 3), np.float32)

@@ -111,7 +111,7 @@ class RunLock:
             try:
                 fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
-                holder = _read_descriptor(descriptor)
+                holder = _holder(_read_descriptor(descriptor))
                 os.close(descriptor)
                 raise RunFolderError(
                     f"another run is using {self.run_dir} ({_who(holder)}); wait for it to finish or give another "
@@ -126,14 +126,13 @@ class RunLock:
             os.close(descriptor)
 
     def _take_over_or_refuse(self, previous: str) -> None:
-        try:
-            holder = json.loads(previous)
-        except ValueError:
-            holder = {}
-        holder = holder if isinstance(holder, dict) else {}
-        who = _who(previous)
+        holder = _holder(previous)
+        who = _who(holder)
         same_host = holder.get("host") == socket.gethostname()
-        pid = int(holder.get("pid", -1)) if str(holder.get("pid", "")).lstrip("-").isdigit() else -1
+        try:
+            pid = int(holder.get("pid", -1))
+        except (TypeError, ValueError):
+            pid = -1
         if not same_host or (pid != os.getpid() and _alive(pid)):
             raise RunFolderError(
                 f"another run is using {self.run_dir} ({who}); wait for it to finish or give another --run-dir"
@@ -161,12 +160,16 @@ def _read_descriptor(descriptor: int) -> str:
     return b"".join(chunks).decode("utf-8", errors="replace")
 
 
-def _who(text: str) -> str:
+def _holder(text: str) -> dict:
+    """A lock file's record (empty when it is not one)."""
     try:
         holder = json.loads(text)
     except ValueError:
-        holder = {}
-    holder = holder if isinstance(holder, dict) else {}
+        return {}
+    return holder if isinstance(holder, dict) else {}
+
+
+def _who(holder: dict) -> str:
     return f"pid {holder.get('pid', '?')} on {holder.get('host', '?')}, started {holder.get('started', '?')}"
 
 

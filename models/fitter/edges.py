@@ -127,14 +127,10 @@ def eroded(pixels: np.ndarray, valid: np.ndarray, steps: int) -> np.ndarray:
     keep = valid.copy()
     if steps <= 0 or not valid.any():
         return keep
-    index = np.flatnonzero(valid)
-    uv = np.asarray(pixels)[index].astype(np.int64)
-    uv = uv - uv.min(0) + 1
-    inside = np.zeros(tuple(int(n) for n in uv.max(0) + 2), bool)
-    inside[uv[:, 0], uv[:, 1]] = True
-    outside = np.zeros_like(inside)  # what the grid's border reaches without crossing the mask
+    grid, uv, index = _grid(pixels, valid)
+    inside = grid >= 0
+    outside = np.zeros_like(inside)  # what the grid's (empty) border reaches without crossing the mask
     outside[[0, -1], :] = outside[:, [0, -1]] = True
-    outside[[0, -1], :] &= ~inside[[0, -1], :]
     while True:
         grown = outside.copy()
         grown[1:] |= outside[:-1]
@@ -181,6 +177,7 @@ def edge_points(
     pixels: np.ndarray | None = None,
     sigmas: float = 3.0,
     angle: float = EDGE_ANGLE,
+    lattice: bool = True,
 ) -> np.ndarray:
     """``(N,)`` bool: the points on the far side of a depth discontinuity (mixed pixels, the background behind a
     rim), to be dropped.
@@ -191,6 +188,8 @@ def edge_points(
         pixels: ``(N, 2)`` u, v of each point, when the crop kept its pixel grid.
         sigmas: the noise allowance, in the crop's robust range-difference spreads.
         angle: the steepest incidence from the line of sight a surface may show (degrees).
+        lattice: without ``pixels``, try recovering the grid from the rays (`ray_lattice`) before taking nearest
+            rays; False when the caller has tried already.
     """
     points = np.asarray(points, dtype=np.float64)
     finite = np.isfinite(points).all(-1)
@@ -202,7 +201,7 @@ def edge_points(
         pixels = np.asarray(pixels)
         if pixels.shape != (len(points), 2):
             raise ValueError(f"pixels must have shape ({len(points)}, 2), got {pixels.shape}")
-    else:
+    elif lattice:
         pixels = ray_lattice(points, valid)
     pairs = grid_pairs(pixels, valid) if pixels is not None else ray_neighbours(points, valid)
     if not len(pairs):

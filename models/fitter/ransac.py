@@ -125,12 +125,12 @@ class RansacFitter(Polish):
             raise ValueError(f"points must have shape (N, 3), got {points.shape}")
         finite = np.isfinite(points).all(-1)
         edge = np.zeros(len(points), bool)
-        if self.erode:
+        if self.erode or self.edges is not None:  # the crop's pixel grid, recovered from its rays at most once
             grid = ray_lattice(points, finite) if pixels is None else np.asarray(pixels)
-            if grid is not None:
+            if self.erode and grid is not None:
                 edge = finite & ~eroded(grid, finite, self.erode)
-        if self.edges is not None:
-            edge |= edge_points(points, finite & ~edge, pixels, self.edges, self.edge_angle)
+            if self.edges is not None:
+                edge |= edge_points(points, finite & ~edge, grid, self.edges, self.edge_angle, lattice=False)
         fit = self._fit_crop(points, finite & ~edge, seed)
         fit.num_edge_points = int(edge.sum())
         fit.num_dropped_points -= fit.num_edge_points

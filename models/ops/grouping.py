@@ -80,7 +80,6 @@ def farthest_point_sample(
     if num_samples < 1:
         raise ValueError(f"num_samples must be ≥ 1, got {num_samples}")
     valid = _valid(points, mask)
-    batch, count = points.shape[:2]
     centroid = _masked_centroid(points, valid)
     padding = torch.full(points.shape[:2], -1.0, dtype=points.dtype, device=points.device)
     # Invalid points sit at −1, below any real distance, and stay there under the running minimum.
@@ -88,12 +87,8 @@ def farthest_point_sample(
     index = nearest.argmax(-1, keepdim=True)  # (B, 1)
     chosen, rows = [index], []
     nearest = torch.where(valid, torch.full_like(nearest, float("inf")), padding)
-    # each step reads its sample with one gather from the flattened clouds (fewer graph nodes than a
-    # gather along dim 1: the loop is unrolled in the ONNX graph, and small nodes cost more than they compute)
-    flat = points.reshape(batch * count, points.shape[-1])
-    offsets = torch.arange(batch, device=points.device).unsqueeze(-1) * count  # (B, 1)
     for step in range(num_samples - 1 + int(distances)):
-        last = flat.index_select(0, (index + offsets).reshape(-1)).unsqueeze(1)  # (B, 1, 3)
+        last = gather_points(points, index)  # (B, 1, 3): one row gather (the loop is unrolled in the ONNX graph)
         row = (points - last).square().sum(-1)  # (B, N)
         rows.append(row)
         if step == num_samples - 1:  # the last sample's distances only

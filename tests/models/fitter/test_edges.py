@@ -197,3 +197,25 @@ def test_nearest_rays_in_blocks_are_the_nearest_rays(monkeypatch):
     blocked = ray_neighbours(points, valid)
     assert {tuple(p) for p in whole.tolist()} == {tuple(p) for p in blocked.tolist()}
     assert valid[blocked].all() and (blocked[:, 0] != blocked[:, 1]).all()
+
+
+def test_the_grids_noise_reads_a_known_sigma():
+    """A plane 1 m away with 3 mm of range noise: σ from the second differences is 3 mm (a wrong constant in
+    `grid_noise`, 1.4826 or √6, would move it by 40 % or more)."""
+    from greenhouse_vision.models.fitter.edges import grid_noise
+
+    rng = np.random.default_rng(7)
+    uu, vv = np.meshgrid(np.arange(60), np.arange(60))
+    pixels = np.stack([uu.ravel(), vv.ravel()], 1)
+    ranges = 1.0 + 0.0005 * pixels[:, 0] + rng.normal(0, 0.003, len(pixels))  # a tilted plane: no second difference
+    assert grid_noise(pixels, np.ones(len(pixels), bool), ranges) == pytest.approx(0.003, rel=0.08)
+
+
+def test_erosion_and_the_filter_together_drop_both_and_count_each_point_once():
+    view = _view(seed=6, sigma=0.004, back=0.06, generous=3)
+    valid = np.ones(len(view.points), bool)
+    rim = ~eroded(view.pixels, valid, 1)
+    flagged = edge_points(view.points, ~rim, view.pixels, 2.0)  # the filter reads what erosion left
+    fit = RansacFitter(erode=1, edges=2.0).fit(view.points, 0, view.pixels)
+    assert rim.any() and flagged.any() and fit.num_edge_points == (rim | flagged).sum()
+    assert fit.num_dropped_points == 0 and not fit.inliers[rim | flagged].any()

@@ -39,6 +39,8 @@ def test_pool_arguments_and_the_api():
     assert [r.volume_cm3 for r in pooled] == [r.volume_cm3 for r in load("ransac").predict(crops)]
     with pytest.raises(ValueError, match="workers applies to the hard fitter"):
         load("llsq", workers=2)
+    with pytest.raises(ValueError, match="workers must be ≥ 1"):  # not silently one process
+        load("ransac", workers=0)
 
 
 def test_a_script_without_a_main_guard_is_told_what_to_do(tmp_path):
