@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from pathlib import Path
 
@@ -86,13 +87,15 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--calibrate",
         metavar="OUT.json",
         help="learn each method's error model (and, with two or more methods, the ensemble's) on these crops, "
-        "which need known volumes, and write it here",
+        "which need known volumes, and write it here; with --calibration BASE.json: update BASE to these crops "
+        "instead (few-shot: a bias and an interval width per method, from 10-20 measured fruit, several views each; "
+        "docs/methods/uncertainty.md)",
     )
     uncertainty.add_argument(
         "--calibration",
         metavar="FILE.json",
         help="a --calibrate file: every calibrated method's rows get a 90 %% interval, std and coverage; "
-        "the method 'ensemble' becomes available",
+        "the method 'ensemble' becomes available (with --calibrate: the calibration to update)",
     )
     uncertainty.add_argument(
         "--bias-model",
@@ -371,7 +374,7 @@ def main(argv=None) -> int:
     extra = {"data": source, "num_crops": len(crops), "skipped_files": skipped}
     if args.calibrate:
         try:
-            calibrations = _write_calibration(rows, args, extra)
+            calibrations = _write_calibration(rows, args, extra, calibrations)
         except ValueError as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
@@ -434,8 +437,6 @@ def _read_calibration(args, names: list[str]) -> dict:
     """The --calibration file's calibrations (empty without one); refuses an ensemble without one."""
     from greenhouse_vision.uncertainty import load_calibrations
 
-    if args.calibrate and args.calibration:
-        raise ValueError("give --calibrate (learn a calibration) or --calibration (use one), not both")
     if not args.calibration:
         if ENSEMBLE in names:
             raise ValueError("the ensemble weighs its members by calibrated errors: give --calibration FILE.json")
@@ -464,13 +465,26 @@ def _fitter_settings(args) -> dict:
     return settings
 
 
-def _write_calibration(rows, args, extra) -> dict:
+def _write_calibration(rows, args, extra, base: dict) -> dict:
+    """--calibrate: a calibration learned on ``rows``, or with ``base`` (--calibration) ``base`` updated to them."""
     from greenhouse_vision.trainers.calibration import calibrate
+    from greenhouse_vision.trainers.few_shot import MIN_FRUIT, few_shot, fruit_keys
     from greenhouse_vision.uncertainty import save_calibrations
 
-    ignore = [name.strip() for name in (args.ignore_features or "").split(",") if name.strip()]
-    correlated = not getattr(args, "independent_members", False)
-    calibrations = calibrate(rows, location=args.bias_model, ignore=ignore, correlated=correlated)
+    fruit = len(set(fruit_keys([r for r in rows if r["found"] and math.isfinite(r["true_volume_cm3"])])))
+    if base:
+        calibrations = few_shot(base, rows)
+        extra = {**extra, "few_shot_of": str(args.calibration)}
+    elif fruit < MIN_FRUIT:
+        raise ValueError(
+            f"--calibrate: {fruit} measured fruit are too few to learn a calibration from scratch (≥ {MIN_FRUIT}: "
+            "its bias and σ models would fit these fruit, not your camera). Update one instead: add "
+            "--calibration BASE.json (e.g. the README's synthetic calibration) for a few-shot bias and width per method"
+        )
+    else:
+        ignore = [name.strip() for name in (args.ignore_features or "").split(",") if name.strip()]
+        correlated = not getattr(args, "independent_members", False)
+        calibrations = calibrate(rows, location=args.bias_model, ignore=ignore, correlated=correlated)
     # every one of the fitter's settings, so that an ensemble loaded from this file fits its crops as they were
     # calibrated, whatever later versions take as their defaults
     extra = {**extra, "methods": args.methods, "fitter_settings": {"ransac": _fitter_settings(args)}}
@@ -478,6 +492,14 @@ def _write_calibration(rows, args, extra) -> dict:
     save_calibrations(calibrations, args.calibrate, extra)
     for name, calibration in calibrations.items():
         report = calibration.report
+        if "few_shot" in report and base:
+            shot = report["few_shot"]
+            members = f", members {report['members']}" if name == ENSEMBLE else ""
+            print(
+                f"updated {name} on {shot['fruit']} fruit ({shot['crops']} crops): bias {shot['bias']:+.3f} (log; "
+                f"{shot['raw_bias']:+.3f} before shrinkage), interval width × {shot['width']:.2f}{members}"
+            )
+            continue
         print(
             f"calibrated {name} on {calibration.count} crops: bias {report['bias']:+.3f} (log), "
             f"median σ {report['median_sigma']:.3f}, in-sample coverage {report['coverage']:.3f}"

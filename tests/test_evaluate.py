@@ -255,20 +255,35 @@ def test_calibrate_then_evaluate_the_ensemble(tmp_path, capsys, caplog):
     few = ["--synthetic", "noisy_segment", "--count", "2", "--iterations", "200", "--no-progress"]
     assert evaluate.main([*few, "--methods", "ransac", "--calibration", str(calibration), "--rescale-window", "1"]) == 0
     assert "was made with rescale_window=3.0; this fit uses rescale_window=1.0" in caplog.text
+    # few-shot: the file updated to 12 crops of another set, each method's bias and width, the ensemble's too
+    updated = tmp_path / "few.json"
+    shifted = ["--synthetic", "realistic", "--count", "12", "--iterations", "200", "--no-progress"]
+    code = evaluate.main(
+        [*shifted, "--methods", "ransac,direct", "--calibration", str(calibration), "--calibrate", str(updated)]
+    )
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "updated ransac on 12 fruit (12 crops)" in printed and "updated ensemble on 12 fruit" in printed
+    saved = json.loads(updated.read_text())
+    assert saved["few_shot_of"] == str(calibration) and saved["num_crops"] == 12
+    for name in ("ransac", "direct", "ensemble"):
+        shot = saved["calibrations"][name]["report"]["few_shot"]
+        assert shot["fruit"] == 12 and shot["width"] > 0 and shot["base_count"] == 60
+        before = json.loads(calibration.read_text())["calibrations"][name]
+        after = saved["calibrations"][name]
+        assert after["location"][0] == pytest.approx(before["location"][0] + shot["bias"])
+        assert after["log_scale"][1:] == before["log_scale"][1:]  # the shape of the σ model is kept
 
 
 def test_uncertainty_flags_refuse_what_cannot_work(tmp_path, capsys):
     common = ["--synthetic", "noisy_segment", "--count", "5", "--no-progress"]
     assert evaluate.main([*common, "--methods", "ransac,ensemble"]) == 2
     assert "give --calibration FILE.json" in capsys.readouterr().err
-    both = ["--calibrate", str(tmp_path / "a.json"), "--calibration", str(tmp_path / "b.json")]
-    assert evaluate.main([*common, "--methods", "ransac", *both]) == 2
-    assert "not both" in capsys.readouterr().err
     assert evaluate.main([*common, "--methods", "ransac", "--calibration", str(tmp_path / "absent.json")]) == 2
     assert "no calibration file" in capsys.readouterr().err
-    # five crops cannot calibrate anything: a clear error, not a traceback
+    # five fruit cannot calibrate anything from scratch: a clear error that says what to do, not a traceback
     assert evaluate.main([*common, "--methods", "direct", "--calibrate", str(tmp_path / "c.json")]) == 2
-    assert "no method could be calibrated: direct: 5 estimates" in capsys.readouterr().err
+    assert "5 measured fruit are too few to learn a calibration from scratch" in capsys.readouterr().err
 
 
 def test_sensor_renders_the_realistic_scenes_under_another_camera_model(tmp_path, crop_dir, capsys):

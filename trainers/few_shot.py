@@ -1,0 +1,298 @@
+"""Few-shot calibration: a calibration learned elsewhere, moved to your camera and fruit with a handful of them.
+
+A calibration learned from thousands of crops (`calibrate`: a bias model, a σ model on the crop's features, the
+ensemble's weights) carries its *shape* to a new capture, but not its *level*: a depth scale 2 % off, mixed
+pixels at a time-of-flight camera's edges or fruit unlike the calibration's move a method's whole log-error by a
+constant, and stretch it. Ten to twenty measured fruit pin those two numbers per method, not a new model: learning
+a bias slope and σ features from 9 fruit fits those fruit (measured: it made the ensemble worse on the others).
+
+`few_shot(base, rows)` therefore keeps every base calibration and changes, per method,
+
+- its **bias**: the mean over fruit of ``log(calibrated / true)`` (each fruit's views averaged first: the views of
+  one fruit are not independent), shrunk towards 0 as a normal prior of std ``prior_bias`` (a ±25 % volume shift
+  is a large camera or fruit change) against that mean's standard error: ``b = m · τ² / (τ² + s²/n)``. Many
+  agreeing fruit move it the whole way; one or two noisy ones only part of it.
+- its **width**: the factor ``k`` on the base interval's two half-widths that covers ``coverage`` of the fruit's
+  crops around the new centre, each fruit's bias left out of its own residual (leave-one-fruit-out, so the
+  bias's own error is in the width) and the quantile's level raised by ``(1 + 1/n)`` (split-conformal's
+  finite-sample rank, per fruit, each fruit weighing 1). A wider domain widens at once; a narrowing is shrunk
+  towards 1 with ``narrow_prior`` pseudo-fruit (too few fruit must not promise more than the base did).
+
+and the ensemble's: the members updated without each fruit give that fruit's ensemble estimate (cross-fitted, as
+`calibrate` makes the base); if a single member beats the ensemble on those held-out fruit, the ensemble becomes
+that member (``report["members"]``, with the base list kept as ``few_shot["base_members"]``), so a capture where
+one member fails does not drag the other down. Then the ensemble's own bias and width are updated as a member's.
+
+Both stay a `Calibration` (the bias adds to ``location[0]``, ``log k`` to ``log_scale[0]``): the runtime, `load`,
+gv-predict and the ONNX metadata read a few-shot file as any other. ``report["few_shot"]`` records what was done.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from greenhouse_vision.trainers.calibration import (
+    ENSEMBLE,
+    _by_method,
+    _crop_key,
+    _features,
+    _logs,
+    _predict,
+)
+from greenhouse_vision.uncertainty import Calibration, combine, ensemble_features
+
+__all__ = ["PRIOR_BIAS", "NARROW_PRIOR", "MIN_FRUIT", "fruit_keys", "few_shot", "shift"]
+
+log = logging.getLogger(__name__)
+
+PRIOR_BIAS = 0.25  # std of a domain's log-bias a priori: a 25 % volume shift (≈ 8 % in each length) is a big one
+NARROW_PRIOR = 10.0  # pseudo-fruit holding a narrower interval towards the base's width
+MIN_FRUIT = 30  # below this many distinct fruit, learn no calibration from scratch: update one (few-shot)
+
+
+def fruit_keys(rows: Sequence[Mapping]) -> list[str]:
+    """Each row's fruit: its ``object_id`` (several views of one fruit share it), else its file, else its index."""
+    keys = []
+    for row in rows:
+        key = row.get("object_id") or row.get("file") or f"#{row['index']}"
+        keys.append(str(key))
+    return keys
+
+
+def _fruit_means(values: np.ndarray, fruit: np.ndarray, count: int) -> np.ndarray:
+    return np.bincount(fruit, weights=values, minlength=count) / np.bincount(fruit, minlength=count)
+
+
+def _shrunk_bias(means: np.ndarray, base_variance: float, prior: float) -> float:
+    """The prior-shrunk mean of per-fruit residual means (see the module docstring); ``base_variance`` stands
+    for one pseudo-fruit's spread so that one or two fruit do not set the standard error alone."""
+    n = len(means)
+    if n == 0:
+        return 0.0
+    spread = float(((means - means.mean()) ** 2).sum())  # (n − 1) × the sample variance
+    variance = (base_variance + spread) / n
+    weight = prior**2 / (prior**2 + variance / n)
+    return float(weight * means.mean())
+
+
+def shift(
+    center: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    log_true: np.ndarray,
+    fruit: Sequence[str],
+    coverage: float,
+    prior_bias: float = PRIOR_BIAS,
+    narrow_prior: float = NARROW_PRIOR,
+) -> dict:
+    """One method's few-shot update from its base-calibrated ``center`` and interval ``lower``/``upper`` (log,
+    ``(M,)``) on crops with known ``log_true``, grouped by ``fruit``: ``bias`` (subtract from the centre),
+    ``width`` (the factor on both half-widths), and what they came from. Rows with a NaN are left out."""
+    center, lower, upper, log_true = (np.asarray(a, dtype=np.float64) for a in (center, lower, upper, log_true))
+    keep = np.isfinite(center) & np.isfinite(lower) & np.isfinite(upper) & np.isfinite(log_true)
+    names, fruit_index = np.unique(np.asarray(fruit, dtype=object)[keep].astype(str), return_inverse=True)
+    center, lower, upper, log_true = center[keep], lower[keep], upper[keep], log_true[keep]
+    n = len(names)
+    if n == 0:
+        raise ValueError("no crop with a calibrated estimate and a known volume: nothing to update from")
+    z = _z(coverage)
+    base_variance = float(np.median((upper - lower) / (2 * z)) ** 2)
+    residual = center - log_true
+    means = _fruit_means(residual, fruit_index, n)
+    bias = _shrunk_bias(means, base_variance, prior_bias)
+    left_out = np.array([_shrunk_bias(np.delete(means, g), base_variance, prior_bias) for g in range(n)])
+    moved = residual - left_out[fruit_index]  # > 0: the new centre lies above the truth, the lower side must reach
+    below, above = np.maximum(center - lower, 1e-9), np.maximum(upper - center, 1e-9)
+    needed = np.where(moved > 0, moved / below, -moved / above)
+    weights = 1.0 / np.bincount(fruit_index, minlength=n)[fruit_index]  # each fruit weighs 1
+    level = min(1.0, coverage * (1 + 1 / n))
+    order = np.argsort(needed)
+    cumulative = np.cumsum(weights[order]) / n
+    raw_width = float(needed[order][min(len(order) - 1, int(np.searchsorted(cumulative, level - 1e-12)))])
+    raw_width = max(raw_width, 1e-3)
+    width = raw_width if raw_width >= 1 else raw_width ** (n / (n + narrow_prior))
+    covered = (np.abs(moved) <= np.where(moved > 0, below, above) * width).mean()
+    return {
+        "bias": bias,
+        "width": float(width),
+        "raw_bias": float(means.mean()),
+        "raw_width": raw_width,
+        "fruit": int(n),
+        "crops": int(len(center)),
+        "held_out_coverage": float(covered),
+    }
+
+
+def _z(coverage: float) -> float:
+    from greenhouse_vision.uncertainty import _quantile_z
+
+    return _quantile_z(coverage)
+
+
+def _moved(calibration: Calibration, update: Mapping, report: Mapping) -> Calibration:
+    """``calibration`` with ``update``'s bias and width folded into its intercepts (see the module docstring)."""
+    out = copy.deepcopy(calibration)
+    out.location[0] += update["bias"]
+    out.log_scale[0] += math.log(update["width"])
+    out.report = {**out.report, **report}
+    return out
+
+
+def _member_outputs(calibration: Calibration, rows: list[dict]) -> dict[str, np.ndarray]:
+    log_predicted, log_true = _logs(rows)
+    predicted = _predict(calibration, log_predicted, _features(rows))
+    return {**predicted, "log_true": log_true}
+
+
+def _update_member(calibration, outputs, fruit, select, priors: tuple[float, float]) -> dict:
+    return shift(
+        outputs["log_center"][select],
+        outputs["log_lower"][select],
+        outputs["log_upper"][select],
+        outputs["log_true"][select],
+        np.asarray(fruit, dtype=object)[select],
+        calibration.coverage,
+        *priors,
+    )
+
+
+def _apply(outputs: Mapping[str, np.ndarray], update: Mapping) -> dict[str, np.ndarray]:
+    """Base outputs → the updated centre, σ and interval (what `_moved`'s calibration would predict)."""
+    center = outputs["log_center"] - update["bias"]
+    width = update["width"]
+    return {
+        "log_center": center,
+        "sigma": outputs["sigma"] * width,
+        "log_lower": center - (outputs["log_center"] - outputs["log_lower"]) * width,
+        "log_upper": center + (outputs["log_upper"] - outputs["log_center"]) * width,
+    }
+
+
+def few_shot(
+    base: Mapping[str, Calibration],
+    rows: list[dict],
+    prior_bias: float = PRIOR_BIAS,
+    narrow_prior: float = NARROW_PRIOR,
+) -> dict[str, Calibration]:
+    """``base``'s calibrations updated on ``rows`` (`evaluate_crops` rows of measured fruit, one or more views
+    each, grouped by ``object_id``): see the module docstring. Methods of ``base`` absent from ``rows`` are kept
+    unchanged (a warning); methods of ``rows`` that ``base`` lacks are not calibrated (a warning). ValueError
+    when nothing can be updated or the ensemble's members were not evaluated."""
+    grouped = {m: r for m, r in _by_method(rows).items() if m != ENSEMBLE}
+    out: dict[str, Calibration] = {}
+    members = [m for m in base if m != ENSEMBLE and m in grouped]
+    for method in base:
+        if method != ENSEMBLE and method not in grouped:
+            log.warning("few-shot: %s was not evaluated: its calibration is kept as it was", method)
+            out[method] = base[method]
+    for method in grouped:
+        if method not in base:
+            log.warning("few-shot: %s has no base calibration to update: it stays uncalibrated", method)
+    if not members:
+        raise ValueError(f"none of the evaluated methods {sorted(grouped)} has a base calibration ({sorted(base)})")
+    outputs = {m: _member_outputs(base[m], grouped[m]) for m in members}
+    fruit = {m: fruit_keys(grouped[m]) for m in members}
+    for method in members:
+        everything = np.ones(len(grouped[method]), dtype=bool)
+        update = _update_member(base[method], outputs[method], fruit[method], everything, (prior_bias, narrow_prior))
+        out[method] = _moved(base[method], update, {"few_shot": {**update, "base_count": base[method].count}})
+    if ENSEMBLE in base:
+        wanted = base[ENSEMBLE].report["members"]
+        absent = [m for m in wanted if m not in grouped]
+        if absent:
+            raise ValueError(f"the ensemble's members {wanted} must all be evaluated to update it; missing {absent}")
+        out[ENSEMBLE] = _few_shot_ensemble(base, grouped, outputs, fruit, wanted, prior_bias, narrow_prior)
+    return out
+
+
+def _held_out(base, grouped, outputs, fruit, members, priors) -> dict[str, dict[int, dict]]:
+    """member → crop index → that member's updated output for the crop, updated without the crop's fruit."""
+    names = sorted({f for m in members for f in fruit[m]})
+    table: dict[str, dict[int, dict]] = {m: {} for m in members}
+    for name in names:
+        for method in members:
+            mine = np.asarray(fruit[method], dtype=object) == name
+            if not mine.any():
+                continue
+            others = ~mine
+            if not others.any():
+                update = {"bias": 0.0, "width": 1.0}
+            else:
+                try:
+                    update = _update_member(base[method], outputs[method], fruit[method], others, priors)
+                except ValueError:  # the other fruit gave this member no answer
+                    update = {"bias": 0.0, "width": 1.0}
+            moved = _apply({k: v[mine] for k, v in outputs[method].items() if k != "log_true"}, update)
+            for j, i in enumerate(np.flatnonzero(mine)):
+                row = grouped[method][i]
+                table[method][_crop_key(row)] = {k: float(v[j]) for k, v in moved.items()} | {
+                    "found": bool(row["found"]),
+                    "row": row,
+                }
+    return table
+
+
+def _ensemble_outputs(calibration: Calibration, table, members: Sequence[str], correlation) -> dict:
+    """Per crop (sorted by index): the ensemble's base-calibrated output from the members' held-out outputs."""
+    keys = sorted({k for m in members for k in table[m]})
+    centers = np.array([[_entry(table[m].get(k), "log_center") for m in members] for k in keys])
+    sigmas = np.array([[_entry(table[m].get(k), "sigma") for m in members] for k in keys])
+    rows = [next(table[m][k]["row"] for m in members if k in table[m]) for k in keys]
+    center, sigma, spread = combine(centers, sigmas, correlation)
+    base = {
+        "log_distance": np.log(np.maximum([r["distance_m"] for r in rows], 0.05)),
+        "log_points": np.log(np.maximum([r["num_points"] for r in rows], 1)),
+    }
+    features = ensemble_features(sigma, spread, np.isfinite(centers).sum(1), base)
+    predicted = _predict(calibration, center, features)
+    true = np.array([r["true_volume_cm3"] for r in rows], dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        predicted["log_true"] = np.log(np.where(true > 0, true, np.nan))
+    predicted["members"] = centers
+    predicted["fruit"] = fruit_keys(rows)
+    return predicted
+
+
+def _entry(entry, key: str) -> float:
+    return entry[key] if entry is not None and entry["found"] else math.nan
+
+
+def _fruit_error(center: np.ndarray, log_true: np.ndarray, fruit: Sequence[str]) -> float:
+    """Mean over fruit of the mean relative volume error of its crops (a crop without an answer counts as 1)."""
+    error = np.where(np.isfinite(center), np.minimum(np.abs(np.expm1(center - log_true)), 1.0), 1.0)
+    names, index = np.unique(np.asarray(fruit, dtype=object).astype(str), return_inverse=True)
+    return float(_fruit_means(error, index, len(names)).mean())
+
+
+def _few_shot_ensemble(base, grouped, outputs, fruit, wanted, prior_bias, narrow_prior) -> Calibration:
+    calibration = base[ENSEMBLE]
+    correlation = calibration.report.get("correlation")
+    table = _held_out(base, grouped, outputs, fruit, wanted, (prior_bias, narrow_prior))
+    held = _ensemble_outputs(calibration, table, wanted, correlation)
+    errors = {ENSEMBLE: _fruit_error(held["log_center"], held["log_true"], held["fruit"])}
+    for k, method in enumerate(wanted):
+        errors[method] = _fruit_error(held["members"][:, k], held["log_true"], held["fruit"])
+    best = min(errors, key=errors.get)
+    members = list(wanted) if best == ENSEMBLE else [best]
+    report = {k: v for k, v in calibration.report.items() if k not in ("members", "correlation")}
+    report["members"] = members
+    if correlation is not None:
+        keep = [wanted.index(m) for m in members]
+        report["correlation"] = np.asarray(correlation)[np.ix_(keep, keep)].round(6).tolist()
+    if members != list(wanted):
+        log.warning(
+            "few-shot: on held-out fruit %s alone (%.3f) beats the ensemble (%.3f): the ensemble is now %s",
+            best, errors[best], errors[ENSEMBLE], best,
+        )  # fmt: skip
+        held = _ensemble_outputs(calibration, table, members, report.get("correlation"))
+    update = shift(
+        held["log_center"], held["log_lower"], held["log_upper"], held["log_true"], held["fruit"],
+        calibration.coverage, prior_bias, narrow_prior,
+    )  # fmt: skip
+    info = {**update, "base_count": calibration.count, "base_members": list(wanted), "held_out_error": errors}
+    return _moved(calibration, update, {**report, "few_shot": info})
