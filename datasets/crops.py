@@ -32,7 +32,9 @@ class CropError(ValueError):
 @dataclass
 class Crop:
     """One fruit observation. ``points (N, 3)`` metres, camera frame; optional ground truth in metres / m³;
-    ``pixels (N, 2)`` each point's (u, v) in its depth image when the crop was cut from a capture."""
+    ``pixels (N, 2)`` each point's (u, v) in its depth image when the crop was cut from a capture;
+    ``reference_diameter`` (metres): the crop is a reference ball of that diameter, not a fruit (it is fit as a
+    sphere and gives the capture's depth scale: `models.fitter.sphere`)."""
 
     points: np.ndarray
     colors: np.ndarray | None = None
@@ -46,6 +48,7 @@ class Crop:
     object_id: str | None = None
     frame_id: str | None = None
     path: str | None = None
+    reference_diameter: float | None = None
     extra: dict = field(default_factory=dict)
 
     @property
@@ -67,6 +70,8 @@ def save_crop(path: str | Path, crop: Crop) -> Path:
             arrays[key] = np.asarray(getattr(crop, key), dtype=np.float64)
     if crop.inlier is not None:
         arrays["inlier"] = np.asarray(crop.inlier, dtype=bool)
+    if crop.reference_diameter is not None:
+        arrays["reference_diameter"] = np.asarray(crop.reference_diameter, dtype=np.float64)
     if crop.pixels is not None:
         arrays["pixels"] = np.asarray(crop.pixels, dtype=np.int32)
     for key in _STRING_KEYS:
@@ -107,6 +112,9 @@ def load_crop(path: str | Path, labels: dict[str, float] | None = None) -> Crop:
         raise CropError(f"{path}: 'pixels' must be integers (u, v), got {crop.pixels.dtype}")
     if crop.volume is not None and not math.isnan(crop.volume) and not (math.isfinite(crop.volume) and crop.volume > 0):
         raise CropError(f"{path}: 'volume' must be a positive volume in m³, got {crop.volume!r}")
+    diameter = crop.reference_diameter
+    if diameter is not None and not (math.isfinite(diameter) and 0 < diameter < 1):
+        raise CropError(f"{path}: 'reference_diameter' is a ball's diameter in metres (0 < d < 1), got {diameter!r}")
     crop.path = str(path)
     return crop
 
@@ -118,13 +126,15 @@ def _load_npz(path: Path) -> Crop:
         crop = Crop(points=np.asarray(data["points"], dtype=np.float64))
         if "volume" in data:
             crop.volume = float(data["volume"])
+        if "reference_diameter" in data:
+            crop.reference_diameter = float(data["reference_diameter"])
         for key in _ARRAY_KEYS:
             if key in data:
                 setattr(crop, key, np.asarray(data[key]))
         for key in _STRING_KEYS:
             if key in data:
                 setattr(crop, key, str(data[key]))
-        known = {"points", "volume", *_ARRAY_KEYS, *_STRING_KEYS}
+        known = {"points", "volume", "reference_diameter", *_ARRAY_KEYS, *_STRING_KEYS}
         crop.extra = {key: np.asarray(data[key]) for key in data.files if key not in known}
     return crop
 

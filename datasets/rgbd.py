@@ -291,10 +291,13 @@ class Box:
     y2: float
     object_id: str
     fruit: str | None = None
+    diameter_mm: float | None = None  # a reference ball of this diameter, not a fruit
 
 
 def read_boxes(path: str | Path) -> dict[str, list[Box]]:
-    """Boxes per frame from CSV (``frame,x1,y1,x2,y2,object_id[,class]``) or JSON (a list of such records)."""
+    """Boxes per frame from CSV (``frame,x1,y1,x2,y2,object_id[,class][,diameter_mm]``) or JSON (a list of such
+    records). A box with a ``diameter_mm`` is a reference ball of that diameter (its crop gives the capture's depth
+    scale), not a fruit."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"boxes file {path} does not exist")
@@ -314,7 +317,15 @@ def read_boxes(path: str | Path) -> dict[str, list[Box]]:
         if x2 <= x1 or y2 <= y1:
             raise ValueError(f"{path} row {line}: empty box ({x1}, {y1}, {x2}, {y2})")
         frame = _frame_key(row["frame"])
-        boxes.setdefault(frame, []).append(Box(frame, x1, y1, x2, y2, str(row["object_id"]), row.get("class") or None))
+        diameter = row.get("diameter_mm")
+        if diameter not in (None, ""):
+            diameter = float(diameter)
+            if not (np.isfinite(diameter) and 5 <= diameter <= 500):
+                raise ValueError(f"{path} row {line}: diameter_mm is a ball's diameter in mm (5–500), got {diameter}")
+        else:
+            diameter = None
+        box = Box(frame, x1, y1, x2, y2, str(row["object_id"]), row.get("class") or None, diameter)
+        boxes.setdefault(frame, []).append(box)
     return boxes
 
 
@@ -472,7 +483,10 @@ def crop_boxes(
             )
             continue
         extra = {"box": np.asarray([box.x1, box.y1, box.x2, box.y2], np.float32)}
-        crops.append(_make_crop(frame, points, rows, cols, keep, box.object_id, box.fruit, extra))
+        crop = _make_crop(frame, points, rows, cols, keep, box.object_id, box.fruit, extra)
+        if box.diameter_mm is not None:
+            crop.reference_diameter = box.diameter_mm / 1000.0
+        crops.append(crop)
     return crops, skipped
 
 

@@ -297,7 +297,11 @@ _CLASSES = {"volume": VolumeEstimator, "mildew": MildewClassifier}
 
 
 def load(path: str | Path, **kwargs) -> VolumeEstimator | MildewClassifier:
-    """The runtime class matching the file's task."""
+    """The runtime class matching the file's task; a shipped model's name (``"pointnet2"``) loads its ONNX file."""
+    from greenhouse_vision.resources import SHIPPED_MODELS, shipped
+
+    if str(path) in SHIPPED_MODELS and not Path(path).exists():
+        path = shipped(str(path), "onnx")
     session = create_session(path, ["cpu"])
     task = decode(session.get_modelmeta().custom_metadata_map, where=str(path))["task"]
     return _CLASSES[task](path, **kwargs)

@@ -7,8 +7,10 @@
         print(result.source, result.volume_cm3, result.reason)
 
 ``load`` takes a checkpoint written by ``gv-train`` (torch), an ONNX file written by ``gv-export`` (the torch-free
-runtime: loading one never imports torch) or the name of a registered fitter (``ransac``, ``soft_ransac``,
-``llsq``, ...; no weights needed). ``predict`` takes a path (a file or a folder, searched recursively), a list of
+runtime: loading one never imports torch), the name of a registered fitter (``ransac``, ``soft_ransac``,
+``llsq``, ...; no weights needed) or of a model shipped with the package (``pointnet2``, and ``ensemble`` with its
+shipped calibration: see ``greenhouse_vision/weights/MODEL_CARD.md`` for what they were trained on and what not).
+``predict`` takes a path (a file or a folder, searched recursively), a list of
 paths, an array (a crop ``(N, 3)`` in metres, a padded batch ``(B, N, 3)``, an RGB image ``(H, W, 3)``) or a list
 of arrays, and returns a list of `VolumeResult` or `MildewResult`. An item that cannot be used (unreadable,
 fewer than 9 points, no ellipsoid found) gets ``found=False`` and a ``reason``, never an exception that loses the
@@ -18,7 +20,7 @@ other items. ``[r.to_dict() for r in results]`` are plain rows for CSV or JSON.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -26,7 +28,7 @@ import numpy as np
 
 from greenhouse_vision.preprocess import MIN_POINTS, units_problem
 
-__all__ = ["CROP_SUFFIXES", "IMAGE_SUFFIXES", "MildewResult", "Model", "VolumeResult", "load"]
+__all__ = ["CROP_SUFFIXES", "IMAGE_SUFFIXES", "MildewResult", "Model", "VolumeResult", "capture_scale", "load"]
 
 CROP_SUFFIXES = (".npz", ".ply", ".pcd")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
@@ -53,6 +55,11 @@ class VolumeResult:
     lower_cm3: float | None = None
     upper_cm3: float | None = None
     flagged: bool | None = None
+    # a reference ball (a crop with ``reference_diameter``): fit as a sphere whatever the model; its known and
+    # fitted diameters and their ratio, the capture's depth scale (`models.fitter.sphere`)
+    reference_diameter_mm: float | None = None
+    fitted_diameter_mm: float | None = None
+    reference_scale: float | None = None
 
     def to_dict(self) -> dict:
         row = asdict(self)
@@ -134,6 +141,7 @@ class _Item:
     reason: str | None = None
     frame: str | None = None  # a tile's whole image
     box: list[int] | None = None  # a tile's x0, y0, x1, y1 in its frame
+    reference_diameter: float | None = None  # metres: a reference ball, not a fruit
 
 
 def tile_items(items: list[_Item], tiles: int, task: str = "mildew") -> list[_Item]:
@@ -196,6 +204,9 @@ class Model:
             if problem:  # not metres: any volume read off it would be 10⁹× off (a crop in mm fits at 1e-24 cm³)
                 kept = len(points)
                 results[index] = VolumeResult(item.source, False, num_points=kept, reason=problem, warnings=notes)
+                continue
+            if item.reference_diameter is not None:
+                results[index] = _reference_result(item, points, notes)
                 continue
             usable.append((index, points.astype(np.float32), notes))
         for start in range(0, len(usable), _BATCH):
@@ -424,18 +435,19 @@ def load(
     flag_width: float = 1.0,
     **kwargs,
 ) -> Model:
-    """A model to ``predict`` with: a ``.ckpt`` (torch), an ``.onnx`` (torch-free runtime), a fitter's name, or
-    ``"ensemble"``.
+    """A model to ``predict`` with: a ``.ckpt`` (torch), an ``.onnx`` (torch-free runtime), a fitter's name, a
+    shipped model's name (``"pointnet2"``: its checkpoint with torch, else its ONNX file) or ``"ensemble"``.
 
     Args:
         model: the file or name.
         calibration: a ``gv-evaluate --calibrate`` file: every estimate then carries a calibrated volume, its std
-            and a 90 % interval (`VolumeResult`); needed by ``"ensemble"``.
+            and a 90 % interval (`VolumeResult`); ``"ensemble"`` without one uses the shipped calibration (the
+            fitter with the shipped ``pointnet2``).
         method: which of the file's calibrations is this model's (default: the fitter's name, or for a model file
             the file's only regressor entry).
         members: for ``"ensemble"``: the model file of each member the calibration names that is not a fitter,
             e.g. ``{"pointnet2": "model.onnx"}`` (a checkpoint or an ONNX file; fitters are built by name, each
-            with the ``kwargs`` it takes).
+            with the ``kwargs`` it takes); a member calibrated with a shipped model needs none.
         flag_width: a crop whose 90 % interval is wider than this × its volume is ``flagged``.
         kwargs: go to the backend: a checkpoint's inference overrides (``test_rotations``), the runtime's
             ``providers`` / ``threads``, or the fitter's settings (`FitterSettings` for ``ransac``) and ``seed``;
@@ -445,6 +457,7 @@ def load(
     text = str(model)
     if text == "ensemble":
         return _EnsembleModel(calibration, members or {}, flag_width, **kwargs)
+    text = _shipped_file(text, kwargs)
     if calibration is not None and text in _fitter_names():
         # a fitter fits as it did when calibrated (the file's settings), unless told otherwise here
         calibrations, extra = _read_calibrations(calibration, with_extra=True)
@@ -499,6 +512,33 @@ def _check_identity(calibration, extra: dict, name: str, path) -> None:
             UserWarning,
             stacklevel=4,
         )
+
+
+def _shipped_file(text: str, kwargs: Mapping) -> str:
+    """A shipped model's name → its checkpoint (with torch, unless the runtime's ``providers`` / ``threads`` are
+    asked for) or its ONNX file; anything else unchanged."""
+    from greenhouse_vision.resources import SHIPPED_MODELS, shipped
+
+    if text not in SHIPPED_MODELS or Path(text).exists():
+        return text
+    runtime = any(key in kwargs for key in ("providers", "threads"))
+    return str(shipped(text, "ckpt" if _has_torch() and not runtime else "onnx"))
+
+
+def _shipped_member(calibration, extra: dict, name: str, runtime: bool) -> str | None:
+    """The shipped model a calibration's member ``name`` was calibrated with (its recorded identity is the shipped
+    checkpoint's), or None."""
+    from greenhouse_vision.resources import SHIPPED_MODELS, file_sha256, shipped
+
+    recorded = (extra.get("member_identities") or {}).get(name)
+    if name not in SHIPPED_MODELS or not recorded:
+        return None
+    try:
+        if recorded != file_sha256(shipped(name, "ckpt")):
+            return None
+        return str(shipped(name, "ckpt" if _has_torch() and not runtime else "onnx"))
+    except FileNotFoundError:
+        return None
 
 
 def _build(text: str, **kwargs) -> Model:
@@ -564,7 +604,15 @@ class _EnsembleModel(Model):
 
     def __init__(self, calibration, members: dict, flag_width: float = 1.0, **kwargs):
         if calibration is None:
-            raise ValueError("the ensemble weighs its members by calibrated errors: load('ensemble', calibration=FILE)")
+            from greenhouse_vision.resources import shipped
+
+            try:
+                calibration = shipped("pointnet2", "calibration")
+            except FileNotFoundError as error:
+                raise ValueError(
+                    "the ensemble weighs its members by calibrated errors: load('ensemble', calibration=FILE) "
+                    f"({error})"
+                ) from None
         super().__init__("ensemble")
         calibrations, stored = _read_calibrations(calibration, with_extra=True)
         if "ensemble" not in calibrations:
@@ -574,7 +622,12 @@ class _EnsembleModel(Model):
         self.calibration = calibrations["ensemble"]
         self.flag_width = flag_width
         self.members = {}
+        runtime = any(key in kwargs for key in ("providers", "threads"))
         for name in self.calibration.report["members"]:
+            if name not in members and name not in _fitter_names():
+                members = {**members, name: _shipped_member(calibration, stored, name, runtime)}
+                if members[name] is None:
+                    del members[name]
             if name in members:  # the runtime's settings go to its ONNX members
                 _check_identity(calibration, stored, name, members[name])
                 runtime = {k: kwargs[k] for k in ("providers", "threads") if k in kwargs}
@@ -641,6 +694,38 @@ def _expand(inputs, suffixes: tuple[str, ...]) -> list:
     return out
 
 
+def _reference_result(item: _Item, points: np.ndarray, notes: list[str]) -> VolumeResult:
+    """A reference ball's result: its sphere fit (`models.fitter.sphere.fit_sphere`), whatever the model."""
+    from greenhouse_vision.models.fitter.sphere import fit_sphere
+
+    fit = fit_sphere(points, item.reference_diameter)
+    known = item.reference_diameter * 1000.0
+    if not fit.found:
+        reason = f"reference ball ({known:.0f} mm): {fit.reason}"
+        return VolumeResult(item.source, False, num_points=len(points), reason=reason, warnings=notes,
+                            reference_diameter_mm=known)  # fmt: skip
+    return VolumeResult(
+        item.source,
+        True,
+        4.0 / 3.0 * np.pi * fit.radius**3 * 1e6,
+        [fit.radius * 1e3] * 3,
+        len(points),
+        warnings=notes,
+        reference_diameter_mm=known,
+        fitted_diameter_mm=fit.diameter_mm,
+        reference_scale=fit.scale,
+    )
+
+
+def capture_scale(results: Sequence[VolumeResult]) -> dict | None:
+    """The depth scale of the capture these results come from, from its reference balls (`scale_summary`: the
+    median fitted / known diameter, and the factor every volume reads too large); None without a ball."""
+    from greenhouse_vision.models.fitter.sphere import scale_summary
+
+    balls = [r for r in results if r.reference_diameter_mm is not None]
+    return scale_summary([r.reference_scale for r in balls]) if balls else None
+
+
 def _volume_items(inputs) -> list[_Item]:
     if isinstance(inputs, np.ndarray) and inputs.ndim == 3 and inputs.shape[-1] == 3 and inputs.dtype != np.uint8:
         from greenhouse_vision.preprocess import padding_problem
@@ -667,9 +752,12 @@ def _read_crop_item(path: Path) -> _Item:
         return _Item(str(path), None, "no such file")
     suffix = path.suffix.lower()
     try:
+        diameter = None
         if suffix == ".npz":
             with np.load(path, allow_pickle=False) as data:
                 points = np.asarray(data["points"], dtype=np.float64)
+                if "reference_diameter" in data:
+                    diameter = float(data["reference_diameter"])
         elif suffix in (".ply", ".pcd"):
             try:
                 import open3d as o3d
@@ -682,7 +770,9 @@ def _read_crop_item(path: Path) -> _Item:
         return _Item(str(path), None, f"unreadable ({type(error).__name__}: {error})")
     if points.ndim != 2 or points.shape[1] != 3:
         return _Item(str(path), None, f"'points' must have shape (N, 3), got {points.shape}")
-    return _Item(str(path), points)
+    if diameter is not None and not (np.isfinite(diameter) and 0 < diameter < 1):
+        return _Item(str(path), None, f"'reference_diameter' is a ball's diameter in metres, got {diameter!r}")
+    return _Item(str(path), points, reference_diameter=diameter)
 
 
 def _image_items(inputs) -> list[_Item]:

@@ -370,8 +370,18 @@ def main(argv=None) -> int:
     if not crops:
         print(f"no readable crops under {args.data} ({len(skipped)} unreadable)", file=sys.stderr)
         return 1
+    balls = [c for c in crops if c.reference_diameter is not None]
+    reference = _reference_balls(balls) if balls else None
+    crops = [c for c in crops if c.reference_diameter is None]
+    if not crops:
+        print(f"{len(balls)} reference balls and no fruit crops under {args.data}")
+        if args.json:
+            write_outputs([], {}, args.json, None, {"data": source, "reference_balls": reference})
+        return 0
     rows = evaluate_crops(crops, methods, args.batch_size, args.seed, progress=not args.no_progress)
     extra = {"data": source, "num_crops": len(crops), "skipped_files": skipped}
+    if reference is not None:
+        extra["reference_balls"] = reference
     if args.calibrate:
         try:
             calibrations = _write_calibration(rows, args, extra, calibrations)
@@ -407,6 +417,25 @@ def main(argv=None) -> int:
         paths = write_yield(report, rows, args.yield_report)
         print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0
+
+
+def _reference_balls(balls) -> dict:
+    """Each reference ball fit as a sphere, printed, and the capture's depth scale from them."""
+    from greenhouse_vision.models.fitter.sphere import describe_scale, fit_sphere, scale_summary
+
+    rows = []
+    print("| reference ball | frame | points | known mm | fitted mm | scale |")
+    print("|---|---|---|---|---|---|")
+    for index, crop in enumerate(balls):
+        fit = fit_sphere(crop.points, crop.reference_diameter, seed=index)
+        name = crop.path or crop.object_id or f"#{index}"
+        row = {"file": name, "frame_id": crop.frame_id, "diameter_mm": crop.reference_diameter * 1000, **fit.to_dict()}
+        rows.append(row)
+        fitted = f"{fit.diameter_mm:.1f} | {fit.scale:.3f}" if fit.found else f"– | – ({fit.reason})"
+        print(f"| {name} | {crop.frame_id or ''} | {len(crop.points)} | {row['diameter_mm']:.1f} | {fitted} |")
+    summary = scale_summary([r["scale"] for r in rows])
+    print(f"\n{describe_scale(summary)}\n")
+    return {"balls": rows, "summary": summary}
 
 
 def _sensor(args):

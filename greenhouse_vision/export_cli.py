@@ -39,7 +39,12 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     bench = commands.add_parser("bench", help="time ONNX models against a deployment profile")
-    bench.add_argument("models", nargs="+", help="ONNX files written by `gv-export onnx`")
+    bench.add_argument(
+        "models",
+        nargs="*",
+        help="ONNX files written by `gv-export onnx` (none: the shipped pointnet2 and, without --ensemble, the shipped "
+        "ensemble)",
+    )
     bench.add_argument("--profile", default="profiles/robot_laptop", help="a profile file or a shipped profile's name")
     bench.add_argument("--ckpt", action="append", default=[], help="checkpoint per model for torch eager beside")
     bench.add_argument("--threads", type=int, help="intra-op threads (capped by the profile)")
@@ -105,6 +110,12 @@ def _bench(args) -> int:
         print(f"error: --member takes NAME=PATH, with --ensemble CAL.json (got {args.member})", file=sys.stderr)
         return 2
 
+    if not args.models:  # the shipped regressor and its ensemble with the fitter
+        from greenhouse_vision.resources import shipped
+
+        args.models = [str(shipped("pointnet2", "onnx"))]
+        if args.ensemble is None and not args.member:
+            args.ensemble = str(shipped("pointnet2", "calibration"))
     report = bench(
         args.models,
         load_profile(args.profile),

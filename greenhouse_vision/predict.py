@@ -1,6 +1,7 @@
 """Predict on new data: volumes of crops, P(mildew) of photos, or a per-fruit yield table of an RGB-D capture.
 
-    gv-predict --model best.ckpt|model.onnx|ransac SOURCE [SOURCE ...] [--out DIR]
+    gv-predict --model best.ckpt|model.onnx|ransac|pointnet2 SOURCE [SOURCE ...] [--out DIR]
+    gv-predict --model ensemble crops/   # the shipped regressor and the fitter, with error bars
     gv-predict --model ransac capture/ --boxes detections.csv [--truth truth.csv]   # an RGB-D capture
     gv-predict --model ensemble --calibration cal.json --member pointnet2=model.onnx crops/   # with error bars
 
@@ -29,7 +30,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="gv-predict", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--model", required=True, help="a .ckpt (gv-train), an .onnx (gv-export) or a fitter's name")
+    parser.add_argument(
+        "--model",
+        required=True,
+        help="a .ckpt (gv-train), an .onnx (gv-export), a fitter's name, 'pointnet2' (the shipped regressor) or "
+        "'ensemble' (without --calibration: the shipped one, fitter + shipped regressor)",
+    )
     parser.add_argument("sources", nargs="+", metavar="SOURCE", help="photos, crops, folders of them, or a capture")
     parser.add_argument("--out", help="folder for predictions.csv/.json (default runs/predict/<timestamp>)")
     crop = parser.add_mutually_exclusive_group()
@@ -47,7 +53,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument(
         "--calibration",
         metavar="FILE.json",
-        help="a gv-evaluate --calibrate file: each volume gets a std and a 90 %% interval (needed by --model ensemble)",
+        help="a gv-evaluate --calibrate file: each volume gets a std and a 90 %% interval (--model ensemble "
+        "without it: the shipped calibration)",
     )
     parser.add_argument("--calibration-method", metavar="NAME", help="which of the file's calibrations is --model's")
     parser.add_argument(
@@ -90,7 +97,10 @@ def _fitter_options(args) -> dict:
     options = ransac_options(args)
     if options.get("segment") is True:  # the default, not a choice: leave it to the calibration or the fitter
         del options["segment"]
-    if options and Path(args.model).suffix.lower() in (".ckpt", ".pt", ".pth", ".onnx"):
+    from greenhouse_vision.resources import SHIPPED_MODELS
+
+    trained = Path(args.model).suffix.lower() in (".ckpt", ".pt", ".pth", ".onnx") or args.model in SHIPPED_MODELS
+    if options and trained:
         flags = ", ".join("--" + name.replace("_", "-") for name in options)
         raise ValueError(f"{flags}: settings of the ransac fitter, not of {args.model} (use --model ransac|ensemble)")
     return options
@@ -341,12 +351,24 @@ def main(argv=None) -> int:
                 f"{shaped[0].resize} into the network's square (--tiles N classifies tiles of each at a finer scale)"
             )
     if model.task == "volume":
-        found = sum(r.found for r in results)
-        print(f"\n{found} of {len(results)} crops with a volume")
+        fruit = [r for r in results if r.reference_diameter_mm is None]
+        print(f"\n{sum(r.found for r in fruit)} of {len(fruit)} crops with a volume")
+        if len(fruit) < len(results):  # reference balls: the capture's depth scale
+            from greenhouse_vision.api import capture_scale
+            from greenhouse_vision.models.fitter.sphere import describe_scale
+
+            scale = capture_scale(results)
+            print(describe_scale(scale))
+            (out / "reference.json").write_text(json.dumps(scale, indent=2))
+            written += (out / "reference.json",)
     if captures:
         from greenhouse_vision.trainers.yield_report import write_yield, yield_markdown, yield_report
 
-        captured = [r for r in results if any(Path(r.source).is_relative_to(c) for c in captures)]
+        captured = [
+            r
+            for r in results
+            if r.reference_diameter_mm is None and any(Path(r.source).is_relative_to(c) for c in captures)
+        ]  # fruit only: a reference ball is not yield
         rows = _yield_rows(captured, Path(args.model).stem)
         report = yield_report(rows)
         print(yield_markdown(report))

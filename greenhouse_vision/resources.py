@@ -1,7 +1,8 @@
-"""The configs shipped with the package, found by name from any folder (torch-free).
+"""The configs and weights shipped with the package, found by name from any folder (torch-free).
 
 ``find_config("volume/pointnet2")``, ``find_config("volume/pointnet2.yaml")`` and a path to an existing file all
 work; a name that matches nothing raises ``FileNotFoundError`` listing the shipped configs and the closest ones.
+``shipped("pointnet2", "onnx")`` is a shipped model's file (``weights/``: made by ``make weights``, with its card).
 """
 
 from __future__ import annotations
@@ -10,7 +11,10 @@ import difflib
 import importlib.util
 from pathlib import Path
 
-__all__ = ["config_dir", "file_sha256", "find_config", "list_configs"]
+__all__ = ["SHIPPED_MODELS", "config_dir", "file_sha256", "find_config", "list_configs", "shipped", "weights_dir"]
+
+SHIPPED_MODELS = ("pointnet2",)  # trained models that ship as package data (weights/, `make weights`)
+_SHIPPED_FILES = {"ckpt": "{}.ckpt", "onnx": "{}.onnx", "calibration": "calibration.json", "card": "MODEL_CARD.md"}
 
 
 def file_sha256(path: str | Path) -> str:
@@ -58,3 +62,26 @@ def find_config(name: str | Path, group: str | None = None) -> Path:
     close = difflib.get_close_matches(candidates[-1], shipped, n=3, cutoff=0.5)
     hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else ""
     raise FileNotFoundError(f"config {str(name)!r} is neither a file nor a shipped config{hint} (shipped: {shipped})")
+
+
+def weights_dir() -> Path:
+    """The folder of the shipped weights, their calibration and model card (``greenhouse_vision/weights``)."""
+    return Path(__file__).resolve().parent / "weights"
+
+
+def shipped(name: str, kind: str) -> Path:
+    """A shipped model's file: ``kind`` ``"ckpt"`` (torch), ``"onnx"`` (the torch-free runtime), ``"calibration"``
+    (the calibration file of its ensemble with the fitter) or ``"card"`` (its model card).
+
+    Raises:
+        ValueError: an unknown name or kind. FileNotFoundError: a name that ships, whose file is missing (a source
+            tree where ``make weights`` has not run, or a broken install).
+    """
+    if name not in SHIPPED_MODELS:
+        raise ValueError(f"no shipped model {name!r}; shipped: {list(SHIPPED_MODELS)}")
+    if kind not in _SHIPPED_FILES:
+        raise ValueError(f"unknown shipped file kind {kind!r}; valid: {list(_SHIPPED_FILES)}")
+    path = weights_dir() / _SHIPPED_FILES[kind].format(name)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: `make weights` makes the shipped {name} files")
+    return path
