@@ -8,7 +8,7 @@ RUN ?= runs/volume/pointnet2/latest
 PYTEST_ARGS ?=
 
 .PHONY: all train train-mildew compare compare-all test test-all bench bench-deploy tensorboard study system-deps \
-	check-system-deps mutation clean
+	check-system-deps mutation clean weights
 
 all: test
 
@@ -48,6 +48,12 @@ compare-all: $(STAMP)
 		--json runs/compare_all_noisy_segment.json --csv runs/compare_all_noisy_segment.csv
 
 # The CPU-friendly mildew classifier on the embedded synthetic leaves.
+# The shipped regressor (greenhouse_vision/weights/): the `make train` recipe from scratch, then its slim checkpoint,
+# ONNX export, README's calibration with the fitter, the figures and the model card (about 25 min on 2 cores).
+weights: $(STAMP)
+	$(PY) train.py --config configs/volume/pointnet2.yaml
+	$(PY) scripts/make_weights.py --run runs/volume/pointnet2/latest
+
 train-mildew: $(STAMP)
 	$(PY) train.py --config configs/mildew/quick.yaml
 

@@ -403,6 +403,7 @@ def export_onnx(exportable: Exportable, out: str | Path, opset: int = 18, export
     written = max((o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")), default=opset)
     if written != opset:
         warnings.warn(f"asked for opset {opset}; the {used} exporter wrote opset {written}", stacklevel=2)
+    _strip_node_metadata(proto.graph)  # the exporter's per-node stack traces: over half the file, of no use to a robot
     del proto.metadata_props[:]
     for key, value in meta.encode(exportable.metadata | {"exporter": used, "opset": written}).items():
         proto.metadata_props.add(key=key, value=value)
@@ -410,6 +411,18 @@ def export_onnx(exportable: Exportable, out: str | Path, opset: int = 18, export
     onnx.checker.check_model(str(out), full_check=True)
     nodes = len(proto.graph.node) + sum(len(f.node) for f in proto.functions)
     return ExportResult(out, used, time.perf_counter() - start, nodes, out.stat().st_size, reason)
+
+
+def _strip_node_metadata(graph) -> None:
+    """Drop every node's ``metadata_props`` (the dynamo exporter's source locations and stack traces), in
+    subgraphs too; the model's own metadata is set after."""
+    for node in graph.node:
+        del node.metadata_props[:]
+        for attribute in node.attribute:
+            if attribute.HasField("g"):
+                _strip_node_metadata(attribute.g)
+            for subgraph in attribute.graphs:
+                _strip_node_metadata(subgraph)
 
 
 def _export_dynamo(exportable: Exportable, out: Path, opset: int) -> None:

@@ -52,6 +52,9 @@ def test_wheel_holds_one_top_level_name_and_the_configs(wheel):
         "greenhouse_vision/export/runtime.py",
         "greenhouse_vision/configs/volume/pointnet2.yaml",
         "greenhouse_vision/configs/profiles/robot_laptop.yaml",
+        *(f"greenhouse_vision/weights/{f}" for f in ("pointnet2.ckpt", "pointnet2.onnx", "calibration.json")),
+        "greenhouse_vision/weights/MODEL_CARD.md",
+        "greenhouse_vision/weights/card.json",
     ):
         assert needed in names, needed
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
@@ -102,8 +105,10 @@ def test_wheel_install_works_beside_foreign_top_level_packages(wheel, tmp_path):
         "u = np.random.default_rng(0).normal(size=(300, 3))\n"
         "crop = 0.03 * u / np.linalg.norm(u, axis=1, keepdims=True) + [0, 0, 1.0]\n"
         "result = load('ransac').predict(crop)[0]\n"
+        "shipped = load('pointnet2', threads=1)\n"
         "print(json.dumps({'datasets': datasets.NAME, 'models': models.NAME, 'runtime': runtime.__file__,\n"
-        "    'volume_cm3': result.volume_cm3,\n"
+        "    'volume_cm3': result.volume_cm3, 'shipped': shipped.name,\n"
+        "    'shipped_cm3': shipped.predict(crop)[0].volume_cm3,\n"
         "    'config': str(find_config('volume/pointnet2')), 'gv_models': gv_models.__file__,\n"
         "    'fitters': gv_models.list_models('fitter')}))\n"
     )
@@ -111,7 +116,8 @@ def test_wheel_install_works_beside_foreign_top_level_packages(wheel, tmp_path):
     assert result.returncode == 0, result.stderr
     found = json.loads(result.stdout)
     assert found["datasets"] == "stand-in datasets" and found["models"] == "stand-in models"
-    for key in ("runtime", "config", "gv_models"):
+    for key in ("runtime", "config", "gv_models", "shipped"):
         assert found[key].startswith(venv_site), (key, found[key])
     assert "ransac" in found["fitters"]
     assert found["volume_cm3"] == pytest.approx(4 / 3 * 3.141592653589793 * 3.0**3, rel=1e-6)  # the three-line API
+    assert found["shipped"].endswith("weights/pointnet2.onnx") and found["shipped_cm3"] > 0  # no path, no training
