@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime
 
+from greenhouse_vision.domain import crop_domain
 from greenhouse_vision.export.metadata import decode
 from greenhouse_vision.models.fitter import SoftRansacNumpy
 from greenhouse_vision.preprocess import (
@@ -229,13 +230,17 @@ class VolumeEstimator(OnnxModel):
 
     def intervals(self, points, mask=None) -> dict[str, np.ndarray]:
         """`predict` with the file's calibration: per crop ``volume`` (m³, the model's), ``calibrated`` (the
-        bias-corrected volume), ``std`` (its std) and ``lower`` / ``upper`` (the 90 % interval), all m³."""
+        bias-corrected volume), ``std`` (its std) and ``lower`` / ``upper`` (the 90 % interval), all m³, widened
+        outside the calibration's domain, and ``outside``: per crop why it lies outside (empty inside)."""
         if self.calibration is None:
             raise ValueError(f"{self.path} carries no calibration: export it with gv-export onnx --calibration FILE")
         crops = _as_crops(points, mask)
         out = self.outputs(crops)
-        bounds = calibrated_intervals(self.calibration, out["volume"], feature_table(regressor_features(crops, out)))
-        return {"volume": out["volume"]} | {k: bounds[k] for k in ("calibrated", "std", "lower", "upper")}
+        domain = feature_table([crop_domain(c) for c in crops]) if self.calibration.domain else None
+        features = feature_table(regressor_features(crops, out))
+        bounds = calibrated_intervals(self.calibration, out["volume"], features, domain)
+        chosen = {k: bounds[k] for k in ("calibrated", "std", "lower", "upper")}
+        return {"volume": out["volume"]} | chosen | {"outside": self.calibration.outside(domain, len(crops))}
 
     def outputs(self, points, mask=None) -> dict[str, np.ndarray]:
         """`predict`'s crops → every output of `infer`, in batches, as float64 arrays (``volume`` in m³; a hybrid's

@@ -60,6 +60,8 @@ class VolumeResult:
     reference_diameter_mm: float | None = None
     fitted_diameter_mm: float | None = None
     reference_scale: float | None = None
+    # with a calibration that records its crops' domain: why this crop lies outside it (its interval is widened)
+    outside: str | None = None
 
     def to_dict(self) -> dict:
         row = asdict(self)
@@ -103,15 +105,28 @@ class _Volumes:
     intervals: list | None = None
 
 
-def _calibrated(calibration, out: _Volumes, crops) -> dict[str, np.ndarray]:
-    """``calibration`` on ``out``: `uncertainty.intervals` (m³, NaN where nothing was found)."""
+def _domain_table(crops) -> dict[str, np.ndarray]:
+    """The crops' `greenhouse_vision.domain.crop_domain`, name → ``(B,)``."""
+    from greenhouse_vision.domain import crop_domain
+    from greenhouse_vision.uncertainty import feature_table
+
+    return feature_table([crop_domain(crop) for crop in crops])
+
+
+def _calibrated(calibration, out: _Volumes, crops, domain=None) -> dict[str, np.ndarray]:
+    """``calibration`` on ``out``: `uncertainty.intervals` (m³, NaN where nothing was found), widened outside its
+    domain, with ``outside``: each crop's reasons."""
     from greenhouse_vision.uncertainty import crop_features, feature_table, intervals
 
     rows = out.features or [crop_features(crop, float(v)) for crop, v in zip(crops, out.volume)]
     table = feature_table(rows)
     if not np.asarray(out.found).any():  # no crop got a fit, so none has a fit's features: no interval for any
         table |= {name: np.full(len(rows), np.nan) for name in calibration.missing(table)}
-    return intervals(calibration, np.where(out.found, out.volume, np.nan), table)
+    if domain is None and calibration.domain:
+        domain = _domain_table(crops)
+    bounds = intervals(calibration, np.where(out.found, out.volume, np.nan), table, domain)
+    bounds["outside"] = calibration.outside(domain, len(rows))
+    return bounds
 
 
 def _interval_dicts(bounds: dict[str, np.ndarray], volume, flag_width: float) -> list[dict | None]:
@@ -129,6 +144,7 @@ def _interval_dicts(bounds: dict[str, np.ndarray], volume, flag_width: float) ->
                 "lower_cm3": cm3["lower"],
                 "upper_cm3": cm3["upper"],
                 "flagged": bool(cm3["upper"] - cm3["lower"] > flag_width * float(v) * 1e6),
+                "outside": "; ".join((bounds.get("outside") or [[]] * len(volume))[i]) or None,
             }
         )
     return out
@@ -651,8 +667,9 @@ class _EnsembleModel(Model):
         with ThreadPoolExecutor(max_workers=len(self.members)) as pool:
             outputs = list(pool.map(lambda model: model._volumes(crops), self.members.values()))
         centers, sigmas = [], []
+        domain = _domain_table(crops)
         for model, out in zip(self.members.values(), outputs):
-            member = _calibrated(model.calibration, out, crops)
+            member = _calibrated(model.calibration, out, crops, domain)
             centers.append(member["log_center"])
             sigmas.append(member["sigma"])
         centers, sigmas = np.stack(centers, 1), np.stack(sigmas, 1)
@@ -660,7 +677,8 @@ class _EnsembleModel(Model):
         count = np.isfinite(centers).sum(1)
         base = [crop_features(crop, float("nan")) for crop in crops]
         table = {k: np.array([b[k] for b in base]) for k in ("log_distance", "log_points")}
-        own = _in_m3(self.calibration.predict(center, ensemble_features(sigma, spread, count, table)))
+        own = _in_m3(self.calibration.predict(center, ensemble_features(sigma, spread, count, table), domain))
+        own["outside"] = self.calibration.outside(domain, len(crops))
         volume = own["calibrated"]  # m³: the ensemble's calibrated centre
         found = count > 0
         intervals = _interval_dicts(own, volume, self.flag_width)

@@ -183,7 +183,9 @@ class Calibration:
         intercept + weights of ``log σ`` on the features and then their squares. lower, upper: the standardised
         residual's conformal quantiles, one per distance bin. bins: the bins' inner edges in metres (the crop's
         median depth, from ``log_distance``; empty: one bin).
-        count: calibration crops. coverage: the intervals' nominal coverage.
+        count: calibration crops. coverage: the intervals' nominal coverage. domain: each domain feature's range
+        over the calibration crops (`greenhouse_vision.domain`): a crop outside it is told so and its interval
+        widens (``predict(..., domain=...)``, `outside`).
     """
 
     method: str
@@ -200,10 +202,10 @@ class Calibration:
     high: list[float] = field(default_factory=list)
     coverage: float = COVERAGE
     report: dict = field(default_factory=dict)
+    domain: dict = field(default_factory=dict)
 
-    def _design(self, features: Mapping[str, np.ndarray]) -> np.ndarray:
+    def _design(self, features: Mapping[str, np.ndarray], size: int) -> np.ndarray:
         columns = [np.asarray(features[name], dtype=np.float64) for name in self.features]
-        size = len(next(iter(features.values()))) if features else 0
         x = np.stack(columns, -1) if columns else np.zeros((size, 0))
         if self.low:  # no extrapolation: a feature beyond the calibration split's range is held at its edge
             x = np.clip(x, np.asarray(self.low), np.asarray(self.high))
@@ -214,26 +216,50 @@ class Calibration:
         """The features this calibration reads that ``features`` lacks."""
         return [name for name in self.features if name not in features]
 
-    def predict(self, log_volume: np.ndarray, features: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def predict(
+        self, log_volume: np.ndarray, features: Mapping[str, np.ndarray], domain: Mapping[str, np.ndarray] | None = None
+    ) -> dict[str, np.ndarray]:
         """Per estimate (``log_volume``: natural log of the method's volume in any unit): ``log_center`` (the
         bias-corrected log-volume, same unit), ``sigma`` (the calibrated std of the log-volume) and the interval
-        ``log_lower``, ``log_upper`` for the true log-volume at `coverage`. NaN where a feature is NaN."""
+        ``log_lower``, ``log_upper`` for the true log-volume at `coverage`. NaN where a feature is NaN. With the
+        crops' ``domain`` (`greenhouse_vision.domain.crop_domain` per feature, ``(M,)`` each), σ and the interval
+        of a crop outside the calibration's domain widen by `greenhouse_vision.domain.assess`'s factor
+        (``widen``, 1 inside)."""
         missing = self.missing(features)
         if missing:
             raise ValueError(f"calibration of {self.method!r} needs features {missing}; given {sorted(features)}")
         log_volume = np.asarray(log_volume, dtype=np.float64)
-        x = self._design(features)
+        x = self._design(features, len(log_volume))
         center = log_volume - x @ np.asarray(self.location)
         sigma = np.exp(_quadratic(x) @ np.asarray(self.log_scale))
         group = _group(features, self.bins, len(center))
         lower, upper = np.asarray(self.lower)[group], np.asarray(self.upper)[group]
         width = (upper - lower) / (2 * _quantile_z(self.coverage))
+        widen = self.widening(domain, len(center))
+        sigma = sigma * widen
         return {
             "log_center": center,
             "sigma": sigma * width,
             "log_lower": center - upper * sigma,
             "log_upper": center - lower * sigma,
+            "widen": widen,
         }
+
+    def _assessed(self, domain: Mapping[str, np.ndarray] | None, size: int) -> list[tuple[float, list[str]]]:
+        from greenhouse_vision.domain import assess
+
+        if not self.domain or not domain:
+            return [(1.0, [])] * size
+        rows = [{k: float(np.asarray(v, dtype=np.float64)[i]) for k, v in domain.items()} for i in range(size)]
+        return [assess(row, self.domain) for row in rows]
+
+    def widening(self, domain: Mapping[str, np.ndarray] | None, size: int) -> np.ndarray:
+        """``(M,)`` the factor each crop's interval widens by outside the calibration's domain (1 inside)."""
+        return np.array([w for w, _ in self._assessed(domain, size)], dtype=np.float64).reshape(size)
+
+    def outside(self, domain: Mapping[str, np.ndarray] | None, size: int) -> list[list[str]]:
+        """Per crop, a sentence per domain feature outside the calibration's range (empty inside)."""
+        return [reasons for _, reasons in self._assessed(domain, size)]
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -269,6 +295,18 @@ class Calibration:
                     return f"{key}[{index}] is {value!r}: every value must be a finite number"
                 if key == "scale" and value <= 0:
                     return f"scale[{index}] is {value!r}: feature scales must be positive"
+        for name, bounds in self.domain.items():
+            from greenhouse_vision.domain import DOMAIN_FEATURES
+
+            if name not in DOMAIN_FEATURES:
+                return f"domain.{name} is not a domain feature (valid: {list(DOMAIN_FEATURES)})"
+            ok = isinstance(bounds, (list, tuple)) and len(bounds) == 2
+            if (
+                not ok
+                or not all(isinstance(b, (int, float)) and math.isfinite(b) for b in bounds)
+                or bounds[0] > bounds[1]
+            ):
+                return f"domain.{name} is {bounds!r}: a range [low, high] of finite numbers"
         if not (isinstance(self.coverage, (int, float)) and 0 < self.coverage < 1):
             return f"coverage is {self.coverage!r}: it must lie in (0, 1)"
         if not isinstance(self.count, int) or self.count < 1:
@@ -307,6 +345,7 @@ def fit_calibration(
     ridge: float = 1.0,
     min_count: int = 30,
     bins: Sequence[float] = DISTANCE_BINS,
+    domain: Mapping[str, np.ndarray] | None = None,
 ) -> Calibration:
     """Learn ``method``'s error model from estimates with known truth (rows with a NaN anywhere are left out).
 
@@ -324,6 +363,8 @@ def fit_calibration(
         bins: inner edges (metres, the crop's median depth) of the distance bins that get their own conformal
             quantiles ("Mondrian" conformal prediction: the coverage holds in each bin, not only on average);
             one set for all when any bin has fewer than ``min_count`` crops or ``log_distance`` is not a feature.
+        domain: the crops' domain features (`greenhouse_vision.domain.crop_domain`, ``(M,)`` each): their ranges
+            over the calibration crops become the calibration's `domain`.
     """
     if location not in LOCATIONS:
         raise ValueError(f"unknown location model {location!r}; valid: {list(LOCATIONS)}")
@@ -382,6 +423,12 @@ def fit_calibration(
         high=x.max(0).tolist(),
         coverage=coverage,
     )
+    if domain:
+        from greenhouse_vision.domain import domain_ranges
+
+        kept = np.flatnonzero(keep)
+        columns = {k: np.asarray(v, dtype=np.float64)[kept] for k, v in domain.items()}
+        calibration.domain = domain_ranges([{k: float(v[j]) for k, v in columns.items()} for j in range(len(kept))])
     predicted = calibration.predict(log_predicted[keep], {n: x[:, i] for i, n in enumerate(names)})
     inside = (predicted["log_lower"] <= log_true[keep]) & (log_true[keep] <= predicted["log_upper"])
     calibration.report = {
@@ -545,14 +592,19 @@ def feature_table(rows: Sequence[Mapping[str, float]]) -> dict[str, np.ndarray]:
     return {name: np.array([row.get(name, np.nan) for row in rows], dtype=np.float64) for name in names}
 
 
-def intervals(calibration: Calibration, volume: np.ndarray, features: Mapping[str, np.ndarray]) -> dict:
+def intervals(
+    calibration: Calibration,
+    volume: np.ndarray,
+    features: Mapping[str, np.ndarray],
+    domain: Mapping[str, np.ndarray] | None = None,
+) -> dict:
     """``calibration`` applied to volumes in m³ (NaN or ≤ 0 where nothing was found) → ``calibrated`` (the
     bias-corrected volume), ``std`` (its lognormal std), ``lower`` / ``upper`` (the interval), all ``(B,)`` m³, NaN
-    where there is no volume."""
+    where there is no volume; widened outside the calibration's domain with the crops' ``domain``."""
     volume = np.asarray(volume, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         log_volume = np.log(np.where(volume > 0, volume, np.nan) * 1e6)
-    return _in_m3(calibration.predict(log_volume, features))
+    return _in_m3(calibration.predict(log_volume, features, domain))
 
 
 def _in_m3(predicted: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:

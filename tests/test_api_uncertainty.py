@@ -64,12 +64,16 @@ def test_the_ensemble_through_load_matches_gv_evaluate(setup):
         assert math.isclose(result.calibrated_cm3, result.volume_cm3)  # the ensemble reports its calibrated centre
 
 
-def test_uncalibrated_models_give_no_error_bar_and_bad_calibrations_are_refused(setup, tmp_path):
+def test_uncalibrated_models_give_no_error_bar_and_bad_calibrations_are_refused(setup, tmp_path, monkeypatch):
     path, crops, _ = setup
     (result,) = load("ransac", num_hypotheses=200).predict(crops[0].points)
     assert result.volume_std_cm3 is None and result.lower_cm3 is None
-    with pytest.raises(ValueError, match=r"calibration=FILE"):
+    import greenhouse_vision.resources as resources
+
+    monkeypatch.setattr(resources, "weights_dir", lambda: tmp_path / "no-weights")  # an install without them
+    with pytest.raises(ValueError, match=r"calibration=FILE.*make weights"):
         load(ENSEMBLE)
+    monkeypatch.undo()
     with pytest.raises(ValueError, match=r"has no calibration 'pointnet2'; it has \['direct', 'ensemble', 'ransac'\]"):
         load("ransac", calibration=path, method="pointnet2")
     with pytest.raises(ValueError, match=r"name one \(method\)"):

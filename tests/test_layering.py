@@ -10,6 +10,7 @@ LAYERS = {
     "greenhouse_vision.preprocess": 0,
     "greenhouse_vision.resources": 0,
     "greenhouse_vision.uncertainty": 0,
+    "greenhouse_vision.domain": 0,
     # the hard fitter: numpy, under everything that fits (the torch-free runtime imports it)
     "greenhouse_vision.models.fitter": 0,
     "greenhouse_vision.models.ops": 1,

@@ -48,6 +48,12 @@ def _features(rows: list[dict], ignore: Sequence[str] = ()) -> dict[str, np.ndar
     return {n[2:]: np.array([r.get(n, math.nan) for r in rows], dtype=np.float64) for n in names}
 
 
+def _domain(rows: list[dict]) -> dict[str, np.ndarray]:
+    """The rows' crop domains (their ``d_*`` keys, `greenhouse_vision.domain.crop_domain`), name → ``(M,)``."""
+    names = dict.fromkeys(k for r in rows for k in r if k.startswith("d_"))
+    return {n[2:]: np.array([r.get(n, math.nan) for r in rows], dtype=np.float64) for n in names}
+
+
 def _logs(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     predicted = np.array([r["volume_cm3"] if r["found"] else math.nan for r in rows], dtype=np.float64)
     true = np.array([r["true_volume_cm3"] for r in rows], dtype=np.float64)
@@ -91,7 +97,9 @@ def calibrate(
         log_predicted, log_true = _logs(mine)
         try:
             features = _features(mine, ignore)
-            calibrations[method] = fit_calibration(method, log_predicted, log_true, features, coverage, location)
+            calibrations[method] = fit_calibration(
+                method, log_predicted, log_true, features, coverage, location, domain=_domain(mine)
+            )
         except ValueError as error:  # one method with too few answers does not stop the others
             problems.append(str(error))
             log.warning("not calibrated: %s", error)
@@ -107,7 +115,10 @@ def calibrate(
             correlation = member_correlation(centers, sigmas, np.log(true))
         center, sigma, spread, count, base, true = _combined(table, members, correlation)
         features = ensemble_features(sigma, spread, count, base)
-        calibration = fit_calibration(ENSEMBLE, center, np.log(true), features, coverage, location="constant")
+        domain = _domain([table[k]["base"] for k in sorted(table)])
+        calibration = fit_calibration(
+            ENSEMBLE, center, np.log(true), features, coverage, location="constant", domain=domain
+        )
         calibration.report["members"] = members
         if correlation is not None:
             calibration.report["correlation"] = np.round(correlation, 6).tolist()
@@ -126,6 +137,7 @@ def _cross_fitted(rows: list[dict], coverage: float, location: str, folds: int, 
         subset = {n: v[train] for n, v in features.items()}
         calibration = fit_calibration("fold", log_predicted[train], log_true[train], subset, coverage, location)
         predicted = _predict(calibration, log_predicted[test], {n: v[test] for n, v in features.items()})
+        predicted.pop("outside")
         for j, i in enumerate(test):
             out[i] = {key: float(value[j]) for key, value in predicted.items()}
     return out
@@ -135,11 +147,13 @@ def _crop_key(row: dict) -> int:
     return int(row["index"])
 
 
-def _predict(calibration: Calibration, log_predicted, features) -> dict[str, np.ndarray]:
+def _predict(calibration: Calibration, log_predicted, features, domain=None) -> dict[str, np.ndarray]:
     missing = calibration.missing(features)
     size = len(log_predicted)
     features = {**features, **{m: np.full(size, np.nan) for m in missing}}
-    return calibration.predict(log_predicted, features)
+    predicted = calibration.predict(log_predicted, features, domain)
+    predicted["outside"] = calibration.outside(domain, size)
+    return predicted
 
 
 def _member_table(grouped: dict[str, list[dict]], predictions: dict[str, list[dict]]) -> dict[int, dict]:
@@ -184,7 +198,7 @@ def apply_calibrations(rows: list[dict], calibrations: dict[str, Calibration], f
         if method not in calibrations or method == ENSEMBLE:
             continue
         log_predicted, _ = _logs(mine)
-        predicted = _predict(calibrations[method], log_predicted, _features(mine))
+        predicted = _predict(calibrations[method], log_predicted, _features(mine), _domain(mine))
         for i, row in enumerate(mine):
             _interval_columns(row, {k: v[i] for k, v in predicted.items()}, flag_width)
 
@@ -204,6 +218,8 @@ def _interval_columns(row: dict, predicted: dict, flag_width: float) -> None:
             "upper_cm3": upper if ok else math.nan,
             "covered": (lower <= true <= upper) if ok and math.isfinite(true) else None,
             "flagged": ((upper - lower) > flag_width * volume) if ok else None,
+            # outside the calibration's domain: why (its interval is widened there), or None
+            "outside": "; ".join(predicted.get("outside") or []) or None,
         }
     )
 
@@ -226,12 +242,15 @@ def ensemble_rows(rows: list[dict], calibrations: dict[str, Calibration], flag_w
     for method in members:
         mine = grouped[method]
         log_predicted, _ = _logs(mine)
-        predicted = _predict(calibrations[method], log_predicted, _features(mine))
+        predicted = _predict(calibrations[method], log_predicted, _features(mine), _domain(mine))
+        predicted.pop("outside")
         predictions[method] = [{k: float(v[i]) for k, v in predicted.items()} for i in range(len(mine))]
     table = _member_table({m: grouped[m] for m in members}, predictions)
     correlation = calibrations[ENSEMBLE].report.get("correlation")  # absent: calibrated as independent
     center, sigma, spread, count, base, true = _combined(table, members, correlation)
-    own = _predict(calibrations[ENSEMBLE], center, ensemble_features(sigma, spread, count, base))
+    domain = _domain([table[k]["base"] for k in sorted(table)])
+    own = _predict(calibrations[ENSEMBLE], center, ensemble_features(sigma, spread, count, base), domain)
+    outside = own.pop("outside")
     seconds: dict[int, float] = {}  # each crop's members' time together
     for method in members:
         for row in grouped[method]:
@@ -256,8 +275,9 @@ def ensemble_rows(rows: list[dict], calibrations: dict[str, Calibration], flag_w
             "seconds": seconds[key],
             "reason": None if found else "no member method found a volume",
             "u_members": float(count[j]),
+            **{k: v for k, v in entry["base"].items() if k.startswith("d_")},
         }
-        _interval_columns(row, {k: float(v[j]) for k, v in own.items()}, flag_width)
+        _interval_columns(row, {**{k: float(v[j]) for k, v in own.items()}, "outside": outside[j]}, flag_width)
         out.append(row)
     return out
 

@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from greenhouse_vision.datasets.crops import Crop, collate_crops
 from greenhouse_vision.datasets.volume import torch_permutation
+from greenhouse_vision.domain import crop_domain
 from greenhouse_vision.models import EllipsoidFit, build_model, list_models
 from greenhouse_vision.models.ellipsoid import FIT_STATUS
 from greenhouse_vision.models.fitter import crop_seed as points_seed
@@ -164,7 +165,8 @@ def evaluate_crops(
 
     Row keys: index (the crop's position in ``crops``), file, method, fruit, num_points, found, volume_cm3,
     true_volume_cm3, rve, iou, num_inliers, inlier_precision, inlier_recall, seconds (the batch's time shared per
-    crop), reason (why nothing was found) and, for found crops, ``u_*``: `crop_features` (uncertainty features).
+    crop), reason (why nothing was found), ``d_*``: the crop's `greenhouse_vision.domain.crop_domain` and, for found
+    crops, ``u_*``: `crop_features` (uncertainty features).
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be ≥ 1, got {batch_size}")
@@ -187,6 +189,7 @@ def evaluate_crops(
         # each crop's randomness from (seed, the crop's own points): a fitter that takes per-cloud seeds gives a crop
         # the same fit at every batch size and position
         seeds = torch.tensor([crop_seed(c, seed) for c in chunk], dtype=torch.long)
+        domains = [{f"d_{k}": v for k, v in crop_domain(c.points).items()} for c in chunk]  # the crop, any method
         for name, method in methods.items():
             generator = torch.Generator().manual_seed(seed + start)
             extra = {"seeds": seeds} if _takes_seeds(method) else {}
@@ -197,7 +200,7 @@ def evaluate_crops(
             iou = _iou(fit, batch, seed + start)
             for i, crop in enumerate(chunk):
                 row = _row(crop, name, fit, i, iou[i], batch, has_labels[i], seconds)
-                rows.append({"index": position[id(crop)], **row})
+                rows.append({"index": position[id(crop)], **row, **domains[i]})
             bar.update(len(chunk))
     bar.close()
     return rows

@@ -19,9 +19,10 @@ a bias slope and σ features from 9 fruit fits those fruit (measured: it made th
   towards 1 with ``narrow_prior`` pseudo-fruit (too few fruit must not promise more than the base did).
 
 and the ensemble's: the members updated without each fruit give that fruit's ensemble estimate (cross-fitted, as
-`calibrate` makes the base); if a single member beats the ensemble on those held-out fruit, the ensemble becomes
-that member (``report["members"]``, with the base list kept as ``few_shot["base_members"]``), so a capture where
-one member fails does not drag the other down. Then the ensemble's own bias and width are updated as a member's.
+`calibrate` makes the base); if a single member beats the ensemble on those held-out fruit by more than twice the
+paired difference's standard error (a tie by chance does not count), the ensemble becomes that member
+(``report["members"]``, with the base list kept as ``few_shot["base_members"]``), so a capture where one member
+fails does not drag the other down. Then the ensemble's own bias and width are updated as a member's.
 
 Both stay a `Calibration` (the bias adds to ``location[0]``, ``log k`` to ``log_scale[0]``): the runtime, `load`,
 gv-predict and the ONNX metadata read a few-shot file as any other. ``report["few_shot"]`` records what was done.
@@ -36,10 +37,12 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from greenhouse_vision.domain import domain_ranges, merge_ranges
 from greenhouse_vision.trainers.calibration import (
     ENSEMBLE,
     _by_method,
     _crop_key,
+    _domain,
     _features,
     _logs,
     _predict,
@@ -134,18 +137,26 @@ def _z(coverage: float) -> float:
     return _quantile_z(coverage)
 
 
-def _moved(calibration: Calibration, update: Mapping, report: Mapping) -> Calibration:
-    """``calibration`` with ``update``'s bias and width folded into its intercepts (see the module docstring)."""
+def _moved(calibration: Calibration, update: Mapping, report: Mapping, rows: list[dict]) -> Calibration:
+    """``calibration`` with ``update``'s bias and width folded into its intercepts (see the module docstring), and
+    its domain grown to hold the measured crops (``rows``)."""
     out = copy.deepcopy(calibration)
     out.location[0] += update["bias"]
     out.log_scale[0] += math.log(update["width"])
     out.report = {**out.report, **report}
+    if out.domain:
+        domain = _domain(rows)
+        measured = domain_ranges([{k: float(v[i]) for k, v in domain.items()} for i in range(len(rows))], (0, 1))
+        out.domain = merge_ranges(out.domain, measured)
     return out
 
 
 def _member_outputs(calibration: Calibration, rows: list[dict]) -> dict[str, np.ndarray]:
+    """The base calibration's outputs on the measured crops, not widened outside its domain: the update takes these
+    crops into its domain (`_moved`), so it is measured against the intervals it will apply to them."""
     log_predicted, log_true = _logs(rows)
     predicted = _predict(calibration, log_predicted, _features(rows))
+    predicted.pop("outside")
     return {**predicted, "log_true": log_true}
 
 
@@ -200,7 +211,8 @@ def few_shot(
     for method in members:
         everything = np.ones(len(grouped[method]), dtype=bool)
         update = _update_member(base[method], outputs[method], fruit[method], everything, (prior_bias, narrow_prior))
-        out[method] = _moved(base[method], update, {"few_shot": {**update, "base_count": base[method].count}})
+        report = {"few_shot": {**update, "base_count": base[method].count}}
+        out[method] = _moved(base[method], update, report, grouped[method])
     if ENSEMBLE in base:
         wanted = base[ENSEMBLE].report["members"]
         absent = [m for m in wanted if m not in grouped]
@@ -250,6 +262,7 @@ def _ensemble_outputs(calibration: Calibration, table, members: Sequence[str], c
     }
     features = ensemble_features(sigma, spread, np.isfinite(centers).sum(1), base)
     predicted = _predict(calibration, center, features)
+    predicted.pop("outside")
     true = np.array([r["true_volume_cm3"] for r in rows], dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         predicted["log_true"] = np.log(np.where(true > 0, true, np.nan))
@@ -262,11 +275,20 @@ def _entry(entry, key: str) -> float:
     return entry[key] if entry is not None and entry["found"] else math.nan
 
 
-def _fruit_error(center: np.ndarray, log_true: np.ndarray, fruit: Sequence[str]) -> float:
-    """Mean over fruit of the mean relative volume error of its crops (a crop without an answer counts as 1)."""
+def _fruit_errors(center: np.ndarray, log_true: np.ndarray, fruit: Sequence[str]) -> np.ndarray:
+    """Per fruit (sorted by name), the mean relative volume error of its crops (a crop without an answer: 1)."""
     error = np.where(np.isfinite(center), np.minimum(np.abs(np.expm1(center - log_true)), 1.0), 1.0)
     names, index = np.unique(np.asarray(fruit, dtype=object).astype(str), return_inverse=True)
-    return float(_fruit_means(error, index, len(names)).mean())
+    return _fruit_means(error, index, len(names))
+
+
+def _clearly_better(member: np.ndarray, ensemble: np.ndarray) -> bool:
+    """Whether a member's per-fruit errors beat the ensemble's by more than twice their paired difference's
+    standard error (one-sided, ≈ 97.5 %): on 20 fruit a tie by chance must not hand the ensemble to one member."""
+    difference = ensemble - member
+    if len(difference) < 2:
+        return False
+    return bool(difference.mean() > 2 * difference.std(ddof=1) / math.sqrt(len(difference)))
 
 
 def _few_shot_ensemble(base, grouped, outputs, fruit, wanted, prior_bias, narrow_prior) -> Calibration:
@@ -274,10 +296,12 @@ def _few_shot_ensemble(base, grouped, outputs, fruit, wanted, prior_bias, narrow
     correlation = calibration.report.get("correlation")
     table = _held_out(base, grouped, outputs, fruit, wanted, (prior_bias, narrow_prior))
     held = _ensemble_outputs(calibration, table, wanted, correlation)
-    errors = {ENSEMBLE: _fruit_error(held["log_center"], held["log_true"], held["fruit"])}
+    per_fruit = {ENSEMBLE: _fruit_errors(held["log_center"], held["log_true"], held["fruit"])}
     for k, method in enumerate(wanted):
-        errors[method] = _fruit_error(held["members"][:, k], held["log_true"], held["fruit"])
-    best = min(errors, key=errors.get)
+        per_fruit[method] = _fruit_errors(held["members"][:, k], held["log_true"], held["fruit"])
+    errors = {name: float(values.mean()) for name, values in per_fruit.items()}
+    better = [m for m in wanted if _clearly_better(per_fruit[m], per_fruit[ENSEMBLE])]
+    best = min(better, key=errors.get) if better else ENSEMBLE
     members = list(wanted) if best == ENSEMBLE else [best]
     report = {k: v for k, v in calibration.report.items() if k not in ("members", "correlation")}
     report["members"] = members
@@ -286,7 +310,7 @@ def _few_shot_ensemble(base, grouped, outputs, fruit, wanted, prior_bias, narrow
         report["correlation"] = np.asarray(correlation)[np.ix_(keep, keep)].round(6).tolist()
     if members != list(wanted):
         log.warning(
-            "few-shot: on held-out fruit %s alone (%.3f) beats the ensemble (%.3f): the ensemble is now %s",
+            "few-shot: on held-out fruit %s alone (%.3f) clearly beats the ensemble (%.3f): the ensemble is now %s",
             best, errors[best], errors[ENSEMBLE], best,
         )  # fmt: skip
         held = _ensemble_outputs(calibration, table, members, report.get("correlation"))
@@ -295,4 +319,4 @@ def _few_shot_ensemble(base, grouped, outputs, fruit, wanted, prior_bias, narrow
         calibration.coverage, prior_bias, narrow_prior,
     )  # fmt: skip
     info = {**update, "base_count": calibration.count, "base_members": list(wanted), "held_out_error": errors}
-    return _moved(calibration, update, {**report, "few_shot": info})
+    return _moved(calibration, update, {**report, "few_shot": info}, [r for m in wanted for r in grouped[m]])

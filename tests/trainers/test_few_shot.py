@@ -16,7 +16,7 @@ from greenhouse_vision.trainers.calibration import (
     ensemble_rows,
     uncertainty_summary,
 )
-from greenhouse_vision.trainers.few_shot import PRIOR_BIAS, few_shot, fruit_keys, shift
+from greenhouse_vision.trainers.few_shot import PRIOR_BIAS, _clearly_better, few_shot, fruit_keys, shift
 from greenhouse_vision.uncertainty import _quantile_z, load_calibrations, save_calibrations
 
 BASE = {"near": (-0.1, 0.08), "far": (0.0, 0.15)}  # method → (log bias, log σ) in the calibration's domain
@@ -148,27 +148,30 @@ def test_wider_errors_widen_the_intervals_and_a_narrowing_is_held_back():
             assert update["raw_width"] < update["width"] < 1.0  # shrunk towards the base's width
 
 
-def test_a_member_that_fails_on_the_new_camera_leaves_the_ensemble_to_the_other(base, caplog):
-    """far errs ×2.5 either way on this camera: its wider interval takes its weight, and where the held-out fruit
-    still say near alone does better, the ensemble becomes near (the rule: the lowest held-out error wins)."""
+def test_a_member_that_fails_on_the_new_camera_loses_its_weight(base, caplog):
+    """far errs ×2.5 either way on this camera: its interval grows to its errors, its weight goes with it, and the
+    ensemble stays as good as near alone on the other fruit. A single member takes the ensemble over only when the
+    held-out fruit say so clearly (`_clearly_better`)."""
     broken = {"near": (0.0, 0.08), "far": (0.0, 0.9)}
     test = _rows(200, 3, seed=97, domain=broken, shared=0.9, start=10_000)
-    chosen = []
-    for seed in range(6):
+    for seed in range(4):
         caplog.clear()
         with caplog.at_level(logging.WARNING):
             updated = few_shot(base, _rows(20, 3, seed=20 + seed, domain=broken, shared=0.9))
         report = updated[ENSEMBLE].report
-        errors = report["few_shot"]["held_out_error"]
-        best = min(errors, key=errors.get)
-        assert report["members"] == (["near", "far"] if best == ENSEMBLE else [best])
         assert report["few_shot"]["base_members"] == ["near", "far"]
-        assert ("beats the ensemble" in caplog.text) == (best != ENSEMBLE)
-        chosen.append(best)
+        assert ("clearly beats the ensemble" in caplog.text) == (report["members"] != ["near", "far"])
         after = _scores(updated, test)
         assert after[ENSEMBLE][0] <= 1.02 * after["near"][0], seed
         assert updated["far"].report["few_shot"]["width"] > 3  # its interval grows to its errors
-    assert "near" in chosen and "far" not in chosen, chosen
+
+
+def test_only_a_clear_held_out_win_hands_the_ensemble_to_one_member():
+    rng = np.random.default_rng(0)
+    ensemble = rng.uniform(0.1, 0.2, 20)
+    assert not _clearly_better(ensemble - 0.002 + rng.normal(0, 0.02, 20), ensemble)  # a tie by chance
+    assert _clearly_better(ensemble - 0.05 + rng.normal(0, 0.01, 20), ensemble)  # better on nearly every fruit
+    assert not _clearly_better(np.array([0.0]), np.array([1.0]))  # one fruit says nothing
 
 
 def test_a_few_shot_file_round_trips_and_predicts_the_same(base, tmp_path):
