@@ -473,7 +473,12 @@ def load(
     text = str(model)
     if text == "ensemble":
         return _EnsembleModel(calibration, members or {}, flag_width, **kwargs)
-    text = _shipped_file(text, kwargs)
+    resolved = _shipped_file(text, kwargs)
+    if resolved != text and calibration is None:  # a shipped model comes with its shipped calibration
+        from greenhouse_vision.resources import shipped
+
+        calibration, method = shipped(text, "calibration"), method or text
+    text = resolved
     if calibration is not None and text in _fitter_names():
         # a fitter fits as it did when calibrated (the file's settings), unless told otherwise here
         calibrations, extra = _read_calibrations(calibration, with_extra=True)

@@ -23,6 +23,7 @@ UNCERTAINTY_KEYS = (
     "sharpness",
     "mrve_calibrated",
     "flagged_rate",
+    "outside_rate",
     "widest10_error_share",
     "top10_error_share",
 )

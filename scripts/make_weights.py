@@ -118,10 +118,10 @@ def _commit() -> str:
 
 CARD = """# Model card: `pointnet2` (shipped with greenhouse-vision)
 
-A PointNet++ volume regressor (preset `paper`; {parameters:,} numbers in its state dict, head and norms included) that reads one
-fruit's point cloud (metres, camera frame) and predicts its volume, averaged over {rolls} rolls about the optical
-axis. It ships so that `load("pointnet2")`, `load("ensemble")`, `gv-predict --model pointnet2|ensemble` and
-`gv-export bench` work before any training; a path you give always wins.
+A PointNet++ volume regressor (preset `paper`; {parameters:,} numbers in its state dict, head and norms included)
+that reads one fruit's point cloud (metres, camera frame) and predicts its volume, averaged over {rolls} rolls
+about the optical axis. It ships so that `load("pointnet2")`, `load("ensemble")`, `gv-predict --model
+pointnet2|ensemble` and `gv-export bench` work before any training; a path you give always wins.
 
 | file | what | size |
 |---|---|---|
@@ -165,22 +165,27 @@ def _cell(metrics: dict | None) -> str:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--run", required=True, help="a `make train` run folder (runs/volume/pointnet2/latest)")
+    parser.add_argument("--run", help="a `make train` run folder (runs/volume/pointnet2/latest)")
     parser.add_argument("--out", default=str(ROOT / "greenhouse_vision" / "weights"))
+    parser.add_argument("--card-only", action="store_true", help="only re-render MODEL_CARD.md from card.json")
     args = parser.parse_args(argv)
+    out = Path(args.out)
+    if args.card_only:
+        return write_card(out)
+    if not args.run:
+        parser.error("--run is needed (a `make train` run folder)")
     from greenhouse_vision import evaluate, export_cli
 
-    out = Path(args.out)
     ckpt, onnx, calibration = out / "pointnet2.ckpt", out / "pointnet2.onnx", out / "calibration.json"
     slim = slim_checkpoint(Path(args.run) / "checkpoints" / "best.ckpt", ckpt)
     print(f"wrote {ckpt}", flush=True)
-    _quiet(export_cli.main, ["onnx", "--ckpt", str(ckpt), "--out", str(onnx)])
-    print(f"wrote {onnx} (parity checked)", flush=True)
-    _quiet(
-        evaluate.main,
-        [*CALIBRATION, "--no-progress", "--methods", f"ransac,pointnet2={ckpt}", "--calibrate", str(calibration)],
-    )
+    methods = ["--methods", f"ransac,pointnet2={ckpt}"]
+    _quiet(evaluate.main, [*CALIBRATION, "--no-progress", *methods, "--calibrate", str(calibration)])
     print(f"wrote {calibration}", flush=True)
+    # the ONNX file carries the same calibration (its domain too), so the bare runtime gives the same intervals
+    with_calibration = ["--calibration", str(calibration), "--calibration-method", "pointnet2"]
+    _quiet(export_cli.main, ["onnx", "--ckpt", str(ckpt), "--out", str(onnx), *with_calibration])
+    print(f"wrote {onnx} (parity checked)", flush=True)
     crops, truth = check_crops()
     CHECK_FILE.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(CHECK_FILE, truth_cm3=truth, **{f"crop_{i}": c for i, c in enumerate(crops)})
@@ -204,17 +209,24 @@ def main(argv=None) -> None:
         "check": check,
     }
     (out / "card.json").write_text(json.dumps(card, indent=2) + "\n")
+    write_card(out)
+
+
+def write_card(out: Path) -> None:
+    """MODEL_CARD.md from ``out``'s card.json and its files' sizes (``--card-only``: after a wording change)."""
+    card = json.loads((out / "card.json").read_text())
+    check, truth = card["check"], card["check"]["truth_cm3"]
     rows = []
-    for name, methods in measured.items():
-        rows.append(
-            f"| {name} | " + " | ".join(_cell(methods.get(m)) for m in ("pointnet2", "ransac", "ensemble")) + " |"
-        )
+    for name, methods in card["figures"].items():
+        cells = " | ".join(_cell(methods.get(m)) for m in ("pointnet2", "ransac", "ensemble"))
+        rows.append(f"| {name} | {cells} |")
+    size = lambda name: round((out / name).stat().st_size / 1024)  # noqa: E731
     text = CARD.format(
         parameters=card["parameters"],
         rolls=card["test_rotations"],
-        ckpt_kb=round(ckpt.stat().st_size / 1024),
-        onnx_kb=round(onnx.stat().st_size / 1024),
-        cal_kb=round(calibration.stat().st_size / 1024),
+        ckpt_kb=size("pointnet2.ckpt"),
+        onnx_kb=size("pointnet2.onnx"),
+        cal_kb=size("calibration.json"),
         seed=card["seed"],
         steps=card["global_step"],
         epochs=(card["epoch"] or 0) + 1,
@@ -224,9 +236,9 @@ def main(argv=None) -> None:
         calibration=card["calibration_command"],
         figure_seed=11,
         figure_rows="\n".join(rows),
-        check_count=CHECK["count"],
-        check_set=CHECK["set"],
-        check_seed=CHECK["seed"],
+        check_count=check["count"],
+        check_set=check["set"],
+        check_seed=check["seed"],
         check_pointnet2=_mrve(check["pointnet2_ckpt_cm3"], truth),
         check_ensemble=_mrve(check["ensemble_cm3"], truth),
     )

@@ -98,3 +98,18 @@ def test_a_path_still_wins_and_an_unknown_member_is_still_asked_for(tmp_path, ch
         warnings.simplefilter("always")
         load("ensemble", calibration=other, members={"pointnet2": str(shipped("pointnet2", "onnx"))})
     assert any("another model" in str(w.message) for w in caught)
+
+
+def test_a_crop_beyond_the_shipped_domain_says_so_and_its_interval_widens(check_crops):
+    from greenhouse_vision.api import load
+
+    crops, _ = check_crops
+    near = crops[0]
+    far = near + np.array([0.0, 0.0, 1.6], dtype=np.float32)  # the same fruit 1.6 m further off
+    for model in (load("ensemble"), load("pointnet2")):
+        (inside,) = model.predict(near)
+        (beyond,) = model.predict(far)
+        assert inside.outside is None, inside.outside
+        assert beyond.outside and "distance" in beyond.outside, beyond.outside
+        width = lambda r: (r.upper_cm3 - r.lower_cm3) / r.calibrated_cm3  # noqa: E731
+        assert width(beyond) > 1.5 * width(inside)

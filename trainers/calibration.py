@@ -299,7 +299,8 @@ def _widest_share(mine: list[dict], fraction: float = 0.1, oracle: bool = False)
 def uncertainty_summary(rows: list[dict]) -> dict[str, dict]:
     """Per method with intervals: ``coverage`` (of the 90 % intervals, found crops with truth), ``sharpness``
     (median interval width over the volume), ``mrve_calibrated`` (MRVE of the bias-corrected volumes, failures
-    as 1), ``flagged_rate``, ``widest10_error_share`` and ``top10_error_share`` (the oracle's: `_widest_share`)."""
+    as 1), ``flagged_rate``, ``outside_rate`` (crops outside the calibration's domain), ``widest10_error_share``
+    and ``top10_error_share`` (the oracle's: `_widest_share`)."""
     summary = {}
     for method, mine in _by_method(rows).items():
         covered = [r["covered"] for r in mine if r.get("covered") is not None]
@@ -318,6 +319,7 @@ def uncertainty_summary(rows: list[dict]) -> dict[str, dict]:
             "sharpness": float(np.median([(r["upper_cm3"] - r["lower_cm3"]) / r["volume_cm3"] for r in found])),
             "mrve_calibrated": float(np.mean(rve)) if rve else None,
             "flagged_rate": float(np.mean([bool(r["flagged"]) for r in found])),
+            "outside_rate": float(np.mean([r.get("outside") is not None for r in found])),
             "widest10_error_share": _widest_share(mine),
             "top10_error_share": _widest_share(mine, oracle=True),
         }

@@ -25,6 +25,7 @@ from greenhouse_vision.datasets.synthetic import (
 )
 from greenhouse_vision.datasets.synthetic.parallel import generate_many
 from greenhouse_vision.datasets.volume import Augment, PointCloudSet, check_crops, split_crops
+from greenhouse_vision.domain import crop_domain
 from greenhouse_vision.models import build_model, list_models
 from greenhouse_vision.models.losses import VolumeLoss
 from greenhouse_vision.trainers.checkpoints import check_same_model, model_state_dict, read_checkpoint
@@ -415,7 +416,8 @@ class VolumeTask(L.LightningModule):
                 parts.append(_interval_inputs(self(batch), batch))
         log_predicted, log_true, features = _stack_interval_inputs(parts)
         try:
-            self.calibration = fit_calibration(self.hparams.model["name"], log_predicted, log_true, features)
+            name, domain = self.hparams.model["name"], _interval_domain(parts)
+            self.calibration = fit_calibration(name, log_predicted, log_true, features, domain=domain)
         except ValueError as error:  # too few validation crops: no intervals, not a failed run
             log.warning("no interval calibration: %s", error)
             return
@@ -464,6 +466,11 @@ def _interval_inputs(out: dict, batch: dict) -> dict[str, torch.Tensor]:
     for key in ("fit_log_volume", "aux_log_volume", "log_volume_scale"):
         if key in out:
             part[key] = out[key].detach().double()
+    # the crops' domain as the network sees them (its subsample: no point count, which subsampling fixes)
+    points, masks = batch["points"].detach().cpu().double().numpy(), mask.cpu().numpy()
+    domains = [crop_domain(crop[keep]) for crop, keep in zip(points, masks)]
+    for name in ("noise_mm", "extent_mm"):
+        part[f"domain_{name}"] = torch.tensor([d[name] for d in domains], dtype=torch.float64)
     return {k: v.cpu() for k, v in part.items()}
 
 
@@ -479,6 +486,14 @@ def _stack_interval_inputs(parts: list[dict]) -> tuple:
     if "log_volume_scale" in joined:  # the heteroscedastic head's own error scale
         features["log_scale"] = joined["log_volume_scale"]
     return joined["log_predicted"], joined["log_true"], features
+
+
+def _interval_domain(parts: list[dict]) -> dict[str, np.ndarray]:
+    """The validation crops' domain (`greenhouse_vision.domain`): distance, noise and extent."""
+    joined = {k: torch.cat([p[k] for p in parts]).numpy() for k in parts[0]}
+    domain = {"distance_m": joined["distance"]}
+    domain.update({k[len("domain_") :]: v for k, v in joined.items() if k.startswith("domain_")})
+    return domain
 
 
 def _coverage(calibration, parts: list[dict]) -> tuple[float, float]:
