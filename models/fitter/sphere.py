@@ -11,8 +11,10 @@ free-space evidence: a seen point lies on the camera-facing half of the surface 
 behind the ball's front surface inside its silhouette (the ball would hide it). A point within ``threshold`` of the
 sphere on its front half counts for it; a point beyond its front surface along its own ray counts against it. The
 mixed pixels at the rim of a time-of-flight crop, which lie between the ball and what is behind it, then argue
-against the larger spheres that would explain them. The winner is refined by geometric least squares on its
-front-facing inliers (Gauss-Newton on ``‖p − c‖ − r``), the threshold re-read from their spread.
+against the larger spheres that would explain them; the outer pixel and a half of each sphere's silhouette (the
+crop's own pixel pitch), where a footprint straddles the ball and what lies behind it, counts neither way (its
+mixed depth would pull the fit smaller). The winner is refined by least squares on its inliers' along-ray
+residuals (a depth camera's error lies along the ray), the threshold read from the crop's own spread.
 """
 
 from __future__ import annotations
@@ -75,6 +77,14 @@ def sphere_through(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return center, radius
 
 
+def _pixel_pitch(rays: np.ndarray) -> float:
+    """The crop's angular pixel pitch (radians): the median angle from a ray to its nearest other ray, on a subset."""
+    subset = rays[:: max(1, len(rays) // 200)][:200]
+    cosines = np.clip(subset @ rays.T, -1.0, 1.0)
+    cosines[cosines > 1.0 - 1e-15] = -1.0  # each ray itself (and exact duplicates)
+    return float(np.median(np.arccos(cosines.max(1))))
+
+
 def _ray_residuals(rays, ranges, center, radius):
     """``(H, N)`` each point's range minus its ray's first crossing of each sphere (range noise lies along the
     ray, so this is the residual a depth camera's error makes); where the ray misses the sphere, its closest
@@ -87,10 +97,17 @@ def _ray_residuals(rays, ranges, center, radius):
     return np.where(hit, ranges[None] - front, closest), hit
 
 
-def _evidence(rays, ranges, center, radius, threshold, margin):
+def _evidence(rays, ranges, center, radius, threshold, margin, rim=0.0):
     """Per hypothesis ``(H, N)``: points within ``threshold`` of its front surface along their ray (support) and
-    points more than ``margin`` behind it, inside its silhouette (contradiction: the ball would hide them)."""
+    points more than ``margin`` behind it, inside its silhouette (contradiction: the ball would hide them); neither
+    within ``rim`` radians of its edge, where a pixel's footprint straddles the ball and what lies behind it (its
+    mixed depth says nothing of the ball's size, and pulls a fit of it smaller)."""
     residual, hit = _ray_residuals(rays, ranges, center, radius)
+    if rim > 0:
+        norm = np.linalg.norm(center, axis=-1)
+        edge = np.arcsin(np.clip(radius / np.maximum(norm, 1e-12), 0.0, 1.0))  # the silhouette's angular radius
+        angle = np.arccos(np.clip(rays @ (center / np.maximum(norm, 1e-12)[:, None]).T, -1.0, 1.0)).T  # (H, N)
+        hit = hit & (angle < edge[:, None] - rim)
     return hit & (np.abs(residual) < threshold), hit & (residual > margin), residual
 
 
@@ -104,9 +121,7 @@ def _refine(rays, ranges, center, radius, iterations: int = 15):
     for _ in range(iterations):
         current = residuals(params)
         step_size = 1e-6
-        jacobian = np.stack(
-            [(residuals(params + step_size * np.eye(4)[k]) - current) / step_size for k in range(4)], 1
-        )
+        jacobian = np.stack([(residuals(params + step_size * np.eye(4)[k]) - current) / step_size for k in range(4)], 1)
         step, *_ = np.linalg.lstsq(jacobian, -current, rcond=None)
         params = params + step
         if np.abs(step).max() < 1e-7:
@@ -147,14 +162,15 @@ def fit_sphere(
         return SphereFit(False, reason="no four points of the crop span a sphere of a plausible size")
     center, radius = center[keep], radius[keep]
     # the crop's own noise: the spread about the best sphere at a generous threshold (truncated at 2 guesses)
-    support, hidden, residual = _evidence(rays, ranges, center, radius, 2 * guess, 3 * guess)
+    rim = 1.5 * _pixel_pitch(rays)  # a pixel and a half: the band where footprints straddle the ball's edge
+    support, hidden, residual = _evidence(rays, ranges, center, radius, 2 * guess, 3 * guess, rim)
     best = int(np.argmax(support.sum(1) - hidden.sum(1)))
     if threshold is None:
         near = residual[best][support[best]]
         noise = 1.4826 * float(np.median(np.abs(near))) if len(near) >= MIN_POINTS else guess / 2
         threshold = max(2.5 * noise, 0.0005)
     margin = 1.2 * threshold  # a seen point this far behind the front surface: the ball would have hidden it
-    support, hidden, _ = _evidence(rays, ranges, center, radius, threshold, margin)
+    support, hidden, _ = _evidence(rays, ranges, center, radius, threshold, margin, rim)
     best = int(np.argmax(support.sum(1) - hidden.sum(1)))
     center, radius = center[best], float(radius[best])
     inliers = support[best]
@@ -162,7 +178,7 @@ def fit_sphere(
         if inliers.sum() < MIN_POINTS:
             break
         center, radius = _refine(rays[inliers], ranges[inliers], center, radius)
-        inliers = _evidence(rays, ranges, center[None], np.array([radius]), threshold, margin)[0][0]
+        inliers = _evidence(rays, ranges, center[None], np.array([radius]), threshold, margin, rim)[0][0]
     if inliers.sum() < MIN_POINTS or not (low <= radius <= high) or not math.isfinite(radius):
         return SphereFit(False, reason="no sphere of a plausible size explains the crop's camera-facing points")
     residual = _ray_residuals(rays[inliers], ranges[inliers], center[None], np.array([radius]))[0][0]

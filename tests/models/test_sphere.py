@@ -70,6 +70,18 @@ def test_mixed_pixels_and_background_behind_the_ball_do_not_inflate_it():
     assert np.median(np.abs(np.array(naive) - 1)) > 2 * np.median(np.abs(np.array(ours) - 1)), naive
 
 
+def test_the_rim_pixels_that_straddle_the_edge_do_not_shrink_the_ball():
+    """At low noise the mixed pixels of the ball's own rim (their depth pulled back towards the background) are
+    the bias left: outside the pixel and a half band they are not fit, and the diameter comes out within 1.5 %
+    (with them it read 2.6 % small)."""
+    rng = np.random.default_rng(4)
+    scales = []
+    for k in range(8):
+        view = tof_view(rng, np.full(3, 0.03), rng.uniform(0.9, 1.9), sigma=0.0015, back=0.06, generous=2)
+        scales.append(fit_sphere(view.points, diameter=0.06, seed=k).scale)
+    assert abs(np.median(scales) - 1) < 0.015, scales
+
+
 def _least_squares_sphere(points):
     a = np.concatenate([points, np.ones((len(points), 1))], 1)
     solution, *_ = np.linalg.lstsq(a, -(points**2).sum(1), rcond=None)
