@@ -529,6 +529,7 @@ def _cloud_parity_inputs(exportable: Exportable, seed: int):
     shapes = [(1, MIN_POINTS), (3, 130), (2, 830), (1, MAX_POINTS)]
     clouds = [(f"batch {b}, N {n}", c) for (b, n), c in zip(shapes, _example_clouds(shapes, seed))]
     clouds.append(("batch 4, N 300 ragged mask", _example_clouds([(4, 300)], seed + 1, ragged=True)[0]))
+    clouds.append(("8 realistic crops", _realistic_clouds(exportable, seed)))
     for index, (label, (points, mask)) in enumerate(clouds):
         inputs = (points, mask)
         if "head_features" in exportable.input_names:
@@ -536,6 +537,19 @@ def _cloud_parity_inputs(exportable: Exportable, seed: int):
         if "colors" in exportable.input_names:
             inputs = (*inputs, torch.rand(*points.shape, generator=torch.Generator().manual_seed(seed)))
         yield label, inputs
+
+
+def _realistic_clouds(exportable: Exportable, seed: int, count: int = 8):
+    """``count`` crops of the `realistic` set (a fruit at 0.3–1.3 m with its clutter, the D435 model), fed as the
+    runtime feeds them: a graph can agree on the fixture's blobs and differ on real-looking crops."""
+    from greenhouse_vision.datasets.synthetic import generate_crop, named_set
+    from greenhouse_vision.preprocess import pad_crops
+
+    spec = named_set("realistic")
+    crops = [generate_crop(spec, 1000 + seed, i).points.astype(np.float32) for i in range(count)]
+    preprocessing = exportable.metadata["preprocessing"]
+    points, mask = pad_crops(crops, preprocessing.get("num_points"), seed, preprocessing.get("padding", "mask"))
+    return torch.from_numpy(points), torch.from_numpy(mask)
 
 
 # task → the inputs its graph is checked on

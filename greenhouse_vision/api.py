@@ -707,6 +707,8 @@ def _expand(inputs, suffixes: tuple[str, ...]) -> list:
     out = []
     for item in inputs if isinstance(inputs, Iterable) else [inputs]:
         if isinstance(item, (str, os.PathLike)):
+            if not str(item).strip():  # Path("") is the current folder: a blank name must not scan it all
+                raise ValueError("an empty path: give a crop or image file, or a folder of them")
             path = Path(item)
             if path.is_dir():
                 out += sorted(p for p in path.rglob("*") if p.suffix.lower() in suffixes and p.is_file())

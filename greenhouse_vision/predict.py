@@ -319,6 +319,8 @@ def main(argv=None) -> int:
         kwargs.update(_fitter_options(args))
         model = load(args.model, **kwargs)
         sources, captures = [], []
+        if any(not text.strip() for text in args.sources):  # Path("") is ".": it would scan the current folder
+            raise ValueError("an empty SOURCE: give a crop or image file, a folder of them or a capture")
         paths = list(map(Path, args.sources))
         names = _capture_names([p for p in paths if p.exists() and _is_capture(p)])
         for source in paths:

@@ -256,3 +256,14 @@ def test_captures_never_mix_with_an_earlier_run_or_with_each_other(tmp_path):
     folders = {Path(r["source"]).parent.name for r in rows}
     assert folders == {"rowA_scene", "rowB_scene"} and len(rows) == 8
     assert len({r["source"] for r in rows}) == 8
+
+
+def test_an_empty_path_is_refused_not_the_current_folder_scanned(tmp_path, monkeypatch, capsys):
+    from greenhouse_vision import load, predict
+
+    monkeypatch.chdir(tmp_path)  # a folder whose crops a blank path would otherwise pick up
+    np.savez(tmp_path / "here.npz", points=np.random.default_rng(0).normal(0, 0.02, (50, 3)) + [0, 0, 0.8])
+    with pytest.raises(ValueError, match="an empty path"):
+        load("ransac").predict("")
+    assert predict.main(["--model", "ransac", "", "--out", str(tmp_path / "out"), "--no-progress"]) == 2
+    assert "an empty SOURCE" in capsys.readouterr().err

@@ -81,6 +81,23 @@ class OptimConfig:
     warmup_steps: int = 100
     min_lr_ratio: float = 0.01
 
+    def __post_init__(self):  # at config load: a bad value must not cost a data generation first
+        if self.name not in OPTIMIZERS:
+            raise ValueError(f"unknown optim.name {self.name!r}; valid optimizers: {list(OPTIMIZERS)}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"unknown optim.schedule {self.schedule!r}; valid schedules: {list(SCHEDULES)}")
+        numbers = {"lr": self.lr, "weight_decay": self.weight_decay, "momentum": self.momentum}
+        numbers |= {"warmup_steps": self.warmup_steps, "min_lr_ratio": self.min_lr_ratio}
+        for key, value in numbers.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"optim.{key} must be a finite number, got {value!r}")
+        if self.lr <= 0:
+            raise ValueError(f"optim.lr must be > 0, got {self.lr}")
+        if self.weight_decay < 0 or self.warmup_steps < 0:
+            raise ValueError("optim.weight_decay and optim.warmup_steps must be ≥ 0")
+        if not 0 <= self.momentum < 1 or not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError("optim.momentum must lie in [0, 1) and optim.min_lr_ratio in [0, 1]")
+
 
 @dataclass
 class CheckpointConfig:
@@ -165,6 +182,13 @@ def build_optimizer(parameters, config: OptimConfig, total_steps: float) -> dict
         factor = lambda step: warmup_cosine(step, total_steps, warmup, config.min_lr_ratio)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
     return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+
+def check_loader_sizes(section: str, batch_size, num_workers) -> None:
+    """A config's ``batch_size`` (≥ 1) and ``num_workers`` (≥ 0) as integers, or ValueError naming the key."""
+    for key, value, low in (("batch_size", batch_size, 1), ("num_workers", num_workers, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{section}.{key} must be an integer ≥ {low}, got {value!r}")
 
 
 def make_loader(dataset, batch_size: int, num_workers: int, shuffle: bool) -> torch.utils.data.DataLoader:

@@ -134,14 +134,35 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
                 raise ConfigError(f"override {override!r}: {part!r} is not a mapping")
-        node[parts[-1]] = yaml.safe_load(raw)
+        try:
+            node[parts[-1]] = yaml.safe_load(raw)
+        except yaml.YAMLError as error:
+            raise ConfigError(f"override {override!r}: its value is not valid YAML ({_yaml_problem(error)})") from None
     return data
+
+
+def read_yaml(path: str | Path):
+    """A YAML file's data ({} when empty); a syntax error (a tab, an unclosed bracket) is a `ConfigError` naming
+    the file, line and column."""
+    try:
+        return yaml.safe_load(Path(path).read_text()) or {}
+    except yaml.YAMLError as error:
+        raise ConfigError(f"{path}: not valid YAML: {_yaml_problem(error)}") from None
+
+
+def _yaml_problem(error: yaml.YAMLError) -> str:
+    """A YAML error in one line: what, and where (line and column, 1-based)."""
+    mark = getattr(error, "problem_mark", None)
+    what = getattr(error, "problem", None) or str(error).splitlines()[0]
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    hint = "; YAML indents with spaces, never tabs" if "\t" in str(error) or "tab" in str(what) else ""
+    return f"{what}{where}{hint}"
 
 
 def load_config(path: str | Path, schema: type[T], overrides: list[str] | None = None) -> T:
     """Read YAML ``path``, apply ``overrides`` and validate against ``schema``."""
     path = find_config(path)
-    data = yaml.safe_load(path.read_text()) or {}
+    data = read_yaml(path)
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: the top level must be a mapping")
     return from_dict(schema, apply_overrides(data, overrides or []), where=path.name)

@@ -39,7 +39,14 @@ from greenhouse_vision.models import build_model, list_models
 from greenhouse_vision.models.checkpoint import load_weights
 from greenhouse_vision.preprocess import resize_mode
 from greenhouse_vision.trainers.checkpoints import model_state_dict
-from greenhouse_vision.trainers.common import CheckpointConfig, OptimConfig, RunConfig, build_optimizer, make_loader
+from greenhouse_vision.trainers.common import (
+    CheckpointConfig,
+    OptimConfig,
+    RunConfig,
+    build_optimizer,
+    check_loader_sizes,
+    make_loader,
+)
 from greenhouse_vision.trainers.config import to_dict
 from greenhouse_vision.trainers.metrics import Collector, best_threshold, binary_at
 from greenhouse_vision.trainers.selection import choose_epoch
@@ -138,6 +145,7 @@ class MildewConfig(RunConfig):
     checkpoint: CheckpointConfig = field(default_factory=lambda: CheckpointConfig("val/accuracy", "max"))
 
     def __post_init__(self):
+        check_loader_sizes("data", self.data.batch_size, self.data.num_workers)
         check_image_size(self.data.image_size)
         if self.data.resize not in RESIZE_MODES:
             raise ValueError(f"unknown data.resize {self.data.resize!r}; valid modes: {list(RESIZE_MODES)}")

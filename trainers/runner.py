@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import lightning as L
-import yaml
 from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
@@ -24,6 +24,7 @@ from greenhouse_vision.trainers.config import (
     apply_overrides,
     config_digest,
     from_dict,
+    read_yaml,
     save_config,
     to_dict,
 )
@@ -45,7 +46,7 @@ RUN_DIR_ENV = "GREENHOUSE_RUN_DIR"
 def load_run_config(path: str | Path, overrides: Sequence[str] = ()):
     """Read a training config, apply ``--set`` overrides and validate it against its task's schema."""
     path = find_config(path)
-    data = apply_overrides(yaml.safe_load(path.read_text()) or {}, list(overrides))
+    data = apply_overrides(read_yaml(path), list(overrides))
     module = task_module(data.get("task", "volume"))
     return from_dict(module.CONFIG, data, where=path.name)
 
@@ -101,7 +102,14 @@ def train(
 
     inherited = os.environ.get(RUN_DIR_ENV)
     primary = is_primary_process(inherited is not None)
-    run_dir = Path(run_dir or inherited or _new_run_dir(config))
+    try:  # an unwritable place is said before any data is made, not as a traceback after
+        run_dir = Path(run_dir or inherited or _new_run_dir(config))
+        run_dir.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=run_dir, prefix=".gv-write-check-"):
+            pass
+    except OSError as error:
+        where = error.filename or run_dir or config.output_dir
+        raise ValueError(f"run folder {where} cannot be written ({error.strerror or error}); nothing was run") from None
     os.environ[RUN_DIR_ENV] = str(run_dir)
     try:
         with RunLock(run_dir, resuming=resume is not None, primary=primary):

@@ -29,7 +29,13 @@ from greenhouse_vision.domain import crop_domain
 from greenhouse_vision.models import build_model, list_models
 from greenhouse_vision.models.losses import VolumeLoss
 from greenhouse_vision.trainers.checkpoints import check_same_model, model_state_dict, read_checkpoint
-from greenhouse_vision.trainers.common import OptimConfig, RunConfig, build_optimizer, make_loader
+from greenhouse_vision.trainers.common import (
+    OptimConfig,
+    RunConfig,
+    build_optimizer,
+    check_loader_sizes,
+    make_loader,
+)
 from greenhouse_vision.trainers.config import to_dict
 from greenhouse_vision.trainers.metrics import VolumeMetrics, volume_figure
 from greenhouse_vision.trainers.tasks import TrainedModel
@@ -117,6 +123,11 @@ class VolumeDataConfig:
     augment: Augment = field(default_factory=Augment)
     synthetic: SyntheticSplits = field(default_factory=SyntheticSplits)
     crops: CropSplits = field(default_factory=CropSplits)
+
+    def __post_init__(self):
+        check_loader_sizes("data", self.batch_size, self.num_workers)
+        if isinstance(self.num_points, bool) or not isinstance(self.num_points, int) or self.num_points < 16:
+            raise ValueError(f"data.num_points must be an integer ≥ 16, got {self.num_points!r}")
 
 
 @dataclass

@@ -35,7 +35,7 @@ def hybrid(tmp_path_factory):
 def test_hybrid_graph_parity_and_metadata(hybrid):
     exportable, path = hybrid
     cases = check_parity(exportable, path)
-    assert all(case.passed for case in cases) and len(cases) == 5
+    assert all(case.passed for case in cases) and len(cases) == 6  # with the 8 realistic crops
     import onnx
 
     meta = decode({p.key: p.value for p in onnx.load(str(path)).metadata_props})

@@ -76,3 +76,55 @@ def test_shipped_configs_are_found_by_name_from_any_folder(tmp_path, monkeypatch
     assert "volume/pointnet2" in list_configs("volume") and "mildew/pointnet2" not in list_configs()
     with pytest.raises(FileNotFoundError, match="did you mean 'volume/pointnet2'"):
         find_config("volume/pointnet")
+
+
+def test_yaml_syntax_errors_name_the_file_line_and_column(tmp_path):
+    tabbed = tmp_path / "tabbed.yaml"
+    tabbed.write_text("name: x\ntask: volume\nmodel:\n\tname: pointnet2_volume\n")
+    with pytest.raises(
+        ConfigError, match=r"tabbed.yaml: not valid YAML: .* at line 4, column 1; YAML indents with spaces"
+    ):
+        load_config(tabbed, Outer)
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("steps: [3\n")
+    with pytest.raises(ConfigError, match=r"broken.yaml: not valid YAML: expected ',' or ']'"):
+        load_config(broken, Outer)
+    with pytest.raises(ConfigError, match=r"override 'steps=\[1': its value is not valid YAML"):
+        apply_overrides({}, ["steps=[1"])
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("optim.name=adamx", "unknown optim.name 'adamx'"),
+        ("optim.lr=-1", "optim.lr must be > 0"),
+        ("optim.lr=.nan", "optim.lr must be a finite number"),
+        ("optim.momentum=1.5", "optim.momentum must lie in"),
+        ("data.batch_size=0", "data.batch_size must be an integer ≥ 1"),
+        ("data.num_workers=-1", "data.num_workers must be an integer ≥ 0"),
+        ("data.num_points=4", "data.num_points must be an integer ≥ 16"),
+    ],
+)
+def test_a_bad_training_setting_fails_at_load_before_any_data_is_made(override, message, tmp_path, capsys):
+    from greenhouse_vision import train
+
+    run = tmp_path / "run"
+    assert train.main(["--config", "volume/pointnet2", "--set", override, "--run-dir", str(run)]) == 2
+    assert message in capsys.readouterr().err
+    assert not run.exists()  # nothing written: a retry is not blocked
+
+
+def test_bad_mildew_batch_size_fails_at_load():
+    from greenhouse_vision.trainers.runner import load_run_config
+
+    with pytest.raises(ValueError, match="data.batch_size must be an integer ≥ 1"):
+        load_run_config("mildew/quick", ["data.batch_size=0"])
+
+
+def test_an_unwritable_run_folder_is_refused_before_any_work(tmp_path, capsys):
+    from greenhouse_vision import train
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    code = train.main(["--config", "volume/pointnet2", "--set", f"output_dir={blocker}"])
+    assert code == 2 and "cannot be written (Not a directory); nothing was run" in capsys.readouterr().err
