@@ -20,10 +20,11 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["DOMAIN_FEATURES", "POWERS", "assess", "crop_domain", "domain_ranges", "merge_ranges"]
+__all__ = ["DOMAIN_FEATURES", "MAX_WIDEN", "POWERS", "assess", "crop_domain", "domain_ranges", "merge_ranges"]
 
 DOMAIN_FEATURES = ("distance_m", "points", "noise_mm", "extent_mm")
 POWERS = {"distance_m": 2.0, "points": 0.5, "noise_mm": 1.0, "extent_mm": 1.0}
+MAX_WIDEN = 20.0  # an interval 20× wider says "unknown" already; beyond, only the reasons grow
 _UNITS = {"distance_m": ("distance", "m", 1.0, 2), "points": ("points", "", 1.0, 0),
           "noise_mm": ("depth noise", "mm", 1.0, 1), "extent_mm": ("extent", "mm", 1.0, 0)}  # fmt: skip
 _SUBSET = 200
@@ -92,8 +93,8 @@ def merge_ranges(first: Mapping[str, Sequence[float]], second: Mapping[str, Sequ
 
 
 def assess(domain: Mapping[str, float], ranges: Mapping[str, Sequence[float]]) -> tuple[float, list[str]]:
-    """``(widen, reasons)`` for one crop: the factor its interval widens by (1 inside every range) and one
-    sentence per feature outside its range."""
+    """``(widen, reasons)`` for one crop: the factor its interval widens by (1 inside every range, at most
+    `MAX_WIDEN`) and one sentence per feature outside its range."""
     widen, reasons = 1.0, []
     for name, (low, high) in ranges.items():
         value = domain.get(name)
@@ -108,4 +109,4 @@ def assess(domain: Mapping[str, float], ranges: Mapping[str, Sequence[float]]) -
             f"{label} {value * scale:.{digits}f}{' ' + unit if unit else ''} {where} the calibrated "
             f"{low * scale:.{digits}f}–{high * scale:.{digits}f}{' ' + unit if unit else ''}"
         )
-    return widen, reasons
+    return min(widen, MAX_WIDEN), reasons

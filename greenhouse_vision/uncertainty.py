@@ -612,8 +612,8 @@ def _in_m3(predicted: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {
         "calibrated": center * 1e-6,
         "std": center * np.sqrt(np.expm1(np.minimum(predicted["sigma"] ** 2, 700.0))) * 1e-6,
-        "lower": np.exp(predicted["log_lower"]) * 1e-6,
-        "upper": np.exp(predicted["log_upper"]) * 1e-6,
+        "lower": np.exp(np.minimum(predicted["log_lower"], 700.0)) * 1e-6,
+        "upper": np.exp(np.minimum(predicted["log_upper"], 700.0)) * 1e-6,
         "log_center": predicted["log_center"],
         "sigma": predicted["sigma"],
     }

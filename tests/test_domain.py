@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from greenhouse_vision.datasets.synthetic.tof import tof_view
-from greenhouse_vision.domain import assess, crop_domain, domain_ranges, merge_ranges
+from greenhouse_vision.domain import MAX_WIDEN, assess, crop_domain, domain_ranges, merge_ranges
 from greenhouse_vision.trainers.calibration import apply_calibrations, calibrate, uncertainty_summary
 from greenhouse_vision.uncertainty import Calibration, fit_calibration
 
@@ -35,6 +35,9 @@ def test_outside_the_range_the_interval_widens_by_the_physics_power():
     widen, reasons = assess({"distance_m": 0.8, "points": 40_000, "noise_mm": 2.0}, ranges)
     assert widen == 1.0 and reasons == ["points 40000 above the calibrated 200–4000"]  # told, not widened
     assert assess({"distance_m": float("nan")}, ranges) == (1.0, [])
+    # a 12-point crop's plane fits it exactly: its noise reads ~0, and the widening stops at MAX_WIDEN
+    widen, reasons = assess({"distance_m": 0.8, "points": 12, "noise_mm": 1e-9}, ranges)
+    assert widen == MAX_WIDEN and len(reasons) == 2
 
 
 def test_ranges_and_their_union():
