@@ -21,6 +21,7 @@ from functools import partial
 import numpy as np
 import torch
 
+from greenhouse_vision.calibration_files import load_calibrations
 from greenhouse_vision.datasets.synthetic import SceneConfig, named_set
 from greenhouse_vision.datasets.synthetic.parallel import generate_many
 from greenhouse_vision.datasets.synthetic.realistic import render_views
@@ -29,7 +30,6 @@ from greenhouse_vision.evaluate import add_ransac_arguments, ransac_options
 from greenhouse_vision.trainers.calibration import ENSEMBLE, apply_calibrations, ensemble_rows
 from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops, summarize
 from greenhouse_vision.trainers.yield_report import yield_report
-from greenhouse_vision.uncertainty import load_calibrations
 
 
 def object_views(views: int, seed: int, index: int, fruits=("tomato", "tangerine")) -> list:

@@ -19,164 +19,34 @@ other items. ``[r.to_dict() for r in results]`` are plain rows for CSV or JSON.
 
 from __future__ import annotations
 
-import os
-from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
+from greenhouse_vision.inputs import (
+    CROP_SUFFIXES,
+    IMAGE_SUFFIXES,
+    _describe,
+    _image_items,
+    _Item,
+    _volume_items,
+    tile_items,
+)
 from greenhouse_vision.preprocess import MIN_POINTS, units_problem
+from greenhouse_vision.results import (
+    MildewResult,
+    VolumeResult,
+    _calibrated,
+    _domain_table,
+    _interval_dicts,
+    _reference_result,
+    _Volumes,
+)
 
 __all__ = ["CROP_SUFFIXES", "IMAGE_SUFFIXES", "MildewResult", "Model", "VolumeResult", "capture_scale", "load"]
 
-CROP_SUFFIXES = (".npz", ".ply", ".pcd")
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 _BATCH = 32
-
-
-@dataclass
-class VolumeResult:
-    """One crop's estimate: ``volume_cm3`` and, where the model gives them, ``semiaxes_mm`` (descending);
-    ``found=False`` with a ``reason`` when there is none; ``warnings`` (e.g. units) that did not stop it; with a
-    calibration, an error bar (``volume_std_cm3``, ``lower_cm3``–``upper_cm3``: 90 %) and ``flagged``."""
-
-    source: str
-    found: bool
-    volume_cm3: float | None = None
-    semiaxes_mm: list[float] | None = None
-    num_points: int = 0
-    reason: str | None = None
-    warnings: list[str] = field(default_factory=list)
-    # with a calibration (``load(..., calibration=FILE)``): the calibrated (bias-corrected) volume, its std, the
-    # 90 % interval for the true volume, and whether that interval is wider than ``flag_width`` × the volume
-    calibrated_cm3: float | None = None
-    volume_std_cm3: float | None = None
-    lower_cm3: float | None = None
-    upper_cm3: float | None = None
-    flagged: bool | None = None
-    # a reference ball (a crop with ``reference_diameter``): fit as a sphere whatever the model; its known and
-    # fitted diameters and their ratio, the capture's depth scale (`models.fitter.sphere`)
-    reference_diameter_mm: float | None = None
-    fitted_diameter_mm: float | None = None
-    reference_scale: float | None = None
-    # with a calibration that records its crops' domain: why this crop lies outside it (its interval is widened)
-    outside: str | None = None
-
-    def to_dict(self) -> dict:
-        row = asdict(self)
-        row["semiaxes_mm"] = None if self.semiaxes_mm is None else " ".join(f"{a:.2f}" for a in self.semiaxes_mm)
-        row["warnings"] = "; ".join(self.warnings)
-        return row
-
-
-@dataclass
-class MildewResult:
-    """One image (or one tile of a frame: ``frame`` and its ``box`` x0, y0, x1, y1 in pixels): ``p_mildew`` and the
-    class at the model's validation-chosen ``threshold``; ``resize`` says how it became the network's square."""
-
-    source: str
-    p_mildew: float | None
-    mildew: bool | None
-    label: str | None
-    threshold: float
-    reason: str | None = None
-    frame: str | None = None
-    box: list[int] | None = None
-    resize: str | None = None
-
-    def to_dict(self) -> dict:
-        row = asdict(self)
-        row["box"] = None if self.box is None else " ".join(map(str, self.box))
-        return row
-
-
-@dataclass
-class _Volumes:
-    """What a model's ``_volumes`` gives: ``volume (B,)`` m³, ``semiaxes (B, 3)`` m (or None), ``found (B,)``,
-    ``reasons`` (why nothing was found, or None), ``features`` (each crop's own uncertainty features beyond
-    `crop_features`' defaults, or None) and, for the ensemble, its finished ``intervals``."""
-
-    volume: np.ndarray
-    semiaxes: np.ndarray | None
-    found: np.ndarray
-    reasons: list | None = None
-    features: list[dict] | None = None
-    intervals: list | None = None
-
-
-def _domain_table(crops) -> dict[str, np.ndarray]:
-    """The crops' `greenhouse_vision.domain.crop_domain`, name → ``(B,)``."""
-    from greenhouse_vision.domain import crop_domain
-    from greenhouse_vision.uncertainty import feature_table
-
-    return feature_table([crop_domain(crop) for crop in crops])
-
-
-def _calibrated(calibration, out: _Volumes, crops, domain=None) -> dict[str, np.ndarray]:
-    """``calibration`` on ``out``: `uncertainty.intervals` (m³, NaN where nothing was found), widened outside its
-    domain, with ``outside``: each crop's reasons."""
-    from greenhouse_vision.uncertainty import crop_features, feature_table, intervals
-
-    rows = out.features or [crop_features(crop, float(v)) for crop, v in zip(crops, out.volume)]
-    table = feature_table(rows)
-    if not np.asarray(out.found).any():  # no crop got a fit, so none has a fit's features: no interval for any
-        table |= {name: np.full(len(rows), np.nan) for name in calibration.missing(table)}
-    if domain is None and calibration.domain:
-        domain = _domain_table(crops)
-    bounds = intervals(calibration, np.where(out.found, out.volume, np.nan), table, domain)
-    bounds["outside"] = calibration.outside(domain, len(rows))
-    return bounds
-
-
-def _interval_dicts(bounds: dict[str, np.ndarray], volume, flag_width: float) -> list[dict | None]:
-    """`uncertainty.intervals`' arrays → per crop the `VolumeResult` fields in cm³ (None without an interval)."""
-    out = []
-    for i, v in enumerate(volume):
-        if not (np.isfinite(bounds["calibrated"][i]) and np.isfinite(bounds["std"][i])):
-            out.append(None)
-            continue
-        cm3 = {key: float(bounds[key][i]) * 1e6 for key in ("calibrated", "std", "lower", "upper")}
-        out.append(
-            {
-                "calibrated_cm3": cm3["calibrated"],
-                "volume_std_cm3": cm3["std"],
-                "lower_cm3": cm3["lower"],
-                "upper_cm3": cm3["upper"],
-                "flagged": bool(cm3["upper"] - cm3["lower"] > flag_width * float(v) * 1e6),
-                "outside": "; ".join((bounds.get("outside") or [[]] * len(volume))[i]) or None,
-            }
-        )
-    return out
-
-
-@dataclass
-class _Item:
-    source: str
-    value: np.ndarray | None
-    reason: str | None = None
-    frame: str | None = None  # a tile's whole image
-    box: list[int] | None = None  # a tile's x0, y0, x1, y1 in its frame
-    reference_diameter: float | None = None  # metres: a reference ball, not a fruit
-
-
-def tile_items(items: list[_Item], tiles: int, task: str = "mildew") -> list[_Item]:
-    """Each usable image → its tiles (`tile_boxes`), named ``source#tileK``; unusable ones stay as they are.
-    Only a classifier (``task``) tiles its input."""
-    from greenhouse_vision.preprocess import tile_boxes
-
-    if task != "mildew":
-        raise ValueError(f"tiles: only an image classifier tiles its input, not a {task} model")
-    out = []
-    for item in items:
-        if item.reason is not None:
-            out.append(item)
-            continue
-        height, width = item.value.shape[:2]
-        for k, (x0, y0, x1, y1) in enumerate(tile_boxes(height, width, tiles)):
-            tile = np.ascontiguousarray(item.value[y0:y1, x0:x1])
-            out.append(_Item(f"{item.source}#tile{k}", tile, frame=item.source, box=[x0, y0, x1, y1]))
-    return out
 
 
 class Model:
@@ -487,7 +357,7 @@ def load(
         _warn_settings(calibration, calibrations, extra, text, kwargs)
     built = _build(text, **kwargs)
     if calibration is not None:
-        from greenhouse_vision.uncertainty import choose_calibration
+        from greenhouse_vision.calibration_files import choose_calibration
 
         calibrations, extra = _read_calibrations(calibration, with_extra=True)
         built.calibration = choose_calibration(calibrations, text, method, _fitter_names(), calibration)
@@ -584,7 +454,7 @@ def _build(text: str, **kwargs) -> Model:
 
 def _read_calibrations(calibration, with_extra: bool = False):
     """The file's ``{method: Calibration}`` (and, ``with_extra``, its other keys)."""
-    from greenhouse_vision.uncertainty import load_calibrations
+    from greenhouse_vision.calibration_files import load_calibrations
 
     calibrations, extra = load_calibrations(calibration)
     return (calibrations, extra) if with_extra else calibrations
@@ -594,7 +464,7 @@ def _warn_settings(path, calibrations: dict, extra: dict, fitter: str, kwargs: d
     """Warn where the file's ``fitter`` calibration may describe other settings than ``kwargs`` fit with."""
     import warnings
 
-    from greenhouse_vision.uncertainty import FITTER_DEFAULTS, fitter_settings_notes
+    from greenhouse_vision.calibration_files import FITTER_DEFAULTS, fitter_settings_notes
 
     if fitter != "ransac":  # the hard fitter's settings are the ones a calibration file stores
         return
@@ -665,7 +535,8 @@ class _EnsembleModel(Model):
     def _volumes(self, crops):
         from concurrent.futures import ThreadPoolExecutor
 
-        from greenhouse_vision.uncertainty import _in_m3, combine, crop_features, ensemble_features
+        from greenhouse_vision.ensemble import combine, ensemble_features
+        from greenhouse_vision.uncertainty import _in_m3, crop_features
 
         # the members side by side: onnxruntime (and torch) release the GIL, so the regressor runs while the
         # numpy fitter does; each member keeps its own state, so the results are those of running them in turn
@@ -691,57 +562,6 @@ class _EnsembleModel(Model):
         return _Volumes(np.where(found, volume, np.nan), None, found, reasons, intervals=intervals)
 
 
-# ---- inputs ------------------------------------------------------------------------------------------------
-
-
-def _describe(inputs) -> str:
-    return repr(inputs) if isinstance(inputs, (str, os.PathLike)) else f"the {type(inputs).__name__} given"
-
-
-def _expand(inputs, suffixes: tuple[str, ...]) -> list:
-    """Paths and arrays in order; a folder becomes its files with ``suffixes`` (recursive, sorted)."""
-    if isinstance(inputs, (str, os.PathLike)):
-        inputs = [inputs]
-    elif isinstance(inputs, np.ndarray):
-        return [inputs]
-    out = []
-    for item in inputs if isinstance(inputs, Iterable) else [inputs]:
-        if isinstance(item, (str, os.PathLike)):
-            if not str(item).strip():  # Path("") is the current folder: a blank name must not scan it all
-                raise ValueError("an empty path: give a crop or image file, or a folder of them")
-            path = Path(item)
-            if path.is_dir():
-                out += sorted(p for p in path.rglob("*") if p.suffix.lower() in suffixes and p.is_file())
-                continue
-            out.append(path)
-        else:
-            out.append(item)
-    return out
-
-
-def _reference_result(item: _Item, points: np.ndarray, notes: list[str]) -> VolumeResult:
-    """A reference ball's result: its sphere fit (`models.fitter.sphere.fit_sphere`), whatever the model."""
-    from greenhouse_vision.models.fitter.sphere import fit_sphere
-
-    fit = fit_sphere(points, item.reference_diameter)
-    known = item.reference_diameter * 1000.0
-    if not fit.found:
-        reason = f"reference ball ({known:.0f} mm): {fit.reason}"
-        return VolumeResult(item.source, False, num_points=len(points), reason=reason, warnings=notes,
-                            reference_diameter_mm=known)  # fmt: skip
-    return VolumeResult(
-        item.source,
-        True,
-        4.0 / 3.0 * np.pi * fit.radius**3 * 1e6,
-        [fit.radius * 1e3] * 3,
-        len(points),
-        warnings=notes,
-        reference_diameter_mm=known,
-        fitted_diameter_mm=fit.diameter_mm,
-        reference_scale=fit.scale,
-    )
-
-
 def capture_scale(results: Sequence[VolumeResult]) -> dict | None:
     """The depth scale of the capture these results come from, from its reference balls (`scale_summary`: the
     median fitted / known diameter, and the factor every volume reads too large); None without a ball."""
@@ -749,97 +569,3 @@ def capture_scale(results: Sequence[VolumeResult]) -> dict | None:
 
     balls = [r for r in results if r.reference_diameter_mm is not None]
     return scale_summary([r.reference_scale for r in balls]) if balls else None
-
-
-def _volume_items(inputs) -> list[_Item]:
-    if isinstance(inputs, np.ndarray) and inputs.ndim == 3 and inputs.shape[-1] == 3 and inputs.dtype != np.uint8:
-        from greenhouse_vision.preprocess import padding_problem
-
-        problem = padding_problem(inputs, "pass a list of the crops' own (N_i, 3) points instead")
-        if problem:
-            raise ValueError(problem)
-        return [_Item(f"crop {i}", np.asarray(crop, np.float64)) for i, crop in enumerate(inputs)]
-    items = []
-    for index, item in enumerate(_expand(inputs, CROP_SUFFIXES)):
-        if isinstance(item, Path):
-            items.append(_read_crop_item(item))
-            continue
-        array = np.asarray(item["points"] if isinstance(item, dict) else item, dtype=np.float64)
-        if array.ndim != 2 or array.shape[1] != 3:
-            items.append(_Item(f"crop {index}", None, f"points must have shape (N, 3) in metres, got {array.shape}"))
-        else:
-            items.append(_Item(f"crop {index}", array))
-    return items
-
-
-def _read_crop_item(path: Path) -> _Item:
-    if not path.is_file():
-        return _Item(str(path), None, "no such file")
-    suffix = path.suffix.lower()
-    try:
-        diameter = None
-        if suffix == ".npz":
-            with np.load(path, allow_pickle=False) as data:
-                points = np.asarray(data["points"], dtype=np.float64)
-                if "reference_diameter" in data:
-                    diameter = float(data["reference_diameter"])
-        elif suffix in (".ply", ".pcd"):
-            try:
-                import open3d as o3d
-            except ImportError:
-                return _Item(str(path), None, "reading .ply/.pcd needs open3d: pip install greenhouse-vision[rgbd]")
-            points = np.asarray(o3d.io.read_point_cloud(str(path)).points, dtype=np.float64)
-        else:
-            return _Item(str(path), None, f"not a crop file (expected one of {list(CROP_SUFFIXES)})")
-    except Exception as error:  # noqa: BLE001 - truncated, empty or foreign files: named, never fatal
-        return _Item(str(path), None, f"unreadable ({type(error).__name__}: {error})")
-    if points.ndim != 2 or points.shape[1] != 3:
-        return _Item(str(path), None, f"'points' must have shape (N, 3), got {points.shape}")
-    if diameter is not None and not (np.isfinite(diameter) and 0 < diameter < 1):
-        return _Item(str(path), None, f"'reference_diameter' is a ball's diameter in metres, got {diameter!r}")
-    return _Item(str(path), points, reference_diameter=diameter)
-
-
-def _image_items(inputs) -> list[_Item]:
-    if isinstance(inputs, np.ndarray) and inputs.ndim == 4:
-        inputs = list(inputs)
-    items = []
-    for index, item in enumerate(_expand(inputs, IMAGE_SUFFIXES)):
-        if isinstance(item, Path) and item.suffix.lower() == ".csv":  # a labels.csv (path,label[,group])
-            items += [_read_image_item(path) for path in _listed_images(item)]
-            continue
-        if isinstance(item, Path):
-            items.append(_read_image_item(item))
-            continue
-        array = np.asarray(item)
-        if array.ndim != 3 or array.shape[2] != 3 or array.dtype != np.uint8:
-            reason = f"expected an (H, W, 3) uint8 RGB image, got {array.dtype} {array.shape}"
-            items.append(_Item(f"image {index}", None, reason))
-        elif array.shape[0] == 0 or array.shape[1] == 0:
-            items.append(
-                _Item(f"image {index}", None, f"the image is empty ({array.shape[0]}×{array.shape[1]} pixels)")
-            )
-        else:
-            items.append(_Item(f"image {index}", array))
-    return items
-
-
-def _listed_images(path: Path) -> list[Path]:
-    import csv
-
-    with path.open(newline="") as handle:
-        reader = csv.DictReader(handle)
-        if "path" not in (reader.fieldnames or []):
-            raise ValueError(f"{path}: an image list needs a 'path' column (as in labels.csv: path,label[,group])")
-        return [path.parent / row["path"] for row in reader]
-
-
-def _read_image_item(path: Path) -> _Item:
-    from greenhouse_vision.preprocess import read_image
-
-    if not path.is_file():
-        return _Item(str(path), None, "no such file")
-    try:
-        return _Item(str(path), read_image(path))
-    except ValueError as error:
-        return _Item(str(path), None, str(error))

@@ -422,21 +422,11 @@ def main(argv=None) -> int:
 
 def _reference_balls(balls) -> dict:
     """Each reference ball fit as a sphere, printed, and the capture's depth scale from them."""
-    from greenhouse_vision.models.fitter.sphere import describe_scale, fit_sphere, scale_summary
+    from greenhouse_vision.models.fitter.sphere import reference_report
 
-    rows = []
-    print("| reference ball | frame | points | known mm | fitted mm | scale |")
-    print("|---|---|---|---|---|---|")
-    for index, crop in enumerate(balls):
-        fit = fit_sphere(crop.points, crop.reference_diameter, seed=index)
-        name = crop.path or crop.object_id or f"#{index}"
-        row = {"file": name, "frame_id": crop.frame_id, "diameter_mm": crop.reference_diameter * 1000, **fit.to_dict()}
-        rows.append(row)
-        fitted = f"{fit.diameter_mm:.1f} | {fit.scale:.3f}" if fit.found else f"– | – ({fit.reason})"
-        print(f"| {name} | {crop.frame_id or ''} | {len(crop.points)} | {row['diameter_mm']:.1f} | {fitted} |")
-    summary = scale_summary([r["scale"] for r in rows])
-    print(f"\n{describe_scale(summary)}\n")
-    return {"balls": rows, "summary": summary}
+    report = reference_report(balls)
+    print(report.pop("markdown") + "\n")
+    return report
 
 
 def _sensor(args):
@@ -465,7 +455,7 @@ def _labels(names: list[str]) -> list[str]:
 
 def _read_calibration(args, names: list[str]) -> dict:
     """The --calibration file's calibrations (empty without one); refuses an ensemble without one."""
-    from greenhouse_vision.uncertainty import load_calibrations
+    from greenhouse_vision.calibration_files import load_calibrations
 
     if not args.calibration:
         if ENSEMBLE in names:
@@ -476,7 +466,7 @@ def _read_calibration(args, names: list[str]) -> dict:
         raise ValueError(f"{args.calibration} has no ensemble: calibrate two or more methods together")
     fitting = set(_labels(names)) | set(calibrations[ENSEMBLE].report["members"] if ENSEMBLE in names else ())
     if "ransac" in fitting:
-        from greenhouse_vision.uncertainty import fitter_settings_notes
+        from greenhouse_vision.calibration_files import fitter_settings_notes
 
         for note in fitter_settings_notes(args.calibration, calibrations, extra, _fitter_settings(args)):
             logging.warning("%s", note)
@@ -497,9 +487,9 @@ def _fitter_settings(args) -> dict:
 
 def _write_calibration(rows, args, extra, base: dict) -> dict:
     """--calibrate: a calibration learned on ``rows``, or with ``base`` (--calibration) ``base`` updated to them."""
+    from greenhouse_vision.calibration_files import save_calibrations
     from greenhouse_vision.trainers.calibration import calibrate
     from greenhouse_vision.trainers.few_shot import MIN_FRUIT, few_shot, fruit_keys
-    from greenhouse_vision.uncertainty import save_calibrations
 
     fruit = len(set(fruit_keys([r for r in rows if r["found"] and math.isfinite(r["true_volume_cm3"])])))
     if base:
@@ -586,7 +576,7 @@ def _check_outputs(args) -> None:
 
 def _classify(args) -> int:
     from greenhouse_vision.datasets.leaves import check_image_source
-    from greenhouse_vision.trainers.mildew import classify_images
+    from greenhouse_vision.trainers.mildew import classification_markdown, classify_images
 
     if not args.images:
         print("error: --classifier needs --images DIR_OR_CSV", file=sys.stderr)
@@ -597,23 +587,7 @@ def _classify(args) -> int:
     except (FileNotFoundError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    metrics = result["metrics"]
-    keys = ("accuracy", "precision", "recall", "f1", "false_negative_rate", "roc_auc")
-    print(f"**{metrics['count']} images from {args.images}**\n")
-    print("| " + " | ".join(keys) + " | tn | fp | fn | tp |")
-    print("|" + "---|" * (len(keys) + 4))
-    print(
-        "| "
-        + " | ".join(f"{metrics[k]:.4f}" for k in keys)
-        + " | "
-        + " | ".join(str(metrics[k]) for k in ("tn", "fp", "fn", "tp"))
-        + " |"
-    )
-    print(
-        f"\nat the checkpoint's validation-chosen threshold P(mildew) ≥ {metrics['val_threshold']:.3f}: accuracy "
-        f"{metrics['accuracy_at_val_threshold']:.4f}, precision {metrics['precision_at_val_threshold']:.4f}, "
-        f"recall {metrics['recall_at_val_threshold']:.4f}"
-    )
+    print(classification_markdown(result["metrics"], args.images))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result, indent=2))

@@ -83,8 +83,8 @@ def _onnx(args) -> int:
         raise ValueError("--test-rotations applies to --ckpt; with --config, set model.args.test_rotations")
     exportable = from_checkpoint(args.ckpt, args.test_rotations) if args.ckpt else from_config(args.config, args.set)
     if args.calibration:
+        from greenhouse_vision.calibration_files import choose_calibration, load_calibrations
         from greenhouse_vision.models import list_models
-        from greenhouse_vision.uncertainty import choose_calibration, load_calibrations
 
         if exportable.task != "volume":
             raise ValueError(f"--calibration applies to volume models; this is a {exportable.task} model")

@@ -160,7 +160,7 @@ def _capture_crops(source: Path, args, folder: Path) -> Path:
 def predict_sources(model, sources: list[Path], progress: bool = True, tiles: int | None = None) -> list:
     """``model.predict`` over every item of ``sources`` (each image's tiles with ``tiles``), with a progress bar
     over items."""
-    from greenhouse_vision.api import _image_items, _volume_items, tile_items
+    from greenhouse_vision.inputs import _image_items, _volume_items, tile_items
 
     items_of = _volume_items if model.task == "volume" else _image_items
     items = [item for source in sources for item in items_of(source)]

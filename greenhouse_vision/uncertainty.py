@@ -12,24 +12,21 @@ calibration split with known volumes, what they say about the error ``e = log(pr
    rank) per distance bin, so the 90 % interval covers 90 % of the calibration split's crops in each bin, whatever
    the error's distribution.
 
-A `Calibration` is a few numbers in JSON: the evaluation CLI writes it (``--calibrate``), the runtime and
-``--calibration`` read it. `combine` is the ensemble: each method's bias-corrected log-volume weighted by the
-inverse of its calibrated variance; the ensemble has its own calibration, learned the same way on its own
-features (the combined σ and the members' disagreement).
+A `Calibration` is a few numbers in JSON (`greenhouse_vision.calibration_files`): the evaluation CLI writes it
+(``--calibrate``), the runtime and ``--calibration`` read it. The ensemble (`greenhouse_vision.ensemble.combine`)
+weighs each method's bias-corrected log-volume by the inverse of its calibrated variance; it has its own
+calibration, learned the same way on its own features (the combined σ and the members' disagreement).
 """
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import MISSING, asdict, dataclass, field
-from pathlib import Path
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from greenhouse_vision.models.fitter import DEFAULTS as FITTER_DEFAULTS
-from greenhouse_vision.models.fitter import FitterSettings, crop_window, silhouette_widths
+from greenhouse_vision.models.fitter import crop_window, silhouette_widths
 
 __all__ = [
     "COVERAGE",
@@ -39,15 +36,8 @@ __all__ = [
     "hybrid_features",
     "regressor_features",
     "fit_calibration",
-    "combine",
-    "member_correlation",
-    "ensemble_features",
-    "choose_calibration",
     "feature_table",
     "intervals",
-    "save_calibrations",
-    "load_calibrations",
-    "fitter_settings_notes",
 ]
 
 COVERAGE = 0.9  # the intervals' nominal coverage
@@ -494,98 +484,6 @@ def _conformal(standard: np.ndarray, coverage: float) -> tuple[float, float]:
     return float(values[n - rank]), float(values[rank - 1])
 
 
-def combine(
-    centers: np.ndarray, sigmas: np.ndarray, correlation: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Inverse-variance combination per crop over members (NaN members are skipped).
-
-    ``centers``, ``sigmas``: ``(M, K)`` log-volumes and their stds for K members → ``center (M,)``, ``sigma (M,)``
-    and ``spread (M,)`` (the weighted std of the members around the combination: 0 when they agree). Rows with
-    no member are NaN.
-
-    Without ``correlation`` the members count as independent: weights ``1/σ²``, ``σ = 1/sqrt(Σ 1/σ²)``. With it
-    (``(K, K)``, the correlation of the members' standardised errors, `member_correlation`) each crop takes the
-    generalised-least-squares weights of its answering members, ``w ∝ Σ⁻¹·1`` with ``Σ = D·R·D``: two members
-    that err together count as less than two, so a third, independent one keeps its say. A negative weight (a
-    member much like a better one) is set to 0 and the rest renormalised; ``σ = sqrt(wᵀΣw)``.
-    """
-    centers = np.asarray(centers, dtype=np.float64)
-    sigmas = np.asarray(sigmas, dtype=np.float64)
-    usable = np.isfinite(centers) & np.isfinite(sigmas) & (sigmas > 0)
-    safe_sigma = np.where(usable, sigmas, 1.0)
-    values = np.where(usable, centers, 0.0)
-    if correlation is None:
-        weights = np.where(usable, 1.0 / safe_sigma**2, 0.0)
-        total = weights.sum(1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            sigma = 1.0 / np.sqrt(total)
-            weights = weights / total[:, None]
-    else:
-        weights, sigma = _correlated_weights(usable, safe_sigma, np.asarray(correlation, dtype=np.float64))
-        total = weights.sum(1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        center = (weights * values).sum(1)
-        spread = np.sqrt((weights * (values - center[:, None]) ** 2).sum(1))
-    none = ~usable.any(1)
-    return (np.where(none, np.nan, center), np.where(none, np.nan, sigma), np.where(none, np.nan, spread))
-
-
-def _correlated_weights(usable: np.ndarray, sigmas: np.ndarray, correlation: np.ndarray):
-    """`combine`'s GLS weights ``(M, K)`` (rows summing to 1; 0 for members that did not answer) and σ ``(M,)``,
-    one small solve per pattern of answering members."""
-    rows, members = usable.shape
-    if correlation.shape != (members, members):
-        raise ValueError(f"a correlation of shape {correlation.shape} for {members} members")
-    weights = np.zeros((rows, members))
-    sigma = np.full(rows, np.nan)
-    for pattern in np.unique(usable, axis=0):
-        if not pattern.any():
-            continue
-        at = np.flatnonzero((usable == pattern).all(1))
-        keep = np.flatnonzero(pattern)
-        inverse_std = 1.0 / sigmas[np.ix_(at, keep)]  # (m, k)
-        precision = np.linalg.inv(correlation[np.ix_(keep, keep)])  # R⁻¹; Σ⁻¹ = D⁻¹ R⁻¹ D⁻¹
-        raw = inverse_std * (inverse_std @ precision.T)  # Σ⁻¹·1, per crop
-        raw = np.maximum(raw, 0.0)
-        raw = np.where(raw.sum(1, keepdims=True) > 0, raw, inverse_std**2)  # all clipped: back to 1/σ²
-        w = raw / raw.sum(1, keepdims=True)
-        scaled = w / inverse_std  # w·σ
-        sigma[at] = np.sqrt(np.einsum("mi,ij,mj->m", scaled, correlation[np.ix_(keep, keep)], scaled))
-        weights[np.ix_(at, keep)] = w
-    return weights, sigma
-
-
-def member_correlation(centers: np.ndarray, sigmas: np.ndarray, log_true: np.ndarray, shrink: float = 0.1):
-    """``(K, K)`` correlation of the members' standardised errors ``(centre − log true) / σ`` over the crops where
-    all of them answered (each clipped to ±4 so one blow-up does not decide it), shrunk by ``shrink`` towards the
-    identity (a small calibration split should not make the members look more alike than they are); the identity
-    where fewer than 30 crops have every member."""
-    centers = np.asarray(centers, dtype=np.float64)
-    members = centers.shape[1]
-    errors = (centers - np.asarray(log_true, dtype=np.float64)[:, None]) / np.asarray(sigmas, dtype=np.float64)
-    errors = errors[np.isfinite(errors).all(1)]
-    if len(errors) < 30 or members < 2:
-        return np.eye(members)
-    correlation = np.corrcoef(np.clip(errors, -4.0, 4.0), rowvar=False)
-    correlation = (1.0 - shrink) * np.nan_to_num(correlation) + shrink * np.eye(members)
-    np.fill_diagonal(correlation, 1.0)
-    return correlation
-
-
-def ensemble_features(sigma: np.ndarray, spread: np.ndarray, members: np.ndarray, base: Mapping) -> dict:
-    """The ensemble's own calibration features: log of the combined σ, the members' spread over it, how many
-    members answered, and the crop's distance and point count from ``base``."""
-    sigma = np.asarray(sigma, dtype=np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return {
-            "log_sigma": np.log(sigma),
-            "disagreement": np.asarray(spread) / sigma,
-            "members": np.asarray(members, dtype=np.float64),
-            "log_distance": np.asarray(base["log_distance"], dtype=np.float64),
-            "log_points": np.asarray(base["log_points"], dtype=np.float64),
-        }
-
-
 def feature_table(rows: Sequence[Mapping[str, float]]) -> dict[str, np.ndarray]:
     """Per-crop feature dicts (`crop_features`) → name → ``(B,)`` array (NaN where a crop lacks one)."""
     names = dict.fromkeys(name for row in rows for name in row)
@@ -617,107 +515,3 @@ def _in_m3(predicted: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         "log_center": predicted["log_center"],
         "sigma": predicted["sigma"],
     }
-
-
-def choose_calibration(
-    calibrations: Mapping[str, Calibration], model: str, method: str | None, fitters: Sequence[str], where=""
-) -> Calibration:
-    """The entry of ``calibrations`` (a `load_calibrations` file, named ``where``) for ``model``: ``method`` when
-    given, else the entry named like the model (a fitter), else the file's only entry that is neither a fitter
-    nor the ensemble; a clear error otherwise."""
-    if method is not None:
-        if method not in calibrations:
-            raise ValueError(f"{where} has no calibration {method!r}; it has {sorted(calibrations)}")
-        return calibrations[method]
-    if model in calibrations:
-        return calibrations[model]
-    others = [name for name in calibrations if name not in set(fitters) | {"ensemble"}]
-    if len(others) != 1:
-        raise ValueError(f"which of {where}'s calibrations {sorted(calibrations)} is {model}'s? name one (method)")
-    return calibrations[others[0]]
-
-
-def _absent_matters(key: str, effective: Mapping) -> bool:
-    """Whether a calibration file that lacks setting ``key`` may describe another fitter than ``effective``'s: not
-    where ``effective`` has the value that reproduces the fitter from before the setting existed
-    (`FitterSettings.before`), nor where the setting changes nothing under the others (``lateral_noise`` with
-    ``grazing`` 1)."""
-    before = FitterSettings.before(key)
-    if before is not MISSING:
-        return effective.get(key) != before
-    try:
-        settings = FitterSettings.from_dict({k: v for k, v in effective.items() if k in FITTER_DEFAULTS})
-    except ValueError:
-        return True
-    return settings.active(key)
-
-
-def fitter_settings_notes(
-    where, calibrations: Mapping, extra: Mapping, used: Mapping | None = None, fitters: Sequence[str] = ("ransac",)
-) -> list[str]:
-    """Why a calibration file's fitter intervals may not describe the fitter about to use them, one line each.
-
-    ``where`` names the file, ``calibrations`` / ``extra`` are `load_calibrations`' answer, ``used`` is the settings
-    the fitter will run with (the keys of `models.fitter.DEFAULTS`; None: the file's own, today's defaults where it
-    has none). A file written before the fitter's settings were stored has none; one written before a setting
-    existed lacks it, and its fitter then runs with today's default for it, which may not be what was calibrated
-    (silent where that value is the one that reproduces the fitter from before the setting existed: ``grazing=1``).
-    """
-    stored_all = extra.get("fitter_settings") or {}
-    notes = []
-    for name in fitters:
-        if name not in calibrations:
-            continue
-        stored = stored_all.get(name)
-        redo = f"re-calibrate it (gv-evaluate ... --methods {name},... --calibrate FILE)"
-        if stored is None:
-            notes.append(
-                f"{where}: its {name!r} calibration does not record the fitter settings it was made with (written "
-                f"before they were stored); the fitter runs with today's defaults, which may not be those: {redo}"
-            )
-            continue
-        effective = {**FITTER_DEFAULTS, **stored} if used is None else dict(used)
-        absent = [key for key in FITTER_DEFAULTS if key not in stored]
-        missing = [key for key in absent if _absent_matters(key, effective)]
-        if missing:
-            values = ", ".join(f"{key}={effective.get(key)!r}" for key in missing)
-            notes.append(
-                f"{where}: its {name!r} calibration records no {', '.join(missing)} (written before the setting "
-                f"existed); the fitter runs with {values}, which may not be what was calibrated: {redo}"
-            )
-        changed = [key for key in stored if key in effective and key not in absent and effective[key] != stored[key]]
-        if changed:
-            notes.append(
-                f"{where}: its {name!r} calibration was made with "
-                + ", ".join(f"{key}={stored[key]!r}" for key in changed)
-                + "; this fit uses "
-                + ", ".join(f"{key}={effective[key]!r}" for key in changed)
-                + ": its intervals describe the other fitter"
-            )
-    return notes
-
-
-def save_calibrations(calibrations: Mapping[str, Calibration], path: str | Path, extra: dict | None = None) -> Path:
-    """Write ``{method: Calibration}`` (and ``extra``, e.g. the ensemble's members and the data) as JSON."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    data = {**(extra or {}), "calibrations": {name: c.to_dict() for name, c in calibrations.items()}}
-    path.write_text(json.dumps(data, indent=2))
-    return path
-
-
-def load_calibrations(path: str | Path) -> tuple[dict[str, Calibration], dict]:
-    """`save_calibrations`' file → ``({method: Calibration}, the other keys)``; a clear error for other files."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no calibration file {path} (write one with gv-evaluate ... --calibrate {path})")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as error:
-        raise ValueError(f"{path} is not a calibration file (not JSON: {error})") from error
-    if not isinstance(data, dict) or "calibrations" not in data:
-        raise ValueError(f"{path} is not a calibration file (no 'calibrations' key)")
-    calibrations = {
-        name: Calibration.from_dict(c, where=f"{path}: calibrations.{name}") for name, c in data["calibrations"].items()
-    }
-    return calibrations, {k: v for k, v in data.items() if k != "calibrations"}

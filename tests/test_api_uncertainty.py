@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from greenhouse_vision import load
+from greenhouse_vision.calibration_files import FITTER_DEFAULTS, fitter_settings_notes, save_calibrations
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
 from greenhouse_vision.trainers.calibration import ENSEMBLE, apply_calibrations, calibrate, ensemble_rows
 from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops
-from greenhouse_vision.uncertainty import FITTER_DEFAULTS, fitter_settings_notes, save_calibrations
 
 # the fixture's file stores no fitter settings (as files before they were stored): load() says so, each time;
 # the test of that warning reads it, the others need not

@@ -11,6 +11,10 @@ LAYERS = {
     "greenhouse_vision.resources": 0,
     "greenhouse_vision.uncertainty": 0,
     "greenhouse_vision.domain": 0,
+    "greenhouse_vision.calibration_files": 0,
+    "greenhouse_vision.ensemble": 0,
+    "greenhouse_vision.inputs": 0,
+    "greenhouse_vision.results": 0,
     # the hard fitter: numpy, under everything that fits (the torch-free runtime imports it)
     "greenhouse_vision.models.fitter": 0,
     "greenhouse_vision.models.ops": 1,

@@ -7,17 +7,15 @@ import math
 import numpy as np
 import pytest
 
+from greenhouse_vision.calibration_files import load_calibrations, save_calibrations
+from greenhouse_vision.ensemble import combine, member_correlation
 from greenhouse_vision.uncertainty import (
     Calibration,
     _conformal,
     _normal_quantile,
-    combine,
     crop_features,
     fit_calibration,
-    load_calibrations,
-    member_correlation,
     regressor_features,
-    save_calibrations,
 )
 
 

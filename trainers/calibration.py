@@ -15,14 +15,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from greenhouse_vision.uncertainty import (
-    COVERAGE,
-    Calibration,
-    combine,
-    ensemble_features,
-    fit_calibration,
-    member_correlation,
-)
+from greenhouse_vision.ensemble import combine, ensemble_features, member_correlation
+from greenhouse_vision.uncertainty import COVERAGE, Calibration, fit_calibration
 from greenhouse_vision.uncertainty import DISTANCE_BINS as INTERVAL_BINS
 
 __all__ = [
@@ -85,7 +79,7 @@ def calibrate(
     The ensemble is calibrated on member intervals from ``folds``-fold cross-fitting (each crop's member intervals
     from calibrations that did not see it), so its own calibration does not learn from members' in-sample
     optimism. ``correlated``: the ensemble weighs its members by the correlation of their out-of-fold errors as
-    well as by their σ (stored in its calibration; `greenhouse_vision.uncertainty.combine`); False: as independent.
+    well as by their σ (stored in its calibration; `greenhouse_vision.ensemble.combine`); False: as independent.
     """
     available = {k[2:] for r in rows for k in r if k.startswith("u_")}
     unknown = sorted(set(ignore) - available)

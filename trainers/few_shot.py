@@ -38,6 +38,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from greenhouse_vision.domain import domain_ranges, merge_ranges
+from greenhouse_vision.ensemble import combine, ensemble_features
 from greenhouse_vision.trainers.calibration import (
     ENSEMBLE,
     _by_method,
@@ -47,7 +48,7 @@ from greenhouse_vision.trainers.calibration import (
     _logs,
     _predict,
 )
-from greenhouse_vision.uncertainty import Calibration, combine, ensemble_features
+from greenhouse_vision.uncertainty import Calibration
 
 __all__ = ["PRIOR_BIAS", "NARROW_PRIOR", "MIN_FRUIT", "fruit_keys", "few_shot", "shift"]
 

@@ -532,6 +532,26 @@ def build_fold(config: MildewConfig, fold: int) -> tuple[MildewTask, MildewDataM
     return MildewTask.from_config(config), MildewDataModule(config.data, config.seed, fold=(fold, config.data.folds))
 
 
+def classification_markdown(metrics: dict, source) -> str:
+    """`classify_images`' metrics as a table and the validation-threshold line, for a person."""
+    keys = ("accuracy", "precision", "recall", "f1", "false_negative_rate", "roc_auc")
+    counts = ("tn", "fp", "fn", "tp")
+    values = [f"{metrics[k]:.4f}" for k in keys] + [str(metrics[k]) for k in counts]
+    return "\n".join(
+        [
+            f"**{metrics['count']} images from {source}**",
+            "",
+            "| " + " | ".join(keys) + " | tn | fp | fn | tp |",
+            "|" + "---|" * (len(keys) + 4),
+            "| " + " | ".join(values) + " |",
+            "",
+            f"at the checkpoint's validation-chosen threshold P(mildew) ≥ {metrics['val_threshold']:.3f}: accuracy "
+            f"{metrics['accuracy_at_val_threshold']:.4f}, precision {metrics['precision_at_val_threshold']:.4f}, "
+            f"recall {metrics['recall_at_val_threshold']:.4f}",
+        ]
+    )
+
+
 def classify_images(checkpoint: str | Path, source: str | Path, batch_size: int = 16, progress: bool = True) -> dict:
     """Run a trained classifier on an image folder or ``labels.csv``; metrics and per-image probabilities."""
     from tqdm import tqdm

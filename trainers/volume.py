@@ -14,6 +14,7 @@ import torch
 from lightning.pytorch.loggers import TensorBoardLogger
 from torch import nn
 
+from greenhouse_vision.calibration_files import save_calibrations
 from greenhouse_vision.datasets.crops import Crop, load_crops
 from greenhouse_vision.datasets.synthetic import (
     DomainRandomisation,
@@ -40,7 +41,7 @@ from greenhouse_vision.trainers.config import to_dict
 from greenhouse_vision.trainers.metrics import VolumeMetrics, volume_figure
 from greenhouse_vision.trainers.tasks import TrainedModel
 from greenhouse_vision.trainers.teacher import TeacherConfig, pseudo_label
-from greenhouse_vision.uncertainty import fit_calibration, hybrid_features, save_calibrations
+from greenhouse_vision.uncertainty import fit_calibration, hybrid_features
 
 __all__ = [
     "VolumeConfig",

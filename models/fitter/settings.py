@@ -1,7 +1,7 @@
 """The hard fitter's settings, in one place: each one's default, type, bounds, help and value before it existed.
 
 `FitterSettings` is what the fitter (`models.fitter.RansacFitter`), the command lines (``--set fitter.KEY=VALUE``)
-and the calibration files' checks (`greenhouse_vision.uncertainty.fitter_settings_notes`) read; nothing else
+and the calibration files' checks (`greenhouse_vision.calibration_files.fitter_settings_notes`) read; nothing else
 declares a default. Example::
 
     settings = FitterSettings.from_dict({"fruit": "tomato", "restarts": 3})

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SphereFit", "describe_scale", "fit_sphere", "scale_summary", "sphere_through"]
+__all__ = ["SphereFit", "describe_scale", "fit_sphere", "reference_report", "scale_summary", "sphere_through"]
 
 MIN_POINTS = 9
 HYPOTHESES = 400
@@ -222,3 +222,22 @@ def describe_scale(summary: dict | None) -> str:
         f"{summary['scale_error'] * 100:+.1f} % (ball scales {low:.3f}–{high:.3f}), so its volumes read "
         f"×{summary['volume_factor']:.3f}: check the camera's depth calibration if this is beyond a few per cent"
     )
+
+
+def reference_report(balls) -> dict:
+    """The reference-ball crops (objects with ``points``, ``reference_diameter`` in metres and optionally ``path``,
+    ``object_id``, ``frame_id``) fit one by one (crop ``i`` with seed ``i``): ``balls`` (a row each: known and
+    fitted diameter, scale, inliers, reason), ``summary`` (`scale_summary`) and ``markdown`` (a table and the
+    capture's scale in a sentence)."""
+    rows = []
+    lines = ["| reference ball | frame | points | known mm | fitted mm | scale |", "|---|---|---|---|---|---|"]
+    for index, crop in enumerate(balls):
+        fit = fit_sphere(crop.points, crop.reference_diameter, seed=index)
+        name = getattr(crop, "path", None) or getattr(crop, "object_id", None) or f"#{index}"
+        frame = getattr(crop, "frame_id", None)
+        row = {"file": name, "frame_id": frame, "diameter_mm": crop.reference_diameter * 1000, **fit.to_dict()}
+        rows.append(row)
+        fitted = f"{fit.diameter_mm:.1f} | {fit.scale:.3f}" if fit.found else f"– | – ({fit.reason})"
+        lines.append(f"| {name} | {frame or ''} | {len(crop.points)} | {row['diameter_mm']:.1f} | {fitted} |")
+    summary = scale_summary([r["scale"] for r in rows])
+    return {"balls": rows, "summary": summary, "markdown": "\n".join(lines) + "\n\n" + describe_scale(summary)}

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from greenhouse_vision import export_cli, load
+from greenhouse_vision.calibration_files import save_calibrations
 from greenhouse_vision.datasets.synthetic import generate_crop, named_set
 from greenhouse_vision.export.runtime import load as load_runtime
 from greenhouse_vision.trainers.calibration import calibrate
 from greenhouse_vision.trainers.evaluation import build_methods, evaluate_crops
-from greenhouse_vision.uncertainty import save_calibrations
 
 pytestmark = pytest.mark.slow  # trains and exports models (session fixtures)
 

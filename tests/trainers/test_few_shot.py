@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from greenhouse_vision.calibration_files import load_calibrations, save_calibrations
 from greenhouse_vision.trainers.calibration import (
     ENSEMBLE,
     apply_calibrations,
@@ -17,7 +18,7 @@ from greenhouse_vision.trainers.calibration import (
     uncertainty_summary,
 )
 from greenhouse_vision.trainers.few_shot import PRIOR_BIAS, _clearly_better, few_shot, fruit_keys, shift
-from greenhouse_vision.uncertainty import _quantile_z, load_calibrations, save_calibrations
+from greenhouse_vision.uncertainty import _quantile_z
 
 BASE = {"near": (-0.1, 0.08), "far": (0.0, 0.15)}  # method → (log bias, log σ) in the calibration's domain
 

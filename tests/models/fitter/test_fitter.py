@@ -305,7 +305,7 @@ def test_the_settings_say_what_reproduces_the_fitter_before_them_and_when_they_a
     (so today's default must be noted), one that lacks ``lateral_noise`` is silent while ``grazing`` is 1."""
     from dataclasses import MISSING
 
-    from greenhouse_vision.uncertainty import _absent_matters
+    from greenhouse_vision.calibration_files import _absent_matters
 
     assert FitterSettings.before("free_space") is None and FitterSettings.before("threshold") is MISSING
     assert _absent_matters("free_space", DEFAULTS) and not _absent_matters(
