@@ -108,8 +108,11 @@ def save_calibrations(calibrations: Mapping[str, Calibration], path: str | Path,
 
 
 def load_calibrations(path: str | Path) -> tuple[dict[str, Calibration], dict]:
-    """`save_calibrations`' file → ``({method: Calibration}, the other keys)``; a clear error for other files."""
-    path = Path(path)
+    """`save_calibrations`' file (or ``"shipped"``: the shipped one) → ``({method: Calibration}, the other keys)``;
+    a clear error for other files."""
+    from greenhouse_vision.resources import calibration_file
+
+    path = calibration_file(path)
     if not path.is_file():
         raise FileNotFoundError(f"no calibration file {path} (write one with gv-evaluate ... --calibrate {path})")
     try:

@@ -529,11 +529,14 @@ def _write_calibration(rows, args, extra, base: dict) -> dict:
 
 
 def _identities(methods: str) -> dict[str, str]:
-    """``{label: identity}`` of every ``LABEL=MODEL_FILE`` in ``--methods`` (`api.model_identity`)."""
+    """``{label: identity}`` of every ``LABEL=MODEL_FILE`` or shipped model in ``--methods`` (`model_identity`)."""
     from greenhouse_vision.api import model_identity
+    from greenhouse_vision.resources import SHIPPED_MODELS, shipped
 
     identities = {}
     for entry in (m.strip() for m in methods.split(",")):
+        if entry in SHIPPED_MODELS:  # the shipped regressor, by name
+            entry = f"{entry}={shipped(entry, 'ckpt')}"
         if "=" in entry:
             label, path = entry.split("=", 1)
             identity = model_identity(path)

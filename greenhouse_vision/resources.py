@@ -11,7 +11,19 @@ import difflib
 import importlib.util
 from pathlib import Path
 
-__all__ = ["SHIPPED_MODELS", "config_dir", "file_sha256", "find_config", "list_configs", "shipped", "weights_dir"]
+__all__ = [
+    "SHIPPED_CALIBRATION",
+    "SHIPPED_MODELS",
+    "calibration_file",
+    "config_dir",
+    "file_sha256",
+    "find_config",
+    "list_configs",
+    "shipped",
+    "weights_dir",
+]
+
+SHIPPED_CALIBRATION = "shipped"  # what --calibration / calibration= take for the shipped calibration file
 
 SHIPPED_MODELS = ("pointnet2",)  # trained models that ship as package data (weights/, `make weights`)
 _SHIPPED_FILES = {"ckpt": "{}.ckpt", "onnx": "{}.onnx", "calibration": "calibration.json", "card": "MODEL_CARD.md"}
@@ -85,3 +97,11 @@ def shipped(name: str, kind: str) -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: `make weights` makes the shipped {name} files")
     return path
+
+
+def calibration_file(path: str | Path) -> Path:
+    """A calibration file's path: ``"shipped"`` (`SHIPPED_CALIBRATION`, where no such file exists) is the shipped
+    calibration of the fitter and the shipped regressor; anything else is itself."""
+    if str(path) == SHIPPED_CALIBRATION and not Path(path).exists():
+        return shipped(SHIPPED_MODELS[0], "calibration")
+    return Path(path)

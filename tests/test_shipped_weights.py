@@ -113,3 +113,25 @@ def test_a_crop_beyond_the_shipped_domain_says_so_and_its_interval_widens(check_
         assert beyond.outside and "distance" in beyond.outside, beyond.outside
         width = lambda r: (r.upper_cm3 - r.lower_cm3) / r.calibrated_cm3  # noqa: E731
         assert width(beyond) > 1.5 * width(inside)
+
+
+def test_the_shipped_calibration_updates_to_measured_fruit_by_name(tmp_path, capsys, check_crops):
+    """The few-shot path with nothing but names: --methods ransac,pointnet2 and --calibration shipped; the updated
+    file then loads as an ensemble whose regressor member is the shipped one, with no path given."""
+    from greenhouse_vision import evaluate
+    from greenhouse_vision.api import load
+
+    out = tmp_path / "mine.json"
+    args = ["--synthetic", "realistic", "--count", "12", "--data-seed", "9", "--no-progress"]
+    code = evaluate.main([*args, "--methods", "ransac,pointnet2", "--calibration", "shipped", "--calibrate", str(out)])
+    assert code == 0 and "updated ensemble on 12 fruit" in capsys.readouterr().out
+    saved = json.loads(out.read_text())
+    assert saved["few_shot_of"] == "shipped"
+    assert saved["member_identities"]["pointnet2"] == file_sha256(shipped("pointnet2", "ckpt"))
+    crops, _ = check_crops
+    (result,) = load("ensemble", calibration=out).predict(crops[0])
+    assert result.found and result.lower_cm3 < result.calibrated_cm3 < result.upper_cm3
+    from greenhouse_vision.trainers.evaluation import build_methods
+
+    with pytest.raises(ValueError, match=r"\['pointnet2'\] \(shipped\) or LABEL=CHECKPOINT"):
+        build_methods("pointnet3")

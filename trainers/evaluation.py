@@ -27,6 +27,7 @@ from greenhouse_vision.models.ellipsoid import FIT_STATUS
 from greenhouse_vision.models.fitter import crop_seed as points_seed
 from greenhouse_vision.models.ops import ellipsoid_iou
 from greenhouse_vision.preprocess import crop_indices
+from greenhouse_vision.resources import SHIPPED_MODELS, shipped
 from greenhouse_vision.trainers.tasks import load_model
 from greenhouse_vision.uncertainty import hybrid_features
 
@@ -51,7 +52,8 @@ def build_methods(
     test_rotations: int | None = None,
     ransac: dict | None = None,
 ) -> dict:
-    """``"ransac,llsq,direct"`` → ``{name: fitter}``; unknown names raise ValueError listing the choices.
+    """``"ransac,llsq,direct"`` → ``{name: fitter}``; ``LABEL=CHECKPOINT`` a trained regressor, and a shipped
+    model's name (``pointnet2``) the shipped one; unknown names raise ValueError listing the choices.
 
     ``iterations`` and ``threshold`` apply to the RANSAC fitters, ``ransac`` (keyword arguments such as
     ``segment``, ``scoring``, ``fruit``) to the hard one, ``test_rotations`` to PointNet++ regressors.
@@ -62,13 +64,16 @@ def build_methods(
         raise ValueError(f"no methods given; valid methods: {list_models('fitter')} or LABEL=CHECKPOINT")
     methods = {}
     for name in names:
+        if name in SHIPPED_MODELS and name not in list_models("fitter"):  # the shipped regressor, by name
+            name = f"{name}={shipped(name, 'ckpt')}"
         if "=" in name:
             label, path = (part.strip() for part in name.split("=", 1))
             methods[label] = RegressorMethod(load_model(path, task="volume", test_rotations=test_rotations).network)
             continue
         if name not in list_models("fitter"):
             raise ValueError(
-                f"unknown method {name!r}; valid methods: {list_models('fitter')} or LABEL=CHECKPOINT.ckpt"
+                f"unknown method {name!r}; valid methods: {list_models('fitter')}, {list(SHIPPED_MODELS)} (shipped) "
+                "or LABEL=CHECKPOINT.ckpt"
             )
         kwargs = {}
         if "ransac" in name:
