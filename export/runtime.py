@@ -239,8 +239,7 @@ class VolumeEstimator(OnnxModel):
         domain = feature_table([crop_domain(c) for c in crops]) if self.calibration.domain else None
         features = feature_table(regressor_features(crops, out))
         bounds = calibrated_intervals(self.calibration, out["volume"], features, domain)
-        chosen = {k: bounds[k] for k in ("calibrated", "std", "lower", "upper")}
-        return {"volume": out["volume"]} | chosen | {"outside": self.calibration.outside(domain, len(crops))}
+        return {"volume": out["volume"]} | {k: bounds[k] for k in ("calibrated", "std", "lower", "upper", "outside")}
 
     def outputs(self, points, mask=None) -> dict[str, np.ndarray]:
         """`predict`'s crops → every output of `infer`, in batches, as float64 arrays (``volume`` in m³; a hybrid's

@@ -554,7 +554,6 @@ class _EnsembleModel(Model):
         base = [crop_features(crop, float("nan")) for crop in crops]
         table = {k: np.array([b[k] for b in base]) for k in ("log_distance", "log_points")}
         own = _in_m3(self.calibration.predict(center, ensemble_features(sigma, spread, count, table), domain))
-        own["outside"] = self.calibration.outside(domain, len(crops))
         volume = own["calibrated"]  # m³: the ensemble's calibrated centre
         found = count > 0
         intervals = _interval_dicts(own, volume, self.flag_width)

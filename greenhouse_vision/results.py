@@ -102,14 +102,13 @@ def _calibrated(calibration, out: _Volumes, crops, domain=None) -> dict[str, np.
         table |= {name: np.full(len(rows), np.nan) for name in calibration.missing(table)}
     if domain is None and calibration.domain:
         domain = _domain_table(crops)
-    bounds = intervals(calibration, np.where(out.found, out.volume, np.nan), table, domain)
-    bounds["outside"] = calibration.outside(domain, len(rows))
-    return bounds
+    return intervals(calibration, np.where(out.found, out.volume, np.nan), table, domain)
 
 
 def _interval_dicts(bounds: dict[str, np.ndarray], volume, flag_width: float) -> list[dict | None]:
     """`uncertainty.intervals`' arrays → per crop the `VolumeResult` fields in cm³ (None without an interval)."""
     out = []
+    outside = bounds.get("outside") or [[]] * len(volume)
     for i, v in enumerate(volume):
         if not (np.isfinite(bounds["calibrated"][i]) and np.isfinite(bounds["std"][i])):
             out.append(None)
@@ -122,7 +121,7 @@ def _interval_dicts(bounds: dict[str, np.ndarray], volume, flag_width: float) ->
                 "lower_cm3": cm3["lower"],
                 "upper_cm3": cm3["upper"],
                 "flagged": bool(cm3["upper"] - cm3["lower"] > flag_width * float(v) * 1e6),
-                "outside": "; ".join((bounds.get("outside") or [[]] * len(volume))[i]) or None,
+                "outside": "; ".join(outside[i]) or None,
             }
         )
     return out

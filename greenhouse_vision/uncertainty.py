@@ -214,7 +214,7 @@ class Calibration:
         ``log_lower``, ``log_upper`` for the true log-volume at `coverage`. NaN where a feature is NaN. With the
         crops' ``domain`` (`greenhouse_vision.domain.crop_domain` per feature, ``(M,)`` each), σ and the interval
         of a crop outside the calibration's domain widen by `greenhouse_vision.domain.assess`'s factor
-        (``widen``, 1 inside)."""
+        (``widen``, 1 inside), and ``outside`` (a list) holds each crop's reasons (empty inside)."""
         missing = self.missing(features)
         if missing:
             raise ValueError(f"calibration of {self.method!r} needs features {missing}; given {sorted(features)}")
@@ -225,7 +225,8 @@ class Calibration:
         group = _group(features, self.bins, len(center))
         lower, upper = np.asarray(self.lower)[group], np.asarray(self.upper)[group]
         width = (upper - lower) / (2 * _quantile_z(self.coverage))
-        widen = self.widening(domain, len(center))
+        assessed = self._assessed(domain, len(center))  # once: the widening and its reasons
+        widen = np.array([w for w, _ in assessed], dtype=np.float64).reshape(len(center))
         sigma = sigma * widen
         return {
             "log_center": center,
@@ -233,6 +234,7 @@ class Calibration:
             "log_lower": center - upper * sigma,
             "log_upper": center - lower * sigma,
             "widen": widen,
+            "outside": [reasons for _, reasons in assessed],
         }
 
     def _assessed(self, domain: Mapping[str, np.ndarray] | None, size: int) -> list[tuple[float, list[str]]]:
@@ -242,10 +244,6 @@ class Calibration:
             return [(1.0, [])] * size
         rows = [{k: float(np.asarray(v, dtype=np.float64)[i]) for k, v in domain.items()} for i in range(size)]
         return [assess(row, self.domain) for row in rows]
-
-    def widening(self, domain: Mapping[str, np.ndarray] | None, size: int) -> np.ndarray:
-        """``(M,)`` the factor each crop's interval widens by outside the calibration's domain (1 inside)."""
-        return np.array([w for w, _ in self._assessed(domain, size)], dtype=np.float64).reshape(size)
 
     def outside(self, domain: Mapping[str, np.ndarray] | None, size: int) -> list[list[str]]:
         """Per crop, a sentence per domain feature outside the calibration's range (empty inside)."""
@@ -514,4 +512,5 @@ def _in_m3(predicted: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         "upper": np.exp(np.minimum(predicted["log_upper"], 700.0)) * 1e-6,
         "log_center": predicted["log_center"],
         "sigma": predicted["sigma"],
+        "outside": predicted.get("outside"),
     }

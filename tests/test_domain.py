@@ -114,3 +114,4 @@ def test_a_domain_is_stored_checked_and_read_back():
     )
     assert predicted["sigma"][1] == pytest.approx(predicted["sigma"][0] * predicted["widen"][1])
     assert calibration.outside(far, 2)[0] == [] and "distance 2.60 m above" in calibration.outside(far, 2)[1][0]
+    assert predicted["outside"] == calibration.outside(far, 2)  # predict reports the reasons it widened by

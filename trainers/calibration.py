@@ -145,9 +145,7 @@ def _predict(calibration: Calibration, log_predicted, features, domain=None) -> 
     missing = calibration.missing(features)
     size = len(log_predicted)
     features = {**features, **{m: np.full(size, np.nan) for m in missing}}
-    predicted = calibration.predict(log_predicted, features, domain)
-    predicted["outside"] = calibration.outside(domain, size)
-    return predicted
+    return calibration.predict(log_predicted, features, domain)
 
 
 def _member_table(grouped: dict[str, list[dict]], predictions: dict[str, list[dict]]) -> dict[int, dict]:

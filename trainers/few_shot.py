@@ -38,17 +38,19 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from greenhouse_vision.domain import domain_ranges, merge_ranges
-from greenhouse_vision.ensemble import combine, ensemble_features
+from greenhouse_vision.ensemble import ensemble_features
 from greenhouse_vision.trainers.calibration import (
     ENSEMBLE,
     _by_method,
+    _combined,
     _crop_key,
     _domain,
     _features,
     _logs,
+    _member_arrays,
     _predict,
 )
-from greenhouse_vision.uncertainty import Calibration
+from greenhouse_vision.uncertainty import Calibration, _quantile_z
 
 __all__ = ["PRIOR_BIAS", "NARROW_PRIOR", "MIN_FRUIT", "fruit_keys", "few_shot", "shift"]
 
@@ -104,7 +106,7 @@ def shift(
     n = len(names)
     if n == 0:
         raise ValueError("no crop with a calibrated estimate and a known volume: nothing to update from")
-    z = _z(coverage)
+    z = _quantile_z(coverage)
     base_variance = float(np.median((upper - lower) / (2 * z)) ** 2)
     residual = center - log_true
     means = _fruit_means(residual, fruit_index, n)
@@ -130,12 +132,6 @@ def shift(
         "crops": int(len(center)),
         "held_out_coverage": float(covered),
     }
-
-
-def _z(coverage: float) -> float:
-    from greenhouse_vision.uncertainty import _quantile_z
-
-    return _quantile_z(coverage)
 
 
 def _moved(calibration: Calibration, update: Mapping, report: Mapping, rows: list[dict]) -> Calibration:
@@ -223,57 +219,41 @@ def few_shot(
     return out
 
 
-def _held_out(base, grouped, outputs, fruit, members, priors) -> dict[str, dict[int, dict]]:
-    """member → crop index → that member's updated output for the crop, updated without the crop's fruit."""
-    names = sorted({f for m in members for f in fruit[m]})
-    table: dict[str, dict[int, dict]] = {m: {} for m in members}
-    for name in names:
-        for method in members:
-            mine = np.asarray(fruit[method], dtype=object) == name
-            if not mine.any():
-                continue
-            others = ~mine
-            if not others.any():
-                update = {"bias": 0.0, "width": 1.0}
-            else:
+def _held_out(base, grouped, outputs, fruit, members, priors) -> dict[int, dict]:
+    """`trainers.calibration`'s member table (crop index → ``{"base": a row, member: its output}``, a member only
+    where it answered), each member's output updated without the crop's own fruit."""
+    table: dict[int, dict] = {}
+    for method in members:
+        labels = np.asarray(fruit[method], dtype=object)
+        for name in np.unique(labels.astype(str)):
+            mine = labels == name
+            update = {"bias": 0.0, "width": 1.0}  # no other fruit, or none the member answered: the base's
+            if (~mine).any():
                 try:
-                    update = _update_member(base[method], outputs[method], fruit[method], others, priors)
-                except ValueError:  # the other fruit gave this member no answer
-                    update = {"bias": 0.0, "width": 1.0}
+                    update = _update_member(base[method], outputs[method], fruit[method], ~mine, priors)
+                except ValueError:
+                    pass
             moved = _apply({k: v[mine] for k, v in outputs[method].items() if k != "log_true"}, update)
             for j, i in enumerate(np.flatnonzero(mine)):
                 row = grouped[method][i]
-                table[method][_crop_key(row)] = {k: float(v[j]) for k, v in moved.items()} | {
-                    "found": bool(row["found"]),
-                    "row": row,
-                }
+                entry = table.setdefault(_crop_key(row), {"base": row})
+                if row["found"]:
+                    entry[method] = {k: float(v[j]) for k, v in moved.items()}
     return table
 
 
 def _ensemble_outputs(calibration: Calibration, table, members: Sequence[str], correlation) -> dict:
-    """Per crop (sorted by index): the ensemble's base-calibrated output from the members' held-out outputs."""
-    keys = sorted({k for m in members for k in table[m]})
-    centers = np.array([[_entry(table[m].get(k), "log_center") for m in members] for k in keys])
-    sigmas = np.array([[_entry(table[m].get(k), "sigma") for m in members] for k in keys])
-    rows = [next(table[m][k]["row"] for m in members if k in table[m]) for k in keys]
-    center, sigma, spread = combine(centers, sigmas, correlation)
-    base = {
-        "log_distance": np.log(np.maximum([r["distance_m"] for r in rows], 0.05)),
-        "log_points": np.log(np.maximum([r["num_points"] for r in rows], 1)),
-    }
-    features = ensemble_features(sigma, spread, np.isfinite(centers).sum(1), base)
-    predicted = _predict(calibration, center, features)
+    """Per crop (sorted by index): the ensemble's base-calibrated output from the members' held-out outputs, the
+    members' centres ``(M, K)``, the true log-volume and the fruit."""
+    center, sigma, spread, count, base, true = _combined(table, members, correlation)
+    predicted = _predict(calibration, center, ensemble_features(sigma, spread, count, base))
     predicted.pop("outside")
-    true = np.array([r["true_volume_cm3"] for r in rows], dtype=np.float64)
+    centers, _, rows, _ = _member_arrays(table, members)
     with np.errstate(divide="ignore", invalid="ignore"):
         predicted["log_true"] = np.log(np.where(true > 0, true, np.nan))
     predicted["members"] = centers
     predicted["fruit"] = fruit_keys(rows)
     return predicted
-
-
-def _entry(entry, key: str) -> float:
-    return entry[key] if entry is not None and entry["found"] else math.nan
 
 
 def _fruit_errors(center: np.ndarray, log_true: np.ndarray, fruit: Sequence[str]) -> np.ndarray:

@@ -30,6 +30,8 @@ def test_volume_export_dynamic_batch_and_points(volume_onnx, volume_checkpoint):
     for count in (9, 130, 830):
         assert any(f"N {count}" in label for label in labels)
     assert "8 realistic crops" in labels  # real-looking crops, not only the fixture's blobs
+    graph = onnx.load(str(result.path)).graph  # the exporter's per-node stack traces are dropped
+    assert len(graph.node) > 100 and not any(node.metadata_props for node in graph.node)
     assert all(c.passed and c.max_abs_diff["volume"] <= 1e-3 for c in cases)  # cm³
     assert all(c.max_abs_diff["log_volume_scale"] <= 1e-4 for c in cases)  # the uncertainty head's, in the graph
     meta = _props(result.path)

@@ -109,6 +109,14 @@ def test_what_is_no_ball_says_why():
     assert not fit.found and "plausible size" in fit.reason
 
 
+def test_the_pixel_pitch_is_read_off_the_rays():
+    from greenhouse_vision.models.fitter.sphere import _pixel_pitch
+
+    points = _cap([0.0, 0.0, 0.8], 0.03, 0.0, np.random.default_rng(6), focal=600.0)
+    rays = points / np.linalg.norm(points, axis=1, keepdims=True)
+    assert _pixel_pitch(rays) == pytest.approx(1 / 600, rel=0.02)  # a pinhole pixel at the optical axis
+
+
 def test_the_capture_scale_is_the_median_ball():
     summary = scale_summary([1.02, 1.04, None, 1.03, math.nan])
     assert summary["scale"] == pytest.approx(1.03) and summary["found"] == 3 and summary["balls"] == 5

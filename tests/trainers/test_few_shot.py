@@ -167,6 +167,23 @@ def test_a_member_that_fails_on_the_new_camera_loses_its_weight(base, caplog):
         assert updated["far"].report["few_shot"]["width"] > 3  # its interval grows to its errors
 
 
+def test_the_update_takes_the_measured_crops_into_its_domain():
+    """A base calibrated at 0.3–1.3 m, updated on fruit at 1.5–1.9 m: the update's domain holds them (so they are
+    not widened twice), the base's stays as it was."""
+    near = _rows(400, 1, seed=0)
+    for row in near:
+        row["d_distance_m"] = row["distance_m"]
+    base = calibrate(near)
+    measured = _rows(20, 3, seed=7, domain=SHIFT)
+    for row in measured:
+        row["d_distance_m"] = row["distance_m"] = 1.5 + 0.4 * (row["index"] % 7) / 6
+    updated = few_shot(base, measured)
+    for name in ("near", "far", ENSEMBLE):
+        low, high = updated[name].domain["distance_m"]
+        assert low == base[name].domain["distance_m"][0] and high == pytest.approx(1.9)
+        assert base[name].domain["distance_m"][1] < 1.31
+
+
 def test_only_a_clear_held_out_win_hands_the_ensemble_to_one_member():
     rng = np.random.default_rng(0)
     ensemble = rng.uniform(0.1, 0.2, 20)
