@@ -29,11 +29,12 @@ _UNITS = {"distance_m": ("distance", "m", 1.0, 2), "points": ("points", "", 1.0,
           "noise_mm": ("depth noise", "mm", 1.0, 1), "extent_mm": ("extent", "mm", 1.0, 0)}  # fmt: skip
 _SUBSET = 200
 _NEIGHBOURS = 10
+_MIN_NOISE_POINTS = 5 * _NEIGHBOURS  # fewer, and the "neighbourhoods" are the whole crop: its shape, not its noise
 
 
 def crop_domain(points: np.ndarray) -> dict[str, float]:
     """The crop's ``distance_m``, ``points``, ``noise_mm`` and ``extent_mm`` (see the module docstring); NaN
-    where undefined (fewer than 11 finite points for the noise)."""
+    where undefined (fewer than 50 finite points for the noise)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     points = points[np.isfinite(points).all(1)]
     nan = float("nan")
@@ -52,7 +53,7 @@ def _roughness(points: np.ndarray) -> float:
     """Median over an even subset of points of the RMS residual of each one's and its ``_NEIGHBOURS`` nearest
     rays' depth (nearest in x/z, y/z: a depth error moves a point along its ray, so neighbours by depth would hide
     it) about the plane z = a + b·x/z + c·y/z fitted to them, × √(k/(k−3)) for the plane's three parameters."""
-    if len(points) <= _NEIGHBOURS or (points[:, 2] <= 0).any():
+    if len(points) < _MIN_NOISE_POINTS or (points[:, 2] <= 0).any():  # a handful of points: their plane, no noise
         return float("nan")
     angles = points[:, :2] / points[:, 2:3]
     subset = np.arange(0, len(points), max(1, len(points) // _SUBSET))[:_SUBSET]

@@ -22,7 +22,7 @@ def test_the_noise_read_off_a_crop_is_the_cameras(sigma):
     assert domain["noise_mm"] == pytest.approx(sigma * depth * 1000, rel=0.15)
     assert domain["points"] == len(view.points)
     assert 45 < domain["extent_mm"] < 70  # the fruit's 60–70 mm across, its 5–95 % range
-    assert math.isnan(crop_domain(view.points[:5])["noise_mm"])
+    assert math.isnan(crop_domain(view.points[:40])["noise_mm"])  # 40 points: 11-point neighbourhoods span it
 
 
 def test_outside_the_range_the_interval_widens_by_the_physics_power():
