@@ -36,7 +36,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from greenhouse_vision.datasets.crops import Crop  # noqa: E402
 from greenhouse_vision.datasets.synthetic import SceneConfig, generate_crop, named_set  # noqa: E402
-from greenhouse_vision.datasets.synthetic.parallel import generate_many  # noqa: E402
 from greenhouse_vision.datasets.synthetic.realistic import render_views  # noqa: E402
 from greenhouse_vision.datasets.synthetic.sets import rendered_to_crop  # noqa: E402
 from greenhouse_vision.datasets.synthetic.tof import tof_view  # noqa: E402
@@ -95,8 +94,7 @@ def realistic_fruit(domain: str, views: int, seed: int, index: int) -> list[Crop
 
 def domain_crops(domain: str, views: int, seed: int, start: int, count: int) -> list[Crop]:
     make = partial(tof_fruit, views, seed) if domain == "tof" else partial(realistic_fruit, domain, views, seed)
-    groups = generate_many(lambda i: make(start + i), count, progress=False, min_parallel=10**9)
-    return [crop for group in groups for crop in group]
+    return [crop for i in range(count) for crop in make(start + i)]
 
 
 def scores(calibrations, rows) -> dict[str, dict]:
