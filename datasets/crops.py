@@ -16,12 +16,24 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["load_crops", "Crop", "CropError", "save_crop", "load_crop", "find_crops", "CropDataset", "collate_crops"]
+__all__ = [
+    "SENSORS",
+    "load_crops",
+    "Crop",
+    "CropError",
+    "save_crop",
+    "load_crop",
+    "find_crops",
+    "CropDataset",
+    "collate_crops",
+]
 
 log = logging.getLogger(__name__)
 
 CROP_SUFFIXES = (".npz", ".ply", ".pcd")
-_STRING_KEYS = ("fruit", "object_id", "frame_id")
+_STRING_KEYS = ("fruit", "object_id", "frame_id", "sensor")
+# What kind of depth camera took a crop (`Crop.sensor`): its errors differ, and so does what a fitter should do.
+SENSORS = ("stereo", "tof")
 _ARRAY_KEYS = ("colors", "center", "semiaxes", "rotation", "inlier", "pixels")
 
 
@@ -34,7 +46,9 @@ class Crop:
     """One fruit observation. ``points (N, 3)`` metres, camera frame; optional ground truth in metres / m³;
     ``pixels (N, 2)`` each point's (u, v) in its depth image when the crop was cut from a capture;
     ``reference_diameter`` (metres): the crop is a reference ball of that diameter, not a fruit (it is fit as a
-    sphere and gives the capture's depth scale: `models.fitter.sphere`)."""
+    sphere and gives the capture's depth scale: `models.fitter.sphere`); ``sensor``: the kind of depth camera, one
+    of `SENSORS` (``"stereo"``: active stereo such as the RealSense D4xx; ``"tof"``: time-of-flight such as the
+    Azure Kinect or Orbbec Femto, whose edge pixels mix two ranges), None when not known."""
 
     points: np.ndarray
     colors: np.ndarray | None = None
@@ -49,6 +63,7 @@ class Crop:
     frame_id: str | None = None
     path: str | None = None
     reference_diameter: float | None = None
+    sensor: str | None = None
     extra: dict = field(default_factory=dict)
 
     @property
@@ -112,6 +127,8 @@ def load_crop(path: str | Path, labels: dict[str, float] | None = None) -> Crop:
         raise CropError(f"{path}: 'pixels' must be integers (u, v), got {crop.pixels.dtype}")
     if crop.volume is not None and not math.isnan(crop.volume) and not (math.isfinite(crop.volume) and crop.volume > 0):
         raise CropError(f"{path}: 'volume' must be a positive volume in m³, got {crop.volume!r}")
+    if crop.sensor is not None and crop.sensor not in SENSORS:
+        raise CropError(f"{path}: 'sensor' must be one of {list(SENSORS)}, got {crop.sensor!r}")
     diameter = crop.reference_diameter
     if diameter is not None and not (math.isfinite(diameter) and 0 < diameter < 1):
         raise CropError(f"{path}: 'reference_diameter' is a ball's diameter in metres (0 < d < 1), got {diameter!r}")

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from greenhouse_vision.datasets.boxes import Box, read_boxes, read_truth
-from greenhouse_vision.datasets.crops import Crop, save_crop
+from greenhouse_vision.datasets.crops import SENSORS, Crop, save_crop
 from greenhouse_vision.datasets.leaves import IMAGE_SUFFIXES
 from greenhouse_vision.preprocess import MIN_POINTS
 
@@ -488,12 +488,16 @@ def ingest(
     truth: dict[str, dict] | None = None,
     settings: CropSettings = CropSettings(),
     progress: bool = True,
+    sensor: str | None = None,
 ) -> IngestReport:
-    """Crop every frame by its boxes (or by colour) and write the crops; see the module docstring."""
+    """Crop every frame by its boxes (or by colour) and write the crops; see the module docstring. ``sensor``
+    (`datasets.crops.SENSORS`: ``"stereo"``, ``"tof"``) records which kind of depth camera took the capture."""
     from tqdm import tqdm
 
     if (boxes is None) == (colour is None):
         raise ValueError("give either boxes (a detector's output) or a colour mask, not both or neither")
+    if sensor is not None and sensor not in SENSORS:
+        raise ValueError(f"sensor must be one of {list(SENSORS)}, got {sensor!r}")
     report = IngestReport()
     for frame in tqdm(frames, desc="frames", unit="frame", disable=not progress):
         report.frames += 1
@@ -502,6 +506,8 @@ def ingest(
         else:
             crops, skipped = crop_colour(frame, colour, settings)
         report.skipped += skipped
+        for crop in crops:
+            crop.sensor = sensor
         if truth is not None:
             report.without_truth |= {str(c.object_id) for c in crops if str(c.object_id) not in truth}
         report.paths += write_crops(crops, out, truth)
@@ -532,6 +538,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--truncation", type=float, default=1.5, help="drop depth beyond this many metres")
     parser.add_argument("--separation", default="largest", choices=SEPARATIONS)
     parser.add_argument("--min-points", type=int, default=50)
+    parser.add_argument(
+        "--sensor",
+        choices=SENSORS,
+        help="the kind of depth camera (stereo: RealSense D4xx, ZED; tof: Azure Kinect, Orbbec Femto), kept in "
+        "each crop",
+    )
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     try:
@@ -549,7 +561,9 @@ def main(argv: list[str] | None = None) -> int:
                 ranges = tuple(tuple(tuple(bound) for bound in pair) for pair in data.pop("ranges", colour.ranges))
                 colour = ColourMask(ranges=ranges, **data)
         truth = read_truth(args.truth) if args.truth else None
-        report = ingest(frames, args.out, boxes, colour, truth, settings, progress=not args.no_progress)
+        report = ingest(
+            frames, args.out, boxes, colour, truth, settings, progress=not args.no_progress, sensor=args.sensor
+        )
     except (FileNotFoundError, ValueError, TypeError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

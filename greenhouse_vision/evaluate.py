@@ -49,8 +49,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument(
         "--sensor",
         metavar="JSON",
-        help="realistic --synthetic sets only: the same scenes under another D435 model, as JSON of its fields "
-        '(e.g. \'{"grazing_law": "nguyen"}\'; docs/methods/sensor.md)',
+        help="realistic --synthetic sets only: the same scenes under another camera model, as JSON of the fields "
+        'it changes: the D435 model\'s (e.g. \'{"grazing_law": "nguyen"}\') or, for the time-of-flight sets, '
+        'the ToF model\'s (e.g. \'{"ambient": 4}\'); docs/methods/sensor.md',
     )
     add_set_argument(
         parser,
@@ -430,10 +431,12 @@ def _reference_balls(balls) -> dict:
 
 
 def _sensor(args):
-    """The `D435` model ``--sensor`` describes, or None; a clear ValueError for what cannot work."""
+    """The camera-model fields ``--sensor`` changes (of the `D435` model, or of `ToF` for time-of-flight sets), or
+    None; a clear ValueError for what cannot work."""
     if args.sensor is None:
         return None
-    from greenhouse_vision.datasets.synthetic import D435
+    from greenhouse_vision.datasets.synthetic import D435, named_set
+    from greenhouse_vision.datasets.synthetic.tof_sensor import ToF
 
     if not args.synthetic:
         raise ValueError("--sensor renders --synthetic sets: it cannot change crops read from --data")
@@ -443,10 +446,13 @@ def _sensor(args):
         raise ValueError(f"--sensor must be a JSON object of D435 fields: {error}") from None
     if not isinstance(fields, dict):
         raise ValueError(f"--sensor must be a JSON object of D435 fields, got {args.sensor!r}")
+    kinds = {named_set(name.strip()).sensor for name in args.synthetic.split(",") if name.strip()}
     try:
-        return D435(**fields)
+        for kind in kinds:  # each set's model must take the fields
+            (ToF if kind == "tof" else D435)(**fields)
     except TypeError as error:
         raise ValueError(f"--sensor: {error}") from None
+    return fields
 
 
 def _labels(names: list[str]) -> list[str]:

@@ -1,8 +1,9 @@
 # PointNet++ volume regressor (preset "paper", 393 077 parameters with the uncertainty head) on realistic
 # synthetic crops: deformed fruit, detector-box and instance-mask crops with clutter, the D435 depth model with
-# every artefact drawn from off to twice typical (data.synthetic.domain: realistic; docs/methods/sensor.md).
+# every artefact drawn from off to twice typical, and a share through the time-of-flight model
+# (data.synthetic.domain: realistic; docs/methods/sensor.md).
 # `make train` runs this (meant to fit in 15 minutes on 2 CPU cores). Test sets: the realistic set (the
-# headline) and the thesis's noisy_segment.
+# headline), the thesis's noisy_segment and the time-of-flight set.
 name: pointnet2
 task: volume
 seed: 0
@@ -26,7 +27,12 @@ data:
     train_count: 11000
     val_count: 500
     test_count: 500
-    test_sets: [realistic, noisy_segment]
+    # a share of the crops through the time-of-flight model (datasets/synthetic/tof_sensor.py) at 0.3-2.0 m, with
+    # generous masks and sunlight: the regressor and its calibration are trained across both camera families
+    realistic:
+      tof: 0.35
+      tof_supersample: 2
+    test_sets: [realistic, noisy_segment, realistic_tof]
 optim:
   name: adamw
   lr: 0.002

@@ -32,6 +32,13 @@ from greenhouse_vision.datasets.synthetic.raycast import (
 )
 from greenhouse_vision.datasets.synthetic.sensor import ARTEFACTS, D435, MEASURED, measure_depth
 from greenhouse_vision.datasets.synthetic.shapes import SHAPE_PRESETS, FruitShape, sample_shape
+from greenhouse_vision.datasets.synthetic.tof_sensor import (
+    AZURE_NFOV,
+    TOF_ARTEFACTS,
+    ToF,
+    measure_tof,
+    register_nearest,
+)
 
 __all__ = [
     "D435_DEPTH",
@@ -170,6 +177,71 @@ def _incidence(points: np.ndarray, labels: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(cos), cos, 1.0)
 
 
+def _cast(surfaces, rays: Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each ray's first hit among ``surfaces``: its ray parameter (inf: none), label (-1: none) and whether the ray
+    meets the target fruit (first of ``surfaces``) at all."""
+    hits = [intersect(rays) for _, intersect in surfaces]
+    nearest, which = torch.stack(hits).min(0)
+    nearest = nearest.numpy()
+    label = torch.tensor([name for name, _ in surfaces])[which].numpy()
+    return nearest, np.where(np.isfinite(nearest), label, -1), np.isfinite(hits[0].numpy())
+
+
+def _footprints(surfaces, camera: Camera, origin, range_c, label_c, cos_c, silhouette, sensor: ToF):
+    """Each pixel's footprint as ``s`` × ``s`` sub-samples (``s`` = ``sensor.supersample``): range, label and
+    incidence ``(H·s, W·s)`` and the fruit's silhouette (any sub-sample on it). Only pixels next to a change of
+    surface (or a range step over 1 cm) are cast again at their sub-samples; a pixel inside one surface keeps its
+    centre's range for every sub-sample. A sub-sample on another surface than its pixel's centre takes the mean
+    incidence of that surface's pixels around it (0.5 where none is)."""
+    s = sensor.supersample
+    h, w = range_c.shape
+    if s == 1:
+        return range_c, label_c, cos_c, silhouette
+    padded_l = np.pad(label_c, 1, mode="edge")
+    padded_r = np.pad(np.where(np.isfinite(range_c), range_c, 1e3), 1, mode="edge")
+    edge = np.zeros((h, w), bool)
+    for dv in range(3):
+        for du in range(3):
+            edge |= padded_l[dv : dv + h, du : du + w] != label_c
+            edge |= np.abs(padded_r[dv : dv + h, du : du + w] - np.where(np.isfinite(range_c), range_c, 1e3)) > 0.01
+    # each surface's mean incidence about each pixel (for sub-samples that land on another surface)
+    cos_by = {}
+    for name in np.unique(label_c[label_c >= 0]):
+        on = label_c == name
+        total, count = np.zeros((h, w)), np.zeros((h, w))
+        pc, pn = np.pad(np.where(on, cos_c, 0.0), 1), np.pad(on.astype(float), 1)
+        for dv in range(3):
+            for du in range(3):
+                total += pc[dv : dv + h, du : du + w]
+                count += pn[dv : dv + h, du : du + w]
+        cos_by[name] = np.where(count > 0, total / np.maximum(count, 1), 0.5)
+
+    def fine(image):
+        return np.repeat(np.repeat(image, s, 0), s, 1)
+
+    range_f, label_f, cos_f, fruit_f = fine(range_c), fine(label_c), fine(cos_c), fine(silhouette)
+    rows, cols = np.nonzero(edge)
+    if len(rows):
+        offsets = (np.arange(s) + 0.5) / s - 0.5
+        sub_v = (rows[:, None, None] + origin[1] + offsets[None, :, None]) * np.ones((1, 1, s))
+        sub_u = (cols[:, None, None] + origin[0] + offsets[None, None, :]) * np.ones((1, s, 1))
+        rays = camera.rays(torch.from_numpy(sub_u.ravel()), torch.from_numpy(sub_v.ravel()))
+        t, lab, fruit = _cast(surfaces, rays)
+        fine_rows = (rows[:, None, None] * s + np.arange(s)[None, :, None]) * np.ones((1, 1, s), int)
+        fine_cols = (cols[:, None, None] * s + np.arange(s)[None, None, :]) * np.ones((1, s, 1), int)
+        fine_rows, fine_cols = fine_rows.ravel(), fine_cols.ravel()
+        range_f[fine_rows, fine_cols] = t * rays.norm(dim=-1).numpy()
+        label_f[fine_rows, fine_cols] = lab
+        fruit_f[fine_rows, fine_cols] = fruit
+        pixel = np.repeat(np.arange(len(rows)), s * s)
+        centre_label = label_c[rows, cols][pixel]
+        other = np.full(len(lab), 0.5)
+        for name, table in cos_by.items():
+            other = np.where(lab == name, table[rows, cols][pixel], other)
+        cos_f[fine_rows, fine_cols] = np.where(lab == centre_label, cos_c[rows, cols][pixel], other)
+    return range_f, label_f, cos_f, fruit_f.reshape(h, s, w, s).any((1, 3))
+
+
 def _grow(mask: np.ndarray, pixels: int) -> np.ndarray:
     """Binary dilation (``pixels`` > 0) or erosion (< 0) by a 3 × 3 square, ``|pixels|`` times."""
     out = mask.copy()
@@ -183,7 +255,7 @@ def _grow(mask: np.ndarray, pixels: int) -> np.ndarray:
 
 def render_realistic(
     scene: SceneConfig,
-    sensor: D435 = D435(),
+    sensor: D435 | ToF = D435(),
     camera: Camera = D435_DEPTH,
     generator: torch.Generator | None = None,
     shape: FruitShape | None = None,
@@ -213,22 +285,21 @@ def render_realistic(
     half_u, half_v = margin_u - 2, margin_v - 2
     u0, u1 = max(0, math.floor(u - half_u)), min(camera.width - 1, math.ceil(u + half_u))
     v0, v1 = max(0, math.floor(v - half_v)), min(camera.height - 1, math.ceil(v + half_v))
+    h, w = v1 - v0 + 1, u1 - u0 + 1
+    tof = isinstance(sensor, ToF)
     grid_v, grid_u = torch.meshgrid(
         torch.arange(v0, v1 + 1, dtype=torch.float64), torch.arange(u0, u1 + 1, dtype=torch.float64), indexing="ij"
     )
-    h, w = grid_v.shape
     rays = camera.rays(grid_u.flatten(), grid_v.flatten())
 
-    fruit_t = shape.intersect(rays)
-    hits, labels = [fruit_t], [FRUIT]
+    surfaces = [(FRUIT, shape.intersect)]  # (label, rays → first-hit ray parameter), drawn once, cast at will
     if rng.random() < scene.neighbour:
         other = sample_shape(scene.fruit, generator, scene.deformation)
         angle = rng.uniform(0, 2 * math.pi)
         offset = (radius + other.bounding_radius) * rng.uniform(0.85, 1.15)
         shift = torch.tensor([math.cos(angle) * offset, math.sin(angle) * offset, rng.uniform(-0.03, 0.04)])
         other.center = center + shift.double()
-        hits.append(other.intersect(rays))
-        labels.append(NEIGHBOUR)
+        surfaces.append((NEIGHBOUR, other.intersect))
     if rng.random() < scene.leaf:
         size = radius * rng.uniform(0.8, 1.6)
         angle = rng.uniform(0, 2 * math.pi)
@@ -240,18 +311,22 @@ def render_realistic(
             ).double()
         )
         normal = _tilted(50, rng)
-        t = _intersect_plane(rays, leaf_center, normal)
-        offset = rays * t.clamp(max=1e3).unsqueeze(-1) - leaf_center
         # an elliptic blade: its long axis any direction in the plane
         along = torch.linalg.cross(normal, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
         along = along / along.norm().clamp_min(1e-9)
         spin = rng.uniform(0, math.pi)
         across = torch.linalg.cross(normal, along)
         axis = math.cos(spin) * along + math.sin(spin) * across
-        x, y = offset @ axis, offset @ torch.linalg.cross(normal, axis)
-        inside = (x / size) ** 2 + (y / (size * rng.uniform(0.4, 0.7))) ** 2 <= 1
-        hits.append(torch.where(inside & torch.isfinite(t), t, torch.full_like(t, math.inf)))
-        labels.append(LEAF)
+        width = size * rng.uniform(0.4, 0.7)
+
+        def leaf(rays, leaf_center=leaf_center, normal=normal, axis=axis, size=size, width=width):
+            t = _intersect_plane(rays, leaf_center, normal)
+            offset = rays * t.clamp(max=1e3).unsqueeze(-1) - leaf_center
+            x, y = offset @ axis, offset @ torch.linalg.cross(normal, axis)
+            inside = (x / size) ** 2 + (y / width) ** 2 <= 1
+            return torch.where(inside & torch.isfinite(t), t, torch.full_like(t, math.inf))
+
+        surfaces.append((LEAF, leaf))
     if rng.random() < scene.stem:
         polar = shape.rotation[:, 2].double()
         if float(polar[1]) > 0:  # the stem end points up (−y) more often than not: pick the upper pole
@@ -260,26 +335,47 @@ def render_realistic(
         up = torch.tensor([rng.normal(0, 0.4), -1.0, rng.normal(0, 0.4)], dtype=torch.float64)
         direction = polar * 0.5 + up / up.norm()
         direction = direction / direction.norm()
-        hits.append(_cylinder(rays, top, direction, rng.uniform(0.0015, 0.0035), rng.uniform(0.02, 0.08)))
-        labels.append(STEM)
+        stem_radius, stem_length = rng.uniform(0.0015, 0.0035), rng.uniform(0.02, 0.08)
+        surfaces.append((STEM, lambda rays: _cylinder(rays, top, direction, stem_radius, stem_length)))
     if rng.random() < scene.background:
         behind = center + torch.tensor([0.0, 0.0, radius + rng.uniform(0.03, 0.3)]).double()
-        hits.append(_intersect_plane(rays, behind, _tilted(30, rng)))
-        labels.append(BACKGROUND)
+        plane = _tilted(30, rng)
+        surfaces.append((BACKGROUND, lambda rays: _intersect_plane(rays, behind, plane)))
 
-    stack = torch.stack(hits)
-    nearest, which = stack.min(0)
-    label = torch.tensor(labels)[which].numpy().reshape(h, w)
-    clean = nearest.numpy().reshape(h, w)
-    label = np.where(np.isfinite(clean), label, -1)
+    nearest, label, fruit_hit = _cast(surfaces, rays)
+    label = label.reshape(h, w)
+    clean = nearest.reshape(h, w)
     rays_np = rays.numpy().reshape(h, w, 3)
     points_clean = rays_np * np.where(np.isfinite(clean), clean, np.nan)[..., None]
     cos = _incidence(points_clean, label)
-    measured, code = measure_depth(clean, label == FRUIT, cos, sensor, camera.fx, rng)
+    silhouette = fruit_hit.reshape(h, w)
+    index_u, index_v = np.arange(u0, u1 + 1), np.arange(v0, v1 + 1)  # the output grid's pixel indices
+    if tof:
+        centre_v, centre_u = np.meshgrid(index_v.astype(np.float64), index_u.astype(np.float64), indexing="ij")
+        centre = camera.rays(torch.from_numpy(centre_u), torch.from_numpy(centre_v)).numpy()
+        reflectivity = dict(sensor.reflectivity) | {
+            FRUIT: float(rng.uniform(0.45, 0.8)),
+            NEIGHBOUR: float(rng.uniform(0.45, 0.8)),
+            BACKGROUND: float(rng.uniform(0.1, 0.8)),
+        }
+        range_fine, label_fine, cos_fine, silhouette = _footprints(
+            surfaces, camera, (u0, v0), clean * np.linalg.norm(rays_np, axis=-1), label, cos, silhouette, sensor
+        )
+        measured, code, label = measure_tof(
+            range_fine, label_fine, cos_fine, np.linalg.norm(centre, axis=-1), sensor, camera.fx, rng, reflectivity
+        )
+        factor = sensor.register
+        if factor > 1:  # depth registered to the colour image: each colour pixel takes the depth pixel under it
+            rows, cols, index_u, index_v = register_nearest((h, w), factor, (u0, v0))
+            measured, code, label, silhouette = (a[np.ix_(rows, cols)] for a in (measured, code, label, silhouette))
+            h, w = measured.shape
+        grid_v, grid_u = np.meshgrid(index_v / factor, index_u / factor, indexing="ij")
+        rays_np = camera.rays(torch.from_numpy(grid_u), torch.from_numpy(grid_v)).numpy()
+    else:
+        measured, code = measure_depth(clean, label == FRUIT, cos, sensor, camera.fx, rng)
 
     # The detector's box: the fruit's whole silhouette (occluders do not shrink it) or its visible pixels, edges
     # jittered.
-    silhouette = np.isfinite(fruit_t.numpy().reshape(h, w))
     if scene.box == "visible" and (silhouette & (label == FRUIT)).any():
         silhouette = silhouette & (label == FRUIT)
     rows, cols = np.nonzero(silhouette)
@@ -301,11 +397,15 @@ def render_realistic(
         keep &= _grow(label == FRUIT, int(rng.integers(scene.mask_dilation[0], scene.mask_dilation[1] + 1)))
     point_label = np.where(code == MEASURED, label, OUTLIER)[keep]
     points = rays_np[keep] * measured[keep][:, None]
+    pixels = np.stack(np.meshgrid(index_u, index_v, indexing="xy"), -1)[keep].astype(np.int32)
     if scene.max_points is not None and len(points) > scene.max_points:
         pick = np.sort(rng.choice(len(points), scene.max_points, replace=False))
-        points, point_label = points[pick], point_label[pick]
+        points, point_label, pixels = points[pick], point_label[pick], pixels[pick]
     return {
         "points": torch.from_numpy(points),
+        "pixels": pixels,
+        "sensor": "tof" if tof else "stereo",
+        "register": sensor.register if tof else 1.0,
         "label": torch.from_numpy(point_label.astype(np.int64)),
         "inlier": torch.from_numpy(point_label == FRUIT),
         "center": center,
@@ -313,7 +413,7 @@ def render_realistic(
         "rotation": shape.rotation,
         "volume": torch.tensor(shape.volume, dtype=torch.float64),
         "fruit": scene.fruit,
-        "box": torch.tensor([u0 + b_u0, v0 + b_v0, u0 + b_u1, v0 + b_v1]),
+        "box": torch.tensor([int(index_u[b_u0]), int(index_v[b_v0]), int(index_u[b_u1]), int(index_v[b_v1])]),
         "distance": depth,
     }
 
@@ -337,6 +437,12 @@ class RealisticRandomisation:
         outliers: probability that a crop also gets uniform outliers in its box's frustum (as the thesis sets),
             at a share drawn from ``outlier_fraction``.
         max_points: random subsample cap (the network resamples to its own count; this bounds memory).
+        tof: probability that a crop comes from the time-of-flight model (`tof_sensor.ToF` on the Azure Kinect's
+            narrow-field depth grid) instead of the D435 one; such a crop draws its distance from ``tof_distance``,
+            its sunlight from ``tof_ambient`` (`ToF.ambient`), its colour registration from ``tof_register``
+            (`ToF.register`), every other artefact's strength from ``sensor_strength``, and its instance mask (at
+            probability ``mask``) grown by ``tof_mask_dilation`` pixels, as hand-drawn masks are generous.
+        tof_supersample: sub-samples per pixel side of the time-of-flight footprint (`ToF.supersample`).
     """
 
     fruits: tuple[str, ...] = ("tomato", "tangerine")
@@ -350,6 +456,12 @@ class RealisticRandomisation:
     outliers: float = 0.35
     outlier_fraction: tuple[float, float] = (0.0, 0.25)
     max_points: int | None = 2048
+    tof: float = 0.0
+    tof_distance: tuple[float, float] = (0.3, 2.0)
+    tof_ambient: tuple[float, float] = (0.0, 6.0)
+    tof_register: tuple[float, float] = (1.0, 2.5)
+    tof_mask_dilation: tuple[int, int] = (0, 4)
+    tof_supersample: int = 3
 
     def __post_init__(self):
         unknown = sorted(set(self.fruits) - set(SHAPE_PRESETS))
@@ -362,15 +474,22 @@ class RealisticRandomisation:
             "clutter_strength",
             "box_jitter",
             "outlier_fraction",
+            "tof_distance",
+            "tof_ambient",
+            "tof_mask_dilation",
         ):
             low, high = getattr(self, name)
             if not 0 <= low <= high:
                 raise ValueError(f"{name} must be a range 0 ≤ low ≤ high, got {(low, high)}")
-        for name in ("post_processing", "mask", "outliers"):
+        if not 1 <= self.tof_register[0] <= self.tof_register[1]:
+            raise ValueError(f"tof_register must be a range 1 ≤ low ≤ high, got {self.tof_register}")
+        if self.tof_supersample < 1:
+            raise ValueError(f"tof_supersample must be ≥ 1, got {self.tof_supersample}")
+        for name in ("post_processing", "mask", "outliers", "tof"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be a probability, got {getattr(self, name)}")
-        if self.distance[0] <= 0.2:
-            raise ValueError(f"distance must start beyond 0.2 m, got {self.distance}")
+        if self.distance[0] <= 0.2 or self.tof_distance[0] <= 0.2:
+            raise ValueError(f"distance and tof_distance must start beyond 0.2 m, got {self.distance}")
         if self.outlier_fraction[1] >= 1:
             raise ValueError("outlier_fraction must stay below 1")
 
@@ -382,24 +501,29 @@ def add_frustum_outliers(rendered: dict, fraction: float, rng: np.random.Generat
     if fraction <= 0 or not len(points):
         return rendered
     count = round(fraction / (1 - fraction) * len(points))
-    u0, v0, u1, v1 = (float(x) for x in rendered["box"])
+    u0, v0, u1, v1 = (float(x) / rendered.get("register", 1.0) for x in rendered["box"])
     u = torch.from_numpy(rng.uniform(u0, u1, count))
     v = torch.from_numpy(rng.uniform(v0, v1, count))
     spread = rng.uniform(0.05, 0.3)
     z = torch.from_numpy(rendered["distance"] + spread * rng.uniform(-1, 1, count)).clamp_min(0.1)
     extra = camera.rays(u, v) * z.unsqueeze(-1)
     label = torch.cat([rendered["label"], torch.full((count,), OUTLIER)])
-    return rendered | {"points": torch.cat([points, extra]), "label": label, "inlier": label == FRUIT}
+    # uniform outliers lie on no pixel of the grid: the crop loses its pixel grid
+    return rendered | {"points": torch.cat([points, extra]), "label": label, "inlier": label == FRUIT, "pixels": None}
 
 
 def realistic_random_crop(
     randomisation: RealisticRandomisation, generator: torch.Generator, camera: Camera = D435_DEPTH
 ) -> dict:
-    """One crop of the realistic randomisation (a `render_realistic` result)."""
+    """One crop of the realistic randomisation (a `render_realistic` result). Whether it is a time-of-flight crop
+    is drawn from its own stream, so the stereo crops are the same whatever ``tof`` is."""
     r = randomisation
     seed = int(torch.randint(0, 2**62, (), generator=generator))
     rng = np.random.default_rng(seed)
     fruit = r.fruits[int(rng.integers(len(r.fruits)))]
+    family = np.random.default_rng([seed, 1])
+    if r.tof > 0 and family.random() < r.tof:
+        return _tof_random_crop(r, fruit, family, generator)
     sensor = D435().scaled(**{name: float(rng.uniform(*r.sensor_strength)) for name in ARTEFACTS})
     sensor = replace(
         sensor, **dict.fromkeys(("spatial", "temporal", "hole_filling"), bool(rng.random() < r.post_processing))
@@ -416,6 +540,32 @@ def realistic_random_crop(
     rendered = render_realistic(scene, sensor, camera, generator)
     if rng.random() < r.outliers:
         rendered = add_frustum_outliers(rendered, float(rng.uniform(*r.outlier_fraction)), rng, camera)
+    return rendered
+
+
+def _tof_random_crop(
+    r: RealisticRandomisation, fruit: str, rng: np.random.Generator, generator: torch.Generator
+) -> dict:
+    """`realistic_random_crop`'s time-of-flight branch (its draws from ``rng``)."""
+    strength = {name: float(rng.uniform(*r.sensor_strength)) for name in TOF_ARTEFACTS if name != "ambient"}
+    sensor = replace(
+        ToF(supersample=r.tof_supersample).scaled(**strength),
+        ambient=float(rng.uniform(*r.tof_ambient)),
+        register=float(rng.uniform(*r.tof_register)),
+    )
+    clutter = {name: float(rng.uniform(*r.clutter_strength)) for name in ("leaf", "neighbour", "stem", "background")}
+    scene = SceneConfig(
+        fruit=fruit,
+        distance=r.tof_distance,
+        deformation=float(rng.uniform(*r.deformation)),
+        box_jitter=float(rng.uniform(*r.box_jitter)),
+        mask=r.mask,
+        mask_dilation=r.tof_mask_dilation,
+        max_points=r.max_points,
+    ).scaled(**clutter)
+    rendered = render_realistic(scene, sensor, AZURE_NFOV, generator)
+    if rng.random() < r.outliers:
+        rendered = add_frustum_outliers(rendered, float(rng.uniform(*r.outlier_fraction)), rng, AZURE_NFOV)
     return rendered
 
 

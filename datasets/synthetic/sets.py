@@ -6,23 +6,26 @@ Crop ``i`` of a set depends only on ``(seed, i)``, so sets are deterministic and
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-from greenhouse_vision.datasets.crops import Crop, save_crop
+from greenhouse_vision.datasets.crops import SENSORS, Crop, save_crop
 from greenhouse_vision.datasets.synthetic.fruit import FRUIT_PRESETS, sample_fruit, sample_surface
 from greenhouse_vision.datasets.synthetic.raycast import Camera, RaycastConfig, render_crop
 from greenhouse_vision.datasets.synthetic.realistic import D435_DEPTH, SceneConfig, render_realistic
 from greenhouse_vision.datasets.synthetic.sensor import D435
+from greenhouse_vision.datasets.synthetic.tof_sensor import AZURE_NFOV, ToF
 
 __all__ = [
     "SyntheticSpec",
     "THESIS_SETS",
     "REALSENSE_SETS",
     "REALISTIC_SETS",
+    "TOF_SETS",
     "NAMED_SETS",
     "named_set",
     "generate_crop",
@@ -32,7 +35,7 @@ __all__ = [
 
 GENERATORS = ("surface", "raycast", "realistic")
 # Bump when the generators change what a (spec, seed, index) produces, so cached sets are rewritten.
-GENERATOR_VERSION = 3
+GENERATOR_VERSION = 4
 
 
 @dataclass(frozen=True)
@@ -53,6 +56,9 @@ class SyntheticSpec:
         background, leaf, neighbour, dropout: ray-cast clutter (see `RaycastConfig`).
         mask: ``realistic`` only: probability of an instance-mask crop instead of a box crop.
         box: ``realistic`` only: what the box bounds, ``"whole"`` fruit or its ``"visible"`` part (`SceneConfig.box`).
+        sensor: ``realistic`` only: ``"stereo"`` (the D435 model) or ``"tof"`` (`tof_sensor.ToF` on the Azure
+            Kinect's narrow-field grid, depth registered to a 1080p colour image, sunlight drawn per crop from none
+            to strong: `TOF_AMBIENT`; masks grown 0–4 pixels, as hand-drawn ones are generous).
     """
 
     name: str
@@ -69,6 +75,7 @@ class SyntheticSpec:
     distance: tuple[float, float] = (0.5, 1.5)
     mask: float = 0.0
     box: str = "whole"
+    sensor: str = "stereo"
 
     def __post_init__(self):
         if self.generator not in GENERATORS:
@@ -76,6 +83,8 @@ class SyntheticSpec:
         unknown = sorted(set(self.fruits) - set(FRUIT_PRESETS))
         if unknown or not self.fruits:
             raise ValueError(f"unknown fruits {unknown or list(self.fruits)}; valid fruit: {sorted(FRUIT_PRESETS)}")
+        if self.sensor not in SENSORS or (self.sensor != "stereo" and self.generator != "realistic"):
+            raise ValueError(f"sensor must be one of {list(SENSORS)} (tof: realistic sets only), got {self.sensor!r}")
         if not 0 <= self.outlier_fraction < 1:
             raise ValueError(f"outlier_fraction must be in [0, 1), got {self.outlier_fraction}")
 
@@ -117,7 +126,19 @@ REALISTIC_SETS = {
         "realistic_visible_box", "realistic", num_points=None, distance=(0.3, 1.3), box="visible"
     ),
 }
-NAMED_SETS = {**THESIS_SETS, **REALSENSE_SETS, **REALISTIC_SETS}
+# The same kind of scenes through a time-of-flight camera (mixed pixels at every edge, noise that sunlight raises,
+# multipath in concave clutter) at its working range, cut by generous instance masks or by detector boxes.
+TOF_SETS = {
+    "realistic_tof": SyntheticSpec(
+        "realistic_tof", "realistic", num_points=None, distance=(0.3, 2.0), mask=1.0, sensor="tof"
+    ),
+    "realistic_tof_box": SyntheticSpec(
+        "realistic_tof_box", "realistic", num_points=None, distance=(0.3, 2.0), sensor="tof"
+    ),
+}
+TOF_AMBIENT = (0.0, 6.0)  # `ToF.ambient` of a time-of-flight set's crops: indoors to strong sunlight
+TOF_REGISTER = 960 / 417  # an Azure Kinect's 1080p colour focal length over its NFOV depth focal length
+NAMED_SETS = {**THESIS_SETS, **REALSENSE_SETS, **REALISTIC_SETS, **TOF_SETS}
 
 
 def named_set(name: str) -> SyntheticSpec:
@@ -149,25 +170,47 @@ def rendered_to_crop(rendered: dict, object_id: str) -> Crop:
         inlier=rendered["inlier"].numpy(),
         fruit=rendered["fruit"],
         object_id=object_id,
+        pixels=rendered.get("pixels"),
+        sensor=rendered.get("sensor"),
     )
 
 
 def generate_crop(
-    spec: SyntheticSpec, seed: int, index: int, camera: Camera = Camera(), sensor: D435 | None = None
+    spec: SyntheticSpec,
+    seed: int,
+    index: int,
+    camera: Camera = Camera(),
+    sensor: D435 | ToF | Mapping | None = None,
 ) -> Crop:
     """Crop ``index`` of the set ``spec`` under ``seed`` (with ground truth and per-point inlier labels); ``sensor``
-    replaces the typical D435 model of a ``realistic`` set (the same scenes, boxes and fruit under another camera
-    model: a sensor-model study's crops), and is an error for the other generators."""
+    replaces the camera model of a ``realistic`` set (the same scenes, boxes and fruit under another camera model:
+    a sensor-model study's crops): a `D435` or `ToF`, or a mapping of fields that change the set's own model (a
+    time-of-flight set's crops keep their drawn sunlight unless it names ``ambient``). It is an error for the
+    other generators."""
     if sensor is not None and spec.generator != "realistic":
         raise ValueError(f"a sensor model applies to realistic sets only; {spec.name} is a {spec.generator} set")
+    if isinstance(sensor, (D435, ToF)) and isinstance(sensor, ToF) != (spec.sensor == "tof"):
+        raise ValueError(
+            f"{spec.name} is a {spec.sensor} set: its sensor model is a {'ToF' if spec.sensor == 'tof' else 'D435'}"
+        )
     generator = _crop_generator(seed, index)
     fruit = spec.fruits[int(torch.randint(len(spec.fruits), (), generator=generator))]
     if spec.generator == "realistic":
         scene = SceneConfig(
             fruit=fruit, distance=spec.distance, mask=spec.mask, box=spec.box, max_points=spec.num_points
         )
+        camera, model = D435_DEPTH, D435()
+        if spec.sensor == "tof":
+            low, high = TOF_AMBIENT
+            ambient = low + (high - low) * float(torch.rand((), generator=generator, dtype=torch.float64))
+            model = ToF(ambient=ambient, register=TOF_REGISTER)
+            scene, camera = replace(scene, mask_dilation=(0, 4)), AZURE_NFOV
+        if isinstance(sensor, Mapping):
+            model = replace(model, **sensor)
+        elif sensor is not None:
+            model = sensor
         return rendered_to_crop(
-            render_realistic(scene, sensor or D435(), camera=D435_DEPTH, generator=generator),
+            render_realistic(scene, model, camera=camera, generator=generator),
             f"{spec.name}-{index:06d}",
         )
     if spec.generator == "raycast":

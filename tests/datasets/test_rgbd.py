@@ -162,9 +162,10 @@ def test_rendered_scene_round_trip(scene):
 def test_cli_and_yield_report(scene, tmp_path, capsys):
     out = tmp_path / "crops"
     args = ["--frames", str(scene), "--boxes", str(scene / "boxes.csv"), "--truth", str(scene / "truth.csv")]
-    assert main([*args, "--out", str(out), "--no-progress"]) == 0
+    assert main([*args, "--out", str(out), "--no-progress", "--sensor", "stereo"]) == 0
     assert "3 frames → 42 crops" in capsys.readouterr().out
     crop = load_crop(out / "000001_F03.npz")
+    assert crop.sensor == "stereo" and crop.pixels is not None  # the camera kind and the pixel grid travel along
     assert crop.frame_id == "000001" and crop.object_id == "F03" and crop.volume > 0 and crop.colors is not None
     truth = read_truth(scene / "truth.csv")
     assert crop.volume == pytest.approx(truth["F03"]["volume"])

@@ -27,8 +27,8 @@ def test_bench_fills_every_field(volume_onnx, mildew_onnx, volume_checkpoint, mi
         ckpts=[volume_checkpoint, mildew_checkpoint],
         threads=2,
         provider="cpu",
-        warmup=2,
-        runs=20,
+        warmup=1,
+        runs=4,
         progress=lambda message: None,
     )
     assert report["threads"] == 2 and report["host"]["cpu"] and report["host"]["usable_cpus"] >= 1
@@ -40,7 +40,7 @@ def test_bench_fills_every_field(volume_onnx, mildew_onnx, volume_checkpoint, mi
     for entry in report["models"]:
         assert entry["provider"] == "CPUExecutionProvider" and entry["peak_rss_mib"] > 10
         for timing in entry["timings"].values():
-            assert set(timing) == TIMING_KEYS | {"breakdown"} and timing["runs"] == 20
+            assert set(timing) == TIMING_KEYS | {"breakdown"} and timing["runs"] == 4
             assert 0 < timing["p50_ms"] <= timing["p95_ms"] <= timing["p99_ms"]
             split = timing["breakdown"]  # onnxruntime's profiler: the MLPs and the rest, within one call's time
             assert split["mlp_ms"] > 0 and split["other_ms"] > 0

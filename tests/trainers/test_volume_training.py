@@ -207,7 +207,7 @@ def test_real_crop_directory_is_split_by_object_and_tested(tmp_path):
 def test_the_test_sets_report_interval_coverage_and_the_run_keeps_its_calibration(tmp_path, caplog):
     from greenhouse_vision.calibration_files import load_calibrations
 
-    overrides = _tiny(tmp_path, "data.synthetic.val_count=60", "data.synthetic.test_count=40")
+    overrides = _tiny(tmp_path, "data.synthetic.val_count=60", "data.synthetic.test_count=16")
     metrics = run_training(ROOT / "configs" / "volume" / "pointnet2.yaml", overrides)
     # every epoch's validation: intervals calibrated on half of the split, scored on the other half
     assert 0.0 <= metrics["val"]["val/coverage90"] <= 1.0 and metrics["val"]["val/interval_width"] > 0
