@@ -10,9 +10,9 @@ fits the same crops with the same per-crop seeds as ``gv-evaluate`` (so the defa
 not depend on its batch). Printed per set and seed: MRVE (a crop without a fit counts as 1), the median
 predicted/true of the found crops, the found rate and the crops above 3× their true volume. ``--fit-seeds`` fits
 the same crops again with other random samples (``gv-evaluate --seed``): a small set (a folder of 70 crops of 14
-fruit) is compared over several, with a mean row per option. ``--sensor`` (JSON of `D435` fields) renders the
-realistic sets' scenes under another camera model. Accuracy only: no timing, so it may run beside other
-work.
+fruit) is compared over several, with a mean row per option. ``--sensor`` (JSON of the fields of the set's own
+camera model: `D435`'s, or `ToF`'s for the time-of-flight sets) renders the realistic sets' scenes under another
+one. Accuracy only: no timing, so it may run beside other work.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from greenhouse_vision.datasets.crops import collate_crops, load_crops  # noqa: E402
 from greenhouse_vision.datasets.synthetic import D435, generate_crop, named_set  # noqa: E402
+from greenhouse_vision.datasets.synthetic.tof_sensor import ToF  # noqa: E402
 from greenhouse_vision.models.ransac import RansacEllipsoid  # noqa: E402
 from greenhouse_vision.trainers.evaluation import crop_seed  # noqa: E402
 
@@ -67,12 +68,16 @@ def main(argv=None) -> None:
     parser.add_argument("--crops", action="append", default=[], help="a folder of labelled crops (repeat)")
     parser.add_argument("--fit-seeds", default="0", help="the fitter's seeds (gv-evaluate --seed), comma-separated")
     parser.add_argument(
-        "--sensor", help='JSON of D435 fields for the realistic sets, e.g. \'{"grazing_law": "nguyen"}\''
+        "--sensor",
+        help="JSON of camera-model fields for the realistic sets (D435's, or ToF's for the time-of-flight sets), "
+        'e.g. \'{"grazing_law": "nguyen"}\'',
     )
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
     try:
-        sensor = D435(**json.loads(args.sensor)) if args.sensor else None
+        sensor = json.loads(args.sensor) if args.sensor else None  # fields of each realistic set's own model
+        for name in args.sets.split(",") if sensor is not None else []:
+            (ToF if named_set(name).sensor == "tof" else D435)(**sensor)
     except (TypeError, ValueError) as error:
         parser.error(f"--sensor: {error}")
     torch.set_num_threads(args.threads)

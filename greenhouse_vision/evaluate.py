@@ -51,7 +51,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         metavar="JSON",
         help="realistic --synthetic sets only: the same scenes under another camera model, as JSON of the fields "
         'it changes: the D435 model\'s (e.g. \'{"grazing_law": "nguyen"}\') or, for the time-of-flight sets, '
-        'the ToF model\'s (e.g. \'{"ambient": 4}\'); docs/methods/sensor.md',
+        "the ToF model's (e.g. '{\"ambient\": 4}'); docs/methods/sensor.md",
     )
     add_set_argument(
         parser,

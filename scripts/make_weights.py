@@ -28,8 +28,14 @@ sys.path.insert(0, str(ROOT))
 
 CHECK = {"set": "realistic", "seed": 77, "count": 8}  # the seeded crops the test suite reproduces the card on
 CHECK_FILE = ROOT / "tests" / "fixtures" / "shipped_check.npz"
-CALIBRATION = ["--synthetic", "realistic,realistic_masked", "--data-seed", "3", "--count", "1000"]  # README's
-FIGURE_SETS = {"realistic": 11, "noisy_segment": 11, "realsense_clutter": 11}  # set → data seed, 500 crops each
+CALIBRATION = ["--synthetic", "realistic,realistic_masked,realistic_tof", "--data-seed", "3", "--count", "1000"]
+FIGURE_SETS = {
+    "realistic": 11,
+    "noisy_segment": 11,
+    "realsense_clutter": 11,
+    "realistic_tof": 11,
+    "realistic_tof_box": 11,
+}
 KEEP = ("state_dict", "hyper_parameters", "calibration", "epoch", "global_step", "pytorch-lightning_version")
 
 
@@ -134,15 +140,18 @@ epochs, 11 000 synthetic crops), then `scripts/make_weights.py`. Commit `{commit
 Calibration: `gv-evaluate {calibration} --methods ransac,pointnet2=pointnet2.ckpt --calibrate calibration.json`.
 
 **Trained for.** Synthetic crops only (`realistic`: deformed tomatoes and tangerines, detector boxes and instance
-masks with leaves, neighbours, stems and backgrounds, the D435 stereo depth model with each artefact drawn from off to
-twice typical), fruit centres at 0.3–1.3 m.
+masks with leaves, neighbours, stems and backgrounds), through two camera models: the D435 stereo model with each
+artefact drawn from off to twice typical (fruit centres at 0.25–1.5 m), and, for 35 % of the crops, the
+time-of-flight model (`datasets.synthetic.tof_sensor`: mixed pixels at every edge, shot noise that sunlight raises,
+multipath; depth registered to colour at 1–2.5 colour pixels per depth pixel, masks 0–4 pixels generous; fruit at
+0.3–2.0 m). The calibration is made on both families.
 
-**Not trained for, and what is known there.** Real fruit (no real crop was used); time-of-flight cameras (mixed
-pixels at the fruit's edge: `datasets.synthetic.tof` is not in its training set); fruit beyond 1.3 m; apples and
-other species. On real time-of-flight apple crops at 0.9–1.9 m the project's regressor of this recipe was reported to
-under-estimate partly hidden fruit (median 0.83 of the caliper volume; issue 38). Measure a few of your own fruit
-and update the calibration to them (`gv-evaluate --calibration calibration.json --calibrate mine.json`, few-shot)
-before relying on it.
+**Not trained for, and what is known there.** Real fruit (no real crop was used); apples and other species; fruit
+beyond 2 m. Both camera models are models of what the cameras are documented to do, not of a measured camera. On
+real time-of-flight apple crops at 0.9–1.9 m the project's regressor of the previous recipe (stereo crops only) was
+reported to under-estimate partly hidden fruit (median 0.83 of the caliper volume; issue 38). Measure a few of your
+own fruit and update the calibration to them (`gv-evaluate --calibration calibration.json --calibrate mine.json`,
+few-shot) before relying on it.
 
 **Figures** (MRVE · median predicted/true · 90 % coverage; 500 crops per set, data seed {figure_seed}; synthetic):
 

@@ -105,7 +105,7 @@ def test_a_crop_beyond_the_shipped_domain_says_so_and_its_interval_widens(check_
 
     crops, _ = check_crops
     near = crops[0]
-    far = near + np.array([0.0, 0.0, 1.6], dtype=np.float32)  # the same fruit 1.6 m further off
+    far = near + np.array([0.0, 0.0, 2.5], dtype=np.float32)  # the same fruit 2.5 m further off (beyond 2.8 m)
     for model in (load("ensemble"), load("pointnet2")):
         (inside,) = model.predict(near)
         (beyond,) = model.predict(far)

@@ -222,7 +222,8 @@ def test_the_test_sets_report_interval_coverage_and_the_run_keeps_its_calibratio
     assert {"log_distance", "log_points", "log_volume", "log_scale"} >= set(calibration.features) >= {"log_scale"}
     # the domain it was calibrated (and trained) on, as the network saw it: no point count (its subsample fixes it)
     assert set(calibration.domain) == {"distance_m", "noise_mm", "extent_mm"}
-    assert 0.15 < calibration.domain["distance_m"][0] < calibration.domain["distance_m"][1] < 1.8  # fruit at 0.3–1.3 m
+    # fruit centres at 0.25–1.5 m (stereo) and 0.3–2.0 m (time-of-flight crops): the ranges as the crops read them
+    assert 0.15 < calibration.domain["distance_m"][0] < calibration.domain["distance_m"][1] < 2.3
     # the best checkpoint carries the same calibration: load(ckpt) and its ONNX export give error bars by themselves
     import logging
 
