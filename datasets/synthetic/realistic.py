@@ -528,19 +528,7 @@ def realistic_random_crop(
     sensor = replace(
         sensor, **dict.fromkeys(("spatial", "temporal", "hole_filling"), bool(rng.random() < r.post_processing))
     )
-    clutter = {name: float(rng.uniform(*r.clutter_strength)) for name in ("leaf", "neighbour", "stem", "background")}
-    scene = SceneConfig(
-        fruit=fruit,
-        distance=r.distance,
-        deformation=float(rng.uniform(*r.deformation)),
-        box_jitter=float(rng.uniform(*r.box_jitter)),
-        mask=r.mask,
-        max_points=r.max_points,
-    ).scaled(**clutter)
-    rendered = render_realistic(scene, sensor, camera, generator)
-    if rng.random() < r.outliers:
-        rendered = add_frustum_outliers(rendered, float(rng.uniform(*r.outlier_fraction)), rng, camera)
-    return rendered
+    return _random_scene(r, fruit, rng, generator, sensor, camera, r.distance)
 
 
 def _tof_random_crop(
@@ -553,19 +541,25 @@ def _tof_random_crop(
         ambient=float(rng.uniform(*r.tof_ambient)),
         register=float(rng.uniform(*r.tof_register)),
     )
+    return _random_scene(r, fruit, rng, generator, sensor, AZURE_NFOV, r.tof_distance, r.tof_mask_dilation)
+
+
+def _random_scene(r, fruit, rng, generator, sensor, camera, distance, mask_dilation=None) -> dict:
+    """The randomised scene (clutter, deformation, box) of one crop through ``sensor``, outliers added at random."""
     clutter = {name: float(rng.uniform(*r.clutter_strength)) for name in ("leaf", "neighbour", "stem", "background")}
     scene = SceneConfig(
         fruit=fruit,
-        distance=r.tof_distance,
+        distance=distance,
         deformation=float(rng.uniform(*r.deformation)),
         box_jitter=float(rng.uniform(*r.box_jitter)),
         mask=r.mask,
-        mask_dilation=r.tof_mask_dilation,
         max_points=r.max_points,
     ).scaled(**clutter)
-    rendered = render_realistic(scene, sensor, AZURE_NFOV, generator)
+    if mask_dilation is not None:
+        scene = replace(scene, mask_dilation=mask_dilation)
+    rendered = render_realistic(scene, sensor, camera, generator)
     if rng.random() < r.outliers:
-        rendered = add_frustum_outliers(rendered, float(rng.uniform(*r.outlier_fraction)), rng, AZURE_NFOV)
+        rendered = add_frustum_outliers(rendered, float(rng.uniform(*r.outlier_fraction)), rng, camera)
     return rendered
 
 
