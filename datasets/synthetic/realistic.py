@@ -77,6 +77,7 @@ class SceneConfig:
             this fruit) rather than the whole box; the mask is the fruit's visible pixels grown or shrunk by
             ``mask_dilation`` pixels (a segmenter's boundary error), so mixed pixels at its rim stay in.
         max_points: random subsample to at most this many points (None: every pixel, as a real crop).
+        background_gap: range (metres) of the board's or canopy's distance behind the fruit's bounding sphere.
     """
 
     fruit: str = "tomato"
@@ -92,6 +93,7 @@ class SceneConfig:
     mask: float = 0.0
     mask_dilation: tuple[int, int] = (-1, 2)
     max_points: int | None = None
+    background_gap: tuple[float, float] = (0.03, 0.3)
 
     def __post_init__(self):
         if self.fruit not in SHAPE_PRESETS:
@@ -101,6 +103,8 @@ class SceneConfig:
                 raise ValueError(f"SceneConfig.{name} is a probability, got {getattr(self, name)}")
         if not 0.2 < self.distance[0] <= self.distance[1]:
             raise ValueError(f"distance must be a range beyond 0.2 m, got {self.distance}")
+        if not 0 <= self.background_gap[0] <= self.background_gap[1]:
+            raise ValueError(f"background_gap must be a range 0 ≤ low ≤ high, got {self.background_gap}")
         if self.deformation < 0 or self.box_jitter < 0:
             raise ValueError("deformation and box_jitter must be ≥ 0")
         if self.box not in BOXES:
@@ -338,7 +342,7 @@ def render_realistic(
         stem_radius, stem_length = rng.uniform(0.0015, 0.0035), rng.uniform(0.02, 0.08)
         surfaces.append((STEM, lambda rays: _cylinder(rays, top, direction, stem_radius, stem_length)))
     if rng.random() < scene.background:
-        behind = center + torch.tensor([0.0, 0.0, radius + rng.uniform(0.03, 0.3)]).double()
+        behind = center + torch.tensor([0.0, 0.0, radius + rng.uniform(*scene.background_gap)]).double()
         plane = _tilted(30, rng)
         surfaces.append((BACKGROUND, lambda rays: _intersect_plane(rays, behind, plane)))
 
