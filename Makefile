@@ -60,7 +60,7 @@ train-mildew: $(STAMP)
 study: $(STAMP)
 	$(PY) evaluate.py --config configs/fit/thesis_tables.yaml
 
-# The fast suite (no training, export or DDP: about 30 s on 2 cores); test-all runs everything (CI: about 3 min).
+# The fast suite (no training, export or DDP); test-all runs everything (what CI runs). Durations: docs/testing.md.
 test: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)

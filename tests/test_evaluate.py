@@ -307,9 +307,19 @@ def test_sensor_renders_the_realistic_scenes_under_another_camera_model(tmp_path
         (["--synthetic", "realistic", "--sensor", "{oops"], "JSON object"),
         (["--synthetic", "realistic", "--sensor", '{"grazing_law": "cosine"}'], "grazing_law"),
         (["--synthetic", "realistic", "--sensor", '{"lens": 1}'], "lens"),
+        (["--synthetic", "realistic_tof", "--sensor", '{"grazing_law": "nguyen"}'], "grazing_law"),  # a D435 knob
+        (["--synthetic", "realistic,realistic_tof", "--sensor", '{"ambient": 2}'], "ambient"),  # not a D435 one
     ):
         assert evaluate.main([*args, *common]) == 2
         assert message in capsys.readouterr().err
+    # a time-of-flight set takes the ToF model's knobs: the same fruit in stronger sunlight
+    for label, ambient in (("calm", 0.0), ("sunny", 6.0)):
+        path, table = tmp_path / f"{label}.json", tmp_path / f"{label}.csv"
+        extra = ["--sensor", json.dumps({"ambient": ambient}), "--json", str(path), "--csv", str(table)]
+        assert evaluate.main(["--synthetic", "realistic_tof", *common, *extra]) == 0
+        rows[label] = list(csv.DictReader(table.open()))
+    assert [r["true_volume_cm3"] for r in rows["calm"]] == [r["true_volume_cm3"] for r in rows["sunny"]]
+    assert [r["volume_cm3"] for r in rows["calm"]] != [r["volume_cm3"] for r in rows["sunny"]]
 
 
 def test_any_fitter_setting_by_set_reaches_the_fitter_and_bad_ones_stop_before_any_work(capsys):
