@@ -181,8 +181,8 @@ def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--restarts",
         type=_positive_int,
-        help="ransac answers with the median-volume fit of this many independent fits per crop (default 1; 3 "
-        "cut its error on noisy realistic crops by 5-21 %%, at 1.4-3.6x the time)",
+        help="ransac answers with the median-volume fit of this many independent fits per crop (default 1; more "
+        "cost proportionally more time; docs/results.md measures what they buy)",
     )
     parser.add_argument(
         "--max-crop-extent",
@@ -212,9 +212,8 @@ def add_ransac_arguments(parser: argparse.ArgumentParser) -> None:
         dest="geometric",
         action="store_false",
         default=None,
-        help="ransac without its final robust geometric refinement on the crop's points within the threshold (the "
-        "refinement costs 1.3-1.6x the time and gives 5-7 %% lower MRVE on the realistic sets, 3-5 %% higher on "
-        "the ray-cast ones; docs/results.md)",
+        help="ransac without its final robust geometric refinement on the crop's points within the threshold (what "
+        "it costs and buys on each set: docs/results.md)",
     )
     parser.add_argument(
         "--roundness",
