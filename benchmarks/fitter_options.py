@@ -28,8 +28,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from greenhouse_vision.datasets.crops import collate_crops, load_crops  # noqa: E402
-from greenhouse_vision.datasets.synthetic import D435, generate_crop, named_set  # noqa: E402
-from greenhouse_vision.datasets.synthetic.tof_sensor import ToF  # noqa: E402
+from greenhouse_vision.datasets.synthetic import generate_crop, named_set  # noqa: E402
+from greenhouse_vision.datasets.synthetic.sets import check_sensor_fields  # noqa: E402
 from greenhouse_vision.models.ransac import RansacEllipsoid  # noqa: E402
 from greenhouse_vision.trainers.evaluation import crop_seed  # noqa: E402
 
@@ -77,7 +77,7 @@ def main(argv=None) -> None:
     try:
         sensor = json.loads(args.sensor) if args.sensor else None  # fields of each realistic set's own model
         for name in args.sets.split(",") if sensor is not None else []:
-            (ToF if named_set(name).sensor == "tof" else D435)(**sensor)
+            check_sensor_fields(named_set(name), sensor)
     except (TypeError, ValueError) as error:
         parser.error(f"--sensor: {error}")
     torch.set_num_threads(args.threads)

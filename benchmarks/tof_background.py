@@ -15,36 +15,22 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from greenhouse_vision.datasets.synthetic.realistic import SceneConfig, render_realistic  # noqa: E402
-from greenhouse_vision.datasets.synthetic.sets import TOF_AMBIENT, TOF_REGISTER, named_set  # noqa: E402
-from greenhouse_vision.datasets.synthetic.tof_sensor import AZURE_NFOV, ToF  # noqa: E402
+from greenhouse_vision.datasets.synthetic.sets import generate_crop, named_set  # noqa: E402
 from greenhouse_vision.models.fitter import FitterSettings, RansacFitter, crop_seed  # noqa: E402
 
 
 def crops_at(gap: float, name: str, count: int, seed: int = 0) -> list[tuple[np.ndarray, float]]:
     """``(points, true volume)`` of ``count`` scenes of set ``name`` with the background ``gap`` m behind."""
     spec = named_set(name)
-    out = []
-    for index in range(count):
-        generator = torch.Generator().manual_seed(seed * 1_000_003 + index)
-        fruit = spec.fruits[int(torch.randint(len(spec.fruits), (), generator=generator))]
-        low, high = TOF_AMBIENT
-        ambient = low + (high - low) * float(torch.rand((), generator=generator, dtype=torch.float64))
-        scene = SceneConfig(
-            fruit=fruit, distance=spec.distance, mask=spec.mask, box=spec.box, mask_dilation=(0, 4), background=1.0
-        )
-        scene = replace(scene, background_gap=(gap, gap))
-        rendered = render_realistic(scene, ToF(ambient=ambient, register=TOF_REGISTER), AZURE_NFOV, generator)
-        out.append((rendered["points"].numpy(), float(rendered["volume"])))
-    return out
+    scene = {"background": 1.0, "background_gap": (gap, gap)}
+    crops = [generate_crop(spec, seed, index, scene=scene) for index in range(count)]
+    return [(crop.points, crop.volume) for crop in crops]
 
 
 def score(settings: FitterSettings, crops) -> tuple[float, float, float]:

@@ -434,23 +434,20 @@ def _sensor(args):
     None; a clear ValueError for what cannot work."""
     if args.sensor is None:
         return None
-    from greenhouse_vision.datasets.synthetic import D435, named_set
-    from greenhouse_vision.datasets.synthetic.tof_sensor import ToF
+    from greenhouse_vision.datasets.synthetic import named_set
+    from greenhouse_vision.datasets.synthetic.sets import check_sensor_fields
 
     if not args.synthetic:
         raise ValueError("--sensor renders --synthetic sets: it cannot change crops read from --data")
     try:
         fields = json.loads(args.sensor)
     except json.JSONDecodeError as error:
-        raise ValueError(f"--sensor must be a JSON object of D435 fields: {error}") from None
+        raise ValueError(f"--sensor must be a JSON object of camera-model fields: {error}") from None
     if not isinstance(fields, dict):
-        raise ValueError(f"--sensor must be a JSON object of D435 fields, got {args.sensor!r}")
-    kinds = {named_set(name.strip()).sensor for name in args.synthetic.split(",") if name.strip()}
-    try:
-        for kind in kinds:  # each set's model must take the fields
-            (ToF if kind == "tof" else D435)(**fields)
-    except TypeError as error:
-        raise ValueError(f"--sensor: {error}") from None
+        raise ValueError(f"--sensor must be a JSON object of camera-model fields, got {args.sensor!r}")
+    for name in args.synthetic.split(","):
+        if name.strip():
+            check_sensor_fields(named_set(name.strip()), fields)
     return fields
 
 

@@ -355,26 +355,25 @@ def render_realistic(
     silhouette = fruit_hit.reshape(h, w)
     index_u, index_v = np.arange(u0, u1 + 1), np.arange(v0, v1 + 1)  # the output grid's pixel indices
     if tof:
-        centre_v, centre_u = np.meshgrid(index_v.astype(np.float64), index_u.astype(np.float64), indexing="ij")
-        centre = camera.rays(torch.from_numpy(centre_u), torch.from_numpy(centre_v)).numpy()
+        ray_norm = np.linalg.norm(rays_np, axis=-1)  # the pixel centres' rays: range = z × this
         reflectivity = dict(sensor.reflectivity) | {
             FRUIT: float(rng.uniform(0.45, 0.8)),
             NEIGHBOUR: float(rng.uniform(0.45, 0.8)),
             BACKGROUND: float(rng.uniform(0.1, 0.8)),
         }
         range_fine, label_fine, cos_fine, silhouette = _footprints(
-            surfaces, camera, (u0, v0), clean * np.linalg.norm(rays_np, axis=-1), label, cos, silhouette, sensor
+            surfaces, camera, (u0, v0), clean * ray_norm, label, cos, silhouette, sensor
         )
         measured, code, label = measure_tof(
-            range_fine, label_fine, cos_fine, np.linalg.norm(centre, axis=-1), sensor, camera.fx, rng, reflectivity
+            range_fine, label_fine, cos_fine, ray_norm, sensor, camera.fx, rng, reflectivity
         )
         factor = sensor.register
         if factor > 1:  # depth registered to the colour image: each colour pixel takes the depth pixel under it
             rows, cols, index_u, index_v = register_nearest((h, w), factor, (u0, v0))
             measured, code, label, silhouette = (a[np.ix_(rows, cols)] for a in (measured, code, label, silhouette))
             h, w = measured.shape
-        grid_v, grid_u = np.meshgrid(index_v / factor, index_u / factor, indexing="ij")
-        rays_np = camera.rays(torch.from_numpy(grid_u), torch.from_numpy(grid_v)).numpy()
+            grid_v, grid_u = np.meshgrid(index_v / factor, index_u / factor, indexing="ij")
+            rays_np = camera.rays(torch.from_numpy(grid_u), torch.from_numpy(grid_v)).numpy()
     else:
         measured, code = measure_depth(clean, label == FRUIT, cos, sensor, camera.fx, rng)
 
@@ -493,7 +492,9 @@ class RealisticRandomisation:
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be a probability, got {getattr(self, name)}")
         if self.distance[0] <= 0.2 or self.tof_distance[0] <= 0.2:
-            raise ValueError(f"distance and tof_distance must start beyond 0.2 m, got {self.distance}")
+            raise ValueError(
+                f"distance and tof_distance must start beyond 0.2 m, got {self.distance} and {self.tof_distance}"
+            )
         if self.outlier_fraction[1] >= 1:
             raise ValueError("outlier_fraction must stay below 1")
 

@@ -45,7 +45,17 @@ from statistics import NormalDist
 
 import numpy as np
 
-__all__ = ["D435", "ARTEFACTS", "GRAZING_LAWS", "grazing_factor", "measure_depth", "MEASURED", "MIXED", "SPECKLE"]
+__all__ = [
+    "D435",
+    "ARTEFACTS",
+    "artefact_factors",
+    "GRAZING_LAWS",
+    "grazing_factor",
+    "measure_depth",
+    "MEASURED",
+    "MIXED",
+    "SPECKLE",
+]
 
 # What `measure_depth` did to each returned pixel.
 MEASURED, MIXED, SPECKLE = 0, 1, 2
@@ -121,15 +131,8 @@ class D435:
 
     def scaled(self, strength: float | None = None, **artefacts: float) -> D435:
         """Every artefact × ``strength``, or the named artefacts (keys of `ARTEFACTS`) × their own factor."""
-        if strength is not None:
-            artefacts = {name: strength for name in ARTEFACTS} | artefacts
-        unknown = sorted(set(artefacts) - set(ARTEFACTS))
-        if unknown:
-            raise ValueError(f"unknown sensor artefacts {unknown}; valid: {sorted(ARTEFACTS)}")
         changes: dict = {}
-        for name, factor in artefacts.items():
-            if factor < 0:
-                raise ValueError(f"artefact strength must be ≥ 0, got {name}={factor}")
+        for name, factor in artefact_factors(ARTEFACTS, strength, artefacts, "sensor").items():
             for knob in ARTEFACTS[name]:
                 value = getattr(self, knob)
                 if isinstance(value, bool):
@@ -155,6 +158,20 @@ ARTEFACTS = {
     "post_processing": ("spatial", "temporal", "hole_filling"),
 }
 assert all(k in {f.name for f in fields(D435)} for knobs in ARTEFACTS.values() for k in knobs)
+
+
+def artefact_factors(table: dict, strength: float | None, artefacts: dict, kind: str) -> dict[str, float]:
+    """``{artefact: factor}`` for a camera model's ``scaled``: every key of ``table`` at ``strength`` (when given),
+    then the named ``artefacts``; unknown names and negative factors raise ValueError (``kind`` names the model)."""
+    if strength is not None:
+        artefacts = {name: strength for name in table} | artefacts
+    unknown = sorted(set(artefacts) - set(table))
+    if unknown:
+        raise ValueError(f"unknown {kind} artefacts {unknown}; valid: {sorted(table)}")
+    for name, factor in artefacts.items():
+        if factor < 0:
+            raise ValueError(f"artefact strength must be ≥ 0, got {name}={factor}")
+    return artefacts
 
 
 def _gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:

@@ -29,6 +29,7 @@ __all__ = [
     "NAMED_SETS",
     "named_set",
     "generate_crop",
+    "check_sensor_fields",
     "write_synthetic_set",
     "thesis_sets",
 ]
@@ -175,19 +176,31 @@ def rendered_to_crop(rendered: dict, object_id: str) -> Crop:
     )
 
 
+def check_sensor_fields(spec: SyntheticSpec, fields: Mapping) -> None:
+    """ValueError unless ``fields`` are knobs of ``spec``'s own camera model (`D435`, or `ToF` for a time-of-flight
+    set) with valid values: what ``generate_crop(..., sensor=fields)`` needs."""
+    model = ToF if spec.sensor == "tof" else D435
+    try:
+        model(**fields)
+    except TypeError as error:
+        raise ValueError(f"{spec.name} renders through the {model.__name__} model: {error}") from None
+
+
 def generate_crop(
     spec: SyntheticSpec,
     seed: int,
     index: int,
     camera: Camera = Camera(),
     sensor: D435 | ToF | Mapping | None = None,
+    scene: Mapping | None = None,
 ) -> Crop:
     """Crop ``index`` of the set ``spec`` under ``seed`` (with ground truth and per-point inlier labels); ``sensor``
     replaces the camera model of a ``realistic`` set (the same scenes, boxes and fruit under another camera model:
     a sensor-model study's crops): a `D435` or `ToF`, or a mapping of fields that change the set's own model (a
-    time-of-flight set's crops keep their drawn sunlight unless it names ``ambient``). It is an error for the
-    other generators."""
-    if sensor is not None and spec.generator != "realistic":
+    time-of-flight set's crops keep their drawn sunlight unless it names ``ambient``); ``scene``, a mapping of
+    `SceneConfig` fields, changes a ``realistic`` set's scenes (e.g. a board always behind the fruit). Both are an
+    error for the other generators."""
+    if (sensor is not None or scene is not None) and spec.generator != "realistic":
         raise ValueError(f"a sensor model applies to realistic sets only; {spec.name} is a {spec.generator} set")
     if isinstance(sensor, (D435, ToF)) and isinstance(sensor, ToF) != (spec.sensor == "tof"):
         raise ValueError(
@@ -196,7 +209,7 @@ def generate_crop(
     generator = _crop_generator(seed, index)
     fruit = spec.fruits[int(torch.randint(len(spec.fruits), (), generator=generator))]
     if spec.generator == "realistic":
-        scene = SceneConfig(
+        config = SceneConfig(
             fruit=fruit, distance=spec.distance, mask=spec.mask, box=spec.box, max_points=spec.num_points
         )
         camera, model = D435_DEPTH, D435()
@@ -204,13 +217,15 @@ def generate_crop(
             low, high = TOF_AMBIENT
             ambient = low + (high - low) * float(torch.rand((), generator=generator, dtype=torch.float64))
             model = ToF(ambient=ambient, register=TOF_REGISTER)
-            scene, camera = replace(scene, mask_dilation=(0, 4)), AZURE_NFOV
+            config, camera = replace(config, mask_dilation=(0, 4)), AZURE_NFOV
+        if scene is not None:
+            config = replace(config, **scene)
         if isinstance(sensor, Mapping):
             model = replace(model, **sensor)
         elif sensor is not None:
             model = sensor
         return rendered_to_crop(
-            render_realistic(scene, model, camera=camera, generator=generator),
+            render_realistic(config, model, camera=camera, generator=generator),
             f"{spec.name}-{index:06d}",
         )
     if spec.generator == "raycast":

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from greenhouse_vision.datasets.synthetic.raycast import BACKGROUND, FRUIT, LEAF, NEIGHBOUR, Camera
-from greenhouse_vision.datasets.synthetic.sensor import MEASURED, MIXED
+from greenhouse_vision.datasets.synthetic.sensor import MEASURED, MIXED, artefact_factors
 
 __all__ = ["ToF", "TOF_ARTEFACTS", "AZURE_NFOV", "measure_tof", "register_nearest"]
 
@@ -87,15 +87,8 @@ class ToF:
 
     def scaled(self, strength: float | None = None, **artefacts: float) -> ToF:
         """Every artefact × ``strength``, or the named artefacts (keys of `TOF_ARTEFACTS`) × their own factor."""
-        if strength is not None:
-            artefacts = {name: strength for name in TOF_ARTEFACTS} | artefacts
-        unknown = sorted(set(artefacts) - set(TOF_ARTEFACTS))
-        if unknown:
-            raise ValueError(f"unknown time-of-flight artefacts {unknown}; valid: {sorted(TOF_ARTEFACTS)}")
         changes: dict = {}
-        for name, factor in artefacts.items():
-            if factor < 0:
-                raise ValueError(f"artefact strength must be ≥ 0, got {name}={factor}")
+        for name, factor in artefact_factors(TOF_ARTEFACTS, strength, artefacts, "time-of-flight").items():
             if name == "mixed_pixels":
                 changes["supersample"] = self.supersample if factor > 0 else 1
             else:
@@ -155,11 +148,11 @@ def measure_tof(
     def blocks(image: np.ndarray) -> np.ndarray:
         return image.reshape(h, s, w, s).transpose(0, 2, 1, 3).reshape(h, w, s * s)
 
-    amp, rng_sub, lab = blocks(amplitude), blocks(np.where(hit, range_fine, 0.0)), blocks(label_fine)
+    amp, ranges, lab = blocks(amplitude), blocks(np.where(hit, range_fine, 0.0)), blocks(label_fine)
     pixel_amp = amp.mean(-1)
     total = amp.sum(-1)
     safe = np.where(total > 0, total, 1.0)
-    measured = (amp * rng_sub).sum(-1) / safe
+    measured = (amp * ranges).sum(-1) / safe
     # the label that returned most of the light, and whether the footprint mixed two surfaces
     share = np.zeros((h, w))
     dominant = np.full((h, w), -1, dtype=label_fine.dtype)
@@ -167,7 +160,7 @@ def measure_tof(
         part = np.where(lab == label, amp, 0.0).sum(-1) / safe
         better = part > share
         share, dominant = np.where(better, part, share), np.where(better, label, dominant)
-    spread = np.where(amp > 0, rng_sub, -np.inf).max(-1) - np.where(amp > 0, rng_sub, np.inf).min(-1)
+    spread = np.where(amp > 0, ranges, -np.inf).max(-1) - np.where(amp > 0, ranges, np.inf).min(-1)
     code = np.where((share < 0.95) & (spread > 0.01), MIXED, MEASURED).astype(np.int8)
 
     if sensor.multipath > 0:  # late light from nearer surfaces beside the pixel (a concave pocket)
@@ -177,15 +170,15 @@ def measure_tof(
         offset = np.zeros((h, w))
         front = np.zeros((h, w))
         padded = np.pad(np.where(valid, measured, np.inf), radius, constant_values=np.inf)
-        for dv in range(-radius, radius + 1, max(1, radius // 3)):
-            for du in range(-radius, radius + 1, max(1, radius // 3)):
+        steps = range(-radius, radius + 1, max(1, radius // 3))  # a sparse lattice over the window
+        for dv in steps:
+            for du in steps:
                 other = padded[radius + dv : radius + dv + h, radius + du : radius + du + w]
                 gap = np.where(np.isfinite(other), measured - other, 0.0)
                 near = (gap > 0.005) & (gap < window)
                 front += near
                 offset += np.where(near, gap, 0.0)
-        steps = len(range(-radius, radius + 1, max(1, radius // 3))) ** 2
-        indirect = sensor.multipath * front / steps
+        indirect = sensor.multipath * front / len(steps) ** 2
         extra = 2 * offset / np.maximum(front, 1)
         measured = np.where(valid, measured + indirect / (1 + indirect) * extra, measured)
 

@@ -139,3 +139,87 @@ def test_a_set_takes_only_its_own_kind_of_sensor_model():
     calm = generate_crop(named_set("realistic_tof"), 0, 2, sensor={"ambient": 0.0})
     sunny = generate_crop(named_set("realistic_tof"), 0, 2, sensor={"ambient": 6.0})
     assert len(calm.points) == len(sunny.points) and not np.allclose(calm.points, sunny.points)
+
+
+def test_footprints_cast_at_the_edges_equal_every_sub_sample_cast():
+    """Naive against fast: casting every sub-sample of every pixel gives the labels and, at the pixels next to an
+    edge, the ranges that `_footprints` gets by casting only those pixels' sub-samples."""
+    from greenhouse_vision.datasets.synthetic.raycast import _intersect_plane
+    from greenhouse_vision.datasets.synthetic.realistic import _cast, _footprints
+    from greenhouse_vision.datasets.synthetic.shapes import intersect_ellipsoid_span
+
+    centre = torch.tensor([0.01, -0.005, 1.0], dtype=torch.float64)
+    axes, eye = torch.tensor([0.04, 0.03, 0.035], dtype=torch.float64), torch.eye(3, dtype=torch.float64)
+    behind, normal = torch.tensor([0.0, 0.0, 1.08], dtype=torch.float64), torch.tensor([0.1, 0.0, -1.0]).double()
+    surfaces = [
+        (FRUIT, lambda rays: intersect_ellipsoid_span(rays, centre, axes, eye)[0]),
+        (BACKGROUND, lambda rays: _intersect_plane(rays, behind, normal / normal.norm())),
+    ]
+    camera, s, (u0, v0), (h, w) = AZURE_NFOV, 3, (300, 270), (40, 48)
+    grid_v, grid_u = torch.meshgrid(
+        torch.arange(v0, v0 + h, dtype=torch.float64), torch.arange(u0, u0 + w, dtype=torch.float64), indexing="ij"
+    )
+    rays = camera.rays(grid_u.flatten(), grid_v.flatten())
+    t, label, fruit = _cast(surfaces, rays)
+    range_c = (t * rays.norm(dim=-1).numpy()).reshape(h, w)
+    sensor = ToF(supersample=s)
+    range_f, label_f, _, silhouette = _footprints(
+        surfaces, camera, (u0, v0), range_c, label.reshape(h, w), np.ones((h, w)), fruit.reshape(h, w), sensor
+    )
+    fine_v, fine_u = torch.meshgrid(
+        v0 + (torch.arange(h * s, dtype=torch.float64) + 0.5) / s - 0.5,
+        u0 + (torch.arange(w * s, dtype=torch.float64) + 0.5) / s - 0.5,
+        indexing="ij",
+    )
+    every = camera.rays(fine_u.flatten(), fine_v.flatten())
+    t_all, label_all, fruit_all = _cast(surfaces, every)
+    range_all = (t_all * every.norm(dim=-1).numpy()).reshape(h * s, w * s)
+    assert np.array_equal(label_f, label_all.reshape(h * s, w * s))
+    assert np.array_equal(silhouette, fruit_all.reshape(h, s, w, s).any((1, 3)))
+    mixed = (label_all.reshape(h, s, w, s) != label_all.reshape(h, s, w, s)[:, :1, :, :1]).any((1, 3))
+    assert mixed.sum() > 20  # the fruit's rim crosses pixels
+    on_edge = np.repeat(np.repeat(mixed, s, 0), s, 1)
+    assert np.array_equal(range_f[on_edge], range_all[on_edge])  # cast again, exactly
+    # inside one surface: the centre's range for all (a 2.4 mm pixel on a steep rim spans a few mm of range)
+    assert np.abs(range_f - range_all).max() < 5e-3
+
+
+def test_uniform_outliers_of_a_registered_crop_lie_in_its_box_on_the_depth_grid():
+    from greenhouse_vision.datasets.synthetic.realistic import add_frustum_outliers
+
+    scene = SceneConfig(leaf=0, neighbour=0, stem=0, background=0, box_jitter=0)
+    rendered = render_realistic(scene, ToF(register=2.3), AZURE_NFOV, torch.Generator().manual_seed(5), depth=1.0)
+    out = add_frustum_outliers(rendered, 0.3, np.random.default_rng(0), AZURE_NFOV)
+    extra = out["points"][len(rendered["points"]) :]
+    u, v = AZURE_NFOV.project(extra)
+    u0, v0, u1, v1 = (float(x) / 2.3 for x in rendered["box"])  # the box is in colour pixels
+    assert len(extra) > 100 and out["pixels"] is None
+    assert (u >= u0 - 1e-6).all() and (u <= u1 + 1e-6).all() and (v >= v0 - 1e-6).all() and (v <= v1 + 1e-6).all()
+    assert (u1 - u0) < 0.6 * (float(rendered["box"][2]) - float(rendered["box"][0]))  # not the colour-pixel box
+
+
+def test_scaled_scales_each_artefact_and_names_the_model_in_its_errors():
+    base = ToF()
+    assert base.scaled(depth_noise=2).sigma == pytest.approx(2 * base.sigma)
+    assert base.scaled(mixed_pixels=0).supersample == 1 and base.scaled(mixed_pixels=0.5).supersample == 3
+    off = base.scaled(0)
+    assert off.sigma == off.multipath == off.scale_error == 0 and off.supersample == 1
+    with pytest.raises(ValueError, match="unknown time-of-flight artefacts"):
+        base.scaled(flying_pixels=1)
+    with pytest.raises(ValueError, match="must be ≥ 0"):
+        base.scaled(multipath=-1)
+
+
+def test_a_scene_override_changes_a_realistic_sets_scenes_only():
+    spec = named_set("realistic_tof")
+    plain = generate_crop(spec, 0, 4)
+    boarded = generate_crop(spec, 0, 4, scene={"background": 1.0, "background_gap": (0.0, 0.0)})
+    assert plain.volume == boarded.volume and not np.array_equal(plain.points, boarded.points)
+    assert generate_crop(spec, 0, 4, scene={}).points.tolist() == plain.points.tolist()
+    with pytest.raises(ValueError, match="realistic sets only"):
+        generate_crop(named_set("noisy_segment"), 0, 0, scene={"background": 1.0})
+    from greenhouse_vision.datasets.synthetic.sets import check_sensor_fields
+
+    with pytest.raises(ValueError, match="realistic_tof renders through the ToF model"):
+        check_sensor_fields(spec, {"grazing_law": "nguyen"})
+    check_sensor_fields(named_set("realistic"), {"grazing_law": "nguyen"})
